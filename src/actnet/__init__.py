@@ -1,0 +1,3 @@
+"""actnet: physically simulated humanoid avatars that follow motion."""
+
+__version__ = "0.1.0"

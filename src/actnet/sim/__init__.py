@@ -1,0 +1,1 @@
+"""Simulation: MuJoCo scene, actuation, controllers, the control loop, rollouts, metrics."""
