@@ -115,7 +115,7 @@ class Rig:
     Attributes:
         offsets: ``(16, 3)`` metres. Joint of each bone relative to its parent's joint, in the
             parent's frame (= world frame in the rest pose). Row 0 is the rest position of the
-            Hips joint in the world.
+            Hips joint in the world: ``(0, 0, height of the Hips)``.
         segment_ends: ``(16, 3)`` metres. End of each bone's capsule in its own frame.
         radii: ``(16,)`` metres, capsule radii.
         masses: ``(16,)`` kilograms.
@@ -169,7 +169,7 @@ class Rig:
         for b in range(1, 16):
             offsets[b] = joints[b] - joints[PARENTS[b]]
         offsets = _symmetrize(offsets)
-        offsets[0, 1] = joints[0, 1]
+        offsets[0, :2] = 0.0  # only the rest height of the Hips matters
         if foot_ends is None:
             foot_ends = np.stack([_DEFAULT_FOOT_END, _DEFAULT_FOOT_END]) * height
         ends = _segment_ends(offsets, height, np.asarray(foot_ends, dtype=np.float64))

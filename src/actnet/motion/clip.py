@@ -54,7 +54,8 @@ class MotionClip:
         if np.any(norms < 1e-6):
             frame = int(np.argmax((norms < 1e-6).any(axis=1)))
             raise ValueError(f"clip {self.name!r}: zero quaternion at frame {frame}")
-        rot = rot / norms[..., None]
+        if np.any(np.abs(norms - 1.0) > 1e-12):
+            rot = rot / norms[..., None]
         # Keep quaternion signs continuous over time (q and -q are one rotation).
         rot = _continuous_signs(rot)
         for arr in (root, rot):

@@ -1,0 +1,205 @@
+"""The ``actnet`` command line: one sub-command per stage."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from . import __version__
+
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    help=(
+        "actnet: physically simulated humanoid avatars that follow motion.\n\n"
+        "Units everywhere: metres, seconds, radians (degrees only where a name says _deg); "
+        "world frame right-handed, z up; quaternions (w, x, y, z)."
+    ),
+)
+console = Console(stderr=True)
+out = Console()
+
+
+def _version(value: bool) -> None:
+    if value:
+        print(f"actnet {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def main(
+    version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True, help="Print the version.")] = False,
+) -> None:
+    """actnet command line."""
+
+
+@app.command()
+def clips() -> None:
+    """List the built-in procedural clips and the bundled motion-capture clips."""
+    from .motion.library import bundled_clips
+    from .motion.procedural import BUILTIN_CLIPS, builtin_clip
+
+    table = Table(title="built-in clips (use the name as CLIP)")
+    for col in ("name", "seconds", "description"):
+        table.add_column(col)
+    for name, text in BUILTIN_CLIPS.items():
+        table.add_row(name, f"{builtin_clip(name).duration:.1f}", text)
+    for stem, path in bundled_clips().items():
+        table.add_row(stem, "", f"bundled motion capture ({path.name}; see CREDITS.md)")
+    out.print(table)
+
+
+def _controller(spec: str, gain: float):
+    from .sim.controllers import AnalyticController, PlaybackController
+
+    if spec == "analytic":
+        return AnalyticController(gain)
+    if spec.startswith("playback:"):
+        return PlaybackController.from_file(spec.split(":", 1)[1])
+    raise typer.BadParameter(f"unknown controller {spec!r}: use 'analytic' or 'playback:FILE'", param_hint="--controller")
+
+
+def _skip_option(value: str) -> str | bool:
+    mapping = {"auto": "auto", "yes": True, "no": False}
+    if value not in mapping:
+        raise typer.BadParameter("use auto, yes or no", param_hint="--skip-first-frame")
+    return mapping[value]
+
+
+@app.command()
+def simulate(
+    clip_specs: Annotated[list[str], typer.Argument(metavar="CLIP...", help="Built-in clip name, bundled clip, .bvh file or folder of .bvh files.")],
+    mirror: Annotated[bool, typer.Option("--mirror", help="Also run the left/right mirrored copy of every clip.")] = False,
+    controller: Annotated[str, typer.Option(help="'analytic' or 'playback:FILE' (commands CSV/.npy, see --save-commands).")] = "analytic",
+    gain: Annotated[float, typer.Option(help="Analytic controller gain k (1 = deadbeat, the thesis).")] = 1.0,
+    latency_steps: Annotated[int, typer.Option(help="Observation latency in control steps (the controller acts on N-step-old state).")] = 0,
+    seconds: Annotated[Optional[float], typer.Option(help="Simulate at most this many seconds of each clip (default: whole clip).")] = None,
+    dt: Annotated[float, typer.Option(help="Control and physics step, seconds.")] = 0.02,
+    keep_root_motion: Annotated[bool, typer.Option("--keep-root-motion", help="Keep horizontal root motion (default: play in place).")] = False,
+    gravity: Annotated[bool, typer.Option("--gravity", help="Turn gravity on (-9.81 m/s^2 along z); off by default.")] = False,
+    self_collision: Annotated[bool, typer.Option("--self-collision", help="Non-adjacent follower segments collide.")] = False,
+    break_threshold: Annotated[float, typer.Option(help="A joint gap above this many metres counts as broken.")] = 0.05,
+    out_path: Annotated[Optional[Path], typer.Option("--out", help="Write a rollout file (a folder when several runs).")] = None,
+    save_commands: Annotated[Optional[Path], typer.Option(help="Write the commanded velocities as CSV (a folder when several runs).")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object per run instead of a table.")] = False,
+    mapping: Annotated[str, typer.Option(help="BVH joint mapping: auto, a preset (mixamo, cmu, cmu131, cc3, humanik) or a JSON file.")] = "auto",
+    units: Annotated[str, typer.Option(help="BVH units: auto, m, cm, cmu or metres per unit.")] = "auto",
+    up: Annotated[str, typer.Option(help="BVH up axis: auto, y or z.")] = "auto",
+    root_translation: Annotated[str, typer.Option(help="BVH root position: auto, absolute (channels) or offset (OFFSET + channels).")] = "auto",
+    skip_first_frame: Annotated[str, typer.Option(help="Drop a BVH's first (T-pose) frame: auto, yes or no.")] = "auto",
+) -> None:
+    """Play clips on the groundtruth avatar and drive the follower with a controller.
+
+    Reports per run: position error against the commanded pose (m), tracking error against the
+    current pose (m), rotation error (degrees), the largest joint gap (m), whether and when the
+    body broke apart, and throughput (steps/s).
+    """
+    from .motion.library import BvhOptions, load_clips, prepare
+    from .sim.scene import SceneOptions
+    from .sim import kernels
+
+    bvh = BvhOptions(mapping=mapping, units=units, up=up, root_translation=root_translation, skip_first_frame=_skip_option(skip_first_frame))
+    try:
+        ctrl = _controller(controller, gain)
+        loaded = load_clips(clip_specs, bvh)
+    except (ValueError, FileNotFoundError) as exc:
+        console.print(f"[red]error:[/red] {exc}")
+        raise typer.Exit(2) from None
+    runs = [prepare(c, dt, in_place=not keep_root_motion, seconds=seconds) for c in loaded]
+    if mirror:
+        runs = [r for c in runs for r in (c, c.mirror())]
+    options = SceneOptions(dt=dt, gravity=(0.0, 0.0, -9.81) if gravity else (0.0, 0.0, 0.0), self_collision=self_collision)
+    kernels.warm_up()
+    summaries = []
+    for i, clip in enumerate(runs):
+        summary = _simulate_one(clip, ctrl, options, latency_steps, break_threshold, _target(out_path, clip, len(runs), ".rollout"), _target(save_commands, clip, len(runs), ".csv"))
+        summaries.append(summary)
+        if as_json:
+            print(json.dumps(summary), flush=True)
+    if not as_json:
+        out.print(summary_table(summaries))
+
+
+def _target(path: Path | None, clip, runs: int, suffix: str) -> Path | None:
+    if path is None:
+        return None
+    if runs == 1 and path.suffix:
+        return path
+    stem = clip.name.replace(" ", "_") + ("_mirrored" if clip.mirrored else "")
+    return path / f"{stem}{suffix}"
+
+
+def _simulate_one(clip, ctrl, options, latency_steps, break_threshold, rollout_path, commands_path) -> dict:
+    from .sim.controllers import write_commands
+    from .sim.loop import run
+    from .sim.metrics import compute_metrics, summarize
+    from .sim.rollout import write_rollout
+
+    progress = _progress_bar(clip.label, clip.num_frames) if clip.num_frames > 5000 and sys.stderr.isatty() else None
+    try:
+        traj = run(clip, ctrl, options=options, latency_steps=latency_steps, progress=progress and progress[1])
+    finally:
+        if progress:
+            progress[0].stop()
+    metrics = compute_metrics(traj, clip.rig, break_threshold)
+    summary = summarize(traj, metrics)
+    if rollout_path:
+        write_rollout(rollout_path, traj, metrics, clip.rig, summary)
+    if commands_path:
+        write_commands(commands_path, traj.commands)
+    return summary
+
+
+def _progress_bar(label: str, total: int):
+    from rich.progress import Progress
+
+    bar = Progress(console=console, transient=True)
+    task = bar.add_task(label, total=total)
+    bar.start()
+    return bar, lambda done: bar.update(task, completed=done)
+
+
+def summary_table(summaries: list[dict], title: str = "closed-loop tracking") -> Table:
+    """A table of ``summarize`` dicts."""
+    table = Table(title=title)
+    cols = [
+        ("clip", "clip", "{}"), ("controller", "controller", "{}"), ("s", "seconds", "{:.1f}"),
+        ("pos err mean m", "pos_err_mean_m", "{:.2e}"), ("track err mean m", "track_err_mean_m", "{:.4f}"),
+        ("rot err mean °", "rot_err_mean_deg", "{:.2e}"), ("gap max m", "gap_max_m", "{:.2e}"),
+        ("broken", "broken", "{}"), ("steps/s", "steps_per_second", "{:,.0f}"),
+    ]  # fmt: skip
+    for head, _, _ in cols:
+        table.add_column(head, justify="right" if head not in ("clip", "controller") else "left")
+    for s in summaries:
+        table.add_row(*(fmt.format(s[key]) for _, key, fmt in cols))
+    return table
+
+
+@app.command()
+def demo() -> None:
+    """The main job: simulate every built-in clip, plain and mirrored, with the analytic
+    controller, and print a table."""
+    from .motion.library import builtin_names, load_clip, prepare
+    from .sim import kernels
+    from .sim.controllers import AnalyticController
+    from .sim.scene import SceneOptions
+
+    kernels.warm_up()
+    summaries = []
+    for name in builtin_names():
+        clip = prepare(load_clip(name))
+        for c in (clip, clip.mirror()):
+            summaries.append(_simulate_one(c, AnalyticController(), SceneOptions(), 0, 0.05, None, None))
+    out.print(summary_table(summaries, title="actnet demo: analytic controller, built-in clips"))
+    broken = [s["clip"] for s in summaries if s["broken"]]
+    out.print(f"{len(summaries)} runs, {'none' if not broken else ', '.join(broken)} broken.")
+
+
+if __name__ == "__main__":  # pragma: no cover
+    app()

@@ -1,0 +1,95 @@
+"""Finding clips by name: built-in procedural clips, bundled CMU clips, BVH files, folders."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .clip import MotionClip
+
+
+@dataclass(frozen=True)
+class BvhOptions:
+    """How to read BVH files (see :func:`actnet.motion.bvh.load_bvh`)."""
+
+    mapping: str = "auto"
+    units: str = "auto"
+    up: str = "auto"
+    root_translation: str = "auto"
+    skip_first_frame: str | bool = "auto"
+    body_mass: float = 75.0
+    extra: dict = field(default_factory=dict)
+
+    def kwargs(self) -> dict:
+        return dict(
+            mapping=self.mapping, units=self.units, up=self.up, root_translation=self.root_translation,
+            skip_first_frame=self.skip_first_frame, body_mass=self.body_mass, **self.extra,
+        )  # fmt: skip
+
+
+def builtin_names() -> list[str]:
+    """Names of the built-in procedural clips."""
+    from .procedural import BUILTIN_CLIPS
+
+    return list(BUILTIN_CLIPS)
+
+
+def bundled_clips() -> dict[str, Path]:
+    """Bundled BVH clips shipped with the package, by file stem."""
+    from .bvh import bundled_clip_paths
+
+    return {p.stem: p for p in bundled_clip_paths()}
+
+
+def resolve_clip_paths(spec: str) -> list[str | Path]:
+    """Expand one clip spec into built-in names and BVH paths.
+
+    ``spec`` is a built-in clip name, a bundled clip stem (e.g. ``02_01``), a ``.bvh`` file, or
+    a folder (its ``.bvh`` files, sorted). Raises ``ValueError`` listing what is available.
+    """
+    if spec in builtin_names():
+        return [spec]
+    bundled = bundled_clips()
+    if spec in bundled:
+        return [bundled[spec]]
+    path = Path(spec)
+    if path.is_dir():
+        files = sorted(path.glob("*.bvh"))
+        if not files:
+            raise ValueError(f"folder {path} holds no .bvh files")
+        return files
+    if path.is_file():
+        if path.suffix.lower() != ".bvh":
+            raise ValueError(f"{path}: not a .bvh file")
+        return [path]
+    raise ValueError(
+        f"unknown clip {spec!r}: not a built-in clip ({', '.join(builtin_names())}), "
+        f"a bundled clip ({', '.join(bundled)}), a .bvh file or a folder"
+    )
+
+
+def load_clip(spec: str | Path, bvh: BvhOptions = BvhOptions()) -> MotionClip:
+    """Load one clip: a built-in name or a BVH path (native frame rate, root motion kept)."""
+    if isinstance(spec, str) and spec in builtin_names():
+        from .procedural import builtin_clip
+
+        return builtin_clip(spec)
+    from .bvh import load_bvh
+
+    return load_bvh(Path(spec), **bvh.kwargs())
+
+
+def load_clips(specs: list[str], bvh: BvhOptions = BvhOptions()) -> list[MotionClip]:
+    """Load every clip that ``specs`` name (folders expand to their BVH files)."""
+    return [load_clip(p, bvh) for spec in specs for p in resolve_clip_paths(spec)]
+
+
+def prepare(clip: MotionClip, dt: float = 0.02, in_place: bool = True, seconds: float | None = None) -> MotionClip:
+    """Ready a clip for simulation: resample to ``dt``, optionally remove horizontal root
+    motion (the thesis played clips in place) and cut to ``seconds``."""
+    clip = clip.resample(dt)
+    if in_place:
+        clip = clip.without_root_motion()
+    if seconds is not None:
+        clip = clip.first_seconds(seconds)
+    return clip

@@ -1,0 +1,101 @@
+"""Compiled per-step kernels of the control loop (numba, cached on disk).
+
+The control loop runs tens of thousands of steps per second, so the per-bone arithmetic of
+one step is fused into a few compiled calls instead of dozens of small numpy operations.
+Each kernel has a vectorised numpy equivalent in :mod:`actnet.transforms`; tests check
+that both agree.
+
+Array arguments are float64 and C-contiguous; shapes are noted per argument.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+_jit = numba.njit(cache=True, fastmath=False, nogil=True)
+
+
+@_jit
+def analytic_command(qpos, target_pos, target_quat, gain, inv_dt, v_out, w_out):  # pragma: no cover - compiled
+    """The deadbeat command per bone.
+
+    ``v = gain * (target_pos - pos) / dt`` and ``w = gain * rotvec(target_quat * quat^-1) / dt``
+    (shortest arc), world frame. qpos ``(n, 7)`` = position m and quaternion per bone;
+    target_pos ``(n, 3)`` m; target_quat ``(n, 4)``; v_out m/s, w_out rad/s ``(n, 3)``.
+    """
+    k = gain * inv_dt
+    for b in range(qpos.shape[0]):
+        for i in range(3):
+            v_out[b, i] = k * (target_pos[b, i] - qpos[b, i])
+        # d = target * conj(q)
+        aw, ax, ay, az = target_quat[b, 0], target_quat[b, 1], target_quat[b, 2], target_quat[b, 3]
+        bw, bx, by, bz = qpos[b, 3], -qpos[b, 4], -qpos[b, 5], -qpos[b, 6]
+        dw = aw * bw - ax * bx - ay * by - az * bz
+        dx = aw * bx + ax * bw + ay * bz - az * by
+        dy = aw * by - ax * bz + ay * bw + az * bx
+        dz = aw * bz + ax * by - ay * bx + az * bw
+        if dw < 0.0:
+            dw, dx, dy, dz = -dw, -dx, -dy, -dz
+        s = math.sqrt(dx * dx + dy * dy + dz * dz)
+        if s < 1e-8:
+            scale = 2.0 / max(dw, 1e-12)
+        else:
+            scale = 2.0 * math.atan2(s, dw) / s
+        w_out[b, 0] = k * scale * dx
+        w_out[b, 1] = k * scale * dy
+        w_out[b, 2] = k * scale * dz
+
+
+@_jit
+def velocity_delta(qpos, qvel, v, w, qvel_des, delta):  # pragma: no cover - compiled
+    """Free-joint velocity targets from world-frame commands.
+
+    qpos ``(n, 7)`` current free-joint positions (orientation in columns 3:7); qvel ``(n, 6)`` current free-joint velocities
+    (linear world, angular body frame); v, w ``(n, 3)`` commanded linear (m/s) and angular
+    (rad/s) velocity, world frame. Writes ``qvel_des`` and ``delta = qvel_des - qvel``
+    ``(n, 6)``; the angular part is rotated into the body frame (``R^T w``).
+    """
+    for b in range(qpos.shape[0]):
+        qw, qx, qy, qz = qpos[b, 3], -qpos[b, 4], -qpos[b, 5], -qpos[b, 6]
+        wx, wy, wz = w[b, 0], w[b, 1], w[b, 2]
+        # rotate w by conj(q): w + 2 qw (u x w) + 2 u x (u x w)
+        tx = 2.0 * (qy * wz - qz * wy)
+        ty = 2.0 * (qz * wx - qx * wz)
+        tz = 2.0 * (qx * wy - qy * wx)
+        bx = wx + qw * tx + (qy * tz - qz * ty)
+        by = wy + qw * ty + (qz * tx - qx * tz)
+        bz = wz + qw * tz + (qx * ty - qy * tx)
+        qvel_des[b, 0] = v[b, 0]
+        qvel_des[b, 1] = v[b, 1]
+        qvel_des[b, 2] = v[b, 2]
+        qvel_des[b, 3] = bx
+        qvel_des[b, 4] = by
+        qvel_des[b, 5] = bz
+        for i in range(6):
+            delta[b, i] = qvel_des[b, i] - qvel[b, i]
+
+
+@_jit
+def generalized_force(m_delta, bias, damping, qvel_des, inv_dt, out):  # pragma: no cover - compiled
+    """``out = M·delta/dt + bias + D·qvel_des`` for the DOFs of the follower.
+
+    With MuJoCo's Euler integrator (damping implicit: ``(M + dt·D) qacc = f - bias - D·qvel``)
+    this force makes the next velocity exactly ``qvel_des``. All ``(n,)`` flat arrays.
+    """
+    for i in range(out.shape[0]):
+        out[i] = m_delta[i] * inv_dt + bias[i] + damping[i] * qvel_des[i]
+
+
+def warm_up() -> None:
+    """Compile (or load from cache) every kernel once."""
+    z3 = np.zeros((1, 3))
+    q = np.zeros((1, 4))
+    q[0, 0] = 1.0
+    qpos = np.zeros((1, 7))
+    qpos[0, 3] = 1.0
+    analytic_command(qpos, z3, q, 1.0, 50.0, np.zeros((1, 3)), np.zeros((1, 3)))
+    velocity_delta(qpos, np.zeros((1, 6)), z3, z3, np.zeros((1, 6)), np.zeros((1, 6)))
+    generalized_force(np.zeros(6), np.zeros(6), np.zeros(6), np.zeros(6), 50.0, np.zeros(6))

@@ -1,0 +1,80 @@
+"""Closed-loop metrics of a :class:`~actnet.sim.loop.Trajectory`.
+
+- ``pos_err[t, b]``: |s_{t+1} - g_t|, m — the follower after step t against the pose it was
+  commanded toward (the thesis's correctness criterion: s_{t+1} = g_t).
+- ``track_err[t, b]``: |s_t - g_t|, m — against the pose the groundtruth shows at the same
+  time (includes the one-step lag).
+- ``rot_err[t, b]``: angle of q(s_{t+1}) q(g_t)^-1, degrees.
+- ``gap[t, j]``: joint gap of s_{t+1} for each parent-child pair (15), m: the distance between
+  the child's joint and where its parent's segment places it.
+- broken: any gap above ``break_threshold`` (default 5 cm); ``first_break_s`` is the time
+  ``(t + 1) dt`` of the first such state.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .. import transforms as tf
+from ..rig import Rig
+from .loop import Trajectory
+
+DEFAULT_BREAK_THRESHOLD_M = 0.05
+
+
+@dataclass
+class Metrics:
+    """Per-step error arrays and the thresholds used; see the module docstring."""
+
+    pos_err: np.ndarray  # (T, 16) m
+    track_err: np.ndarray  # (T, 16) m
+    rot_err: np.ndarray  # (T, 16) degrees
+    gap: np.ndarray  # (T, 15) m
+    break_threshold: float
+    dt: float
+
+    @property
+    def broken_steps(self) -> np.ndarray:
+        """``(T,)`` whether the state after step t has a gap above the threshold."""
+        return self.gap.max(axis=1) > self.break_threshold
+
+    @property
+    def first_break_s(self) -> float | None:
+        broken = self.broken_steps
+        return float((np.argmax(broken) + 1) * self.dt) if broken.any() else None
+
+
+def compute_metrics(traj: Trajectory, rig: Rig, break_threshold: float = DEFAULT_BREAK_THRESHOLD_M) -> Metrics:
+    """Vectorised metrics over all steps of ``traj`` for a follower built from ``rig``."""
+    after_pos, after_quat = traj.pos[1:], traj.quat[1:]
+    pos_err = np.linalg.norm(after_pos - traj.target_pos, axis=-1)
+    track_err = np.linalg.norm(traj.pos[:-1] - traj.target_pos, axis=-1)
+    rot_err = np.degrees(tf.quat_between(traj.target_quat, after_quat))
+    gap = rig.joint_gaps(after_pos, after_quat)
+    return Metrics(pos_err, track_err, rot_err, gap, break_threshold, traj.dt)
+
+
+def summarize(traj: Trajectory, metrics: Metrics) -> dict:
+    """The per-run summary of ``actnet simulate --json`` (units in the key names)."""
+    first_break = metrics.first_break_s
+    return {
+        "clip": traj.name,
+        "controller": traj.controller,
+        "latency_steps": traj.latency_steps,
+        "steps": traj.num_steps,
+        "seconds": round(traj.num_steps * traj.dt, 6),
+        "steps_per_second": round(traj.steps_per_second, 1),
+        "realtime_factor": round(traj.steps_per_second * traj.dt, 1),
+        "pos_err_mean_m": float(metrics.pos_err.mean()),
+        "pos_err_max_m": float(metrics.pos_err.max()),
+        "track_err_mean_m": float(metrics.track_err.mean()),
+        "rot_err_mean_deg": float(metrics.rot_err.mean()),
+        "rot_err_max_deg": float(metrics.rot_err.max()),
+        "gap_max_m": float(metrics.gap.max()),
+        "break_threshold_m": metrics.break_threshold,
+        "broken": first_break is not None,
+        "first_break_s": first_break,
+        "contact_steps": int(traj.contact.sum()),
+    }

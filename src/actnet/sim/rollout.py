@@ -1,0 +1,153 @@
+"""Rollout files: both avatars' transforms and the errors per step, for viewers and evaluation.
+
+Layout (little-endian; see ``docs/ROLLOUT.md``)::
+
+    bytes 0..7    magic  b"ACTROLL\\0"
+    bytes 8..11   uint32 format version (1)
+    bytes 12..15  uint32 header length H (JSON, UTF-8, space-padded so 16 + H is a multiple of 8)
+    bytes 16..    header JSON: dt, num_frames, bones, parents, rig, clip, controller,
+                  latency_steps, summary, fields [{name, shape, unit}]
+    16 + H ..     num_frames frames; a frame is the header's fields in order, float32
+
+Frame ``i`` (``i = 0 .. T``) is time ``i·dt``: the groundtruth pose g_i (g_{T-1} for the
+last frame), the follower state s_i, and the errors of s_i: position and rotation error
+against g_{i-1} (the pose the controller was commanded toward; 0 at frame 0) and the 15
+joint gaps.
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..io import atomic_path
+from ..rig import BONES, PARENTS, Rig
+from .loop import Trajectory
+from .metrics import Metrics
+
+MAGIC = b"ACTROLL\0"
+VERSION = 1
+_PREFIX = struct.Struct("<8sII")
+
+#: Frame fields: name -> (shape, unit).
+FIELDS: dict[str, tuple[tuple[int, ...], str]] = {
+    "time": ((), "s"),
+    "groundtruth_pos": ((16, 3), "m"),
+    "groundtruth_quat": ((16, 4), "wxyz"),
+    "follower_pos": ((16, 3), "m"),
+    "follower_quat": ((16, 4), "wxyz"),
+    "pos_err": ((16,), "m"),
+    "rot_err": ((16,), "deg"),
+    "gap": ((15,), "m"),
+    "contact": ((), "bool"),
+}
+
+
+def frame_dtype(fields: list[dict]) -> np.dtype:
+    """The numpy structured dtype of one frame for header ``fields``."""
+    return np.dtype([(f["name"], "<f4", tuple(f["shape"])) for f in fields])
+
+
+@dataclass
+class Rollout:
+    """A rollout read from disk: ``header`` (dict) and ``frames`` (structured array (T+1,),
+    memory-mapped; index by field name, e.g. ``frames["follower_pos"]`` -> (T+1, 16, 3))."""
+
+    header: dict
+    frames: np.ndarray
+
+    @property
+    def rig(self) -> Rig:
+        return Rig.from_dict(self.header["rig"])
+
+    @property
+    def dt(self) -> float:
+        return float(self.header["dt"])
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+
+def trajectory_frames(traj: Trajectory, metrics: Metrics) -> np.ndarray:
+    """Frames ``(T+1,)`` of the structured frame dtype from a run and its metrics."""
+    n = traj.num_steps
+    fields = [{"name": k, "shape": list(v[0])} for k, v in FIELDS.items()]
+    frames = np.zeros(n + 1, dtype=frame_dtype(fields))
+    gt = np.minimum(np.arange(n + 1), n - 1)
+    frames["time"] = np.arange(n + 1) * traj.dt
+    frames["groundtruth_pos"] = traj.target_pos[gt]
+    frames["groundtruth_quat"] = traj.target_quat[gt]
+    frames["follower_pos"] = traj.pos
+    frames["follower_quat"] = traj.quat
+    frames["pos_err"][1:] = metrics.pos_err
+    frames["rot_err"][1:] = metrics.rot_err
+    frames["gap"][1:] = metrics.gap
+    frames["gap"][0] = 0.0
+    frames["contact"][1:] = traj.contact
+    return frames
+
+
+def write_rollout(path: str | Path, traj: Trajectory, metrics: Metrics, rig: Rig, summary: dict | None = None) -> Path:
+    """Write a rollout file (atomically: temporary file, then rename). Returns ``path``."""
+    frames = trajectory_frames(traj, metrics)
+    header = {
+        "format": "actnet-rollout",
+        "version": VERSION,
+        "dt": traj.dt,
+        "num_frames": len(frames),
+        "bones": list(BONES),
+        "parents": list(PARENTS),
+        "rig": rig.to_dict(),
+        "clip": traj.name,
+        "controller": traj.controller,
+        "latency_steps": traj.latency_steps,
+        "break_threshold_m": metrics.break_threshold,
+        "summary": summary or {},
+        "fields": [{"name": k, "shape": list(v[0]), "unit": v[1]} for k, v in FIELDS.items()],
+    }
+    text = json.dumps(header, separators=(",", ":")).encode()
+    text += b" " * (-(_PREFIX.size + len(text)) % 8)
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        with tmp.open("wb") as f:
+            f.write(_PREFIX.pack(MAGIC, VERSION, len(text)))
+            f.write(text)
+            f.write(frames.tobytes())
+    return path
+
+
+def read_rollout(path: str | Path) -> Rollout:
+    """Read a rollout file; raises ``ValueError`` naming the file and what is wrong."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"rollout file not found: {path}")
+    size = path.stat().st_size
+    with path.open("rb") as f:
+        prefix = f.read(_PREFIX.size)
+        if len(prefix) < _PREFIX.size:
+            raise ValueError(f"{path}: too short to be a rollout file ({size} bytes)")
+        magic, version, header_len = _PREFIX.unpack(prefix)
+        if magic != MAGIC:
+            raise ValueError(f"{path}: not a rollout file (magic {magic!r}, expected {MAGIC!r})")
+        if version != VERSION:
+            raise ValueError(f"{path}: rollout format version {version} is not supported (this actnet reads {VERSION})")
+        if _PREFIX.size + header_len > size:
+            raise ValueError(f"{path}: header length {header_len} runs past the end of the file ({size} bytes)")
+        try:
+            header = json.loads(f.read(header_len).decode())
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise ValueError(f"{path}: corrupt header: {exc}") from None
+    dtype = frame_dtype(header["fields"])
+    offset = _PREFIX.size + header_len
+    expected = offset + dtype.itemsize * int(header["num_frames"])
+    if size != expected:
+        raise ValueError(
+            f"{path}: {size} bytes, expected {expected} for {header['num_frames']} frames of {dtype.itemsize} bytes "
+            "(truncated or corrupt)"
+        )
+    frames = np.memmap(path, dtype=dtype, mode="r", offset=offset, shape=(int(header["num_frames"]),))
+    return Rollout(header, frames)

@@ -1,0 +1,152 @@
+"""The MuJoCo scene: a follower avatar of 16 free rigid bodies and a groundtruth avatar of 16
+mocap bodies, built programmatically from a :class:`~actnet.rig.Rig`.
+
+Follower bodies have their origin at the bone's joint and a capsule from the joint to the
+segment end; they collide with external objects (contype/conaffinity bits below) but not with
+each other, unless ``self_collision`` is on (then only non-adjacent pairs). Groundtruth bodies
+are visual only. Gravity is off and there is no damping by default, as in the thesis.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+from ..rig import BONES, PARENTS, Rig
+
+#: Collision bits. Follower geoms collide with ``EXTERNAL`` objects (e.g. dome boxes), which
+#: do not collide with each other; ``SELF`` bits are set on the follower for self-collision.
+FOLLOWER_CONTYPE, FOLLOWER_CONAFFINITY = 2, 1
+EXTERNAL_CONTYPE, EXTERNAL_CONAFFINITY = 1, 2
+SELF_BIT = 4
+
+FOLLOWER_RGBA = "1.0 0.55 0.1 1"
+GROUNDTRUTH_RGBA = "0.2 0.45 1.0 0.5"
+
+
+@dataclass(frozen=True)
+class SceneOptions:
+    """Physics settings.
+
+    Attributes:
+        dt: control and physics step, seconds.
+        gravity: ``(3,)`` m/s^2, world frame; off by default.
+        linear_damping: N·s/m on each follower body's translational DOFs (0 = none).
+        angular_damping: N·m·s/rad on each follower body's rotational DOFs (0 = none).
+        self_collision: follower segments collide with non-adjacent follower segments.
+        floor: add a visual floor plane (never collides).
+    """
+
+    dt: float = 0.02
+    gravity: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    linear_damping: float = 0.0
+    angular_damping: float = 0.0
+    self_collision: bool = False
+    floor: bool = True
+    extra_worldbody: str = field(default="", repr=False)
+
+    def __post_init__(self) -> None:
+        if not self.dt > 0:
+            raise ValueError(f"dt must be positive, got {self.dt}")
+        if self.linear_damping < 0 or self.angular_damping < 0:
+            raise ValueError("damping must be non-negative")
+
+
+@dataclass
+class Scene:
+    """A compiled scene and the index maps into it.
+
+    Attributes:
+        model, data: MuJoCo model and data.
+        rig: the body the avatars are built from.
+        options: the physics settings.
+        follower_body_ids: ``(16,)`` body ids of the follower, rig order.
+        groundtruth_mocap_ids: ``(16,)`` rows of ``data.mocap_pos`` for the groundtruth.
+    """
+
+    model: mujoco.MjModel
+    data: mujoco.MjData
+    rig: Rig
+    options: SceneOptions
+    follower_body_ids: np.ndarray
+    groundtruth_mocap_ids: np.ndarray
+
+    @property
+    def follower_qpos(self) -> np.ndarray:
+        """``(16, 7)`` view of the follower's free-joint coordinates: position (m, world) and
+        quaternion (w, x, y, z)."""
+        return self.data.qpos[: 16 * 7].reshape(16, 7)
+
+    @property
+    def follower_qvel(self) -> np.ndarray:
+        """``(16, 6)`` view: linear velocity of the joint (m/s, world) and angular velocity
+        (rad/s, *body* frame — MuJoCo's free-joint convention)."""
+        return self.data.qvel[: 16 * 6].reshape(16, 6)
+
+    def reset(self, positions: np.ndarray, rotations: np.ndarray) -> None:
+        """Put the follower at rest at ``positions (16,3)``, ``rotations (16,4)`` and the
+        groundtruth at the same pose."""
+        mujoco.mj_resetData(self.model, self.data)
+        self.follower_qpos[:, :3] = positions
+        self.follower_qpos[:, 3:] = rotations
+        self.set_groundtruth(positions, rotations)
+        mujoco.mj_forward(self.model, self.data)
+
+    def set_groundtruth(self, positions: np.ndarray, rotations: np.ndarray) -> None:
+        self.data.mocap_pos[self.groundtruth_mocap_ids] = positions
+        self.data.mocap_quat[self.groundtruth_mocap_ids] = rotations
+
+
+def scene_xml(rig: Rig, options: SceneOptions = SceneOptions()) -> str:
+    """MJCF text of the scene. Follower bodies come first, so their free joints occupy
+    ``qpos[0:112]`` and ``qvel[0:96]`` in rig order."""
+    g = " ".join(f"{v:.9g}" for v in options.gravity)
+    follower_bits = (FOLLOWER_CONTYPE | SELF_BIT, FOLLOWER_CONAFFINITY | SELF_BIT) if options.self_collision else (FOLLOWER_CONTYPE, FOLLOWER_CONAFFINITY)
+    bodies, ghosts = [], []
+    for b, name in enumerate(BONES):
+        end = " ".join(f"{v:.9g}" for v in rig.segment_ends[b])
+        capsule = f'type="capsule" fromto="0 0 0 {end}" size="{rig.radii[b]:.9g}"'
+        bodies.append(
+            f'<body name="follower/{name}"><freejoint name="follower/{name}"/>'
+            f'<geom name="follower/{name}" {capsule} mass="{rig.masses[b]:.9g}" '
+            f'contype="{follower_bits[0]}" conaffinity="{follower_bits[1]}" rgba="{FOLLOWER_RGBA}"/></body>'
+        )
+        ghosts.append(
+            f'<body name="groundtruth/{name}" mocap="true"><geom name="groundtruth/{name}" {capsule} '
+            f'contype="0" conaffinity="0" group="1" mass="0" rgba="{GROUNDTRUTH_RGBA}"/></body>'
+        )
+    floor = '<geom name="floor" type="plane" size="5 5 0.1" contype="0" conaffinity="0" rgba="0.8 0.8 0.8 1"/>' if options.floor else ""
+    excludes = "".join(f'<exclude body1="follower/{BONES[a]}" body2="follower/{BONES[b]}"/>' for a, b in adjacent_pairs())
+    contact = f"<contact>{excludes}</contact>" if options.self_collision else ""
+    return (
+        '<mujoco model="actnet">'
+        f'<option timestep="{options.dt:.9g}" gravity="{g}" integrator="Euler"/>'
+        f'<default><joint damping="0"/></default>'
+        f"<worldbody>{floor}{''.join(bodies)}{''.join(ghosts)}{options.extra_worldbody}</worldbody>"
+        f"{contact}</mujoco>"
+    )
+
+
+def adjacent_pairs() -> list[tuple[int, int]]:
+    """Bone pairs that touch in the rig: parent-child and siblings (children of one parent)."""
+    pairs = {(min(b, p), max(b, p)) for b, p in enumerate(PARENTS) if p >= 0}
+    for p in range(len(BONES)):
+        kids = [b for b, q in enumerate(PARENTS) if q == p]
+        pairs |= {(a, b) for i, a in enumerate(kids) for b in kids[i + 1 :]}
+    return sorted(pairs)
+
+
+def build_scene(rig: Rig, options: SceneOptions = SceneOptions()) -> Scene:
+    """Compile the scene for ``rig``."""
+    model = mujoco.MjModel.from_xml_string(scene_xml(rig, options))
+    # Damping per DOF: 3 translational then 3 rotational per follower free joint.
+    damping = np.tile(np.r_[np.full(3, options.linear_damping), np.full(3, options.angular_damping)], 16)
+    model.dof_damping[: 16 * 6] = damping
+    data = mujoco.MjData(model)
+    follower = np.array([model.body(f"follower/{n}").id for n in BONES])
+    mocap = np.array([model.body_mocapid[model.body(f"groundtruth/{n}").id] for n in BONES])
+    if not np.array_equal(model.jnt_qposadr[:16], np.arange(16) * 7):
+        raise RuntimeError("follower free joints are not the first 16 joints of the model")
+    return Scene(model, data, rig, options, follower, mocap)

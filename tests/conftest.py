@@ -1,0 +1,47 @@
+"""Shared fixtures: the developer mocap folder and small clips."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from actnet import transforms as tf
+from actnet.motion import MotionClip
+from actnet.rig import Rig
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED_MOCAP = REPO.parent / "shared" / "mocap"
+
+
+def shared_mocap_files() -> list[Path]:
+    """The developer set of real BVH clips beside the checkout (empty if absent)."""
+    return sorted(SHARED_MOCAP.glob("*.bvh")) if SHARED_MOCAP.is_dir() else []
+
+
+@pytest.fixture
+def mocap_files() -> list[Path]:
+    files = shared_mocap_files()
+    if not files:
+        pytest.skip(f"real mocap clips not found in {SHARED_MOCAP}")
+    return files
+
+
+def synthetic_clip(seconds: float = 4.0, fps: float = 50.0, amplitude: float = 0.8, rig: Rig | None = None) -> MotionClip:
+    """A smooth clip where every bone turns independently (sums of sinusoids)."""
+    rig = rig or Rig.default()
+    t = np.arange(int(seconds * fps)) / fps
+    b = np.arange(16)[None, :]
+    rv = amplitude * np.stack(
+        [np.sin(1.3 * t[:, None] + b), np.sin(0.7 * t[:, None] + 2 * b), np.sin(2.1 * t[:, None] + 0.3 * b)], axis=-1
+    )
+    root = np.stack([0.3 * np.sin(t), 0.2 * np.cos(0.5 * t), rig.offsets[0, 2] + 0.05 * np.sin(3 * t)], axis=-1)
+    return MotionClip("synthetic", fps, root, tf.rotvec_to_quat(rv), rig)
+
+
+def static_clip(seconds: float = 6.0, fps: float = 50.0) -> MotionClip:
+    """The rest pose held still."""
+    rig = Rig.default()
+    n = int(seconds * fps)
+    return MotionClip("static", fps, np.tile(rig.offsets[0], (n, 1)), tf.quat_identity((n, 16)), rig)
