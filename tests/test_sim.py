@@ -235,3 +235,15 @@ def test_bad_arguments():
         run(static_clip(1.0), AnalyticController(), latency_steps=-1)
     with pytest.raises(ValueError, match="dt"):
         SceneOptions(dt=0)
+
+
+def test_fused_metrics_equal_the_reference_definition():
+    from actnet.sim.metrics import reference_metrics
+
+    clip = synthetic_clip(seconds=3.0)
+    traj = run(clip, AnalyticController(1.0), latency_steps=2)  # diverges: large errors and gaps
+    fast, ref = compute_metrics(traj, clip.rig), reference_metrics(traj, clip.rig)
+    for name in ("pos_err", "track_err", "gap"):
+        assert np.allclose(getattr(fast, name), getattr(ref, name), rtol=1e-9, atol=1e-12), name
+    assert np.allclose(fast.rot_err, ref.rot_err, atol=1e-5)
+    assert fast.gap.max() > 0.05

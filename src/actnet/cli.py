@@ -22,8 +22,8 @@ app = typer.Typer(
         "world frame right-handed, z up; quaternions (w, x, y, z)."
     ),
 )
-console = Console(stderr=True)
-out = Console()
+console = Console(stderr=True, soft_wrap=True)
+out = Console(soft_wrap=True)
 
 
 def _version(value: bool) -> None:
@@ -179,6 +179,82 @@ def summary_table(summaries: list[dict], title: str = "closed-loop tracking") ->
     for s in summaries:
         table.add_row(*(fmt.format(s[key]) for _, key, fmt in cols))
     return table
+
+
+@app.command()
+def record(
+    clip_specs: Annotated[list[str], typer.Argument(metavar="CLIP...", help="Built-in clip names, bundled clips, .bvh files or folders of .bvh files.")],
+    out_path: Annotated[Path, typer.Option("--out", help="Dataset file to write (Parquet).")],
+    features: Annotated[str, typer.Option(help="Feature set: 'thesis' (position error m, Unity Euler deltas deg) or 'rotvec' (m, rad).")] = "rotvec",
+    heading_frame: Annotated[bool, typer.Option("--heading-frame", help="Express errors, velocities and labels in the follower's heading frame.")] = False,
+    velocities: Annotated[bool, typer.Option("--velocities", help="Append the current linear (m/s) and angular (rad/s) velocity per bone.")] = False,
+    bones: Annotated[Optional[str], typer.Option(help="Comma-separated subset of bones to record (default: all 16).")] = None,
+    mirror: Annotated[bool, typer.Option("--mirror/--no-mirror", help="Also record the mirrored copy of every clip.")] = True,
+    dome: Annotated[bool, typer.Option("--dome", help="Throw boxes at the follower from a hemisphere of spawn points.")] = False,
+    dome_radius: Annotated[float, typer.Option(help="Dome radius, m.")] = 1.5,
+    dome_points: Annotated[int, typer.Option(help="Number of Hammersley spawn points.")] = 64,
+    box_size: Annotated[float, typer.Option(help="Box edge length, m.")] = 0.15,
+    box_mass: Annotated[float, typer.Option(help="Box mass, kg.")] = 2.0,
+    box_speed: Annotated[float, typer.Option(help="Box launch speed, m/s.")] = 4.0,
+    box_lifetime: Annotated[float, typer.Option(help="Seconds before a box is removed and the next is thrown.")] = 1.0,
+    box_targets: Annotated[Optional[str], typer.Option(help="Comma-separated bones the boxes aim at (default: all).")] = None,
+    perturb: Annotated[bool, typer.Option("--perturb", help="Random pushes to follower bones while recording.")] = False,
+    perturb_rate: Annotated[float, typer.Option(help="Pushes per second.")] = 4.0,
+    perturb_linear: Annotated[float, typer.Option(help="Largest pushed linear velocity, m/s.")] = 1.0,
+    perturb_angular: Annotated[float, typer.Option(help="Largest pushed angular velocity, rad/s.")] = 6.0,
+    seed: Annotated[int, typer.Option(help="Random seed (dome, pushes).")] = 0,
+    seconds: Annotated[Optional[float], typer.Option(help="Record at most this many seconds of each clip.")] = None,
+    dt: Annotated[float, typer.Option(help="Control step, seconds.")] = 0.02,
+    keep_root_motion: Annotated[bool, typer.Option("--keep-root-motion", help="Keep horizontal root motion.")] = False,
+    workers: Annotated[int, typer.Option(help="Record runs in this many parallel processes.")] = 1,
+) -> None:
+    """Record a dataset: every control step of the analytic controller becomes a row of
+    features X (the follower's error against the groundtruth) and labels y (the commanded
+    velocities, m/s and rad/s)."""
+    from .data.features import FeatureSpec
+    from .data.recorder import RecordOptions, RecordingError, record as record_runs
+    from .data.store import save_dataset
+    from .motion.library import BvhOptions, load_clips, prepare
+    from .rig import BONES
+    from .sim import kernels
+    from .sim.dome import DomeOptions
+    from .sim.perturb import PerturbOptions
+
+    try:
+        spec = FeatureSpec(features, heading_frame, velocities, tuple(_names(bones)) if bones else BONES)
+        dome_opts = DomeOptions(
+            radius=dome_radius, points=dome_points, box_size=box_size, box_mass=box_mass, speed=box_speed,
+            lifetime=box_lifetime, target_bones=tuple(_names(box_targets)) if box_targets else BONES,
+        ) if dome else None  # fmt: skip
+        perturb_opts = PerturbOptions(perturb_rate, perturb_linear, perturb_angular) if perturb else None
+        options = RecordOptions(spec=spec, mirror=mirror, dt=dt, dome=dome_opts, perturb=perturb_opts, seed=seed)
+        clips = [prepare(c, dt, in_place=not keep_root_motion, seconds=seconds) for c in load_clips(clip_specs, BvhOptions())]
+        kernels.warm_up()
+        done = []
+
+        def report(rows) -> None:
+            done.append(rows.rows)
+            console.print(f"  {rows.label}: {rows.rows} rows", highlight=False)
+
+        import time
+
+        t0 = time.perf_counter()
+        dataset = record_runs(clips, options, workers=workers, progress=report)
+        elapsed = time.perf_counter() - t0
+        save_dataset(dataset, out_path)
+    except (ValueError, FileNotFoundError, RecordingError) as exc:
+        console.print(f"[red]error:[/red] {exc}")
+        raise typer.Exit(2) from None
+    seconds_recorded = len(dataset) * dt
+    out.print(
+        f"wrote {out_path}: {len(dataset)} rows ({seconds_recorded:.1f} s of motion, {len(dataset.runs)} runs), "
+        f"{spec.num_features} features, {spec.num_labels} labels; {len(dataset) / elapsed:,.0f} rows/s "
+        f"({seconds_recorded / elapsed:,.0f}x real time)"
+    )
+
+
+def _names(text: str | None) -> list[str]:
+    return [t.strip() for t in (text or "").split(",") if t.strip()]
 
 
 @app.command()

@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import fastkin
 from . import transforms as tf
 
 BONES: tuple[str, ...] = (
@@ -190,13 +191,7 @@ class Rig:
     def forward_kinematics(self, root_positions: np.ndarray, rotations: np.ndarray) -> np.ndarray:
         """Joint positions ``(T, 16, 3)`` m from Hips positions ``(T, 3)`` and world rotations
         ``(T, 16, 4)``: each child's joint is where its parent's frame carries its offset."""
-        rotations = np.asarray(rotations, dtype=np.float64)
-        pos = np.empty(rotations.shape[:-1] + (3,))
-        pos[..., 0, :] = root_positions
-        for b in range(1, 16):
-            p = PARENTS[b]
-            pos[..., b, :] = pos[..., p, :] + tf.quat_rotate(rotations[..., p, :], self.offsets[b])
-        return pos
+        return fastkin.fk(root_positions, rotations, self.offsets, PARENTS)
 
     def joint_gaps(self, positions: np.ndarray, rotations: np.ndarray) -> np.ndarray:
         """Distance ``(..., 15)`` metres, for each non-root bone, between its joint and where its

@@ -134,6 +134,9 @@ class MotionClip:
             mirrored=not self.mirrored,
         )
 
+    def renamed(self, name: str) -> "MotionClip":
+        return self._replace(name=name)
+
     def with_rig(self, rig: Rig) -> "MotionClip":
         """The same Hips trajectory and rotations played on another body."""
         return self._replace(rig=rig)
@@ -143,7 +146,11 @@ class MotionClip:
         root = self.root_positions[start:stop]
         if len(root) == 0:
             raise ValueError(f"clip {self.name!r}: empty slice [{start}:{stop}] of {self.num_frames} frames")
-        return self._replace(root_positions=root, rotations=self.rotations[start:stop])
+        out = self._replace(root_positions=root, rotations=self.rotations[start:stop])
+        cached = self.__dict__.get("_positions")
+        if cached is not None:
+            object.__setattr__(out, "_positions", cached[start:stop])
+        return out
 
     def first_seconds(self, seconds: float) -> "MotionClip":
         """At most the first ``seconds`` of the clip (at least one frame)."""

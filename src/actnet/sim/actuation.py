@@ -34,13 +34,16 @@ class VelocityActuation:
     def __init__(self, scene: Scene) -> None:
         self.scene = scene
         m, d = scene.model, scene.data
+        self._model, self._data = m, d
         self._inv_dt = 1.0 / m.opt.timestep
         self._qpos = d.qpos[: 16 * 7].reshape(16, 7)
         self._qvel = d.qvel[:NUM_FOLLOWER_DOFS].reshape(16, 6)
         self._qvel_des = np.zeros((16, 6))
         self._delta_full = np.zeros(m.nv)
         self._delta = self._delta_full[:NUM_FOLLOWER_DOFS].reshape(16, 6)
-        self._m_delta = np.zeros(m.nv)
+        self._m_delta_full = np.zeros(m.nv)
+        self._m_delta = self._m_delta_full[:NUM_FOLLOWER_DOFS]
+        self._qvel_des_flat = self._qvel_des.reshape(-1)
         self._damping = np.array(m.dof_damping[:NUM_FOLLOWER_DOFS])
         self._bias = d.qfrc_bias[:NUM_FOLLOWER_DOFS]
         self._applied = d.qfrc_applied[:NUM_FOLLOWER_DOFS]
@@ -49,11 +52,8 @@ class VelocityActuation:
         """Set ``qfrc_applied`` so the follower's velocities after this step are ``v, w``
         (``(16, 3)`` each, world frame) when nothing else acts on it."""
         kernels.velocity_delta(self._qpos, self._qvel, v, w, self._qvel_des, self._delta)
-        mujoco.mj_mulM(self.scene.model, self.scene.data, self._m_delta, self._delta_full)
-        kernels.generalized_force(
-            self._m_delta[:NUM_FOLLOWER_DOFS], self._bias, self._damping,
-            self._qvel_des.reshape(-1), self._inv_dt, self._applied,
-        )  # fmt: skip
+        mujoco.mj_mulM(self._model, self._data, self._m_delta_full, self._delta_full)
+        kernels.generalized_force(self._m_delta, self._bias, self._damping, self._qvel_des_flat, self._inv_dt, self._applied)
 
     def wrench_at_com(self) -> tuple[np.ndarray, np.ndarray]:
         """The applied generalised force as forces ``(16, 3)`` N and torques ``(16, 3)`` N·m

@@ -99,3 +99,51 @@ def warm_up() -> None:
     analytic_command(qpos, z3, q, 1.0, 50.0, np.zeros((1, 3)), np.zeros((1, 3)))
     velocity_delta(qpos, np.zeros((1, 6)), z3, z3, np.zeros((1, 6)), np.zeros((1, 6)))
     generalized_force(np.zeros(6), np.zeros(6), np.zeros(6), np.zeros(6), 50.0, np.zeros(6))
+    parents = np.array([-1, 0])
+    tracking_errors(np.zeros((2, 2, 7)), np.zeros((1, 2, 3)), np.zeros((1, 2, 4)), np.zeros((2, 3)), parents,
+                    np.zeros((1, 2)), np.zeros((1, 2)), np.zeros((1, 2)), np.zeros((1, 1)))
+
+
+@_jit
+def tracking_errors(qpos, target_pos, target_quat, offsets, parents, pos_err, track_err, rot_err, gap):  # pragma: no cover - compiled
+    """All per-step errors of a run in one pass (the fused form of
+    :func:`actnet.sim.metrics.reference_metrics`).
+
+    qpos ``(T+1, n, 7)`` follower states; target_pos ``(T, n, 3)``; target_quat ``(T, n, 4)``;
+    offsets ``(n, 3)`` rig joint offsets; parents ``(n,)`` (parents[0] = -1). Writes
+    pos_err, track_err ``(T, n)`` m, rot_err ``(T, n)`` degrees and gap ``(T, n-1)`` m.
+    """
+    rad2deg = 180.0 / math.pi
+    for t in range(target_pos.shape[0]):
+        for b in range(target_pos.shape[1]):
+            e1 = 0.0
+            e0 = 0.0
+            for i in range(3):
+                d1 = qpos[t + 1, b, i] - target_pos[t, b, i]
+                d0 = qpos[t, b, i] - target_pos[t, b, i]
+                e1 += d1 * d1
+                e0 += d0 * d0
+            pos_err[t, b] = math.sqrt(e1)
+            track_err[t, b] = math.sqrt(e0)
+            # angle of d = q_s * conj(q_g) as 2 atan2(|d_xyz|, |d_w|) (accurate near 0)
+            aw, ax, ay, az = qpos[t + 1, b, 3], qpos[t + 1, b, 4], qpos[t + 1, b, 5], qpos[t + 1, b, 6]
+            cw, cx, cy, cz = target_quat[t, b, 0], -target_quat[t, b, 1], -target_quat[t, b, 2], -target_quat[t, b, 3]
+            dw = aw * cw - ax * cx - ay * cy - az * cz
+            dx = aw * cx + ax * cw + ay * cz - az * cy
+            dy = aw * cy - ax * cz + ay * cw + az * cx
+            dz = aw * cz + ax * cy - ay * cx + az * cw
+            rot_err[t, b] = 2.0 * math.atan2(math.sqrt(dx * dx + dy * dy + dz * dz), abs(dw)) * rad2deg
+            p = parents[b]
+            if p >= 0:
+                qw, qx, qy, qz = qpos[t + 1, p, 3], qpos[t + 1, p, 4], qpos[t + 1, p, 5], qpos[t + 1, p, 6]
+                vx, vy, vz = offsets[b, 0], offsets[b, 1], offsets[b, 2]
+                tx = 2.0 * (qy * vz - qz * vy)
+                ty = 2.0 * (qz * vx - qx * vz)
+                tz = 2.0 * (qx * vy - qy * vx)
+                rx = vx + qw * tx + (qy * tz - qz * ty)
+                ry = vy + qw * ty + (qz * tx - qx * tz)
+                rz = vz + qw * tz + (qx * ty - qy * tx)
+                gx = qpos[t + 1, b, 0] - qpos[t + 1, p, 0] - rx
+                gy = qpos[t + 1, b, 1] - qpos[t + 1, p, 1] - ry
+                gz = qpos[t + 1, b, 2] - qpos[t + 1, p, 2] - rz
+                gap[t, b - 1] = math.sqrt(gx * gx + gy * gy + gz * gz)

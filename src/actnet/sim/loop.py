@@ -22,7 +22,8 @@ from .controllers import Controller, Observation
 from .scene import Scene, SceneOptions, build_scene
 
 #: A per-step hook, called as ``hook(step, scene)`` before the physics of that step (used to
-#: spawn and push external objects).
+#: spawn and push external objects). A hook with a ``reset(num_steps, scene)`` method has it
+#: called once before the run.
 StepHook = Callable[[int, Scene], None]
 
 
@@ -85,6 +86,7 @@ def run(
     hooks: Sequence[StepHook] = (),
     progress: Callable[[int], None] | None = None,
     initial_offset: np.ndarray | None = None,
+    start_pose: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> Trajectory:
     """Run ``clip`` (resampled to the scene's dt if needed) with ``controller``.
 
@@ -95,6 +97,8 @@ def run(
         progress: called with the number of steps done, every 500 steps and at the end.
         initial_offset: ``(16, 3)`` m added to the follower's starting positions (to give the
             controller an error to correct).
+        start_pose: the follower's starting ``(positions (16, 3), rotations (16, 4))``;
+            default: the clip's first frame (so step 0 commands no motion).
     """
     if latency_steps < 0:
         raise ValueError(f"latency_steps must be >= 0, got {latency_steps}")
@@ -108,10 +112,15 @@ def run(
         n = min(n, limit)
     target_pos = np.ascontiguousarray(clip.positions[:n])
     target_quat = np.ascontiguousarray(clip.rotations[:n])
-    start = target_pos[0] + (0.0 if initial_offset is None else np.asarray(initial_offset))
-    scene.reset(start, target_quat[0])
+    start_pos, start_quat = (target_pos[0], target_quat[0]) if start_pose is None else start_pose
+    if initial_offset is not None:
+        start_pos = start_pos + np.asarray(initial_offset)
+    scene.reset(start_pos, start_quat)
     traj = _allocate(clip.label, controller.name, dt, latency_steps, target_pos, target_quat)
     controller.reset(n)
+    for hook in hooks:
+        if hasattr(hook, "reset"):
+            hook.reset(n, scene)
     t0 = time.perf_counter()
     _step_all(scene, controller, traj, latency_steps, hooks, progress)
     traj.wall_seconds = time.perf_counter() - t0

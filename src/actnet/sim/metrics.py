@@ -18,7 +18,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from .. import transforms as tf
-from ..rig import Rig
+from ..rig import PARENTS, Rig
+from . import kernels
 from .loop import Trajectory
 
 DEFAULT_BREAK_THRESHOLD_M = 0.05
@@ -47,7 +48,20 @@ class Metrics:
 
 
 def compute_metrics(traj: Trajectory, rig: Rig, break_threshold: float = DEFAULT_BREAK_THRESHOLD_M) -> Metrics:
-    """Vectorised metrics over all steps of ``traj`` for a follower built from ``rig``."""
+    """Metrics over all steps of ``traj`` for a follower built from ``rig`` (one compiled
+    pass; equal to :func:`reference_metrics`)."""
+    n = traj.num_steps
+    pos_err, track_err, rot_err = np.empty((n, 16)), np.empty((n, 16)), np.empty((n, 16))
+    gap = np.empty((n, 15))
+    kernels.tracking_errors(
+        np.ascontiguousarray(traj.qpos), traj.target_pos, traj.target_quat, np.ascontiguousarray(rig.offsets),
+        np.asarray(PARENTS, dtype=np.int64), pos_err, track_err, rot_err, gap,
+    )  # fmt: skip
+    return Metrics(pos_err, track_err, rot_err, gap, break_threshold, traj.dt)
+
+
+def reference_metrics(traj: Trajectory, rig: Rig, break_threshold: float = DEFAULT_BREAK_THRESHOLD_M) -> Metrics:
+    """The same metrics written with the vectorised rotation maths (slower; the definition)."""
     after_pos, after_quat = traj.pos[1:], traj.quat[1:]
     pos_err = np.linalg.norm(after_pos - traj.target_pos, axis=-1)
     track_err = np.linalg.norm(traj.pos[:-1] - traj.target_pos, axis=-1)

@@ -11,6 +11,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import copy
+import functools
+
 import mujoco
 import numpy as np
 
@@ -138,12 +141,18 @@ def adjacent_pairs() -> list[tuple[int, int]]:
     return sorted(pairs)
 
 
-def build_scene(rig: Rig, options: SceneOptions = SceneOptions()) -> Scene:
-    """Compile the scene for ``rig``."""
-    model = mujoco.MjModel.from_xml_string(scene_xml(rig, options))
+@functools.lru_cache(maxsize=32)
+def _compile(xml: str, linear_damping: float, angular_damping: float) -> mujoco.MjModel:
+    model = mujoco.MjModel.from_xml_string(xml)
     # Damping per DOF: 3 translational then 3 rotational per follower free joint.
-    damping = np.tile(np.r_[np.full(3, options.linear_damping), np.full(3, options.angular_damping)], 16)
-    model.dof_damping[: 16 * 6] = damping
+    model.dof_damping[: 16 * 6] = np.tile(np.r_[np.full(3, linear_damping), np.full(3, angular_damping)], 16)
+    return model
+
+
+def build_scene(rig: Rig, options: SceneOptions = SceneOptions()) -> Scene:
+    """Compile the scene for ``rig`` (compiled models are cached; each scene gets its own
+    copy of the model and fresh data)."""
+    model = copy.copy(_compile(scene_xml(rig, options), options.linear_damping, options.angular_damping))
     data = mujoco.MjData(model)
     follower = np.array([model.body(f"follower/{n}").id for n in BONES])
     mocap = np.array([model.body_mocapid[model.body(f"groundtruth/{n}").id] for n in BONES])

@@ -1,0 +1,1 @@
+"""Datasets: features and labels, the recorder, the Parquet store, splits, CSV, statistics."""
