@@ -277,5 +277,9 @@ def demo() -> None:
     out.print(f"{len(summaries)} runs, {'none' if not broken else ', '.join(broken)} broken.")
 
 
+from .cli_data import data_app  # noqa: E402
+
+app.add_typer(data_app, name="data")
+
 if __name__ == "__main__":  # pragma: no cover
     app()
