@@ -23,6 +23,7 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) bench/sim_speed.py
+	$(PY) bench/record_speed.py
 
 clean:
 	rm -rf $(VENV) build src/*.egg-info .pytest_cache

@@ -79,12 +79,22 @@ def test_resample_keeps_samples_and_slerps_between():
     assert up.num_frames == 2 * clip.num_frames - 1
 
 
-def test_without_root_motion_keeps_height_and_rotation():
-    clip = synthetic_clip()
-    still = clip.without_root_motion()
-    assert np.allclose(still.root_positions[:, :2], 0)
-    assert np.allclose(still.root_positions[:, 2], clip.root_positions[:, 2])
-    assert np.array_equal(still.rotations, clip.rotations)
+def test_without_root_motion_removes_travel_and_keeps_sway():
+    clip = synthetic_clip(seconds=6.0)
+    t = np.arange(clip.num_frames) / clip.fps
+    sway = 0.04 * np.sin(2 * np.pi * 1.5 * t)  # 1.5 Hz, whole cycles per second
+    root = clip.root_positions.copy()
+    root[:, 0] = 0.8 * t + 0.3  # walking forward at 0.8 m/s
+    root[:, 1] = -0.2 * t + sway
+    walking = MotionClip("walk", clip.fps, root, clip.rotations, clip.rig)
+    still = walking.without_root_motion(window_seconds=2.0)
+    assert np.allclose(still.root_positions[:, 0], 0, atol=1e-9), "straight travel removed exactly"
+    inner = slice(50, -50)
+    assert np.allclose(still.root_positions[inner, 1], sway[inner], atol=2e-3), "sway kept"
+    assert np.allclose(still.root_positions[:, 2], root[:, 2])
+    assert np.array_equal(still.rotations, walking.rotations)
+    pinned = walking.without_root_motion(window_seconds=0)
+    assert np.allclose(pinned.root_positions[:, :2], 0)
 
 
 def test_concatenate_with_blend_has_no_jumps():

@@ -153,6 +153,7 @@ def test_dome_launches_from_the_hemisphere_toward_target_bones():
     clip = prepare(load_clip("idle"), seconds=4.0)
     traj = run(clip, AnalyticController(), options=SceneOptions(extra_worldbody=opts.xml()), hooks=[dome])
     assert len(dome.launches) == 10 and {b for _, b in dome.launches} == {"Head"}
-    starts = dome.box_qpos[[s for s, _ in dome.launches], :3]
-    assert np.allclose(np.linalg.norm(starts, axis=1), opts.radius, atol=1e-9)
+    steps = [s for s, _ in dome.launches]
+    centres = traj.qpos[steps, 0, :3] * [1, 1, 0]  # floor below the follower's Hips
+    assert np.allclose(np.linalg.norm(dome.box_qpos[steps, :3] - centres, axis=1), opts.radius, atol=1e-9)
     assert traj.contact.sum() > 0

@@ -114,11 +114,13 @@ class MotionClip:
         rot = tf.slerp(self.rotations[i0], self.rotations[i1], np.broadcast_to(w, (n, NUM_BONES)))
         return self._replace(fps=1.0 / dt, root_positions=root, rotations=rot)
 
-    def without_root_motion(self) -> "MotionClip":
-        """The clip played in place: the Hips stay over the origin horizontally (x = y = 0);
-        height and all rotations are kept."""
+    def without_root_motion(self, window_seconds: float = 1.0) -> "MotionClip":
+        """The clip played in place, as the thesis did: the horizontal travel of the root (the
+        Hips trajectory averaged over ``window_seconds``, a centred moving average) is
+        removed, so the body stays over the origin while the Hips keep their sway around it.
+        Height and all rotations are kept. ``window_seconds = 0`` pins the Hips at x = y = 0."""
         root = self.root_positions.copy()
-        root[:, :2] = 0.0
+        root[:, :2] -= _travel(self.root_positions[:, :2], int(round(window_seconds * self.fps)))
         return self._replace(root_positions=root)
 
     def mirror(self) -> "MotionClip":
@@ -189,6 +191,21 @@ def concatenate(clips: list[MotionClip], blend_seconds: float = 0.0, name: str |
         name=label, fps=fps, root_positions=np.concatenate(roots), rotations=np.concatenate(rots),
         rig=clips[0].rig, meta={"sequence": [c.label for c in clips], "blend_seconds": blend_seconds},
     )  # fmt: skip
+
+
+def _travel(xy: np.ndarray, window: int) -> np.ndarray:
+    """Centred moving average ``(T, 2)`` of ``xy`` over ``window`` frames. The ends are padded
+    by odd reflection, so a straight-line trajectory is reproduced exactly (no drift left)."""
+    n = len(xy)
+    window = min(window, n if n % 2 else n - 1)
+    if window <= 1:
+        return xy.copy()
+    half = window // 2
+    head = 2 * xy[0] - xy[half:0:-1]
+    tail = 2 * xy[-1] - xy[-2 : -half - 2 : -1]
+    padded = np.concatenate([head, xy, tail])
+    kernel = np.ones(2 * half + 1) / (2 * half + 1)
+    return np.stack([np.convolve(padded[:, i], kernel, mode="valid") for i in range(2)], axis=-1)
 
 
 def _continuous_signs(rot: np.ndarray) -> np.ndarray:
