@@ -1,0 +1,81 @@
+"""``actnet train`` and ``actnet bundle …``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+console = Console(stderr=True, soft_wrap=True)
+out = Console(soft_wrap=True)
+bundle_app = typer.Typer(no_args_is_help=True, help="Model bundles: bundle.json + weights.safetensors + model.onnx.")
+
+
+def train_command(
+    config: Annotated[Path, typer.Argument(help="Training config (TOML): [fixed] options, [search] lists, [data] split.")],
+    data: Annotated[Path, typer.Option("--data", help="Dataset file (Parquet) from `actnet record`.")],
+    out_dir: Annotated[Path, typer.Option("--out", help="Run folder: log, trials, loss curves, bundle/.")],
+    ray: Annotated[Optional[str], typer.Option(help="Run the trials with Ray Tune: 'local' (start Ray here), 'auto' or a cluster ADDRESS.")] = None,
+    device: Annotated[str, typer.Option(help="auto (CUDA when present), cpu or cuda.")] = "auto",
+    progress: Annotated[bool, typer.Option("--progress/--no-progress", help="Progress bar with the losses.")] = True,
+) -> None:
+    """Train networks on a dataset: every combination of the config's search space is one
+    trial; the weights with the lowest test loss across all trials become the model bundle."""
+    from .nn.config import load_config
+    from .nn.experiment import train
+
+    try:
+        cfg = load_config(config)
+    except (ValueError, FileNotFoundError) as exc:
+        console.print(f"[red]error:[/red] {exc}")
+        raise typer.Exit(2) from None
+    trials = cfg.trials()
+    bar = _bar(trials) if progress and not ray else None
+    try:
+        run = train(cfg, data, out_dir, ray=ray, device=device, progress=bar[1] if bar else None)
+    except (ValueError, FileNotFoundError) as exc:
+        console.print(f"[red]error:[/red] {exc}")
+        raise typer.Exit(2) from None
+    finally:
+        if bar:
+            bar[0].stop()
+    out.print((run.folder / "log.txt").read_text())
+    out.print(f"run folder: {run.folder}  bundle: {run.bundle}")
+
+
+def _bar(trials: list[dict]):
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    total = sum(int(t["iterations"]) for t in trials)
+    bar = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(), console=console, transient=True)
+    task = bar.add_task("training", total=total)
+    bar.start()
+    done = {"n": 0}
+
+    def update(trial: int, it: int, train_loss: float, test_loss: float) -> None:
+        done["n"] += 1
+        if it % 10 == 0:
+            bar.update(task, completed=done["n"], description=f"trial {trial + 1}/{len(trials)} train {train_loss:.4g} test {test_loss:.4g}")
+
+    return bar, update
+
+
+@bundle_app.command("check")
+def bundle_check(bundle: Annotated[Path, typer.Argument(help="Bundle folder.")]) -> None:
+    """Validate a bundle: files, checksums, schema, and that ONNX Runtime reproduces PyTorch."""
+    from .nn.bundle import BundleError, check_bundle
+
+    try:
+        report = check_bundle(bundle)
+    except (BundleError, FileNotFoundError, ValueError) as exc:
+        console.print(f"[red]invalid bundle:[/red] {exc}")
+        raise typer.Exit(1) from None
+    table = Table(title=f"bundle {bundle}")
+    table.add_column("check")
+    table.add_column("value")
+    for k, v in report.items():
+        table.add_row(str(k), str(v))
+    out.print(table)

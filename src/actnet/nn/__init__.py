@@ -1,0 +1,1 @@
+"""Neural networks: models, training, search, model bundles with ONNX."""

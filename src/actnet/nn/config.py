@@ -1,0 +1,131 @@
+"""Training configuration (TOML): fixed options and a search space of lists.
+
+```toml
+[data]                     # how the dataset is split (by clip, seeded)
+split = "clip"             # or "contiguous" (the thesis's first 80 % / 10 % / 10 % of rows)
+fractions = [0.8, 0.1, 0.1]
+seed = 0
+
+[fixed]                    # one value each
+model = "actnet"           # or "allforone"
+iterations = 2000
+eval_every = 200           # full test-split evaluation period, iterations
+
+[search]                   # lists: every combination is one trial (top level: threads = N
+                           # sets PyTorch's CPU threads, 0 = its default; tensorboard = true)
+learning_rate = [1e-3, 1e-4]
+batch_size = [512]
+seq_length = [5]
+rnn_units = [[512]]
+dnn_units = [[2048]]
+```
+
+Any option may stand in ``[fixed]`` or, as a list of values, in ``[search]``. The options and
+their defaults are :data:`DEFAULTS`.
+"""
+
+from __future__ import annotations
+
+import itertools
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+#: Every trial option with its default.
+DEFAULTS: dict[str, object] = {
+    # model
+    "model": "actnet",
+    "cnn_units": [],
+    "cnn_kernel": 3,
+    "pooling": False,
+    "rnn_units": [],
+    "dnn_units": [256, 256],
+    "activation": "relu",
+    "dropout": 0.0,
+    "batch_norm": False,
+    "kernel_regularizer": "none",
+    "activity_regularizer": "none",
+    "reg_scale": 0.0,
+    "bone_identity": False,
+    # optimisation
+    "learning_rate": 1e-3,
+    "batch_size": 256,
+    "seq_length": 1,
+    "iterations": 1000,
+    "loss": "l2",
+    "eval_every": 100,
+    "early_stopping": 0,
+    "thesis_window": False,
+    "seed": 0,
+    # scaling
+    "x_scaler": "standard",
+    "y_scaler": "standard",
+    "minmax_range": [-1.0, 1.0],
+}
+
+DATA_DEFAULTS: dict[str, object] = {"split": "clip", "fractions": [0.8, 0.1, 0.1], "seed": 0}
+
+
+@dataclass
+class TrainConfig:
+    """Fixed options, search space and data settings of a training run."""
+
+    fixed: dict = field(default_factory=dict)
+    search: dict = field(default_factory=dict)
+    data: dict = field(default_factory=lambda: dict(DATA_DEFAULTS))
+    tensorboard: bool = False
+    threads: int = 0
+    source: str = "<config>"
+
+    def __post_init__(self) -> None:
+        unknown = (set(self.fixed) | set(self.search)) - set(DEFAULTS)
+        if unknown:
+            raise ValueError(f"{self.source}: unknown options {sorted(unknown)}; known: {sorted(DEFAULTS)}")
+        both = set(self.fixed) & set(self.search)
+        if both:
+            raise ValueError(f"{self.source}: options {sorted(both)} are both fixed and searched")
+        for key, values in self.search.items():
+            if not isinstance(values, list) or not values:
+                raise ValueError(f"{self.source}: search option {key!r} must be a non-empty list of values")
+        unknown_data = set(self.data) - set(DATA_DEFAULTS)
+        if unknown_data:
+            raise ValueError(f"{self.source}: unknown [data] options {sorted(unknown_data)}")
+        self.data = {**DATA_DEFAULTS, **self.data}
+        if self.data["split"] not in ("clip", "contiguous"):
+            raise ValueError(f"{self.source}: [data] split must be 'clip' or 'contiguous'")
+
+    def trials(self) -> list[dict]:
+        """Every combination of the search space over the fixed options, in a stable order."""
+        keys = list(self.search)
+        base = {**DEFAULTS, **self.fixed}
+        return [{**base, **dict(zip(keys, combo))} for combo in itertools.product(*(self.search[k] for k in keys))]
+
+    def to_dict(self) -> dict:
+        return {"fixed": self.fixed, "search": self.search, "data": self.data, "tensorboard": self.tensorboard, "threads": self.threads}
+
+
+def load_config(path: str | Path) -> TrainConfig:
+    """Read a TOML training config; errors name the file and the option."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"training config not found: {path}")
+    try:
+        raw = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{path}: {exc}") from None
+    unknown = set(raw) - {"fixed", "search", "data", "tensorboard", "threads"}
+    if unknown:
+        raise ValueError(f"{path}: unknown sections {sorted(unknown)}; expected [fixed], [search], [data], tensorboard, threads")
+    return TrainConfig(
+        fixed=raw.get("fixed", {}), search=raw.get("search", {}), data=raw.get("data", {}),
+        tensorboard=bool(raw.get("tensorboard", False)), threads=int(raw.get("threads", 0)), source=str(path),
+    )  # fmt: skip
+
+
+def trial_summary(params: dict) -> str:
+    """The thesis's description of a trial: ``lr=…, batchsize=…, seq_length=…, dnn=[…], rnn=[…]``."""
+    return (
+        f"lr={params['learning_rate']}, batchsize={params['batch_size']}, seq_length={params['seq_length']}, "
+        f"dnn={list(params['dnn_units'])}, rnn={list(params['rnn_units'])}"
+        + (f", cnn={list(params['cnn_units'])}" if params["cnn_units"] else "")
+    )
