@@ -157,3 +157,17 @@ def test_dome_launches_from_the_hemisphere_toward_target_bones():
     centres = traj.qpos[steps, 0, :3] * [1, 1, 0]  # floor below the follower's Hips
     assert np.allclose(np.linalg.norm(dome.box_qpos[steps, :3] - centres, axis=1), opts.radius, atol=1e-9)
     assert traj.contact.sum() > 0
+
+
+@pytest.mark.parametrize("extras", [{}, {"dome": DomeOptions(), "perturb": PerturbOptions()}], ids=["plain", "dome+perturb"])
+def test_records_every_real_mocap_clip(mocap_files, tmp_path, extras):
+    from actnet.motion.bvh import load_bvh
+
+    clips = [prepare(load_bvh(p)) for p in mocap_files]
+    ds = record(clips, RecordOptions(spec=FeatureSpec("thesis"), **extras))
+    assert len(ds.runs) == 2 * len(mocap_files)
+    assert np.isfinite(ds.X).all() and np.isfinite(ds.y).all()
+    if extras:
+        assert ds.contact.sum() > 100
+    back = load_dataset(save_dataset(ds, tmp_path / "all.parquet"))
+    assert np.array_equal(back.X, ds.X) and back.runs == ds.runs

@@ -21,6 +21,7 @@ def train_command(
     ray: Annotated[Optional[str], typer.Option(help="Run the trials with Ray Tune: 'local' (start Ray here), 'auto' or a cluster ADDRESS.")] = None,
     device: Annotated[str, typer.Option(help="auto (CUDA when present), cpu or cuda.")] = "auto",
     progress: Annotated[bool, typer.Option("--progress/--no-progress", help="Progress bar with the losses.")] = True,
+    threads: Annotated[int, typer.Option(help="PyTorch CPU threads (0: the config's setting, else PyTorch's default).")] = 0,
 ) -> None:
     """Train networks on a dataset: every combination of the config's search space is one
     trial; the weights with the lowest test loss across all trials become the model bundle."""
@@ -32,6 +33,8 @@ def train_command(
     except (ValueError, FileNotFoundError) as exc:
         console.print(f"[red]error:[/red] {exc}")
         raise typer.Exit(2) from None
+    if threads > 0:
+        cfg.threads = threads
     trials = cfg.trials()
     bar = _bar(trials) if progress and not ray else None
     try:
