@@ -9,10 +9,10 @@ import numba
 import numpy as np
 
 
-@numba.njit(cache=True, nogil=True)
-def _rotate(q, v):  # pragma: no cover - compiled
-    qw, qx, qy, qz = q[0], q[1], q[2], q[3]
-    vx, vy, vz = v[0], v[1], v[2]
+@numba.njit(cache=True, nogil=True, inline="always")
+def rotate(qw, qx, qy, qz, vx, vy, vz):  # pragma: no cover - compiled
+    """Vector ``(vx, vy, vz)`` rotated by the unit quaternion ``(qw, qx, qy, qz)``:
+    ``v + 2w (u x v) + 2 u x (u x v)``; returns a 3-tuple."""
     tx = 2.0 * (qy * vz - qz * vy)
     ty = 2.0 * (qz * vx - qx * vz)
     tz = 2.0 * (qx * vy - qy * vx)
@@ -20,6 +20,18 @@ def _rotate(q, v):  # pragma: no cover - compiled
         vx + qw * tx + (qy * tz - qz * ty),
         vy + qw * ty + (qz * tx - qx * tz),
         vz + qw * tz + (qx * ty - qy * tx),
+    )
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def mul_conj(aw, ax, ay, az, bw, bx, by, bz):  # pragma: no cover - compiled
+    """The quaternion ``a * conj(b)`` (the rotation from ``b`` to ``a``); returns a 4-tuple."""
+    bx, by, bz = -bx, -by, -bz
+    return (
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
     )
 
 
@@ -34,7 +46,8 @@ def forward_kinematics(root, rotations, offsets, parents, out):  # pragma: no co
         out[t, 0, 0], out[t, 0, 1], out[t, 0, 2] = root[t, 0], root[t, 1], root[t, 2]
         for b in range(1, rotations.shape[1]):
             p = parents[b]
-            rx, ry, rz = _rotate(rotations[t, p], offsets[b])
+            q, v = rotations[t, p], offsets[b]
+            rx, ry, rz = rotate(q[0], q[1], q[2], q[3], v[0], v[1], v[2])
             out[t, b, 0] = out[t, p, 0] + rx
             out[t, b, 1] = out[t, p, 1] + ry
             out[t, b, 2] = out[t, p, 2] + rz

@@ -15,6 +15,8 @@ import math
 import numba
 import numpy as np
 
+from ..fastkin import mul_conj, rotate
+
 _jit = numba.njit(cache=True, fastmath=False, nogil=True)
 
 
@@ -30,13 +32,8 @@ def analytic_command(qpos, target_pos, target_quat, gain, inv_dt, v_out, w_out):
     for b in range(qpos.shape[0]):
         for i in range(3):
             v_out[b, i] = k * (target_pos[b, i] - qpos[b, i])
-        # d = target * conj(q)
-        aw, ax, ay, az = target_quat[b, 0], target_quat[b, 1], target_quat[b, 2], target_quat[b, 3]
-        bw, bx, by, bz = qpos[b, 3], -qpos[b, 4], -qpos[b, 5], -qpos[b, 6]
-        dw = aw * bw - ax * bx - ay * by - az * bz
-        dx = aw * bx + ax * bw + ay * bz - az * by
-        dy = aw * by - ax * bz + ay * bw + az * bx
-        dz = aw * bz + ax * by - ay * bx + az * bw
+        tq = target_quat[b]
+        dw, dx, dy, dz = mul_conj(tq[0], tq[1], tq[2], tq[3], qpos[b, 3], qpos[b, 4], qpos[b, 5], qpos[b, 6])
         if dw < 0.0:
             dw, dx, dy, dz = -dw, -dx, -dy, -dz
         s = math.sqrt(dx * dx + dy * dy + dz * dz)
@@ -59,15 +56,7 @@ def velocity_delta(qpos, qvel, v, w, qvel_des, delta):  # pragma: no cover - com
     ``(n, 6)``; the angular part is rotated into the body frame (``R^T w``).
     """
     for b in range(qpos.shape[0]):
-        qw, qx, qy, qz = qpos[b, 3], -qpos[b, 4], -qpos[b, 5], -qpos[b, 6]
-        wx, wy, wz = w[b, 0], w[b, 1], w[b, 2]
-        # rotate w by conj(q): w + 2 qw (u x w) + 2 u x (u x w)
-        tx = 2.0 * (qy * wz - qz * wy)
-        ty = 2.0 * (qz * wx - qx * wz)
-        tz = 2.0 * (qx * wy - qy * wx)
-        bx = wx + qw * tx + (qy * tz - qz * ty)
-        by = wy + qw * ty + (qz * tx - qx * tz)
-        bz = wz + qw * tz + (qx * ty - qy * tx)
+        bx, by, bz = rotate(qpos[b, 3], -qpos[b, 4], -qpos[b, 5], -qpos[b, 6], w[b, 0], w[b, 1], w[b, 2])  # R^T w
         qvel_des[b, 0] = v[b, 0]
         qvel_des[b, 1] = v[b, 1]
         qvel_des[b, 2] = v[b, 2]
@@ -126,23 +115,13 @@ def tracking_errors(qpos, target_pos, target_quat, offsets, parents, pos_err, tr
             pos_err[t, b] = math.sqrt(e1)
             track_err[t, b] = math.sqrt(e0)
             # angle of d = q_s * conj(q_g) as 2 atan2(|d_xyz|, |d_w|) (accurate near 0)
-            aw, ax, ay, az = qpos[t + 1, b, 3], qpos[t + 1, b, 4], qpos[t + 1, b, 5], qpos[t + 1, b, 6]
-            cw, cx, cy, cz = target_quat[t, b, 0], -target_quat[t, b, 1], -target_quat[t, b, 2], -target_quat[t, b, 3]
-            dw = aw * cw - ax * cx - ay * cy - az * cz
-            dx = aw * cx + ax * cw + ay * cz - az * cy
-            dy = aw * cy - ax * cz + ay * cw + az * cx
-            dz = aw * cz + ax * cy - ay * cx + az * cw
+            a, c = qpos[t + 1, b], target_quat[t, b]
+            dw, dx, dy, dz = mul_conj(a[3], a[4], a[5], a[6], c[0], c[1], c[2], c[3])
             rot_err[t, b] = 2.0 * math.atan2(math.sqrt(dx * dx + dy * dy + dz * dz), abs(dw)) * rad2deg
             p = parents[b]
             if p >= 0:
-                qw, qx, qy, qz = qpos[t + 1, p, 3], qpos[t + 1, p, 4], qpos[t + 1, p, 5], qpos[t + 1, p, 6]
-                vx, vy, vz = offsets[b, 0], offsets[b, 1], offsets[b, 2]
-                tx = 2.0 * (qy * vz - qz * vy)
-                ty = 2.0 * (qz * vx - qx * vz)
-                tz = 2.0 * (qx * vy - qy * vx)
-                rx = vx + qw * tx + (qy * tz - qz * ty)
-                ry = vy + qw * ty + (qz * tx - qx * tz)
-                rz = vz + qw * tz + (qx * ty - qy * tx)
+                q = qpos[t + 1, p]
+                rx, ry, rz = rotate(q[3], q[4], q[5], q[6], offsets[b, 0], offsets[b, 1], offsets[b, 2])
                 gx = qpos[t + 1, b, 0] - qpos[t + 1, p, 0] - rx
                 gy = qpos[t + 1, b, 1] - qpos[t + 1, p, 1] - ry
                 gz = qpos[t + 1, b, 2] - qpos[t + 1, p, 2] - rz
