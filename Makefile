@@ -4,10 +4,14 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 UV     := $(shell command -v uv 2>/dev/null || echo python3 -m uv)
+# The browser viewer (web/, TypeScript + three.js), built into the package (gitignored).
+WEB_OUT  := src/actnet/view/static/index.html
+WEB_SRC  := $(wildcard web/src/*) web/index.html web/build.mjs web/package.json web/tsconfig.json
+WEB_DEPS := web/node_modules/.package-lock.json
 
 .PHONY: install demo test bench clean
 
-install: $(STAMP)
+install: $(STAMP) $(WEB_OUT)
 
 $(STAMP): pyproject.toml
 	@command -v uv >/dev/null 2>&1 || python3 -m uv --version >/dev/null 2>&1 || python3 -m pip install --quiet uv
@@ -15,15 +19,32 @@ $(STAMP): pyproject.toml
 	$(UV) pip install --quiet --python $(PY) -e '.[dev]'
 	@touch $(STAMP)
 
-demo: $(STAMP)
-	$(VENV)/bin/actnet demo
+demo: $(STAMP) $(WEB_OUT)
+	$(VENV)/bin/actnet demo --out out/demo --config configs/tiny.toml
 
-test: $(STAMP)
+test: $(STAMP) $(WEB_OUT)
+	cd web && npm test --silent
 	$(PY) -m pytest -q
 
 bench: $(STAMP)
 	$(PY) bench/sim_speed.py
 	$(PY) bench/record_speed.py
+	$(PY) bench/train_speed.py
 
 clean:
 	rm -rf $(VENV) build src/*.egg-info .pytest_cache
+
+# The viewer page: npm ci (from web/package-lock.json), then the esbuild bundle.
+.PHONY: web clean-web
+web: $(WEB_OUT)
+
+$(WEB_DEPS): web/package-lock.json
+	cd web && npm ci --no-audit --no-fund --loglevel=error
+	@touch $@
+
+$(WEB_OUT): $(WEB_DEPS) $(WEB_SRC)
+	cd web && npm run --silent build
+
+clean: clean-web
+clean-web:
+	rm -rf web/node_modules web/build src/actnet/view/static

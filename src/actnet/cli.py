@@ -93,6 +93,8 @@ def simulate(
     up: Annotated[str, typer.Option(help="BVH up axis: auto, y or z.")] = "auto",
     root_translation: Annotated[str, typer.Option(help="BVH root position: auto, absolute (channels) or offset (OFFSET + channels).")] = "auto",
     skip_first_frame: Annotated[str, typer.Option(help="Drop a BVH's first (T-pose) frame: auto, yes or no.")] = "auto",
+    view: Annotated[bool, typer.Option("--view", help="Stream the runs live to the browser viewer, paced at real time; then keep serving it until Ctrl-C.")] = False,
+    no_browser: Annotated[bool, typer.Option("--no-browser", help="With --view: print the viewer's address instead of opening a browser.")] = False,
 ) -> None:
     """Play clips on the groundtruth avatar and drive the follower with a controller.
 
@@ -117,13 +119,20 @@ def simulate(
     options = SceneOptions(dt=dt, gravity=(0.0, 0.0, -9.81) if gravity else (0.0, 0.0, 0.0), self_collision=self_collision)
     kernels.warm_up()
     summaries = []
+    live = None
+    if view:
+        from .view.live import LiveView
+
+        live = LiveView.start(open_browser=not no_browser, log=console.print)
     for i, clip in enumerate(runs):
-        summary = _simulate_one(clip, ctrl, options, latency_steps, break_threshold, _target(out_path, clip, len(runs), ".rollout"), _target(save_commands, clip, len(runs), ".csv"))
+        summary = _simulate_one(clip, ctrl, options, latency_steps, break_threshold, _target(out_path, clip, len(runs), ".rollout"), _target(save_commands, clip, len(runs), ".csv"), live)
         summaries.append(summary)
         if as_json:
             print(json.dumps(summary), flush=True)
     if not as_json:
         out.print(summary_table(summaries))
+    if live:
+        live.serve_until_stopped()
 
 
 def _target(path: Path | None, clip, runs: int, suffix: str) -> Path | None:
@@ -135,20 +144,23 @@ def _target(path: Path | None, clip, runs: int, suffix: str) -> Path | None:
     return path / f"{stem}{suffix}"
 
 
-def _simulate_one(clip, ctrl, options, latency_steps, break_threshold, rollout_path, commands_path) -> dict:
+def _simulate_one(clip, ctrl, options, latency_steps, break_threshold, rollout_path, commands_path, live=None) -> dict:
     from .sim.controllers import write_commands
     from .sim.loop import run
     from .sim.metrics import compute_metrics, summarize
     from .sim.rollout import write_rollout
 
     progress = _progress_bar(clip.label, clip.num_frames) if clip.num_frames > 5000 and sys.stderr.isatty() else None
+    hooks = [live.hook(clip, ctrl.name, latency_steps, break_threshold)] if live else []
     try:
-        traj = run(clip, ctrl, options=options, latency_steps=latency_steps, progress=progress and progress[1])
+        traj = run(clip, ctrl, options=options, latency_steps=latency_steps, hooks=hooks, progress=progress and progress[1])
     finally:
         if progress:
             progress[0].stop()
     metrics = compute_metrics(traj, clip.rig, break_threshold)
     summary = summarize(traj, metrics)
+    if hooks:
+        hooks[0].finish(traj, metrics, summary)
     if rollout_path:
         write_rollout(rollout_path, traj, metrics, clip.rig, summary)
     if commands_path:
@@ -258,28 +270,28 @@ def _names(text: str | None) -> list[str]:
 
 
 @app.command()
-def demo() -> None:
-    """The main job: simulate every built-in clip, plain and mirrored, with the analytic
-    controller, and print a table."""
-    from .motion.library import builtin_names, load_clip, prepare
-    from .sim import kernels
-    from .sim.controllers import AnalyticController
-    from .sim.scene import SceneOptions
+def view(
+    rollout: Annotated[Path, typer.Argument(help="Rollout file (actnet simulate --out).", show_default=False)],
+    rollout_b: Annotated[Optional[Path], typer.Argument(help="A second rollout, shown side by side on the same timeline.")] = None,
+    port: Annotated[int, typer.Option(help="Port to serve on (0: any free port; the default falls back to a free one when taken).")] = 8765,
+    host: Annotated[str, typer.Option(help="Address to bind (127.0.0.1: this machine only).")] = "127.0.0.1",
+    no_browser: Annotated[bool, typer.Option("--no-browser", help="Print the address instead of opening a browser.")] = False,
+) -> None:
+    """Show rollouts in the browser viewer (three.js): both avatars, a timeline and the error
+    plot. Serves the page locally until Ctrl-C."""
+    from .view import view as serve_view
 
-    kernels.warm_up()
-    summaries = []
-    for name in builtin_names():
-        clip = prepare(load_clip(name))
-        for c in (clip, clip.mirror()):
-            summaries.append(_simulate_one(c, AnalyticController(), SceneOptions(), 0, 0.05, None, None))
-    out.print(summary_table(summaries, title="actnet demo: analytic controller, built-in clips"))
-    broken = [s["clip"] for s in summaries if s["broken"]]
-    out.print(f"{len(summaries)} runs, {'none' if not broken else ', '.join(broken)} broken.")
+    raise typer.Exit(serve_view([p for p in (rollout, rollout_b) if p is not None], host=host, port=port, open_browser=not no_browser, log=console.print))
 
 
 from .cli_data import data_app  # noqa: E402
+from .cli_demo import demo_command  # noqa: E402
+from .cli_train import bundle_app, train_command  # noqa: E402
 
 app.add_typer(data_app, name="data")
+app.command("train")(train_command)
+app.command("demo")(demo_command)
+app.add_typer(bundle_app, name="bundle")
 
 if __name__ == "__main__":  # pragma: no cover
     app()

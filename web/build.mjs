@@ -1,0 +1,26 @@
+// Builds the viewer into ../src/actnet/view/static (served by `actnet view`), or with --tests
+// the unit tests into build/test (run by `node --test build/test/`).
+import { build } from "esbuild";
+import { cpSync, mkdirSync, readdirSync, rmSync } from "node:fs";
+import { dirname, join } from "node:path";
+import { fileURLToPath } from "node:url";
+
+const here = dirname(fileURLToPath(import.meta.url));
+const tests = process.argv.includes("--tests");
+
+if (tests) {
+  const out = join(here, "build", "test");
+  rmSync(out, { recursive: true, force: true });
+  const entries = readdirSync(join(here, "test")).filter((f) => f.endsWith(".test.ts")).map((f) => join(here, "test", f));
+  await build({ entryPoints: entries, outdir: out, bundle: true, platform: "node", format: "esm", target: "node20",
+    outExtension: { ".js": ".mjs" }, sourcemap: "inline", logLevel: "warning" });
+} else {
+  const out = join(here, "..", "src", "actnet", "view", "static");
+  rmSync(out, { recursive: true, force: true });
+  mkdirSync(join(out, "assets"), { recursive: true });
+  await build({ entryPoints: { viewer: join(here, "src", "main.ts") }, outdir: join(out, "assets"), bundle: true,
+    format: "esm", target: "es2022", minify: true, sourcemap: true, sourcesContent: false, legalComments: "linked", logLevel: "warning" });
+  cpSync(join(here, "src", "viewer.css"), join(out, "assets", "viewer.css"));
+  cpSync(join(here, "index.html"), join(out, "index.html"));
+  console.log(`built the viewer into ${out}`);
+}

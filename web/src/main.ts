@@ -1,0 +1,568 @@
+/** The actnet viewer page: one or two rollouts (or a live run) on one timeline. */
+
+import * as THREE from "three";
+import { OrbitControls } from "three/examples/jsm/controls/OrbitControls.js";
+import { VRButton } from "three/examples/jsm/webxr/VRButton.js";
+import { RolloutFigure } from "./avatar";
+import { followLive, sessionInfo, streamRollout } from "./loader";
+import { ErrorPlot, type PlotLine } from "./plot";
+import type { Rollout } from "./rollout";
+
+const SPEEDS = [0.1, 0.25, 0.5, 1, 2, 4, 8];
+
+interface Panel {
+  label: string;
+  name: string;
+  rollout: Rollout | null;
+  figure: RolloutFigure | null;
+  error: string | null;
+  bytes: number;
+  total?: number;
+  live: boolean;
+  tag: HTMLElement;
+}
+
+const $ = <T extends HTMLElement>(id: string) => document.getElementById(id) as T;
+
+const el = {
+  view: $("view"),
+  canvas: $<HTMLCanvasElement>("view3d"),
+  tags: $("tags"),
+  message: $("message"),
+  status: $("status"),
+  play: $<HTMLButtonElement>("play"),
+  step: $<HTMLButtonElement>("step"),
+  back: $<HTMLButtonElement>("stepback"),
+  start: $<HTMLButtonElement>("start"),
+  live: $<HTMLButtonElement>("golive"),
+  speed: $<HTMLSelectElement>("speed"),
+  timeline: $<HTMLInputElement>("timeline"),
+  readout: $("readout"),
+  overlay: $<HTMLInputElement>("overlay"),
+  follow: $<HTMLInputElement>("follow"),
+  vr: $("vr"),
+  plot: $<HTMLCanvasElement>("plot"),
+  info: $("info"),
+};
+
+// ---------------------------------------------------------------- three.js
+const renderer = new THREE.WebGLRenderer({ canvas: el.canvas, antialias: true, preserveDrawingBuffer: true });
+renderer.setPixelRatio(Math.min(window.devicePixelRatio || 1, 2));
+renderer.setScissorTest(true);
+renderer.xr.enabled = true;
+const scene = new THREE.Scene();
+scene.background = new THREE.Color(0x1e2126);
+scene.add(new THREE.HemisphereLight(0xffffff, 0x40444c, 1.6));
+const sun = new THREE.DirectionalLight(0xffffff, 1.8);
+sun.position.set(3, 6, 2);
+scene.add(sun);
+const world = new THREE.Group(); // everything in the rollouts' frame (y up after coords.ts)
+scene.add(world);
+const grid = new THREE.GridHelper(20, 40, 0x5a606b, 0x363a42);
+world.add(grid);
+const camera = new THREE.PerspectiveCamera(40, 1, 0.05, 200);
+camera.position.set(4, 1.6, 1.5);
+const controls = new OrbitControls(camera, el.canvas);
+controls.target.set(0, 0.9, 0);
+controls.enableDamping = false;
+controls.addEventListener("change", () => (dirty = true));
+
+// ---------------------------------------------------------------- state
+const panels: Panel[] = [];
+let time = 0;
+let playing = false;
+let speed = 1;
+let liveFollow = false;
+let dirty = true;
+let framed = false;
+let renders = 0;
+let lastCentre: THREE.Vector3 | null = null;
+let lastTick = performance.now();
+let lastPlotLayer = 0;
+let plotDirty = true;
+let cursorDirty = true;
+const messages: string[] = [];
+
+const plot = new ErrorPlot(el.plot, (t) => {
+  pause();
+  seek(t);
+});
+
+function withRollouts(): Panel[] {
+  return panels.filter((p) => p.rollout && p.figure);
+}
+
+function dt(): number {
+  return withRollouts()[0]?.rollout?.dt ?? 0.02;
+}
+
+/** Length of the timeline, s: the longest rollout. */
+function duration(): number {
+  let d = 0;
+  for (const p of withRollouts()) {
+    const r = p.rollout as Rollout;
+    d = Math.max(d, (r.numFrames - 1) * r.dt);
+  }
+  return d;
+}
+
+function frameCount(): number {
+  return Math.round(duration() / dt()) + 1;
+}
+
+function currentFrame(): number {
+  return Math.max(0, Math.min(frameCount() - 1, Math.round(time / dt())));
+}
+
+/** The latest time every rollout has frames for (Infinity when all are complete). */
+function loadedUntil(): number {
+  let t = Infinity;
+  for (const p of withRollouts()) {
+    const r = p.rollout as Rollout;
+    if (!r.complete) t = Math.min(t, Math.max(0, (r.count - 1) * r.dt));
+  }
+  return t;
+}
+
+function seek(t: number): void {
+  time = Math.max(0, Math.min(duration(), t));
+  dirty = true;
+}
+
+function play(): void {
+  if (!withRollouts().length) return;
+  if (currentFrame() >= frameCount() - 1 && !liveFollow) time = 0;
+  playing = true;
+  liveFollow = false;
+  dirty = true;
+}
+
+function pause(): void {
+  playing = false;
+  liveFollow = false;
+  dirty = true;
+}
+
+/** Advance exactly `n` frames of the timeline (the first rollout's dt), paused. */
+function step(n: number): void {
+  const f = Math.max(0, Math.min(frameCount() - 1, currentFrame() + n));
+  pause();
+  time = f * dt();
+  dirty = true;
+}
+
+function setSpeed(s: number): void {
+  speed = s;
+  el.speed.value = String(s);
+}
+
+// ---------------------------------------------------------------- panels
+function showMessages(): void {
+  el.message.replaceChildren(
+    ...messages.map((m) => {
+      const p = document.createElement("p");
+      p.textContent = m;
+      return p;
+    }),
+  );
+  el.message.hidden = messages.length === 0;
+}
+
+function fail(panel: Panel | null, message: string): void {
+  if (panel) {
+    panel.error = message;
+    panel.tag.classList.add("failed");
+    panel.tag.textContent = `${panel.label}: could not show ${panel.name}`;
+  }
+  const text = panel ? `${panel.label}: ${message}` : message;
+  messages.push(text);
+  showMessages();
+  console.warn(`actnet viewer: ${text}`);
+  dirty = true;
+}
+
+function attach(panel: Panel, rollout: Rollout): void {
+  if (panel.figure) {
+    world.remove(panel.figure.root);
+    panel.figure.dispose();
+  }
+  panel.rollout = rollout;
+  panel.figure = new RolloutFigure(rollout);
+  panel.figure.setOverlay(el.overlay.checked);
+  world.add(panel.figure.root);
+  const h = rollout.header;
+  const latency = h.latency_steps ? `, latency ${h.latency_steps}` : "";
+  panel.tag.textContent = `${panel.label}: ${h.clip ?? panel.name} · ${h.controller ?? "?"}${latency}`;
+  panel.tag.title = panel.name;
+  plot.setLines(plotLines(), duration());
+  updateInfo();
+  dirty = true;
+}
+
+function updateInfo(): void {
+  const parts = withRollouts().map((p) => {
+    const r = p.rollout as Rollout;
+    const s = r.header.summary as Record<string, unknown> | undefined;
+    const gap = `gap > ${+(r.breakThreshold * 100).toFixed(2)} cm`;
+    const broken = s && typeof s.broken === "boolean" ? (s.broken ? ` · broke at ${Number(s.first_break_s).toFixed(2)} s (${gap})` : ` · intact (no ${gap})`) : "";
+    return `${p.label}: ${r.header.clip ?? p.name}, dt ${r.dt} s${broken}`;
+  });
+  el.info.textContent = parts.join("  |  ");
+}
+
+function makePanel(label: string, name: string, live = false): Panel {
+  const tag = document.createElement("div");
+  tag.className = "tag";
+  tag.textContent = `${label}: loading ${name}…`;
+  el.tags.append(tag);
+  const panel: Panel = { label, name, rollout: null, figure: null, error: null, bytes: 0, live, tag };
+  panels.push(panel);
+  return panel;
+}
+
+async function loadFile(panel: Panel, url: string): Promise<void> {
+  try {
+    await streamRollout(url, panel.name, {
+      onHeader(r) {
+        attach(panel, r);
+        if (panels.indexOf(panel) === 0 || !playing) play();
+      },
+      onFrames(r, bytes, total) {
+        panel.bytes = bytes;
+        panel.total = total;
+        if (r.complete) plot.setLines(plotLines(), duration());
+        plotDirty = true;
+        dirty = true;
+      },
+    });
+  } catch (exc) {
+    if (panel.figure) {
+      world.remove(panel.figure.root);
+      panel.figure.dispose();
+      panel.figure = null;
+      panel.rollout = null;
+    }
+    fail(panel, (exc as Error).message);
+  }
+}
+
+function plotLines(): PlotLine[] {
+  return withRollouts().map((p, i) => {
+    const h = (p.rollout as Rollout).header;
+    const latency = h.latency_steps ? `, latency ${h.latency_steps}` : "";
+    return { rollout: p.rollout as Rollout, label: `${p.label}: ${h.clip ?? p.name}${latency}`, dash: i ? [5, 3] : [] };
+  });
+}
+
+function startLive(url: string): void {
+  const panel = makePanel("live", "live run", true);
+  panel.tag.textContent = "live: waiting for the run…";
+  el.live.hidden = false;
+  followLive(url, {
+    onOpen() {
+      panel.tag.textContent = panel.rollout ? panel.tag.textContent : "live: connected, waiting for the run…";
+    },
+    onRun(r) {
+      attach(panel, r);
+      panel.tag.textContent = `live: ${r.header.clip ?? "run"} · ${r.header.controller ?? "?"}`;
+      framed = false;
+      liveFollow = true;
+      playing = false;
+    },
+    onFrames() {
+      plot.setLines(plotLines(), duration());
+      dirty = true;
+    },
+    onEnd(r, summary) {
+      panel.tag.textContent = `live: ${r.header.clip ?? "run"} · finished (${r.count} frames)`;
+      r.header.summary = summary;
+      updateInfo();
+      plot.setLines(plotLines(), duration());
+      dirty = true;
+    },
+    onError(message) {
+      el.status.textContent = message;
+    },
+  });
+}
+
+// ---------------------------------------------------------------- camera
+function frameCamera(): void {
+  const p = withRollouts()[0];
+  if (!p || !p.figure || !p.rollout || p.rollout.count === 0) return;
+  const fig = p.figure;
+  const centre = fig.centre(currentFrame());
+  const height = p.rollout.header.rig.height || 1.75;
+  centre.y = Math.max(centre.y, 0.45 * height);
+  // Fit the body's height and the pair's width (arms out) into the first viewport.
+  const halfHeight = 0.58 * height;
+  const halfWidth = (fig.isOverlay ? 0 : fig.spacing / 2) + 0.3 * height;
+  const n = Math.max(1, withRollouts().length);
+  const aspect = el.canvas.clientWidth / n / Math.max(1, el.canvas.clientHeight);
+  const tanV = Math.tan(THREE.MathUtils.degToRad(camera.fov) / 2);
+  const dist = 1.1 * Math.max(halfHeight / tanV, halfWidth / (tanV * aspect)) + 0.3 * height;
+  const dir = new THREE.Vector3(1, 0.3, 0.14).normalize(); // in front, a little above and to the side
+  controls.target.copy(centre);
+  camera.position.copy(centre).addScaledVector(dir, dist);
+  controls.update();
+  lastCentre = centre.clone();
+  framed = true;
+  dirty = true;
+}
+
+function followCamera(frame: number): void {
+  const p = withRollouts()[0];
+  if (!el.follow.checked || !p?.figure || !lastCentre) return;
+  const c = p.figure.centre(frame);
+  const delta = new THREE.Vector3(c.x - lastCentre.x, 0, c.z - lastCentre.z);
+  if (delta.lengthSq() > 0) {
+    camera.position.add(delta);
+    controls.target.add(delta);
+    controls.update();
+  }
+  lastCentre.set(c.x, lastCentre.y, c.z);
+}
+
+// ---------------------------------------------------------------- rendering
+function resize(): void {
+  const w = el.view.clientWidth;
+  const h = el.view.clientHeight;
+  renderer.setSize(w, h, false);
+  dirty = true;
+  plotDirty = true;
+}
+new ResizeObserver(resize).observe(el.view);
+
+function render(): void {
+  const shown = withRollouts();
+  const w = el.canvas.clientWidth;
+  const h = el.canvas.clientHeight;
+  const frame = currentFrame();
+  for (const p of shown) (p.figure as RolloutFigure).show(Math.round((frame * dt()) / (p.rollout as Rollout).dt));
+  if (renderer.xr.isPresenting) {
+    // One scene for both eyes: the rollouts stand one behind the other.
+    renderer.setScissorTest(false);
+    shown.forEach((p, i) => {
+      const fig = p.figure as RolloutFigure;
+      fig.root.visible = true;
+      fig.root.position.set(0, 0, -i * 2 * fig.spacing);
+    });
+    renderer.render(scene, camera);
+  } else {
+    const n = Math.max(1, shown.length);
+    const vw = Math.floor(w / n);
+    renderer.setScissorTest(true);
+    if (!shown.length) {
+      renderer.setViewport(0, 0, w, h);
+      renderer.setScissor(0, 0, w, h);
+      camera.aspect = w / Math.max(1, h);
+      camera.updateProjectionMatrix();
+      renderer.render(scene, camera);
+    }
+    shown.forEach((p, i) => {
+      shown.forEach((q, j) => ((q.figure as RolloutFigure).root.visible = i === j && q.rollout!.count > 0));
+      (p.figure as RolloutFigure).root.position.set(0, 0, 0);
+      const x = i * vw;
+      const width = i === n - 1 ? w - x : vw;
+      renderer.setViewport(x, 0, width, h);
+      renderer.setScissor(x, 0, width, h);
+      camera.aspect = width / Math.max(1, h);
+      camera.updateProjectionMatrix();
+      renderer.render(scene, camera);
+    });
+    // Tags over their viewports; those of panels that failed are said by the message box.
+    shown.forEach((p, i) => {
+      p.tag.style.left = `${(i * 100) / n}%`;
+      p.tag.style.width = `${100 / n}%`;
+    });
+    for (const p of panels) p.tag.hidden = shown.length > 0 && !shown.includes(p);
+  }
+  renders++;
+}
+
+function updateControls(): void {
+  const n = frameCount();
+  const f = currentFrame();
+  el.timeline.max = String(Math.max(0, n - 1));
+  el.timeline.value = String(f); // the slider's own input seeks to the same frame
+  const d = duration();
+  el.readout.textContent = `frame ${f} / ${Math.max(0, n - 1)} · ${(f * dt()).toFixed(2)} s / ${d.toFixed(2)} s`;
+  el.play.textContent = playing ? "❚❚ Pause" : "▶ Play";
+  el.play.setAttribute("aria-pressed", String(playing));
+  el.live.classList.toggle("on", liveFollow);
+  const loading = panels.filter((p) => p.rollout && !p.rollout.complete && !p.live);
+  const live = panels.find((p) => p.live && p.rollout);
+  if (loading.length) {
+    el.status.textContent = loading
+      .map((p) => {
+        const pct = p.total ? ` ${Math.floor((100 * p.bytes) / p.total)}%` : "";
+        return `loading ${p.label}${pct} (${(p.rollout as Rollout).count} frames)`;
+      })
+      .join(", ");
+  } else if (live && live.rollout) {
+    el.status.textContent = live.rollout.complete ? `live run finished: ${live.rollout.count} frames` : `● live: ${live.rollout.count} frames`;
+  } else if (!el.status.dataset.sticky) {
+    el.status.textContent = "";
+  }
+}
+
+function tick(now: number): void {
+  const elapsed = Math.min(0.25, Math.max(0, (now - lastTick) / 1000));
+  lastTick = now;
+  const shown = withRollouts();
+  if (shown.length) {
+    if (!framed && shown[0].rollout!.count > 0) frameCamera();
+    if (liveFollow) {
+      const r = shown[0].rollout as Rollout;
+      const t = Math.max(0, (r.count - 1) * r.dt);
+      if (t !== time) {
+        time = t;
+        dirty = true;
+      }
+    } else if (playing) {
+      const d = duration();
+      const until = Math.min(d, loadedUntil());
+      time = Math.min(time + elapsed * speed, until);
+      if (time >= d - 1e-9) {
+        time = d;
+        playing = false;
+        if (panels.some((p) => p.live && p.rollout && !p.rollout.complete)) liveFollow = true;
+      }
+      dirty = true;
+    }
+  }
+  if (dirty || renderer.xr.isPresenting) {
+    followCamera(currentFrame());
+    render();
+    updateControls();
+    dirty = false;
+    cursorDirty = true;
+  }
+  if (plotDirty && now - lastPlotLayer > 250) {
+    plot.setLines(plotLines(), duration());
+    lastPlotLayer = now;
+    plotDirty = false;
+    cursorDirty = true;
+  }
+  if (cursorDirty) {
+    plot.draw(currentFrame() * dt());
+    cursorDirty = false;
+  }
+}
+
+// ---------------------------------------------------------------- UI wiring
+el.play.addEventListener("click", () => (playing ? pause() : play()));
+el.step.addEventListener("click", () => step(1));
+el.back.addEventListener("click", () => step(-1));
+el.start.addEventListener("click", () => {
+  pause();
+  seek(0);
+});
+el.live.addEventListener("click", () => {
+  playing = false;
+  liveFollow = true;
+  dirty = true;
+});
+for (const s of SPEEDS) {
+  const o = document.createElement("option");
+  o.value = String(s);
+  o.textContent = `${s}×`;
+  el.speed.append(o);
+}
+setSpeed(1);
+el.speed.addEventListener("change", () => setSpeed(Number(el.speed.value)));
+el.timeline.addEventListener("input", () => {
+  pause();
+  seek(Number(el.timeline.value) * dt());
+});
+el.overlay.addEventListener("change", () => {
+  for (const p of withRollouts()) p.figure?.setOverlay(el.overlay.checked);
+  frameCamera();
+});
+el.follow.addEventListener("change", () => {
+  lastCentre = withRollouts()[0]?.figure?.centre(currentFrame()) ?? null;
+});
+window.addEventListener("keydown", (e) => {
+  // Keys act once wherever the focus is (preventDefault stops a focused button or the slider
+  // from acting on the same key), except in a select, which keeps its own keys.
+  if (e.target instanceof HTMLInputElement && e.target.type !== "range" && e.target.type !== "checkbox") return;
+  if (e.target instanceof HTMLSelectElement || e.ctrlKey || e.metaKey || e.altKey) return;
+  const k = e.key;
+  if (k === " ") (playing ? pause() : play());
+  else if (k === "ArrowRight" || k === ".") step(e.shiftKey ? 10 : 1);
+  else if (k === "ArrowLeft" || k === ",") step(e.shiftKey ? -10 : -1);
+  else if (k === "Home") (pause(), seek(0));
+  else if (k === "End") (pause(), seek(duration()));
+  else if (k === "]") setSpeed(SPEEDS[Math.min(SPEEDS.length - 1, SPEEDS.indexOf(speed) + 1)] ?? 1);
+  else if (k === "[") setSpeed(SPEEDS[Math.max(0, SPEEDS.indexOf(speed) - 1)] ?? 1);
+  else if (k === "o" || k === "O") (el.overlay.click());
+  else if (k === "f" || k === "F") (el.follow.click());
+  else if (k === "r" || k === "R") frameCamera();
+  else if (k === "l" || k === "L") el.live.hidden || el.live.click();
+  else return;
+  e.preventDefault();
+});
+
+const vrButton = VRButton.createButton(renderer);
+el.vr.append(vrButton);
+renderer.xr.addEventListener("sessionstart", () => {
+  world.position.set(0, 0, -2.5);
+  world.rotation.y = -Math.PI / 2; // the avatars (facing +x) face the viewer (looking along -z)
+  dirty = true;
+});
+renderer.xr.addEventListener("sessionend", () => {
+  world.position.set(0, 0, 0);
+  world.rotation.y = 0;
+  dirty = true;
+});
+
+// For tests and the console: the viewer's state and controls.
+declare global {
+  interface Window {
+    actnetViewer: unknown;
+  }
+}
+window.actnetViewer = {
+  get state() {
+    return {
+      frame: currentFrame(),
+      frames: frameCount(),
+      time,
+      duration: duration(),
+      playing,
+      speed,
+      liveFollow,
+      renders,
+      plotDraws: plot.drawCount,
+      messages: messages.slice(),
+      panels: panels.map((p) => ({
+        label: p.label,
+        name: p.name,
+        error: p.error,
+        count: p.rollout?.count ?? 0,
+        numFrames: p.rollout?.numFrames ?? 0,
+        complete: p.rollout?.complete ?? false,
+        hasBox: p.figure?.hasBox ?? false,
+        follower: p.figure ? p.figure.followerPositions(Math.round((currentFrame() * dt()) / (p.rollout as Rollout).dt)) : null,
+      })),
+    };
+  },
+  play,
+  pause,
+  seek,
+  step,
+  setSpeed,
+};
+
+// ---------------------------------------------------------------- start
+renderer.setAnimationLoop(tick);
+resize();
+sessionInfo(location.search)
+  .then((session) => {
+    if (session.title) document.title = session.title;
+    if (session.live) startLive(session.live);
+    const labels = ["A", "B", "C", "D"];
+    session.rollouts.forEach((r, i) => void loadFile(makePanel(labels[i] ?? String(i + 1), r.name), r.url));
+    if (!session.live && !session.rollouts.length) fail(null, "no rollout to show: pass a file to `actnet view FILE`");
+  })
+  .catch((exc) => fail(null, (exc as Error).message));
