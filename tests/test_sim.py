@@ -247,3 +247,16 @@ def test_fused_metrics_equal_the_reference_definition():
         assert np.allclose(getattr(fast, name), getattr(ref, name), rtol=1e-9, atol=1e-12), name
     assert np.allclose(fast.rot_err, ref.rot_err, atol=1e-5)
     assert fast.gap.max() > 0.05
+
+
+def test_a_diverging_run_is_cut_and_reported():
+    """Three steps of latency blow the deadbeat loop up until MuJoCo resets its state; the run
+    ends there and says so (no metrics of a reset body)."""
+    clip = static_clip(seconds=20.0)
+    traj = run(clip, AnalyticController(1.0), latency_steps=3, initial_offset=_offset())
+    assert traj.diverged_step is not None and traj.num_steps <= traj.diverged_step + 1
+    s = summarize(traj, compute_metrics(traj, clip.rig))
+    assert s["diverged"] and s["broken"] and s["diverged_at_s"] > s["first_break_s"]
+    import json
+
+    json.dumps(s, allow_nan=False)

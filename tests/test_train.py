@@ -159,3 +159,12 @@ def test_cli_train(dataset_path, tmp_path):
     bad = subprocess.run([exe, "train", str(REPO / "configs" / "tiny.toml"), "--data", str(tmp_path / "none.parquet"), "--out", str(tmp_path / "x")],
                          capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and "none.parquet" in bad.stderr
+
+
+def test_bad_trial_options_fail_before_training(tmp_path):
+    for fixed, message in [({"iterations": 0}, "iterations"), ({"batch_size": "big"}, "batch_size"), ({"model": "cnn"}, "model"),
+                           ({"x_scaler": "robust"}, "x_scaler"), ({"dnn_units": [0]}, "dnn_units"), ({"learning_rate": -1}, "learning_rate")]:
+        with pytest.raises(ValueError, match=message):
+            TrainConfig(fixed=fixed).validate()
+    with pytest.raises(ValueError, match="device"):
+        train(TrainConfig(), tmp_path / "none.parquet", tmp_path / "out", device="gpu")

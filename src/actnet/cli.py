@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Annotated, Optional
@@ -23,7 +24,8 @@ app = typer.Typer(
     ),
 )
 console = Console(stderr=True, soft_wrap=True)
-out = Console(soft_wrap=True)
+# Tables keep every digit when stdout is a file or a pipe (rich would fall back to 80 columns).
+out = Console(soft_wrap=True, width=None if sys.stdout.isatty() else 200)
 
 
 def _version(value: bool) -> None:
@@ -78,9 +80,9 @@ def simulate(
     mirror: Annotated[bool, typer.Option("--mirror", help="Also run the left/right mirrored copy of every clip.")] = False,
     controller: Annotated[str, typer.Option(help="'analytic' or 'playback:FILE' (commands CSV/.npy, see --save-commands).")] = "analytic",
     gain: Annotated[float, typer.Option(help="Analytic controller gain k (1 = deadbeat, the thesis).")] = 1.0,
-    latency_steps: Annotated[int, typer.Option(help="Observation latency in control steps (the controller acts on N-step-old state).")] = 0,
+    latency_steps: Annotated[int, typer.Option(min=0, help="Observation latency in control steps (the controller acts on N-step-old state).")] = 0,
     seconds: Annotated[Optional[float], typer.Option(help="Simulate at most this many seconds of each clip (default: whole clip).")] = None,
-    dt: Annotated[float, typer.Option(help="Control and physics step, seconds.")] = 0.02,
+    dt: Annotated[float, typer.Option(min=1e-5, help="Control and physics step, seconds.")] = 0.02,
     keep_root_motion: Annotated[bool, typer.Option("--keep-root-motion", help="Keep horizontal root motion (default: play in place).")] = False,
     gravity: Annotated[bool, typer.Option("--gravity", help="Turn gravity on (-9.81 m/s^2 along z); off by default.")] = False,
     self_collision: Annotated[bool, typer.Option("--self-collision", help="Non-adjacent follower segments collide.")] = False,
@@ -110,10 +112,15 @@ def simulate(
     try:
         ctrl = _controller(controller, gain)
         loaded = load_clips(clip_specs, bvh)
-    except (ValueError, FileNotFoundError) as exc:
+        runs = [prepare(c, dt, in_place=not keep_root_motion, seconds=seconds) for c in loaded]
+        for path in (out_path, save_commands):
+            _check_writable(path, len(runs) * (2 if mirror else 1))
+    except (ValueError, OSError) as exc:
         console.print(f"[red]error:[/red] {exc}")
         raise typer.Exit(2) from None
-    runs = [prepare(c, dt, in_place=not keep_root_motion, seconds=seconds) for c in loaded]
+    limit = ctrl.max_steps()
+    if limit is not None and any(c.num_frames > limit for c in runs):
+        console.print(f"[yellow]note:[/yellow] the commands file has {limit} steps; longer clips stop there")
     if mirror:
         runs = [r for c in runs for r in (c, c.mirror())]
     options = SceneOptions(dt=dt, gravity=(0.0, 0.0, -9.81) if gravity else (0.0, 0.0, 0.0), self_collision=self_collision)
@@ -133,6 +140,16 @@ def simulate(
         out.print(summary_table(summaries))
     if live:
         live.serve_until_stopped()
+
+
+def _check_writable(path: Path | None, runs: int) -> None:
+    """Fail before simulating if an output cannot be written (a folder when several runs)."""
+    if path is None:
+        return
+    folder = path if (runs > 1 or not path.suffix) else path.parent
+    folder.mkdir(parents=True, exist_ok=True)
+    if not os.access(folder, os.W_OK):
+        raise PermissionError(f"cannot write into {folder}")
 
 
 def _target(path: Path | None, clip, runs: int, suffix: str) -> Path | None:
@@ -216,9 +233,14 @@ def record(
     perturb_angular: Annotated[float, typer.Option(help="Largest pushed angular velocity, rad/s.")] = 6.0,
     seed: Annotated[int, typer.Option(help="Random seed (dome, pushes).")] = 0,
     seconds: Annotated[Optional[float], typer.Option(help="Record at most this many seconds of each clip.")] = None,
-    dt: Annotated[float, typer.Option(help="Control step, seconds.")] = 0.02,
+    dt: Annotated[float, typer.Option(min=1e-5, help="Control step, seconds.")] = 0.02,
     keep_root_motion: Annotated[bool, typer.Option("--keep-root-motion", help="Keep horizontal root motion.")] = False,
-    workers: Annotated[int, typer.Option(help="Record runs in this many parallel processes.")] = 1,
+    workers: Annotated[int, typer.Option(min=1, help="Record runs in this many parallel processes.")] = 1,
+    mapping: Annotated[str, typer.Option(help="BVH joint mapping: auto, a preset (mixamo, cmu, cmu131, cc3, humanik) or a JSON file.")] = "auto",
+    units: Annotated[str, typer.Option(help="BVH units: auto, m, cm, cmu or metres per unit.")] = "auto",
+    up: Annotated[str, typer.Option(help="BVH up axis: auto, y or z.")] = "auto",
+    root_translation: Annotated[str, typer.Option(help="BVH root position: auto, absolute (channels) or offset (OFFSET + channels).")] = "auto",
+    skip_first_frame: Annotated[str, typer.Option(help="Drop a BVH's first (T-pose) frame: auto, yes or no.")] = "auto",
 ) -> None:
     """Record a dataset: every control step of the analytic controller becomes a row of
     features X (the follower's error against the groundtruth) and labels y (the commanded
@@ -240,7 +262,9 @@ def record(
         ) if dome else None  # fmt: skip
         perturb_opts = PerturbOptions(perturb_rate, perturb_linear, perturb_angular) if perturb else None
         options = RecordOptions(spec=spec, mirror=mirror, dt=dt, dome=dome_opts, perturb=perturb_opts, seed=seed)
-        clips = [prepare(c, dt, in_place=not keep_root_motion, seconds=seconds) for c in load_clips(clip_specs, BvhOptions())]
+        bvh = BvhOptions(mapping=mapping, units=units, up=up, root_translation=root_translation, skip_first_frame=_skip_option(skip_first_frame))
+        _check_writable(out_path, 1)
+        clips = [prepare(c, dt, in_place=not keep_root_motion, seconds=seconds) for c in load_clips(clip_specs, bvh)]
         kernels.warm_up()
         done = []
 
@@ -254,7 +278,7 @@ def record(
         dataset = record_runs(clips, options, workers=workers, progress=report)
         elapsed = time.perf_counter() - t0
         save_dataset(dataset, out_path)
-    except (ValueError, FileNotFoundError, RecordingError) as exc:
+    except (ValueError, OSError, RecordingError) as exc:
         console.print(f"[red]error:[/red] {exc}")
         raise typer.Exit(2) from None
     seconds_recorded = len(dataset) * dt

@@ -74,9 +74,12 @@ def stats_cmd(
         _fail(exc)
     out.print(f"{dataset}: {len(ds)} rows, {len(ds.runs)} runs, features {ds.spec.name} v{ds.spec.version}, dt {ds.dt} s, {int(ds.contact.sum())} contact rows")
     out.print(_table("pooled over bones (the AllForOne view)", pooled_bone_stats(ds)))
+    shown = [b.strip() for b in bones.split(",") if b.strip()]
+    unknown = [b for b in shown if b not in ds.spec.bones]
+    if unknown:
+        _fail(ValueError(f"bones {unknown} are not in this dataset (it has {list(ds.spec.bones)})"))
     rows = feature_stats(ds)
     if not all_columns:
-        shown = [b.strip() for b in bones.split(",")]
         rows = [r for r in rows if r["name"].split(".")[0] in shown]
     out.print(_table("per column" if all_columns else f"per column, bones {bones}", rows))
     if plots:

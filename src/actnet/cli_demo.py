@@ -31,6 +31,10 @@ def demo_command(
     from .sim.scene import SceneOptions
 
     t0 = time.perf_counter()
+    try:
+        train_config = load_config(config)  # fail before the work, not after it
+    except (ValueError, FileNotFoundError) as exc:
+        raise typer.BadParameter(f"{exc} (run the demo from the checkout, or pass --config)", param_hint="--config") from None
     kernels.warm_up()
     clips = [prepare(load_clip(name)) for name in builtin_names()]
     summaries = [_simulate_one(c, AnalyticController(), SceneOptions(), 0, 0.05, None, None) for clip in clips for c in (clip, clip.mirror())]
@@ -42,7 +46,7 @@ def demo_command(
     path = save_dataset(dataset, out_dir / "data.parquet")
     out.print(f"2. recorded {path}: {len(dataset)} rows from {len(dataset.runs)} runs (rotvec features, perturbed)\n")
 
-    run = train(load_config(config), path, out_dir / "run")
+    run = train(train_config, path, out_dir / "run")
     out.print(f"3. trained {config} -> {run.folder}")
     out.print((run.folder / "log.txt").read_text())
     report = check_bundle(run.bundle)

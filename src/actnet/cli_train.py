@@ -15,7 +15,7 @@ bundle_app = typer.Typer(no_args_is_help=True, help="Model bundles: bundle.json 
 
 
 def train_command(
-    config: Annotated[Path, typer.Argument(help="Training config (TOML): [fixed] options, [search] lists, [data] split.")],
+    config: Annotated[Path, typer.Argument(help="Training config (TOML): \\[fixed] options, \\[search] lists, \\[data] split.")],
     data: Annotated[Path, typer.Option("--data", help="Dataset file (Parquet) from `actnet record`.")],
     out_dir: Annotated[Path, typer.Option("--out", help="Run folder: log, trials, loss curves, bundle/.")],
     ray: Annotated[Optional[str], typer.Option(help="Run the trials with Ray Tune: 'local' (start Ray here), 'auto' or a cluster ADDRESS.")] = None,
@@ -39,7 +39,7 @@ def train_command(
     bar = _bar(trials) if progress and not ray else None
     try:
         run = train(cfg, data, out_dir, ray=ray, device=device, progress=bar[1] if bar else None)
-    except (ValueError, FileNotFoundError) as exc:
+    except (ValueError, OSError) as exc:
         console.print(f"[red]error:[/red] {exc}")
         raise typer.Exit(2) from None
     finally:

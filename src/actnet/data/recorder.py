@@ -142,6 +142,8 @@ def target_moves(traj: Trajectory, tolerance: float = 1e-9) -> np.ndarray:
 def record_run(clip: MotionClip, options: RecordOptions, index: int) -> RunRows:
     """Record one run; ``clip`` is prepared (resampled to ``options.dt``)."""
     traj = simulate_for_recording(clip, options, index)
+    if traj.diverged_step is not None:
+        raise RecordingError(f"{clip.label}: step {traj.diverged_step}: the simulation diverged (unstable physics)")
     X, y = rows_from_trajectory(traj, options.spec)
     validate_rows(clip.label, X, y, lambda: target_moves(traj))
     return RunRows(

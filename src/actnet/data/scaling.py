@@ -14,7 +14,8 @@ Kinds:
   3 are one kind: ``err_pos``/``vel``/``cur_vel`` positional, ``err_rot``/``angvel``/
   ``cur_angvel`` angular).
 
-Columns that do not vary in the training data get scale 1 (not a division by zero).
+Columns that do not vary in the training data (spread below 1e-9) get scale 1, not a
+division by zero or an amplification of floating-point noise.
 """
 
 from __future__ import annotations
@@ -103,6 +104,7 @@ def angular_columns(num_columns: int) -> np.ndarray:
 
 
 def _safe(spread: np.ndarray) -> np.ndarray:
-    """Spread with non-varying columns replaced by 1."""
+    """Spread with non-varying columns replaced by 1: a spread below 1e-9 (metres, radians,
+    degrees, m/s ...) is floating-point noise, and dividing by it would amplify that noise."""
     spread = np.asarray(spread, dtype=np.float64)
-    return np.where(spread > 1e-12, spread, 1.0)
+    return np.where(spread > 1e-9, spread, 1.0)

@@ -87,6 +87,8 @@ def load_clips(specs: list[str], bvh: BvhOptions = BvhOptions()) -> list[MotionC
 def prepare(clip: MotionClip, dt: float = 0.02, in_place: bool = True, seconds: float | None = None) -> MotionClip:
     """Ready a clip for simulation: resample to ``dt``, optionally remove horizontal root
     motion (the thesis played clips in place) and cut to ``seconds``."""
+    if seconds is not None and not seconds > 0:
+        raise ValueError(f"seconds must be positive, got {seconds}")
     clip = clip.resample(dt)
     if in_place:
         clip = clip.without_root_motion()

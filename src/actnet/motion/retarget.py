@@ -285,7 +285,10 @@ def _read_user_mapping(mapping) -> dict[str, str]:
     path = Path(mapping)
     if not path.is_file():
         raise MappingError(f"mapping must be 'auto', one of {list(PRESETS)}, a dict or a JSON file; got {mapping!r}")
-    data = json.loads(path.read_text())
+    try:
+        data = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise MappingError(f"{path}: not a valid JSON mapping file ({exc})") from None
     if not isinstance(data, dict):
         raise MappingError(f"{path}: a mapping file must hold a JSON object {{bone: joint}}")
     return {str(k): str(v) for k, v in data.items()}

@@ -11,8 +11,7 @@ model = "actnet"           # or "allforone"
 iterations = 2000
 eval_every = 200           # full test-split evaluation period, iterations
 
-[search]                   # lists: every combination is one trial (top level: threads = N
-                           # sets PyTorch's CPU threads, 0 = its default; tensorboard = true)
+[search]                   # lists: every combination is one trial
 learning_rate = [1e-3, 1e-4]
 batch_size = [512]
 seq_length = [5]
@@ -21,7 +20,8 @@ dnn_units = [[2048]]
 ```
 
 Any option may stand in ``[fixed]`` or, as a list of values, in ``[search]``. The options and
-their defaults are :data:`DEFAULTS`.
+their defaults are :data:`DEFAULTS`. Two top-level keys (before any section): ``threads = N``
+sets PyTorch's CPU threads (0: its default) and ``tensorboard = true`` writes event files.
 """
 
 from __future__ import annotations
@@ -30,6 +30,8 @@ import itertools
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from ..data.scaling import KINDS as SCALER_KINDS
 
 #: Every trial option with its default.
 DEFAULTS: dict[str, object] = {
@@ -94,6 +96,24 @@ class TrainConfig:
         if self.data["split"] not in ("clip", "contiguous"):
             raise ValueError(f"{self.source}: [data] split must be 'clip' or 'contiguous'")
 
+    def validate(self) -> None:
+        """Check every trial's options (types and ranges) before anything runs."""
+        for i, t in enumerate(self.trials()):
+            where = f"{self.source}: trial {i}"
+            for key in ("iterations", "batch_size", "seq_length", "eval_every"):
+                if not isinstance(t[key], int) or isinstance(t[key], bool) or t[key] < 1:
+                    raise ValueError(f"{where}: {key} must be an integer >= 1, got {t[key]!r}")
+            if not isinstance(t["early_stopping"], int) or t["early_stopping"] < 0:
+                raise ValueError(f"{where}: early_stopping must be an integer >= 0, got {t['early_stopping']!r}")
+            if not isinstance(t["learning_rate"], (int, float)) or not t["learning_rate"] > 0:
+                raise ValueError(f"{where}: learning_rate must be a positive number, got {t['learning_rate']!r}")
+            for key, allowed in (("model", ("actnet", "allforone")), ("loss", ("l1", "l2")), ("x_scaler", SCALER_KINDS), ("y_scaler", SCALER_KINDS)):
+                if t[key] not in allowed:
+                    raise ValueError(f"{where}: {key} must be one of {list(allowed)}, got {t[key]!r}")
+            for key in ("cnn_units", "rnn_units", "dnn_units"):
+                if not isinstance(t[key], list) or not all(isinstance(u, int) and u > 0 for u in t[key]):
+                    raise ValueError(f"{where}: {key} must be a list of positive integers, got {t[key]!r}")
+
     def trials(self) -> list[dict]:
         """Every combination of the search space over the fixed options, in a stable order."""
         keys = list(self.search)
@@ -116,10 +136,12 @@ def load_config(path: str | Path) -> TrainConfig:
     unknown = set(raw) - {"fixed", "search", "data", "tensorboard", "threads"}
     if unknown:
         raise ValueError(f"{path}: unknown sections {sorted(unknown)}; expected [fixed], [search], [data], tensorboard, threads")
-    return TrainConfig(
+    config = TrainConfig(
         fixed=raw.get("fixed", {}), search=raw.get("search", {}), data=raw.get("data", {}),
         tensorboard=bool(raw.get("tensorboard", False)), threads=int(raw.get("threads", 0)), source=str(path),
     )  # fmt: skip
+    config.validate()
+    return config
 
 
 def trial_summary(params: dict) -> str:

@@ -27,7 +27,7 @@ from ..data.store import load_dataset
 from ..io import atomic_path
 from .config import TrainConfig, trial_summary
 from .search import run_local, run_ray
-from .train import PreparedData, TrialResult, best_trial, fit_scalers, model_config, performance_metrics, restore, saving_events
+from .train import PreparedData, TrialResult, best_trial, pick_device, fit_scalers, model_config, performance_metrics, restore, saving_events
 
 
 @dataclass
@@ -60,6 +60,8 @@ def train(
     """Run every trial of ``config`` on the dataset and write the run folder."""
     from .bundle import fingerprint, save_bundle
 
+    config.validate()
+    dev = pick_device(device)  # fail before any work on a bad device name
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     if config.threads > 0:
@@ -67,7 +69,7 @@ def train(
     data = prepare_data(dataset_path, config)
     trials = config.trials()
     t0 = time.perf_counter()
-    results = run_ray(trials, data, ray, device) if ray else run_local(trials, data, device, progress)
+    results = run_ray(trials, data, ray, dev.type) if ray else run_local(trials, data, dev.type, progress)
     seconds = time.perf_counter() - t0
     best = best_trial(results)
     model = restore(best, data)

@@ -8,6 +8,7 @@ the best weights, the log, the files — is the same.
 from __future__ import annotations
 
 import json
+import shutil
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
@@ -37,11 +38,11 @@ def run_ray(trials: list[dict], data: PreparedData, address: str = "local", devi
     from ray import tune
 
     started = False
+    storage = tempfile.mkdtemp(prefix="actnet-ray-")
     if not ray.is_initialized():
         ray.init(address=None if address == "local" else address, include_dashboard=False, log_to_driver=False, configure_logging=False)
         started = True
     try:
-        storage = tempfile.mkdtemp(prefix="actnet-ray-")
         trainable = tune.with_resources(tune.with_parameters(_ray_trial, trials=trials, data=data, device=device), {"cpu": cpus_per_trial})
         tuner = tune.Tuner(
             trainable,
@@ -60,6 +61,7 @@ def run_ray(trials: list[dict], data: PreparedData, address: str = "local", devi
     finally:
         if started:
             ray.shutdown()
+        shutil.rmtree(storage, ignore_errors=True)
 
 
 def _ray_trial(config: dict, trials: list[dict], data: PreparedData, device: str) -> None:  # pragma: no cover - runs in Ray workers

@@ -106,6 +106,10 @@ def pick_device(name: str = "auto") -> torch.device:
     """CPU by default, CUDA when present (``name``: auto / cpu / cuda)."""
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name not in ("cpu", "cuda"):
+        raise ValueError(f"device must be auto, cpu or cuda, got {name!r}")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ValueError("device cuda requested but no CUDA device is available")
     return torch.device(name)
 
 

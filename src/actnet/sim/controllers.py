@@ -128,13 +128,14 @@ class PlaybackController(Controller):
 
 def write_commands(path: str | Path, commands: np.ndarray) -> None:
     """Write commands ``(T, 16, 6)`` as CSV: a header row, then per step the step index and
-    96 values (:data:`COMMAND_COLUMNS`). Written to a temporary file, then renamed."""
+    96 values (:data:`COMMAND_COLUMNS`, 17 significant digits: float64 round-trips exactly).
+    Written to a temporary file, then renamed."""
     from ..io import atomic_path
 
     commands = np.asarray(commands).reshape(len(commands), 96)
     table = np.column_stack([np.arange(len(commands)), commands])
     with atomic_path(path) as tmp:
-        np.savetxt(tmp, table, delimiter=",", header="step," + ",".join(COMMAND_COLUMNS), comments="", fmt=["%d"] + ["%.9g"] * 96)
+        np.savetxt(tmp, table, delimiter=",", header="step," + ",".join(COMMAND_COLUMNS), comments="", fmt=["%d"] + ["%.17g"] * 96)
 
 
 def read_commands(path: str | Path) -> np.ndarray:
@@ -145,8 +146,11 @@ def read_commands(path: str | Path) -> np.ndarray:
         raise FileNotFoundError(f"commands file not found: {path}")
     if path.suffix == ".npy":
         return np.load(path, allow_pickle=False)
-    with path.open() as f:
-        header = f.readline().strip().split(",")
+    try:
+        with path.open() as f:
+            header = f.readline().strip().split(",")
+    except UnicodeDecodeError:
+        raise ValueError(f"{path}: not a text (CSV) file; commands are CSV or .npy") from None
     if len(header) not in (96, 97):
         raise ValueError(f"{path}: expected 97 columns (step + 96 values) or 96, found {len(header)} in the header")
     try:

@@ -43,6 +43,8 @@ class Trajectory:
         commands: ``(T, 16, 6)`` commanded ``[v xyz m/s, w xyz rad/s]`` per step, world frame.
         contact: ``(T,)`` whether the follower touched anything during step t.
         wall_seconds: time spent in the loop, s.
+        diverged_step: the step at which the physics became unstable (MuJoCo's bad-acceleration
+            warning, after which it resets its state), or None; the arrays end there.
     """
 
     name: str
@@ -56,6 +58,7 @@ class Trajectory:
     commands: np.ndarray
     contact: np.ndarray
     wall_seconds: float
+    diverged_step: int | None = None
 
     @property
     def num_steps(self) -> int:
@@ -70,6 +73,14 @@ class Trajectory:
     def quat(self) -> np.ndarray:
         """``(T+1, 16, 4)``, follower orientations."""
         return self.qpos[..., 3:]
+
+    def truncated(self, steps: int) -> "Trajectory":
+        """The first ``steps`` steps (states ``s_0 .. s_steps``)."""
+        return Trajectory(
+            self.name, self.controller, self.dt, self.latency_steps, self.target_pos[:steps], self.target_quat[:steps],
+            self.qpos[: steps + 1], self.qvel[: steps + 1], self.commands[:steps], self.contact[:steps],
+            self.wall_seconds, self.diverged_step,
+        )  # fmt: skip
 
     @property
     def steps_per_second(self) -> float:
@@ -124,7 +135,20 @@ def run(
     t0 = time.perf_counter()
     _step_all(scene, controller, traj, latency_steps, hooks, progress)
     traj.wall_seconds = time.perf_counter() - t0
-    return traj
+    return _cut_at_divergence(traj, scene)
+
+
+def _cut_at_divergence(traj: Trajectory, scene: Scene) -> Trajectory:
+    """If MuJoCo met a bad (huge or non-finite) acceleration it reset its state and went on;
+    keep the run up to that step and mark it diverged."""
+    if scene.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number == 0:
+        return traj
+    qpos0 = scene.model.qpos0[: 16 * 7].reshape(16, 7)
+    reset = np.all(traj.qpos[1:] == qpos0, axis=(1, 2)) | ~np.isfinite(traj.qpos[1:]).all(axis=(1, 2))
+    step = int(np.argmax(reset)) if reset.any() else traj.num_steps - 1
+    out = traj.truncated(max(step, 1))
+    out.diverged_step = step
+    return out
 
 
 def _allocate(name, controller, dt, latency, target_pos, target_quat) -> Trajectory:

@@ -73,7 +73,7 @@ def reference_metrics(traj: Trajectory, rig: Rig, break_threshold: float = DEFAU
 def summarize(traj: Trajectory, metrics: Metrics) -> dict:
     """The per-run summary of ``actnet simulate --json`` (units in the key names)."""
     first_break = metrics.first_break_s
-    return {
+    summary = {
         "clip": traj.name,
         "controller": traj.controller,
         "latency_steps": traj.latency_steps,
@@ -91,4 +91,8 @@ def summarize(traj: Trajectory, metrics: Metrics) -> dict:
         "broken": first_break is not None,
         "first_break_s": first_break,
         "contact_steps": int(traj.contact.sum()),
+        "diverged": traj.diverged_step is not None,
+        "diverged_at_s": None if traj.diverged_step is None else round(traj.diverged_step * traj.dt, 6),
     }
+    # JSON has no NaN/Infinity: a non-finite value (a run that flew apart) becomes null.
+    return {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in summary.items()}

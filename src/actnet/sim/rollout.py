@@ -109,7 +109,7 @@ def write_rollout(path: str | Path, traj: Trajectory, metrics: Metrics, rig: Rig
         "summary": summary or {},
         "fields": [{"name": k, "shape": list(v[0]), "unit": v[1]} for k, v in FIELDS.items()],
     }
-    text = json.dumps(header, separators=(",", ":")).encode()
+    text = json.dumps(header, separators=(",", ":"), allow_nan=False).encode()
     text += b" " * (-(_PREFIX.size + len(text)) % 8)
     path = Path(path)
     with atomic_path(path) as tmp:

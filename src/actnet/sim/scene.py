@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 
 import copy
 import functools
+import logging
 
 import mujoco
 import numpy as np
@@ -24,6 +25,16 @@ from ..rig import BONES, PARENTS, Rig
 FOLLOWER_CONTYPE, FOLLOWER_CONAFFINITY = 2, 1
 EXTERNAL_CONTYPE, EXTERNAL_CONAFFINITY = 1, 2
 SELF_BIT = 4
+
+_log = logging.getLogger("actnet.mujoco")
+
+
+def _mujoco_warning(message: str) -> None:
+    """MuJoCo's warnings go to Python logging, not to a MUJOCO_LOG.TXT in the working folder."""
+    _log.warning("MuJoCo: %s", message)
+
+
+mujoco.set_mju_user_warning(_mujoco_warning)
 
 FOLLOWER_RGBA = "1.0 0.55 0.1 1"
 GROUNDTRUTH_RGBA = "0.2 0.45 1.0 0.5"
