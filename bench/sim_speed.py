@@ -87,7 +87,7 @@ def main() -> None:
     table.add_row("bare mj_step loop", f"{b:,.0f}", f"{b / rt:,.0f}", "1.00", "", "")
     table.add_row("simulate: control loop", f"{lo:,.0f}", f"{lo / rt:,.0f}", f"{lo / b:.2f}", ">= 1000x, >= 0.40", _met(lo / rt >= 1000 and lo / b >= 0.4))
     table.add_row("simulate: + scene build + metrics", f"{fu:,.0f}", f"{fu / rt:,.0f}", f"{fu / b:.2f}", ">= 1000x, >= 0.40", _met(fu / rt >= 1000 and fu / b >= 0.4))
-    Console().print(table)
+    Console(width=160).print(table)
 
 
 def _met(ok: bool) -> str:

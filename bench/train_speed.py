@@ -2,7 +2,8 @@
 dense 2048, windows of 5, batch 512) next to a bare PyTorch loop over the same model and the
 same batches, and the ratio (goal >= 0.9).
 
-Both sides do what one iteration of a trial does — an Adam step on a training batch and a
+Steady state on both sides (set-up and the final evaluation excluded). Both sides do what
+one iteration of a trial does — an Adam step on a training batch and a
 forward pass on a test batch — so the ratio is the cost of actnet's bookkeeping (window
 sampling, scaling, losses, regularisation, history). Run on the CPU here; pass
 ``--device cuda`` on a GPU machine.
@@ -39,11 +40,18 @@ def synthetic_data(rows: int = 20000, seed: int = 0):
 
 
 def actnet_rate(params: dict, data, device: torch.device) -> float:
+    """Steady-state samples/s of ``run_trial``: two trials of N and 2N iterations, the
+    difference divided by N iterations, so the one-off set-up (scalers, model) and the final
+    whole-test evaluation cancel out."""
     from actnet.nn.train import run_trial
 
-    t0 = time.perf_counter()
-    run_trial(0, params, data, device)
-    return params["iterations"] * params["batch_size"] / (time.perf_counter() - t0)
+    def timed(iterations: int) -> float:
+        t0 = time.perf_counter()
+        run_trial(0, {**params, "iterations": iterations}, data, device)
+        return time.perf_counter() - t0
+
+    n = params["iterations"]
+    return n * params["batch_size"] / (timed(2 * n) - timed(n))
 
 
 def bare_rate(params: dict, data, device: torch.device) -> float:

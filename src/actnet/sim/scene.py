@@ -116,11 +116,11 @@ class Scene:
 def scene_xml(rig: Rig, options: SceneOptions = SceneOptions()) -> str:
     """MJCF text of the scene. Follower bodies come first, so their free joints occupy
     ``qpos[0:112]`` and ``qvel[0:96]`` in rig order."""
-    g = " ".join(f"{v:.9g}" for v in options.gravity)
+    g = _vec(options.gravity)
     follower_bits = (FOLLOWER_CONTYPE | SELF_BIT, FOLLOWER_CONAFFINITY | SELF_BIT) if options.self_collision else (FOLLOWER_CONTYPE, FOLLOWER_CONAFFINITY)
     bodies, ghosts = [], []
     for b, name in enumerate(BONES):
-        end = " ".join(f"{v:.9g}" for v in rig.segment_ends[b])
+        end = _vec(rig.segment_ends[b])
         capsule = f'type="capsule" fromto="0 0 0 {end}" size="{rig.radii[b]:.9g}"'
         bodies.append(
             f'<body name="follower/{name}"><freejoint name="follower/{name}"/>'
@@ -141,6 +141,12 @@ def scene_xml(rig: Rig, options: SceneOptions = SceneOptions()) -> str:
         f"<worldbody>{floor}{''.join(bodies)}{''.join(ghosts)}{options.extra_worldbody}</worldbody>"
         f"{contact}</mujoco>"
     )
+
+
+def _vec(values) -> str:
+    """Numbers for MJCF; ``+ 0.0`` turns -0.0 into 0.0 so a rig and its mirror image give the
+    same text (and share one compiled model)."""
+    return " ".join(f"{float(v) + 0.0:.9g}" for v in values)
 
 
 def adjacent_pairs() -> list[tuple[int, int]]:
