@@ -76,3 +76,15 @@ def test_bad_input_is_a_clear_error(tmp_path):
     bad.write_text("HIERARCHY\nROOT Hips\n{\n")
     proc = actnet("simulate", str(bad), check=False)
     assert proc.returncode == 2 and "bad.bvh" in proc.stderr
+
+
+def test_simulate_with_the_dome_stores_the_boxes(tmp_path):
+    path = tmp_path / "dome.rollout"
+    row = json.loads(actnet("simulate", "walk", "--seconds", "4", "--dome", "--out", str(path), "--json").stdout)
+    assert row["contact_steps"] > 0 and not row["broken"]
+    r = read_rollout(path)
+    assert r.header["dome"]["box_size"] == 0.15 and len(r.header["dome"]["launches"]) == 4
+    boxes = r.frames["box_qpos"]
+    assert boxes.shape == (201, 7)
+    launch = r.header["dome"]["launches"][1][0]
+    assert np.linalg.norm(boxes[launch, :3] * [1, 1, 0] - r.frames["follower_pos"][launch, 0] * [1, 1, 0]) <= 1.5 + 1e-4

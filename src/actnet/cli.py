@@ -86,6 +86,8 @@ def simulate(
     keep_root_motion: Annotated[bool, typer.Option("--keep-root-motion", help="Keep horizontal root motion (default: play in place).")] = False,
     gravity: Annotated[bool, typer.Option("--gravity", help="Turn gravity on (-9.81 m/s^2 along z); off by default.")] = False,
     self_collision: Annotated[bool, typer.Option("--self-collision", help="Non-adjacent follower segments collide.")] = False,
+    dome: Annotated[bool, typer.Option("--dome", help="Throw boxes at the follower (the collider dome, default settings; see `actnet record --help`); stored in the rollout.")] = False,
+    seed: Annotated[int, typer.Option(help="Random seed of the collider dome.")] = 0,
     break_threshold: Annotated[float, typer.Option(help="A joint gap above this many metres counts as broken.")] = 0.05,
     out_path: Annotated[Optional[Path], typer.Option("--out", help="Write a rollout file (a folder when several runs).")] = None,
     save_commands: Annotated[Optional[Path], typer.Option(help="Write the commanded velocities as CSV (a folder when several runs).")] = None,
@@ -132,7 +134,8 @@ def simulate(
 
         live = LiveView.start(open_browser=not no_browser, log=console.print)
     for i, clip in enumerate(runs):
-        summary = _simulate_one(clip, ctrl, options, latency_steps, break_threshold, _target(out_path, clip, len(runs), ".rollout"), _target(save_commands, clip, len(runs), ".csv"), live)
+        dome_hook = _dome(seed + i) if dome else None
+        summary = _simulate_one(clip, ctrl, options, latency_steps, break_threshold, _target(out_path, clip, len(runs), ".rollout"), _target(save_commands, clip, len(runs), ".csv"), live, dome_hook)
         summaries.append(summary)
         if as_json:
             print(json.dumps(summary), flush=True)
@@ -161,7 +164,13 @@ def _target(path: Path | None, clip, runs: int, suffix: str) -> Path | None:
     return path / f"{stem}{suffix}"
 
 
-def _simulate_one(clip, ctrl, options, latency_steps, break_threshold, rollout_path, commands_path, live=None) -> dict:
+def _dome(seed: int):
+    from .sim.dome import ColliderDome, DomeOptions
+
+    return ColliderDome(DomeOptions(seed=seed))
+
+
+def _simulate_one(clip, ctrl, options, latency_steps, break_threshold, rollout_path, commands_path, live=None, dome=None) -> dict:
     from .sim.controllers import write_commands
     from .sim.loop import run
     from .sim.metrics import compute_metrics, summarize
@@ -169,6 +178,11 @@ def _simulate_one(clip, ctrl, options, latency_steps, break_threshold, rollout_p
 
     progress = _progress_bar(clip.label, clip.num_frames) if clip.num_frames > 5000 and sys.stderr.isatty() else None
     hooks = [live.hook(clip, ctrl.name, latency_steps, break_threshold)] if live else []
+    if dome is not None:
+        from dataclasses import replace
+
+        options = replace(options, extra_worldbody=options.extra_worldbody + dome.options.xml())
+        hooks.insert(0, dome)
     try:
         traj = run(clip, ctrl, options=options, latency_steps=latency_steps, hooks=hooks, progress=progress and progress[1])
     finally:
@@ -176,10 +190,10 @@ def _simulate_one(clip, ctrl, options, latency_steps, break_threshold, rollout_p
             progress[0].stop()
     metrics = compute_metrics(traj, clip.rig, break_threshold)
     summary = summarize(traj, metrics)
-    if hooks:
-        hooks[0].finish(traj, metrics, summary)
+    if live:
+        hooks[-1].finish(traj, metrics, summary)
     if rollout_path:
-        write_rollout(rollout_path, traj, metrics, clip.rig, summary)
+        write_rollout(rollout_path, traj, metrics, clip.rig, summary, dome=dome)
     if commands_path:
         write_commands(commands_path, traj.commands)
     return summary

@@ -72,11 +72,19 @@ class Rollout:
         return len(self.frames)
 
 
-def trajectory_frames(traj: Trajectory, metrics: Metrics) -> np.ndarray:
-    """Frames ``(T+1,)`` of the structured frame dtype from a run and its metrics."""
+def _fields(box_qpos: np.ndarray | None) -> list[dict]:
+    fields = [{"name": k, "shape": list(v[0]), "unit": v[1]} for k, v in FIELDS.items()]
+    if box_qpos is not None:
+        at = next(i for i, f in enumerate(fields) if f["name"] == "pos_err")
+        fields.insert(at, {"name": "box_qpos", "shape": [7], "unit": "m, wxyz"})
+    return fields
+
+
+def trajectory_frames(traj: Trajectory, metrics: Metrics, box_qpos: np.ndarray | None = None) -> np.ndarray:
+    """Frames ``(T+1,)`` of the structured frame dtype from a run and its metrics; with
+    ``box_qpos (T, 7)`` (the collider dome's box at the start of each step) also that field."""
     n = traj.num_steps
-    fields = [{"name": k, "shape": list(v[0])} for k, v in FIELDS.items()]
-    frames = np.zeros(n + 1, dtype=frame_dtype(fields))
+    frames = np.zeros(n + 1, dtype=frame_dtype(_fields(box_qpos)))
     gt = np.minimum(np.arange(n + 1), n - 1)
     frames["time"] = np.arange(n + 1) * traj.dt
     frames["groundtruth_pos"] = traj.target_pos[gt]
@@ -88,12 +96,17 @@ def trajectory_frames(traj: Trajectory, metrics: Metrics) -> np.ndarray:
     frames["gap"][1:] = metrics.gap
     frames["gap"][0] = 0.0
     frames["contact"][1:] = traj.contact
+    if box_qpos is not None:
+        frames["box_qpos"] = box_qpos[np.minimum(np.arange(n + 1), len(box_qpos) - 1)]
     return frames
 
 
-def write_rollout(path: str | Path, traj: Trajectory, metrics: Metrics, rig: Rig, summary: dict | None = None) -> Path:
-    """Write a rollout file (atomically: temporary file, then rename). Returns ``path``."""
-    frames = trajectory_frames(traj, metrics)
+def write_rollout(path: str | Path, traj: Trajectory, metrics: Metrics, rig: Rig, summary: dict | None = None, dome=None) -> Path:
+    """Write a rollout file (atomically: temporary file, then rename). Returns ``path``.
+    With ``dome`` (a :class:`~actnet.sim.dome.ColliderDome` that ran as a hook) the box pose of
+    every frame is stored too (field ``box_qpos``, header ``dome``)."""
+    box = None if dome is None else dome.box_qpos[: traj.num_steps]
+    frames = trajectory_frames(traj, metrics, box)
     header = {
         "format": "actnet-rollout",
         "version": VERSION,
@@ -107,8 +120,12 @@ def write_rollout(path: str | Path, traj: Trajectory, metrics: Metrics, rig: Rig
         "latency_steps": traj.latency_steps,
         "break_threshold_m": metrics.break_threshold,
         "summary": summary or {},
-        "fields": [{"name": k, "shape": list(v[0]), "unit": v[1]} for k, v in FIELDS.items()],
+        "fields": _fields(box),
     }
+    if dome is not None:
+        o = dome.options
+        header["dome"] = {"box_size": o.box_size, "box_mass": o.box_mass, "radius": o.radius, "points": o.points,
+                          "speed": o.speed, "lifetime": o.lifetime, "seed": o.seed, "launches": [[s, b] for s, b in dome.launches]}  # fmt: skip
     text = json.dumps(header, separators=(",", ":"), allow_nan=False).encode()
     text += b" " * (-(_PREFIX.size + len(text)) % 8)
     path = Path(path)
