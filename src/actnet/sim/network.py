@@ -1,0 +1,74 @@
+"""The network controller: a model bundle driving the follower, in-process, at every step.
+
+Per avatar it computes the bundle's feature row of the current observation (the same
+:func:`actnet.data.features.compute_rows` the recorder uses, so training and control see the
+same numbers), keeps the last ``seq_length`` rows (padded with the first row at the start, so
+it acts from step 0 on — the thesis waited five steps), runs the ONNX model through ONNX
+Runtime (an AllForOne bundle folds the 16 bones into one batch inside the graph: one call per
+step), and turns the predicted velocities back into the world frame. Bones the bundle does not
+model (a bone-subset bundle) are commanded by the analytic controller.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..data.features import FeatureSpec, compute_rows, labels_to_world
+from .controllers import AnalyticController, Controller, Observation
+
+
+class History:
+    """The last ``seq_length`` feature rows ``(seq, F)`` float32, oldest first. Until it is
+    full, the first row pushed fills the older slots (edge padding, as in training)."""
+
+    def __init__(self, seq_length: int, num_features: int) -> None:
+        self.window = np.zeros((seq_length, num_features), dtype=np.float32)
+        self.count = 0
+
+    def push(self, row: np.ndarray) -> np.ndarray:
+        """Add the newest row; returns the window ``(seq, F)`` (a view, valid until the next push)."""
+        if self.count == 0:
+            self.window[:] = row
+        else:
+            self.window[:-1] = self.window[1:]
+            self.window[-1] = row
+        self.count += 1
+        return self.window
+
+    def reset(self) -> None:
+        self.count = 0
+
+
+def feature_row(spec: FeatureSpec, obs: Observation) -> np.ndarray:
+    """The feature row ``(F,)`` float32 of one observation."""
+    X, _ = compute_rows(spec, obs.qpos[None], obs.qvel[None], obs.target_pos[None], obs.target_quat[None])
+    return X[0].astype(np.float32)
+
+
+class NetworkController(Controller):
+    """Commands from a model bundle (see the module docstring)."""
+
+    def __init__(self, bundle: str | Path, threads: int = 1) -> None:
+        from ..nn.bundle import OnnxRunner, load_bundle
+
+        self.bundle = load_bundle(bundle)
+        self.runner = OnnxRunner(self.bundle, threads=threads)
+        self.spec = self.bundle.spec
+        self.history = History(self.bundle.seq_length, self.spec.num_features)
+        self.bones = self.spec.bone_indices
+        self.fallback = AnalyticController() if len(self.bones) < 16 else None
+        self.name = f"network:{Path(bundle).name}"
+
+    def reset(self, num_steps: int) -> None:
+        self.history.reset()
+
+    def command(self, obs: Observation, v_out: np.ndarray, w_out: np.ndarray) -> None:
+        window = self.history.push(feature_row(self.spec, obs))
+        pred = self.runner.predict(window[None])
+        vel = labels_to_world(self.spec, pred, obs.qpos[None, 0, 3:])[0]  # (bones, 6)
+        if self.fallback is not None:
+            self.fallback.command(obs, v_out, w_out)
+        v_out[self.bones] = vel[:, :3]
+        w_out[self.bones] = vel[:, 3:]

@@ -1,0 +1,76 @@
+"""The network controller: a bundle driving the follower in closed loop, in-process."""
+
+import numpy as np
+import pytest
+import torch
+
+from actnet.data.features import FeatureSpec
+from actnet.data.scaling import fit_scaler
+from actnet.motion.library import load_clip, prepare
+from actnet.nn.bundle import save_bundle
+from actnet.nn.models import ModelConfig, build_model
+from actnet.sim.controllers import AnalyticController
+from actnet.sim.loop import run
+from actnet.sim.metrics import compute_metrics, summarize
+from actnet.sim.network import History, NetworkController
+
+
+def linear_bundle(path, spec: FeatureSpec, kind: str = "actnet", dt: float = 0.02):
+    """A bundle whose network is exactly the analytic controller for rotvec features:
+    y = X / dt (per bone, the 6 outputs are the 6 inputs divided by dt)."""
+    nb = len(spec.bones)
+    cfg = ModelConfig(kind=kind, num_bones=nb, per_bone=spec.per_bone, seq_length=3, dnn_units=())
+    model = build_model(cfg)
+    with torch.no_grad():
+        w = model.core.out.weight
+        w.zero_()
+        model.core.out.bias.zero_()
+        last = (cfg.seq_length - 1) * (spec.per_bone if kind == "allforone" else spec.num_features)  # the newest row
+        if kind == "allforone":
+            w[:, last : last + 6] = torch.eye(6) / dt
+        else:
+            for i in range(spec.num_features):
+                w[i, last + i] = 1.0 / dt
+    none_x = fit_scaler("none", np.zeros((2, spec.num_features)))
+    none_y = fit_scaler("none", np.zeros((2, spec.num_labels)))
+    return save_bundle(path, model, cfg, spec, none_x, none_y, dt)
+
+
+def test_history_pads_with_the_first_row_then_slides():
+    h = History(3, 2)
+    assert h.push(np.array([1.0, 1.0])).tolist() == [[1, 1], [1, 1], [1, 1]]
+    assert h.push(np.array([2.0, 2.0])).tolist() == [[1, 1], [1, 1], [2, 2]]
+    h.push(np.array([3.0, 3.0]))
+    assert h.push(np.array([4.0, 4.0])).tolist() == [[2, 2], [3, 3], [4, 4]]
+    h.reset()
+    assert h.push(np.array([5.0, 5.0]))[0].tolist() == [5, 5]
+
+
+@pytest.mark.parametrize(
+    "spec,kind",
+    [(FeatureSpec("rotvec"), "actnet"), (FeatureSpec("rotvec"), "allforone"), (FeatureSpec("rotvec", heading_frame=True), "actnet")],
+    ids=["actnet", "allforone", "heading-frame"],
+)
+def test_an_exact_linear_bundle_tracks_like_the_analytic_controller(tmp_path, spec, kind):
+    bundle = linear_bundle(tmp_path / "b", spec, kind)
+    clip = prepare(load_clip("dance"), seconds=4.0)
+    net = run(clip, NetworkController(bundle))
+    ref = run(clip, AnalyticController())
+    s = summarize(net, compute_metrics(net, clip.rig))
+    assert not s["broken"] and s["pos_err_mean_m"] < 1e-6 and s["rot_err_mean_deg"] < 1e-3
+    assert np.allclose(net.commands, ref.commands, rtol=1e-4, atol=1e-4)
+
+
+def test_bones_outside_a_subset_bundle_are_commanded_analytically(tmp_path):
+    spec = FeatureSpec("rotvec", bones=("Hips", "LeftUpLeg"))
+    bundle = linear_bundle(tmp_path / "b", spec)
+    clip = prepare(load_clip("walk"), seconds=2.0)
+    traj = run(clip, NetworkController(bundle))
+    assert summarize(traj, compute_metrics(traj, clip.rig))["pos_err_mean_m"] < 1e-6
+
+
+def test_latency_is_applied_to_the_network_controller(tmp_path):
+    bundle = linear_bundle(tmp_path / "b", FeatureSpec("rotvec"))
+    clip = prepare(load_clip("walk"), seconds=4.0)
+    late = run(clip, NetworkController(bundle), latency_steps=2)
+    assert summarize(late, compute_metrics(late, clip.rig))["broken"], "the exact deadbeat copy breaks like the analytic one"
