@@ -10,7 +10,8 @@ from .clip import MotionClip
 
 @dataclass(frozen=True)
 class BvhOptions:
-    """How to read BVH files (see :func:`actnet.motion.bvh.load_bvh`)."""
+    """How to read BVH files (see :func:`actnet.motion.bvh.load_bvh`); ``body_mass`` (kg) also
+    sizes the default body of the built-in clips."""
 
     mapping: str = "auto"
     units: str = "auto"
@@ -71,9 +72,10 @@ def resolve_clip_paths(spec: str) -> list[str | Path]:
 def load_clip(spec: str | Path, bvh: BvhOptions = BvhOptions()) -> MotionClip:
     """Load one clip: a built-in name or a BVH path (native frame rate, root motion kept)."""
     if isinstance(spec, str) and spec in builtin_names():
+        from ..rig import Rig
         from .procedural import builtin_clip
 
-        return builtin_clip(spec)
+        return builtin_clip(spec, rig=Rig.default(body_mass=bvh.body_mass))
     from .bvh import load_bvh
 
     return load_bvh(Path(spec), **bvh.kwargs())
