@@ -97,6 +97,7 @@ def simulate(
     up: Annotated[str, typer.Option(help="BVH up axis: auto, y or z.")] = "auto",
     root_translation: Annotated[str, typer.Option(help="BVH root position: auto, absolute (channels) or offset (OFFSET + channels).")] = "auto",
     skip_first_frame: Annotated[str, typer.Option(help="Drop a BVH's first (T-pose) frame: auto, yes or no.")] = "auto",
+    body_mass: Annotated[float, typer.Option(min=1.0, help="Body mass in kg; segment masses follow de Leva (1996).")] = 75.0,
     view: Annotated[bool, typer.Option("--view", help="Stream the runs live to the browser viewer, paced at real time; then keep serving it until Ctrl-C.")] = False,
     no_browser: Annotated[bool, typer.Option("--no-browser", help="With --view: print the viewer's address instead of opening a browser.")] = False,
 ) -> None:
@@ -110,7 +111,7 @@ def simulate(
     from .sim.scene import SceneOptions
     from .sim import kernels
 
-    bvh = BvhOptions(mapping=mapping, units=units, up=up, root_translation=root_translation, skip_first_frame=_skip_option(skip_first_frame))
+    bvh = BvhOptions(mapping=mapping, units=units, up=up, root_translation=root_translation, skip_first_frame=_skip_option(skip_first_frame), body_mass=body_mass)
     try:
         ctrl = _controller(controller, gain)
         loaded = load_clips(clip_specs, bvh)
