@@ -30,6 +30,7 @@ bench: $(STAMP)
 	$(PY) bench/sim_speed.py
 	$(PY) bench/record_speed.py
 	$(PY) bench/train_speed.py
+	$(PY) bench/serve_latency.py
 
 clean:
 	rm -rf $(VENV) build src/*.egg-info .pytest_cache

@@ -45,3 +45,30 @@ def static_clip(seconds: float = 6.0, fps: float = 50.0) -> MotionClip:
     rig = Rig.default()
     n = int(seconds * fps)
     return MotionClip("static", fps, np.tile(rig.offsets[0], (n, 1)), tf.quat_identity((n, 16)), rig)
+
+
+def linear_bundle(path, spec, kind: str = "actnet", dt: float = 0.02):
+    """A bundle whose network is exactly the analytic controller for rotvec features:
+    y = X / dt (per bone, the 6 outputs are the 6 inputs divided by dt)."""
+    import torch
+
+    from actnet.data.scaling import fit_scaler
+    from actnet.nn.bundle import save_bundle
+    from actnet.nn.models import ModelConfig, build_model
+
+    nb = len(spec.bones)
+    cfg = ModelConfig(kind=kind, num_bones=nb, per_bone=spec.per_bone, seq_length=3, dnn_units=())
+    model = build_model(cfg)
+    with torch.no_grad():
+        w = model.core.out.weight
+        w.zero_()
+        model.core.out.bias.zero_()
+        last = (cfg.seq_length - 1) * (spec.per_bone if kind == "allforone" else spec.num_features)  # the newest row
+        if kind == "allforone":
+            w[:, last : last + 6] = torch.eye(6) / dt
+        else:
+            for i in range(spec.num_features):
+                w[i, last + i] = 1.0 / dt
+    none_x = fit_scaler("none", np.zeros((2, spec.num_features)))
+    none_y = fit_scaler("none", np.zeros((2, spec.num_labels)))
+    return save_bundle(path, model, cfg, spec, none_x, none_y, dt)

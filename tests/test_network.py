@@ -2,38 +2,15 @@
 
 import numpy as np
 import pytest
-import torch
 
 from actnet.data.features import FeatureSpec
-from actnet.data.scaling import fit_scaler
 from actnet.motion.library import load_clip, prepare
-from actnet.nn.bundle import save_bundle
-from actnet.nn.models import ModelConfig, build_model
 from actnet.sim.controllers import AnalyticController
 from actnet.sim.loop import run
 from actnet.sim.metrics import compute_metrics, summarize
 from actnet.sim.network import History, NetworkController
 
-
-def linear_bundle(path, spec: FeatureSpec, kind: str = "actnet", dt: float = 0.02):
-    """A bundle whose network is exactly the analytic controller for rotvec features:
-    y = X / dt (per bone, the 6 outputs are the 6 inputs divided by dt)."""
-    nb = len(spec.bones)
-    cfg = ModelConfig(kind=kind, num_bones=nb, per_bone=spec.per_bone, seq_length=3, dnn_units=())
-    model = build_model(cfg)
-    with torch.no_grad():
-        w = model.core.out.weight
-        w.zero_()
-        model.core.out.bias.zero_()
-        last = (cfg.seq_length - 1) * (spec.per_bone if kind == "allforone" else spec.num_features)  # the newest row
-        if kind == "allforone":
-            w[:, last : last + 6] = torch.eye(6) / dt
-        else:
-            for i in range(spec.num_features):
-                w[i, last + i] = 1.0 / dt
-    none_x = fit_scaler("none", np.zeros((2, spec.num_features)))
-    none_y = fit_scaler("none", np.zeros((2, spec.num_labels)))
-    return save_bundle(path, model, cfg, spec, none_x, none_y, dt)
+from conftest import linear_bundle
 
 
 def test_history_pads_with_the_first_row_then_slides():

@@ -64,7 +64,15 @@ def _controller(spec: str, gain: float):
         return AnalyticController(gain)
     if spec.startswith("playback:"):
         return PlaybackController.from_file(spec.split(":", 1)[1])
-    raise typer.BadParameter(f"unknown controller {spec!r}: use 'analytic' or 'playback:FILE'", param_hint="--controller")
+    if spec.startswith("network:"):
+        from .sim.network import NetworkController
+
+        return NetworkController(spec.split(":", 1)[1])
+    if spec.startswith("remote:"):
+        from .serve.client import RemoteController
+
+        return RemoteController(spec.split(":", 1)[1], token=os.environ.get("ACTNET_TOKEN"))
+    raise typer.BadParameter(f"unknown controller {spec!r}: use 'analytic', 'playback:FILE', 'network:BUNDLE' or 'remote:ws://HOST:PORT'", param_hint="--controller")
 
 
 def _skip_option(value: str) -> str | bool:
@@ -78,7 +86,7 @@ def _skip_option(value: str) -> str | bool:
 def simulate(
     clip_specs: Annotated[list[str], typer.Argument(metavar="CLIP...", help="Built-in clip name, bundled clip, .bvh file or folder of .bvh files.")],
     mirror: Annotated[bool, typer.Option("--mirror", help="Also run the left/right mirrored copy of every clip.")] = False,
-    controller: Annotated[str, typer.Option(help="'analytic' or 'playback:FILE' (commands CSV/.npy, see --save-commands).")] = "analytic",
+    controller: Annotated[str, typer.Option(help="'analytic', 'playback:FILE' (commands CSV/.npy, see --save-commands), 'network:BUNDLE' (in-process) or 'remote:ws://HOST:PORT' (an `actnet serve` server, real time; token from $ACTNET_TOKEN).")] = "analytic",
     gain: Annotated[float, typer.Option(help="Analytic controller gain k (1 = deadbeat, the thesis).")] = 1.0,
     latency_steps: Annotated[int, typer.Option(min=0, help="Observation latency in control steps (the controller acts on N-step-old state).")] = 0,
     seconds: Annotated[Optional[float], typer.Option(help="Simulate at most this many seconds of each clip (default: whole clip).")] = None,
@@ -137,6 +145,10 @@ def simulate(
     for i, clip in enumerate(runs):
         dome_hook = _dome(seed + i) if dome else None
         summary = _simulate_one(clip, ctrl, options, latency_steps, break_threshold, _target(out_path, clip, len(runs), ".rollout"), _target(save_commands, clip, len(runs), ".csv"), live, dome_hook)
+        if hasattr(ctrl, "summary"):  # the remote controller: measured round trips, missed deadlines
+            summary["remote"] = ctrl.summary()
+            if not as_json:
+                console.print(f"{clip.label}: remote {summary['remote']}", highlight=False)
         summaries.append(summary)
         if as_json:
             print(json.dumps(summary), flush=True)
@@ -309,6 +321,36 @@ def _names(text: str | None) -> list[str]:
 
 
 @app.command()
+def serve(
+    bundle: Annotated[Path, typer.Argument(help="Model bundle directory (actnet train).", show_default=False)],
+    host: Annotated[str, typer.Option(help="Address to bind (127.0.0.1: this machine only).")] = "127.0.0.1",
+    port: Annotated[int, typer.Option(help="Port (0: any free port, printed).")] = 8770,
+    token: Annotated[Optional[str], typer.Option(help="Clients must send this token in HELLO (default: $ACTNET_TOKEN, else none).")] = None,
+    threads: Annotated[int, typer.Option(min=0, help="ONNX Runtime intra-op threads.")] = 1,
+) -> None:
+    """Serve a bundle to many avatars over WebSocket (docs/PROTOCOL.md); GET /health, /stats.
+    Stops cleanly on Ctrl-C or SIGTERM."""
+    import asyncio
+
+    from .nn.bundle import BundleError
+    from .serve.server import ServerOptions, serve_forever
+
+    token = token if token is not None else os.environ.get("ACTNET_TOKEN")
+    if host not in ("127.0.0.1", "localhost", "::1") and not token:
+        console.print(f"[yellow]warning:[/yellow] binding {host} without a token: anyone who can reach it can use it")
+
+    def ready(server) -> None:
+        print(f"actnet serve: {server.bundle.path} on ws://{host}:{server.port} (GET /health, /stats)", flush=True)
+
+    try:
+        asyncio.run(serve_forever(bundle, ServerOptions(host=host, port=port, token=token, threads=threads), ready))
+    except (BundleError, OSError) as exc:
+        console.print(f"[red]error:[/red] {exc}")
+        raise typer.Exit(2) from None
+    print("actnet serve: stopped", flush=True)
+
+
+@app.command()
 def view(
     rollout: Annotated[Path, typer.Argument(help="Rollout file (actnet simulate --out).", show_default=False)],
     rollout_b: Annotated[Optional[Path], typer.Argument(help="A second rollout, shown side by side on the same timeline.")] = None,
@@ -325,11 +367,13 @@ def view(
 
 from .cli_data import data_app  # noqa: E402
 from .cli_demo import demo_command  # noqa: E402
+from .cli_evaluate import evaluate_command  # noqa: E402
 from .cli_train import bundle_app, train_command  # noqa: E402
 
 app.add_typer(data_app, name="data")
 app.command("train")(train_command)
 app.command("demo")(demo_command)
+app.command("evaluate")(evaluate_command)
 app.add_typer(bundle_app, name="bundle")
 
 if __name__ == "__main__":  # pragma: no cover

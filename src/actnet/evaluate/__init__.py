@@ -1,0 +1,1 @@
+"""Closed-loop evaluation: controllers compared on whole clips, plots, an HTML report."""

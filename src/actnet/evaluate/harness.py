@@ -1,0 +1,78 @@
+"""Run a network controller and the references on the same clips under identical conditions.
+
+Per run (a clip, plain or mirrored) three controllers play it with the same latency and, with
+the collider dome, the same boxes (same seed): the network controller of a bundle, the
+analytic (deadbeat) controller and the latency-compensated analytic controller, which is the
+reference for what is achievable under that latency. Ratios are network / compensated.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..motion.clip import MotionClip
+from ..sim.compensated import CompensatedController
+from ..sim.controllers import AnalyticController, Controller
+from ..sim.dome import ColliderDome, DomeOptions
+from ..sim.loop import Trajectory, run
+from ..sim.metrics import Metrics, compute_metrics, summarize
+from ..sim.network import NetworkController
+from ..sim.scene import SceneOptions
+
+RATIO_KEYS = ("pos_err_mean_m", "rot_err_mean_deg", "gap_max_m", "track_err_mean_m")
+
+
+@dataclass
+class Outcome:
+    """One controller on one run."""
+
+    controller: str
+    traj: Trajectory
+    metrics: Metrics
+    summary: dict
+
+
+@dataclass
+class RunEvaluation:
+    """All controllers on one run, and the network / reference ratios."""
+
+    clip: str
+    outcomes: dict[str, Outcome] = field(default_factory=dict)
+
+    @property
+    def ratios(self) -> dict[str, float | None]:
+        net, ref = self.outcomes["network"].summary, self.outcomes["compensated"].summary
+        # A reference at float precision (no latency) gives no meaningful ratio.
+        return {k: (net[k] / ref[k] if net[k] is not None and ref[k] and ref[k] > 1e-9 else None) for k in RATIO_KEYS}
+
+    def to_dict(self) -> dict:
+        return {"clip": self.clip, **{name: o.summary for name, o in self.outcomes.items()}, "ratio_network_to_compensated": self.ratios}
+
+
+def controllers(bundle: str | Path, latency_steps: int) -> dict[str, Controller]:
+    return {
+        "network": NetworkController(bundle),
+        "analytic": AnalyticController(),
+        "compensated": CompensatedController(latency_steps),
+    }
+
+
+def evaluate_run(clip: MotionClip, bundle: str | Path, latency_steps: int = 0, dome: DomeOptions | None = None) -> RunEvaluation:
+    """Every controller on ``clip`` (prepared), under identical conditions."""
+    result = RunEvaluation(clip.label)
+    for name, ctrl in controllers(bundle, latency_steps).items():
+        hooks = [ColliderDome(dome)] if dome else []
+        options = SceneOptions(extra_worldbody=dome.xml() if dome else "")
+        traj = run(clip, ctrl, options=options, latency_steps=latency_steps, hooks=hooks)
+        m = compute_metrics(traj, clip.rig)
+        result.outcomes[name] = Outcome(ctrl.name, traj, m, summarize(traj, m))
+    return result
+
+
+def group_errors(metrics: Metrics) -> dict[str, np.ndarray]:
+    """Mean position error over time ``(T,)`` m per bone group."""
+    groups = {"torso and head": [0, 1, 2, 3], "arms": [4, 5, 6, 7, 8, 9], "legs": [10, 11, 12, 13, 14, 15]}
+    return {g: metrics.pos_err[:, idx].mean(axis=1) for g, idx in groups.items()}

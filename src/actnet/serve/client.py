@@ -1,0 +1,239 @@
+"""Python clients of the inference server, and the remote controller of ``actnet simulate``.
+
+- :class:`Client`: blocking (``websockets.sync``), every operation with a timeout.
+- :class:`AsyncClient`: asyncio, for many avatars from one process (the bench).
+- :class:`RemoteController`: a :class:`~actnet.sim.controllers.Controller` that gets its
+  commands from a server in real time, paced at dt (see its docstring).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..sim.controllers import Controller
+from . import protocol as P
+
+
+class ServerError(RuntimeError):
+    """The server answered HELLO with an ERROR (or closed)."""
+
+    def __init__(self, error: P.Error | None, message: str) -> None:
+        super().__init__(message)
+        self.error = error
+
+    @property
+    def code(self) -> int | None:
+        return None if self.error is None else self.error.code
+
+
+def hello_dict(frame: str = "world", bundle: str | None = None, features=None, token: str | None = None) -> dict:
+    d: dict = {"protocol": P.VERSION, "frame": frame}
+    if bundle is not None:
+        d["bundle"] = bundle
+    if features is not None:
+        d["features"] = features
+    if token is not None:
+        d["token"] = token
+    return d
+
+
+def _welcome(message) -> dict:
+    items = P.decode_message(message)
+    first = items[0]
+    if isinstance(first, P.Error):
+        raise ServerError(first, f"server refused: {first.name} ({first.message})")
+    if not isinstance(first, P.Hello) or first.type != P.FrameType.WELCOME:
+        raise ServerError(None, f"expected WELCOME, got {first!r}")
+    return first.data
+
+
+class Client:
+    """Blocking client. ``with Client(url) as c: c.request(0, 0, row)``."""
+
+    def __init__(self, url: str, frame: str = "world", bundle: str | None = None, features=None, token: str | None = None, timeout: float = 5.0) -> None:
+        from websockets.sync.client import connect
+
+        self.timeout = timeout
+        self.ws = connect(url, open_timeout=timeout, close_timeout=2, compression=None, max_size=4 * P.MAX_MESSAGE_BYTES, proxy=None, legacy=True)
+        try:
+            self.ws.send(P.encode_hello(hello_dict(frame, bundle, features, token)))
+            self.welcome = _welcome(self.ws.recv(timeout=timeout))
+        except Exception:
+            self.ws.close()
+            raise
+        self.num_features = int(self.welcome["num_features"])
+        self.num_outputs = int(self.welcome["num_outputs"])
+        self.dt = float(self.welcome["dt"])
+
+    def __enter__(self) -> "Client":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self.ws.close()
+
+    def send_states(self, states) -> None:
+        """Send ``(session, step, features)`` triples in one message."""
+        self.ws.send(P.encode_states(states))
+
+    def send_raw(self, data: bytes) -> None:
+        self.ws.send(data)
+
+    def reset(self, session: int) -> None:
+        self.ws.send(P.encode_reset(session))
+
+    def recv(self, timeout: float | None = None) -> list:
+        """The frames of the next message (ACTION / ERROR objects)."""
+        return P.decode_message(self.ws.recv(timeout=self.timeout if timeout is None else timeout))
+
+    def request(self, session: int, step: int, features, timeout: float | None = None):
+        """Send one STATE and wait for its ACTION (or ERROR); returns the frame."""
+        self.send_states([(session, step, features)])
+        deadline = time.perf_counter() + (self.timeout if timeout is None else timeout)
+        while True:
+            for item in self.recv(max(deadline - time.perf_counter(), 0.0)):
+                if isinstance(item, (P.Action, P.Error)) and item.session == session and item.step == step:
+                    return item
+
+
+class AsyncClient:
+    """asyncio client: ``c = await AsyncClient.connect(url)``; ``await c.send_states(...)``;
+    ``await c.recv()``."""
+
+    def __init__(self, ws, welcome: dict) -> None:
+        self.ws = ws
+        self.welcome = welcome
+        self.num_features = int(welcome["num_features"])
+        self.num_outputs = int(welcome["num_outputs"])
+
+    @classmethod
+    async def connect(cls, url: str, frame: str = "world", bundle: str | None = None, features=None, token: str | None = None, timeout: float = 5.0) -> "AsyncClient":
+        import asyncio
+
+        from websockets.asyncio.client import connect
+
+        ws = await connect(url, open_timeout=timeout, close_timeout=2, compression=None, max_size=4 * P.MAX_MESSAGE_BYTES, proxy=None)
+        await ws.send(P.encode_hello(hello_dict(frame, bundle, features, token)))
+        welcome = _welcome(await asyncio.wait_for(ws.recv(), timeout))
+        return cls(ws, welcome)
+
+    async def send_states(self, states) -> None:
+        await self.ws.send(P.encode_states(states))
+
+    async def recv(self, timeout: float = 5.0) -> list:
+        import asyncio
+
+        return P.decode_message(await asyncio.wait_for(self.ws.recv(), timeout))
+
+    async def close(self) -> None:
+        await self.ws.close()
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass
+class RemoteStats:
+    """What the remote controller measured."""
+
+    round_trips: list[float] = field(default_factory=list)  # s, per answered step
+    missed: int = 0  # steps whose ACTION was not back within dt (the previous command was held)
+    late: int = 0  # ACTIONs that came back after their deadline (discarded)
+    steps: int = 0
+
+    def summary(self) -> dict:
+        rt = np.asarray(self.round_trips) * 1e3
+        pct = (lambda q: round(float(np.percentile(rt, q)), 4)) if len(rt) else (lambda q: None)
+        return {"steps": self.steps, "rtt_p50_ms": pct(50), "rtt_p99_ms": pct(99), "rtt_max_ms": round(float(rt.max()), 4) if len(rt) else None,
+                "missed_deadlines": self.missed, "late_replies": self.late}  # fmt: skip
+
+
+class RemoteController(Controller):
+    """Commands from an inference server, in real time.
+
+    Step t (paced: it starts no earlier than ``t0 + t·dt`` on the wall clock): compute the
+    bundle's feature row of the observation, send the STATE for step t, wait for its ACTION
+    until the step's deadline (``dt`` after sending). In time: apply it (the same command as
+    the in-process network controller, so the same tracking at the same latency). Late: count
+    a missed deadline and hold the previous command; the late ACTION is discarded when it
+    arrives. Round trips are measured per step; :meth:`summary` reports them.
+    """
+
+    def __init__(self, url: str, token: str | None = None, pace: bool = True, deadline: float | None = None, session: int = 0, timeout: float = 5.0) -> None:
+        from ..data.features import FeatureSpec
+        from ..sim.controllers import AnalyticController
+
+        self.url = url
+        self.client = Client(url, token=token, timeout=timeout)
+        self.spec = FeatureSpec.from_dict(self.client.welcome["features"])
+        self.bones = self.spec.bone_indices
+        self.fallback = AnalyticController() if len(self.bones) < 16 else None
+        self.pace = pace
+        self.deadline = deadline
+        self.session = session
+        self.name = f"remote:{url}"
+        self.stats = RemoteStats()
+        self._last = np.zeros((len(self.bones), 6))
+        self._t0 = 0.0
+        self._episode = 0
+
+    def max_steps(self):
+        return None
+
+    def reset(self, num_steps: int) -> None:
+        self.client.reset(self.session)  # a new run: forget the server-side window
+        self.stats = RemoteStats()
+        self._last[:] = 0.0
+        self._t0 = time.perf_counter()
+
+    def summary(self) -> dict:
+        return self.stats.summary()
+
+    def close(self) -> None:
+        self.client.close()
+
+    def command(self, obs, v_out: np.ndarray, w_out: np.ndarray) -> None:
+        from ..data.features import labels_to_world
+        from ..sim.network import feature_row
+
+        dt = obs.dt
+        if self.pace:
+            wait = self._t0 + obs.step * dt - time.perf_counter()
+            if wait > 0:
+                time.sleep(wait)
+        row = feature_row(self.spec, obs)
+        sent = time.perf_counter()
+        self.client.send_states([(self.session, obs.step, row)])
+        deadline = sent + (self.deadline if self.deadline is not None else dt)
+        got = None
+        while got is None:
+            left = deadline - time.perf_counter()
+            try:
+                items = self.client.recv(max(left, 0.0)) if left > 0 else []
+            except TimeoutError:
+                items = []
+            if not items and time.perf_counter() >= deadline:
+                break
+            for item in items:
+                if isinstance(item, P.Error):
+                    raise RuntimeError(f"server error at step {item.step}: {item.name} {item.message}")
+                if isinstance(item, P.Action) and item.session == self.session:
+                    if item.step == obs.step:
+                        got = item
+                    else:
+                        self.stats.late += 1
+        self.stats.steps += 1
+        if got is not None:
+            self.stats.round_trips.append(time.perf_counter() - sent)
+            self._last = labels_to_world(self.spec, got.velocities[None], obs.qpos[None, 0, 3:])[0]
+        else:
+            self.stats.missed += 1
+        if self.fallback is not None:
+            self.fallback.command(obs, v_out, w_out)
+        v_out[self.bones] = self._last[:, :3]
+        w_out[self.bones] = self._last[:, 3:]

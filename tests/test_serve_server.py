@@ -1,0 +1,350 @@
+"""The inference server over real sockets: many sessions, batching, stale-step dropping, every
+error code, tokens, the Unity frame, reconnects, broken clients, fuzzing, /health and /stats."""
+
+from __future__ import annotations
+
+import json
+import socket
+import time
+import urllib.request
+
+import numpy as np
+import pytest
+import torch
+from websockets.exceptions import ConnectionClosed
+from websockets.sync.client import connect
+
+from actnet import unity
+from actnet.data.features import FeatureSpec
+from actnet.data.scaling import fit_scaler
+from actnet.nn.bundle import OnnxRunner, save_bundle
+from actnet.nn.models import ModelConfig, build_model
+from actnet.serve import protocol as P
+from actnet.serve.client import Client, ServerError
+from actnet.serve.server import ServerOptions, ServerThread
+from actnet.sim.network import History
+
+TIMEOUT = 5.0
+
+
+def make_bundle(path, spec: FeatureSpec, cfg: ModelConfig, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    xs = fit_scaler("standard", rng.normal(0, rng.uniform(0.01, 2, spec.num_features), (200, spec.num_features)))
+    ys = fit_scaler("standard", rng.normal(0, rng.uniform(0.1, 3, spec.num_labels), (200, spec.num_labels)))
+    torch.manual_seed(seed)
+    return save_bundle(path, build_model(cfg), cfg, spec, xs, ys, dt=0.02)
+
+
+@pytest.fixture(scope="module")
+def bundles(tmp_path_factory):
+    root = tmp_path_factory.mktemp("serve_bundles")
+    return {
+        "thesis": make_bundle(root / "thesis", FeatureSpec("thesis"), ModelConfig(seq_length=3, rnn_units=(8,), dnn_units=(16,))),
+        "rotvec": make_bundle(root / "rotvec", FeatureSpec("rotvec"), ModelConfig(kind="allforone", seq_length=2, dnn_units=(8,))),
+    }
+
+
+@pytest.fixture(scope="module")
+def server(bundles):
+    with ServerThread(bundles["thesis"], ServerOptions(port=0, max_sessions=64, max_pending=256, hello_timeout=0.5)) as s:
+        yield s
+
+
+@pytest.fixture(scope="module")
+def runner(bundles):
+    return OnnxRunner(bundles["thesis"])
+
+
+def rows(rng, n, f=96):
+    return rng.normal(0, 0.05, (n, f)).astype(np.float32)
+
+
+def collect(client: Client, want: int, timeout: float = TIMEOUT) -> list:
+    got, deadline = [], time.monotonic() + timeout
+    while len(got) < want:
+        got += client.recv(max(deadline - time.monotonic(), 0.01))
+    return got
+
+
+def wait_for(pred, timeout=TIMEOUT):
+    deadline = time.monotonic() + timeout
+    while not pred():
+        if time.monotonic() > deadline:
+            raise AssertionError("condition not met in time")
+        time.sleep(0.01)
+
+
+def expect_fatal(ws, code: P.ErrorCode):
+    """The next message is ERROR ``code``, then the server closes the connection."""
+    items = P.decode_message(ws.recv(timeout=TIMEOUT))
+    assert isinstance(items[0], P.Error) and items[0].code == code, items
+    with pytest.raises(ConnectionClosed):
+        ws.recv(timeout=TIMEOUT)
+
+
+def raw(server, hello: dict | None = None):
+    ws = connect(server.url, open_timeout=TIMEOUT, close_timeout=1, compression=None, proxy=None, max_size=None, legacy=True)
+    if hello is not None:
+        ws.send(P.encode_hello(hello))
+        first = P.decode_message(ws.recv(timeout=TIMEOUT))[0]
+        assert isinstance(first, P.Hello) and first.type == P.FrameType.WELCOME
+    return ws
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+def test_welcome_describes_the_bundle(server, bundles):
+    with Client(server.url, bundle="thesis", features="thesis") as c:
+        w = c.welcome
+        assert w["protocol"] == 1 and w["frame"] == "world" and w["dt"] == 0.02 and w["seq_length"] == 3
+        assert w["num_features"] == 96 and w["num_outputs"] == 96 and len(w["bones"]) == 16
+        assert w["features"]["name"] == "thesis" and len(w["bundle"]["sha256"]) == 64
+        with Client(server.url, bundle=w["bundle"]["sha256"][:10]) as c2:
+            assert c2.welcome["bundle"] == w["bundle"]
+
+
+def test_many_sessions_many_connections_match_in_process_windows(server, runner):
+    rng = np.random.default_rng(1)
+    clients = [Client(server.url, timeout=TIMEOUT) for _ in range(3)]
+    sessions, steps = 12, 5
+    data = rows(rng, len(clients) * sessions * steps).reshape(len(clients), sessions, steps, 96)
+    got = {}
+    try:
+        for t in range(steps):
+            for ci, c in enumerate(clients):
+                c.send_states([(s, 10 + t, data[ci, s, t]) for s in range(sessions)])
+            for ci, c in enumerate(clients):
+                for a in collect(c, sessions):
+                    assert isinstance(a, P.Action) and a.step == 10 + t
+                    got[ci, a.session, t] = a.velocities
+    finally:
+        for c in clients:
+            c.close()
+    assert len(got) == len(clients) * sessions * steps
+    for ci in range(len(clients)):
+        for s in range(sessions):
+            h = History(3, 96)
+            for t in range(steps):
+                want = runner.predict(h.push(data[ci, s, t])[None])[0]
+                np.testing.assert_allclose(got[ci, s, t], want, rtol=1e-5, atol=1e-5 * np.abs(want).max())
+    stats = server.stats()
+    assert stats["mean_batch"] > 1  # frames from several sessions shared ONNX calls
+    wait_for(lambda: server.stats()["sessions"] == 0)
+
+
+def test_stale_steps_are_dropped_and_counted(server):
+    rng = np.random.default_rng(2)
+    before = server.stats()["dropped"]
+    with Client(server.url) as c:
+        r = rows(rng, 5)
+        c.send_states([(1, 5, r[0]), (1, 5, r[1]), (1, 3, r[2]), (2, 0, r[3])])  # 2 stale for session 1
+        got = collect(c, 2)
+        assert sorted((a.session, a.step) for a in got) == [(1, 5), (2, 0)]
+        a = c.request(1, 6, r[4])
+        assert isinstance(a, P.Action) and a.step == 6
+        with pytest.raises(TimeoutError):
+            c.recv(0.2)  # nothing else came back
+    assert server.stats()["dropped"] == before + 2
+
+
+def test_reset_forgets_the_session(server, runner):
+    rng = np.random.default_rng(3)
+    r = rows(rng, 3)
+    with Client(server.url) as c:
+        c.request(0, 1, r[0])
+        c.request(0, 2, r[1])
+        c.reset(0)
+        a = c.request(0, 0, r[2])  # step 0 is new again, and the window restarts
+        np.testing.assert_allclose(a.velocities, runner.predict(np.repeat(r[2][None, None], 3, axis=1))[0], rtol=1e-5, atol=1e-6)
+
+
+def test_rejected_frames_keep_the_connection(server):
+    rng = np.random.default_rng(4)
+    with Client(server.url) as c:
+        bad = rows(rng, 1)[0].copy()
+        bad[7] = np.nan
+        inf = bad.copy()
+        inf[7] = np.inf
+        c.send_raw(P.encode_state(1, 0, bad) + P.encode_state(2, 0, inf) + P.encode_state(3, 0, np.zeros(95)) + P.header(P.FrameType.RESET, 3) + b"abc")
+        errs = collect(c, 4)
+        assert [(e.session, e.code) for e in errs[:3]] == [(1, 6), (2, 6), (3, 5)] and errs[3].code == P.ErrorCode.BAD_LENGTH
+        assert isinstance(c.request(1, 0, rows(rng, 1)[0]), P.Action)  # the same session still works
+
+
+@pytest.mark.parametrize(
+    "data, code",
+    [
+        (b"ACTX" + P.encode_state(0, 0, np.zeros(96))[4:], P.ErrorCode.BAD_MAGIC),
+        (P.encode_state(0, 0, np.zeros(96))[:4] + b"\x07" + P.encode_state(0, 0, np.zeros(96))[5:], P.ErrorCode.BAD_VERSION),
+        (P.header(42, 0), P.ErrorCode.UNKNOWN_TYPE),
+        (P.encode_action(0, 0, np.zeros(96)), P.ErrorCode.UNKNOWN_TYPE),
+        (P.encode_state(0, 0, np.zeros(96))[:-3], P.ErrorCode.TRUNCATED),
+        (b"\x01\x02", P.ErrorCode.TRUNCATED),
+        (P.encode_hello({"protocol": 1}), P.ErrorCode.BAD_HELLO),  # a second HELLO
+        (b"\0" * (P.MAX_MESSAGE_BYTES + 1), P.ErrorCode.TOO_LARGE),
+        ("text", P.ErrorCode.TEXT_MESSAGE),
+    ],
+    ids=["magic", "version", "type", "server-type", "truncated", "short", "hello-twice", "too-large", "text"],
+)
+def test_protocol_violations_close_the_connection(server, data, code):
+    with raw(server, {"protocol": 1}) as ws:
+        ws.send(data)
+        expect_fatal(ws, code)
+    with Client(server.url) as c:  # the server is fine
+        assert isinstance(c.request(0, 0, np.zeros(96, np.float32)), P.Action)
+
+
+@pytest.mark.parametrize(
+    "first, code",
+    [
+        (P.encode_state(0, 0, np.zeros(96)), P.ErrorCode.NOT_READY),
+        (P.header(P.FrameType.HELLO, 3) + b"{x}", P.ErrorCode.BAD_HELLO),
+        (P.encode_hello({"frame": "blender"}), P.ErrorCode.BAD_HELLO),
+        (P.encode_hello({"bundle": 5}), P.ErrorCode.BAD_HELLO),
+        (P.encode_hello({"protocol": 2}), P.ErrorCode.BAD_VERSION),
+        (P.encode_hello({"bundle": "0123456789abcdef"}), P.ErrorCode.BUNDLE_MISMATCH),
+        (P.encode_hello({"features": "rotvec"}), P.ErrorCode.FEATURES_MISMATCH),
+        (P.encode_hello({"features": {"heading_frame": True}}), P.ErrorCode.FEATURES_MISMATCH),
+        (None, P.ErrorCode.HELLO_TIMEOUT),
+    ],
+    ids=["state-first", "json", "frame", "bundle-type", "version", "bundle", "features", "features-dict", "timeout"],
+)
+def test_bad_hellos(server, first, code):
+    with raw(server) as ws:
+        if first is not None:
+            ws.send(first)
+        expect_fatal(ws, code)
+
+
+def test_tokens(bundles):
+    with ServerThread(bundles["thesis"], ServerOptions(port=0, token="s3cret")) as s:
+        for token in (None, "wrong", ""):
+            with pytest.raises(ServerError) as info:
+                Client(s.url, token=token)
+            assert info.value.code == P.ErrorCode.UNAUTHORIZED
+        with Client(s.url, token="s3cret") as c:
+            assert isinstance(c.request(0, 0, np.zeros(96, np.float32)), P.Action)
+        assert s.stats()["errors"]["UNAUTHORIZED"] == 3
+
+
+def test_session_limit_and_flood(bundles):
+    with ServerThread(bundles["thesis"], ServerOptions(port=0, max_sessions=2, max_pending=8)) as s:
+        with Client(s.url) as c:
+            c.send_states([(i, 0, np.zeros(96)) for i in range(3)])
+            got = collect(c, 3)
+            assert sorted((x.session, type(x).__name__) for x in got) == [(0, "Action"), (1, "Action"), (2, "Error")]
+            assert [x.code for x in got if isinstance(x, P.Error)] == [P.ErrorCode.SESSION_LIMIT]
+            # A flood: 20 unanswered STATEs in one message; at most 8 are taken.
+            c.send_states([(0, 1 + t, np.zeros(96)) for t in range(20)])
+            got = collect(c, 20)
+            codes = [x.code for x in got if isinstance(x, P.Error)]
+            assert len(codes) == 12 and set(codes) == {P.ErrorCode.OVERLOADED}
+            assert isinstance(c.request(1, 5, np.zeros(96, np.float32)), P.Action)  # still served
+
+
+def test_inference_failure_is_reported_not_fatal(bundles):
+    with ServerThread(bundles["thesis"], ServerOptions(port=0)) as s:
+        real = s.server.runner.predict
+        s.server.runner.predict = lambda x, check=True: (_ for _ in ()).throw(RuntimeError("boom"))
+        with Client(s.url) as c:
+            e = c.request(0, 0, np.zeros(96, np.float32))
+            assert isinstance(e, P.Error) and e.code == P.ErrorCode.INTERNAL and "boom" in e.message
+            s.server.runner.predict = real
+            assert isinstance(c.request(0, 1, np.zeros(96, np.float32)), P.Action)
+
+
+@pytest.mark.parametrize("name", ["thesis", "rotvec"])
+def test_unity_frame_gives_the_same_action_converted(bundles, name):
+    rng = np.random.default_rng(5)
+    with ServerThread(bundles[name], ServerOptions(port=0)) as s, Client(s.url) as world, Client(s.url, frame="unity") as uni:
+        assert uni.welcome["frame"] == "unity"
+        for t in range(4):
+            x = rows(rng, 1)[0].reshape(16, 2, 3)
+            if name == "thesis":
+                x[:, 1] *= 100  # Euler deltas, degrees
+            xu = np.concatenate([unity.position_to_unity(x[:, 0]), x[:, 1] if name == "thesis" else unity.axial_to_unity(x[:, 1])], axis=-1)
+            a_world = world.request(0, t, x.reshape(-1))
+            a_unity = uni.request(0, t, xu.reshape(-1).astype(np.float32))
+            y = a_world.velocities.reshape(16, 6).astype(np.float64)
+            want = np.concatenate([unity.position_to_unity(y[:, :3]), unity.axial_to_unity(y[:, 3:])], axis=-1)
+            np.testing.assert_allclose(a_unity.velocities.reshape(16, 6), want, rtol=1e-5, atol=1e-5 * np.abs(want).max())
+
+
+def test_reconnect_and_disconnect_mid_frame_leak_nothing(server):
+    for _ in range(3):
+        with Client(server.url) as c:
+            c.send_states([(s, 0, np.zeros(96)) for s in range(5)])
+            collect(c, 5)
+            assert server.stats()["sessions"] >= 5
+    wait_for(lambda: server.stats()["sessions"] == 0 and server.stats()["connections"] == 0)
+    # A client that sends half a WebSocket frame and vanishes.
+    ws = raw(server, {"protocol": 1})
+    ws.send(P.encode_state(9, 0, np.zeros(96)))
+    P.decode_message(ws.recv(timeout=TIMEOUT))
+    frame = b"\x82\xfe\x01\x00" + b"\x00" * 4 + b"ACTN"  # masked binary frame of 256 bytes, 8 sent
+    ws.socket.sendall(frame)
+    ws.socket.shutdown(socket.SHUT_RDWR)
+    ws.socket.close()
+    wait_for(lambda: server.stats()["sessions"] == 0 and server.stats()["connections"] == 0)
+    with Client(server.url) as c:
+        assert isinstance(c.request(9, 0, np.zeros(96, np.float32)), P.Action)
+
+
+def test_fuzz_then_well_formed_clients_are_answered_correctly(server, runner):
+    rng = np.random.default_rng(6)
+    good = [P.encode_state(1, 3, np.zeros(96)), P.encode_hello({"protocol": 1}), P.encode_reset(1),
+            P.encode_states([(0, 1, np.ones(96)), (2, 2, np.ones(96))]), P.encode_action(0, 0, np.zeros(96))]  # fmt: skip
+    sent = 0
+    ws = raw(server, {"protocol": 1})
+    for i in range(3000):
+        kind = i % 4
+        if kind == 0:
+            data = bytes(rng.integers(0, 256, int(rng.integers(0, 80)), dtype=np.uint8))
+        elif kind == 1:
+            base = bytearray(good[i % len(good)])
+            for _ in range(int(rng.integers(1, 6))):
+                base[int(rng.integers(0, len(base)))] = int(rng.integers(0, 256))
+            data = bytes(base)
+        elif kind == 2:
+            base = good[i % len(good)]
+            data = base[: int(rng.integers(0, len(base)))]
+        else:  # a valid-looking STATE with random values, ids and length
+            n = int(rng.choice([96, 95, 0, 97]))
+            data = P.encode_state(int(rng.integers(0, 2**32)), int(rng.integers(0, 2**32)), rng.normal(0, 1e3, n).astype(np.float32))
+        try:
+            ws.send(data)
+            sent += 1
+        except ConnectionClosed:
+            ws = raw(server, {"protocol": 1})  # a fatal error closed it: reconnect and go on
+        try:  # drain replies (the fuzzer must not stall) and notice a close
+            while True:
+                ws.recv(timeout=0 if i % 20 else 0.01)
+        except TimeoutError:
+            pass
+        except ConnectionClosed:
+            ws = raw(server, {"protocol": 1})
+    ws.close()
+    assert sent > 2000
+    wait_for(lambda: server.stats()["connections"] == 0)
+    stats = server.stats()
+    assert stats["sessions"] == 0 and stats["errors_total"] > 200  # most fuzz frames are fatal: the rest go to closing connections
+    # Afterwards: well-formed clients get exactly the in-process answers.
+    r = rows(rng, 4)
+    with Client(server.url) as a, Client(server.url, frame="unity") as b:
+        h = History(3, 96)
+        for t in range(4):
+            got = a.request(0, t, r[t])
+            np.testing.assert_allclose(got.velocities, runner.predict(h.push(r[t])[None])[0], rtol=1e-5, atol=1e-6)
+            assert isinstance(b.request(0, t, r[t]), P.Action)
+
+
+def test_health_and_stats_over_http(server):
+    health = json.loads(urllib.request.urlopen(f"http://127.0.0.1:{server.port}/health", timeout=TIMEOUT).read())
+    assert health["status"] == "ok" and len(health["sha256"]) == 64
+    with Client(server.url) as c:
+        c.request(0, 0, np.zeros(96, np.float32))
+    stats = json.loads(urllib.request.urlopen(f"http://127.0.0.1:{server.port}/stats", timeout=TIMEOUT).read())
+    for key in ("sessions", "frames", "actions", "dropped", "errors", "latency_ms", "inference_ms", "batches"):
+        assert key in stats
+    assert stats["latency_ms"]["p50"] is not None and stats["frames"] >= 1
