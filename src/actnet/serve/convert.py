@@ -37,24 +37,18 @@ class FrameConverter:
 
     def features_in(self, row: np.ndarray) -> np.ndarray:
         """One client feature row ``(F,)`` → actnet's frame, float32."""
-        if self.identity:
-            return row
-        per = np.asarray(row, dtype=np.float64).reshape(len(self.spec.bones), len(self.kinds), 3)
-        out = np.empty_like(per)
-        for i, kind in enumerate(self.kinds):
-            v = per[:, i]
-            out[:, i] = v if kind == "euler" else unity.position_from_unity(v) if kind == "polar" else unity.axial_from_unity(v)
-        return out.reshape(-1).astype(np.float32)
+        return row if self.identity else self._map(row, {"polar": unity.position_from_unity, "axial": unity.axial_from_unity})
 
     def features_out(self, row: np.ndarray) -> np.ndarray:
         """Inverse of :meth:`features_in` (what a unity client sends for an actnet-frame row)."""
-        if self.identity:
-            return row
+        return row if self.identity else self._map(row, {"polar": unity.position_to_unity, "axial": unity.axial_to_unity})
+
+    def _map(self, row: np.ndarray, convert: dict) -> np.ndarray:
+        """Apply ``convert[kind]`` to each 3-vector of the row; Euler deltas pass unchanged."""
         per = np.asarray(row, dtype=np.float64).reshape(len(self.spec.bones), len(self.kinds), 3)
         out = np.empty_like(per)
         for i, kind in enumerate(self.kinds):
-            v = per[:, i]
-            out[:, i] = v if kind == "euler" else unity.position_to_unity(v) if kind == "polar" else unity.axial_to_unity(v)
+            out[:, i] = per[:, i] if kind == "euler" else convert[kind](per[:, i])
         return out.reshape(-1).astype(np.float32)
 
     def velocities_out(self, y: np.ndarray) -> np.ndarray:
