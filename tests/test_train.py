@@ -135,7 +135,7 @@ def test_config_errors(tmp_path):
         load_config(bad)
     cfg = load_config(REPO / "configs" / "tiny.toml")
     assert len(cfg.trials()) == 2
-    for name in ("b2.toml", "c9.toml"):
+    for name in ("b2.toml", "c9.toml", "b2_thesis_window.toml"):
         assert load_config(REPO / "configs" / name).trials()
 
 
