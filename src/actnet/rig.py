@@ -45,6 +45,20 @@ CHAIN_CHILD: tuple[int, ...] = (1, 2, 3, -1, 5, 6, -1, 8, 9, -1, 11, 12, -1, 14,
 #: Index of each bone's left/right counterpart (central bones map to themselves).
 MIRROR: tuple[int, ...] = (0, 1, 2, 3, 7, 8, 9, 4, 5, 6, 13, 14, 15, 10, 11, 12)
 
+#: Component signs of the left/right mirror (actnet's y -> -y, the x-z plane): polar vectors
+#: (positions, velocities) flip y; axial vectors (rotation vectors, angular velocities) flip
+#: x and z; unit quaternions (w, x, y, z) flip x and z.
+MIRROR_POLAR = np.array([1.0, -1.0, 1.0])
+MIRROR_AXIAL = np.array([-1.0, 1.0, -1.0])
+MIRROR_QUAT = np.array([1.0, -1.0, 1.0, -1.0])
+
+
+def mirror_bones(values: np.ndarray, signs: np.ndarray) -> np.ndarray:
+    """Per-bone values ``(..., 16, C)`` of the mirror image: left and right bones swapped, each
+    component times ``signs`` (one of the ``MIRROR_*`` patterns)."""
+    return np.asarray(values)[..., list(MIRROR), :] * signs
+
+
 #: de Leva (1996) male segment mass fractions, in rig order; they sum to 1.
 MASS_FRACTIONS: tuple[float, ...] = (
     0.1117, 0.1633, 0.1596, 0.0694,
@@ -203,11 +217,10 @@ class Rig:
 
     def mirrored(self) -> "Rig":
         """The left/right mirror image (equal to ``self`` for rigs built here)."""
-        s = np.array([1.0, -1.0, 1.0])
         idx = list(MIRROR)
         return Rig(
-            offsets=self.offsets[idx] * s,
-            segment_ends=self.segment_ends[idx] * s,
+            offsets=mirror_bones(self.offsets, MIRROR_POLAR),
+            segment_ends=mirror_bones(self.segment_ends, MIRROR_POLAR),
             radii=self.radii[idx],
             masses=self.masses[idx],
             height=self.height,
@@ -256,8 +269,7 @@ class Rig:
 
 def _symmetrize(vectors: np.ndarray) -> np.ndarray:
     """Average each bone's vector with its mirror's reflection; central bones get y = 0."""
-    s = np.array([1.0, -1.0, 1.0])
-    return 0.5 * (vectors + vectors[list(MIRROR)] * s)
+    return 0.5 * (vectors + mirror_bones(vectors, MIRROR_POLAR))
 
 
 def _segment_ends(offsets: np.ndarray, height: float, foot_ends: np.ndarray) -> np.ndarray:

@@ -33,7 +33,7 @@ import numpy as np
 
 from .. import transforms as tf
 from .. import unity
-from ..rig import BONES, bone_indices
+from ..rig import BONES, MIRROR_AXIAL, MIRROR_POLAR, bone_indices
 
 FEATURE_SETS: dict[str, int] = {"thesis": 1, "rotvec": 1}
 
@@ -160,12 +160,11 @@ def labels_to_world(spec: FeatureSpec, y: np.ndarray, hips_quat: np.ndarray) -> 
     return np.concatenate([tf.quat_rotate(h, y[..., :3]), tf.quat_rotate(h, y[..., 3:])], axis=-1)
 
 
-#: Sign of each (x, y, z) component under the left/right mirror (actnet's y -> -y): polar
-#: vectors flip y; axial vectors (rotation vectors, angular velocities) flip x and z; Unity
-#: Euler deltas (the mirror is Unity's x -> -x) flip y and z.
+#: Sign of each (x, y, z) component under the left/right mirror (see actnet.rig); Unity Euler
+#: deltas (the mirror is Unity's x -> -x) flip y and z.
 _MIRROR_SIGNS = {
-    "polar": np.array([1.0, -1.0, 1.0]),
-    "axial": np.array([-1.0, 1.0, -1.0]),
+    "polar": MIRROR_POLAR,
+    "axial": MIRROR_AXIAL,
     "unity_euler": np.array([1.0, -1.0, -1.0]),
 }
 

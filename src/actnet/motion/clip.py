@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .. import transforms as tf
-from ..rig import MIRROR, NUM_BONES, Rig
+from ..rig import MIRROR_POLAR, MIRROR_QUAT, NUM_BONES, Rig, mirror_bones
 
 
 @dataclass(frozen=True, eq=False)
@@ -126,12 +126,9 @@ class MotionClip:
     def mirror(self) -> "MotionClip":
         """The left/right mirror image across the world x-z plane (y -> -y), with left and right
         bones swapped. Mirroring twice gives the original clip."""
-        s = np.array([1.0, -1.0, 1.0])
-        idx = list(MIRROR)
-        rot = self.rotations[:, idx] * np.array([1.0, -1.0, 1.0, -1.0])
         return self._replace(
-            root_positions=self.root_positions * s,
-            rotations=rot,
+            root_positions=self.root_positions * MIRROR_POLAR,
+            rotations=mirror_bones(self.rotations, MIRROR_QUAT),
             rig=self.rig.mirrored(),
             mirrored=not self.mirrored,
         )

@@ -43,7 +43,7 @@ from collections.abc import Callable
 import numpy as np
 
 from .. import transforms as tf
-from ..rig import BONE_INDEX, MIRROR, NUM_BONES, PARENTS, Rig
+from ..rig import BONE_INDEX, MIRROR_POLAR, MIRROR_QUAT, NUM_BONES, PARENTS, Rig, mirror_bones
 from .clip import MotionClip
 
 __all__ = ["BUILTIN_CLIPS", "builtin_clip"]
@@ -381,7 +381,7 @@ def builtin_clip(name: str, *, rig: Rig | None = None, fps: float = 50.0, second
     t = np.arange(n) / float(fps)
     root, rot = _build(gen(t), rig)
     if name in _MIRRORED:
-        root, rot = root * np.array([1.0, -1.0, 1.0]), rot[:, list(MIRROR)] * np.array([1.0, -1.0, 1.0, -1.0])
+        root, rot = root * MIRROR_POLAR, mirror_bones(rot, MIRROR_QUAT)
     meta = {"procedural": True, "default_seconds": default_seconds, "period": period, "loop_seconds": default_seconds}
     return MotionClip(name=name, fps=fps, root_positions=root, rotations=rot, rig=rig, meta=meta)
 
@@ -389,7 +389,7 @@ def builtin_clip(name: str, *, rig: Rig | None = None, fps: float = 50.0, second
 # ---------------------------------------------------------------------------- pose -> clip
 def _mirror_q(q: np.ndarray) -> np.ndarray:
     """The mirror image (y -> -y) of rotations ``(..., 4)``: ``(w, x, y, z) -> (w, -x, y, -z)``."""
-    return q * np.array([1.0, -1.0, 1.0, -1.0])
+    return q * MIRROR_QUAT
 
 
 def _q(axis: str, deg: np.ndarray) -> np.ndarray:
