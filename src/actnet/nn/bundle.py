@@ -180,13 +180,7 @@ class Bundle:
             state = load_file(str(self.weights_path), device="cpu")
         except (SafetensorError, OSError, ValueError) as exc:
             raise BundleError(f"{self.weights_path}: cannot read safetensors weights ({exc})") from None
-        model = build_model(self.config)
-        try:
-            model.load_state_dict(state, strict=True)
-        except RuntimeError as exc:
-            msg = str(exc).replace("\n", " ")
-            raise BundleError(f"{self.weights_path}: weights do not fit the architecture in {META_FILE} ({msg})") from None
-        return model.eval()
+        return _model_with(self.config, state, f"{self.weights_path}: weights do not fit the architecture in {META_FILE}")
 
 
 def load_bundle(path: str | Path) -> Bundle:
@@ -388,13 +382,19 @@ def _fresh_model(model: nn.Module, cfg: ModelConfig) -> nn.Module:
     if isinstance(model, (nn.DataParallel, nn.parallel.DistributedDataParallel)):
         model = model.module
     state = {k: (v.detach().to("cpu", torch.float32) if v.is_floating_point() else v.detach().cpu()) for k, v in model.state_dict().items()}
-    fresh = build_model(cfg)
+    return _model_with(cfg, state, "the model's weights do not fit model_config")
+
+
+def _model_with(cfg: ModelConfig, state: dict, mismatch: str) -> nn.Module:
+    """A new eval-mode model of ``cfg`` with ``state`` loaded strictly; a mismatch raises
+    :class:`BundleError` starting with ``mismatch``."""
+    model = build_model(cfg)
     try:
-        fresh.load_state_dict(state, strict=True)
+        model.load_state_dict(state, strict=True)
     except RuntimeError as exc:
         msg = str(exc).replace("\n", " ")
-        raise BundleError(f"the model's weights do not fit model_config ({msg})") from None
-    return fresh.eval()
+        raise BundleError(f"{mismatch} ({msg})") from None
+    return model.eval()
 
 
 def _write_weights(model: nn.Module, path: Path) -> None:
