@@ -113,8 +113,8 @@ def test_heading_frame_makes_features_facing_invariant(yaw):
         a = compute_features(spec, qpos, qvel, tp, tq)
         b = compute_features(spec, turned, t_qvel, t_tp, t_tq)
         if name == "thesis":
-            diff = unity.delta_angle(a, b)
-            assert np.allclose(np.where(np.abs(a) > 1e3, 0, diff), 0, atol=1e-6)
+            # Euler deltas may differ by whole turns; delta_angle of equal values is 0 for every column.
+            assert np.allclose(unity.delta_angle(a, b), 0, atol=1e-6)
         else:
             assert np.allclose(a, b, atol=1e-9)
         y = compute_labels(spec, turned, t_tp, t_tq, 0.02)

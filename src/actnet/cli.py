@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
-from rich.console import Console
+from .cli_common import USER_ERRORS, console, fail, out
 from rich.table import Table
 
 from . import __version__
@@ -23,9 +23,6 @@ app = typer.Typer(
         "world frame right-handed, z up; quaternions (w, x, y, z)."
     ),
 )
-console = Console(stderr=True, soft_wrap=True)
-# Tables keep every digit when stdout is a file or a pipe (rich would fall back to 80 columns).
-out = Console(soft_wrap=True, width=None if sys.stdout.isatty() else 200)
 
 
 def _version(value: bool) -> None:
@@ -126,9 +123,8 @@ def simulate(
         runs = [prepare(c, dt, in_place=not keep_root_motion, seconds=seconds) for c in loaded]
         for path in (out_path, save_commands):
             _check_writable(path, len(runs) * (2 if mirror else 1))
-    except (ValueError, OSError) as exc:
-        console.print(f"[red]error:[/red] {exc}")
-        raise typer.Exit(2) from None
+    except USER_ERRORS as exc:
+        fail(exc)
     limit = ctrl.max_steps()
     if limit is not None and any(c.num_frames > limit for c in runs):
         console.print(f"[yellow]note:[/yellow] the commands file has {limit} steps; longer clips stop there")
@@ -273,7 +269,7 @@ def record(
     features X (the follower's error against the groundtruth) and labels y (the commanded
     velocities, m/s and rad/s)."""
     from .data.features import FeatureSpec
-    from .data.recorder import RecordOptions, RecordingError, record as record_runs
+    from .data.recorder import RecordOptions, record as record_runs
     from .data.store import save_dataset
     from .motion.library import BvhOptions, load_clips, prepare
     from .rig import BONES
@@ -305,9 +301,8 @@ def record(
         dataset = record_runs(clips, options, workers=workers, progress=report)
         elapsed = time.perf_counter() - t0
         save_dataset(dataset, out_path)
-    except (ValueError, OSError, RecordingError) as exc:
-        console.print(f"[red]error:[/red] {exc}")
-        raise typer.Exit(2) from None
+    except USER_ERRORS as exc:
+        fail(exc)
     seconds_recorded = len(dataset) * dt
     out.print(
         f"wrote {out_path}: {len(dataset)} rows ({seconds_recorded:.1f} s of motion, {len(dataset.runs)} runs), "
@@ -332,7 +327,6 @@ def serve(
     Stops cleanly on Ctrl-C or SIGTERM."""
     import asyncio
 
-    from .nn.bundle import BundleError
     from .serve.server import ServerOptions, serve_forever
 
     token = token if token is not None else os.environ.get("ACTNET_TOKEN")
@@ -344,9 +338,8 @@ def serve(
 
     try:
         asyncio.run(serve_forever(bundle, ServerOptions(host=host, port=port, token=token, threads=threads), ready))
-    except (BundleError, OSError) as exc:
-        console.print(f"[red]error:[/red] {exc}")
-        raise typer.Exit(2) from None
+    except USER_ERRORS as exc:
+        fail(exc)
     print("actnet serve: stopped", flush=True)
 
 

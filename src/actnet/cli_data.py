@@ -6,17 +6,10 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
-from rich.console import Console
+from .cli_common import USER_ERRORS, fail, out
 from rich.table import Table
 
 data_app = typer.Typer(no_args_is_help=True, help="Inspect and convert datasets (Parquet <-> the thesis's CSV layout).")
-console = Console(stderr=True, soft_wrap=True)
-out = Console(soft_wrap=True)
-
-
-def _fail(exc: Exception) -> None:
-    console.print(f"[red]error:[/red] {exc}")
-    raise typer.Exit(2)
 
 
 @data_app.command("export-csv")
@@ -31,8 +24,8 @@ def export_csv_cmd(
 
     try:
         x_path, y_path = export_csv(load_dataset(dataset), out_dir)
-    except (ValueError, FileNotFoundError) as exc:
-        _fail(exc)
+    except USER_ERRORS as exc:
+        fail(exc)
     out.print(f"wrote {x_path} and {y_path}")
 
 
@@ -52,8 +45,8 @@ def import_csv_cmd(
     try:
         ds = import_csv(x_csv, y_csv, features=features, dt=dt)
         save_dataset(ds, out_path)
-    except (ValueError, FileNotFoundError) as exc:
-        _fail(exc)
+    except USER_ERRORS as exc:
+        fail(exc)
     out.print(f"wrote {out_path}: {len(ds)} rows, {len(ds.runs)} runs, features {ds.spec.name} ({ds.spec.num_features} columns)")
 
 
@@ -70,14 +63,14 @@ def stats_cmd(
 
     try:
         ds = load_dataset(dataset)
-    except (ValueError, FileNotFoundError) as exc:
-        _fail(exc)
+    except USER_ERRORS as exc:
+        fail(exc)
     out.print(f"{dataset}: {len(ds)} rows, {len(ds.runs)} runs, features {ds.spec.name} v{ds.spec.version}, dt {ds.dt} s, {int(ds.contact.sum())} contact rows")
     out.print(_table("pooled over bones (the AllForOne view)", pooled_bone_stats(ds)))
     shown = [b.strip() for b in bones.split(",") if b.strip()]
     unknown = [b for b in shown if b not in ds.spec.bones]
     if unknown:
-        _fail(ValueError(f"bones {unknown} are not in this dataset (it has {list(ds.spec.bones)})"))
+        fail(ValueError(f"bones {unknown} are not in this dataset (it has {list(ds.spec.bones)})"))
     rows = feature_stats(ds)
     if not all_columns:
         rows = [r for r in rows if r["name"].split(".")[0] in shown]

@@ -7,9 +7,7 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from rich.console import Console
-
-out = Console(soft_wrap=True)
+from .cli_common import out
 
 
 def demo_command(

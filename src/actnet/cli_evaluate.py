@@ -8,9 +8,10 @@ from typing import Annotated, Optional
 
 import typer
 from rich.console import Console
+
+from .cli_common import USER_ERRORS, console, fail
 from rich.table import Table
 
-console = Console(stderr=True, soft_wrap=True)
 
 
 def evaluate_command(
@@ -30,16 +31,15 @@ def evaluate_command(
     from .evaluate.harness import evaluate_run
     from .evaluate.report import write_report
     from .motion.library import load_clips, prepare
-    from .nn.bundle import BundleError, load_bundle
+    from .nn.bundle import load_bundle
     from .sim import kernels
     from .sim.dome import DomeOptions
 
     try:
         load_bundle(bundle)
         clips = [prepare(c, seconds=seconds) for c in load_clips(clip_specs)]
-    except (ValueError, OSError, BundleError) as exc:
-        console.print(f"[red]error:[/red] {exc}")
-        raise typer.Exit(2) from None
+    except USER_ERRORS as exc:
+        fail(exc)
     runs = [r for c in clips for r in ((c, c.mirror()) if mirror else (c,))]
     kernels.warm_up()
     evaluations = []

@@ -6,11 +6,9 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
-from rich.console import Console
+from .cli_common import USER_ERRORS, console, fail, out
 from rich.table import Table
 
-console = Console(stderr=True, soft_wrap=True)
-out = Console(soft_wrap=True)
 bundle_app = typer.Typer(no_args_is_help=True, help="Model bundles: bundle.json + weights.safetensors + model.onnx.")
 
 
@@ -30,18 +28,16 @@ def train_command(
 
     try:
         cfg = load_config(config)
-    except (ValueError, FileNotFoundError) as exc:
-        console.print(f"[red]error:[/red] {exc}")
-        raise typer.Exit(2) from None
+    except USER_ERRORS as exc:
+        fail(exc)
     if threads > 0:
         cfg.threads = threads
     trials = cfg.trials()
     bar = _bar(trials) if progress and not ray else None
     try:
         run = train(cfg, data, out_dir, ray=ray, device=device, progress=bar[1] if bar else None)
-    except (ValueError, OSError) as exc:
-        console.print(f"[red]error:[/red] {exc}")
-        raise typer.Exit(2) from None
+    except USER_ERRORS as exc:
+        fail(exc)
     finally:
         if bar:
             bar[0].stop()
