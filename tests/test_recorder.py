@@ -161,7 +161,7 @@ def test_dome_launches_from_the_hemisphere_toward_target_bones():
 
 @pytest.mark.parametrize("extras", [{}, {"dome": DomeOptions(), "perturb": PerturbOptions()}], ids=["plain", "dome+perturb"])
 def test_records_every_real_mocap_clip(mocap_files, tmp_path, extras):
-    from actnet.motion.bvh import load_bvh
+    from actnet.motion.retarget import load_bvh
 
     clips = [prepare(load_bvh(p)) for p in mocap_files]
     ds = record(clips, RecordOptions(spec=FeatureSpec("thesis"), **extras))

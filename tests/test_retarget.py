@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 from actnet import transforms as tf
-from actnet.motion.bvh import bundled_clip_paths, load_bvh, parse_bvh, read_bvh
+from actnet.motion.bvh import bundled_clip_paths, parse_bvh, read_bvh
+from actnet.motion.retarget import load_bvh
 from actnet.motion.clip import MotionClip
 from actnet.motion.retarget import CMU_UNIT_M, MappingError, PRESETS, detect_preset, retarget, source_positions
 from actnet.rig import BONE_INDEX, BONES, CHAIN_CHILD, MIRROR

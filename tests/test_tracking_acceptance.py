@@ -3,7 +3,8 @@ mirrored, to float precision (gain 1, no latency)."""
 
 import pytest
 
-from actnet.motion.bvh import bundled_clip_paths, load_bvh
+from actnet.motion.bvh import bundled_clip_paths
+from actnet.motion.retarget import load_bvh
 from actnet.motion.library import builtin_names, load_clip, prepare
 from actnet.sim.controllers import AnalyticController
 from actnet.sim.loop import run

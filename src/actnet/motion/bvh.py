@@ -348,24 +348,24 @@ def _parse_end_site(toks: _Tokens, skel: _Skeleton, joint: int, line: int) -> No
     toks.expect("}")
 
 
-def _parse_motion_header(toks: _Tokens) -> tuple[int, float]:
-    """``Frames: N`` and ``Frame Time: dt``, colons attached or separate."""
+def _label(toks: _Tokens, word: str, shown: str, before: str) -> None:
+    """The label ``word`` (any case) followed by a colon, attached or separate."""
     line = toks.line
-    tok = toks.next("'Frames:'")
-    if tok.rstrip(":").upper() != "FRAMES":
-        toks.fail(f"expected 'Frames:', found {tok!r}", line)
+    tok = toks.next(shown)
+    if tok.rstrip(":").upper() != word:
+        toks.fail(f"expected {shown}, found '{before}{tok}'", line)
     if not tok.endswith(":"):
         toks.expect(":")
+
+
+def _parse_motion_header(toks: _Tokens) -> tuple[int, float]:
+    """``Frames: N`` and ``Frame Time: dt``, colons attached or separate."""
+    _label(toks, "FRAMES", "'Frames:'", "")
     n_frames = int(toks.number("frame count", int))
     if n_frames < 0:
         toks.fail(f"negative frame count {n_frames}")
     toks.expect("Frame")
-    line = toks.line
-    tok = toks.next("'Time:'")
-    if tok.rstrip(":").upper() != "TIME":
-        toks.fail(f"expected 'Frame Time:', found 'Frame {tok}'", line)
-    if not tok.endswith(":"):
-        toks.expect(":")
+    _label(toks, "TIME", "'Frame Time:'", "Frame ")
     line = toks.line
     frame_time = toks.number("frame time (seconds)")
     if not (np.isfinite(frame_time) and frame_time > 0):
@@ -433,29 +433,3 @@ def bundled_clip_paths() -> list[Path]:
     if not folder.is_dir():
         folder = Path(__file__).resolve().parents[1] / "data" / "clips"
     return sorted(folder.glob("*.bvh"))
-
-
-def load_bvh(
-    path: str | Path,
-    *,
-    mapping="auto",
-    units="auto",
-    up: str = "auto",
-    root_translation: str = "auto",
-    skip_first_frame="auto",
-    body_mass: float = 75.0,
-):
-    """Read a BVH file and retarget it onto actnet's rig: a :class:`~actnet.motion.clip.MotionClip`
-    at the file's frame rate, metres, z up, root motion and heading kept.
-
-    Options (see :func:`actnet.motion.retarget.load_bvh`): ``mapping`` ("auto", a preset name
-    ``mixamo|cmu|cmu131|cc3|humanik``, a dict or a JSON file), ``units`` ("auto", "m", "cm",
-    "cmu", ... or metres per unit), ``up`` ("auto", "y", "z"), ``root_translation`` ("auto",
-    "offset", "absolute"), ``skip_first_frame`` ("auto", True, False), ``body_mass`` (kg).
-    """
-    from .retarget import load_bvh as _load
-
-    return _load(
-        path, mapping=mapping, units=units, up=up, root_translation=root_translation,
-        skip_first_frame=skip_first_frame, body_mass=body_mass,
-    )  # fmt: skip

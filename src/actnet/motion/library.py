@@ -10,7 +10,7 @@ from .clip import MotionClip
 
 @dataclass(frozen=True)
 class BvhOptions:
-    """How to read BVH files (see :func:`actnet.motion.bvh.load_bvh`); ``body_mass`` (kg) also
+    """How to read BVH files (see :func:`actnet.motion.retarget.load_bvh`); ``body_mass`` (kg) also
     sizes the default body of the built-in clips."""
 
     mapping: str = "auto"
@@ -76,7 +76,7 @@ def load_clip(spec: str | Path, bvh: BvhOptions = BvhOptions()) -> MotionClip:
         from .procedural import builtin_clip
 
         return builtin_clip(spec, rig=Rig.default(body_mass=bvh.body_mass))
-    from .bvh import load_bvh
+    from .retarget import load_bvh
 
     return load_bvh(Path(spec), **bvh.kwargs())
 
