@@ -28,7 +28,6 @@ __all__ = [
     "BvhFile",
     "BvhParseError",
     "bundled_clip_paths",
-    "load_bvh",
     "parse_bvh",
     "read_bvh",
 ]
