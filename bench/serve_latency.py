@@ -102,11 +102,9 @@ async def drive(url: str, avatars: int, seconds: float, width: int, connections:
     groups = [list(range(i, avatars, nconn)) for i in range(nconn)]
     rng = np.random.default_rng(0)
     row = rng.normal(0, 0.01, width).astype(np.float32)
-    payloads = {}  # pre-encoded messages per connection: only the step changes
     sent: dict[tuple[int, int], float] = {}
     rtts: list[float] = []
     errors = 0
-    stop = asyncio.Event()
 
     async def reader(c: AsyncClient) -> None:
         nonlocal errors

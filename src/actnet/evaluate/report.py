@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from ..io import atomic_path
-from .harness import RATIO_KEYS, RunEvaluation, group_errors
+from .harness import RunEvaluation, group_errors
 
 COLORS = {"network": "#e07020", "analytic": "#3060d0", "compensated": "#30a050"}
 

@@ -4,7 +4,7 @@ The parser reads the text as a stream of whitespace-separated tokens, so line en
 CRLF, CR, mixed), indentation (tabs, spaces, none) and where lines break do not matter;
 line numbers are kept only to make error messages point at the problem. Everything here is
 in the file's own units and axes; :mod:`actnet.motion.retarget` converts to actnet's world
-frame and rig (:func:`load_bvh`).
+frame and rig (:func:`actnet.motion.retarget.load_bvh`).
 
 Channel semantics. Each joint's local rotation is the product of its rotation channels in the
 order they are listed (intrinsic rotations: ``Zrotation Xrotation Yrotation`` means

@@ -18,7 +18,7 @@ L2 activity penalty on dense outputs, both times ``reg_scale``; see :meth:`regul
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, fields
 
 import torch
 from torch import nn

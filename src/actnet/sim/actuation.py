@@ -58,7 +58,7 @@ class VelocityActuation:
     def wrench_at_com(self) -> tuple[np.ndarray, np.ndarray]:
         """The applied generalised force as forces ``(16, 3)`` N and torques ``(16, 3)`` N·m
         acting at each body's centre of mass, world frame (MuJoCo's ``xfrc_applied`` layout)."""
-        m, d = self.scene.model, self.scene.data
+        d = self.scene.data
         ids = self.scene.follower_body_ids
         f = self._applied.reshape(16, 6)
         rot = d.xmat[ids].reshape(16, 3, 3)
