@@ -74,7 +74,6 @@ def train(
     best = best_trial(results)
     model = restore(best, data)
     perf = performance_metrics(model, best.params, data, torch.device("cpu"))
-    perf["l2_loss"] = _l2_loss(model, best.params, data)
     x_scaler, y_scaler = fit_scalers(best.params, data)
     cfg = model_config(best.params, data.dataset)
     training = {"config": config.to_dict(), "trial": best.trial, "params": best.params, "best_iteration": best.best_iteration,
@@ -83,12 +82,6 @@ def train(
                          metrics={"performance": perf, "test_loss": best.best_loss}, data_fingerprint=fingerprint(data.dataset), training=training)  # fmt: skip
     _write_outputs(out, config, data, results, best, perf, seconds)
     return RunOutput(out, bundle, best, perf, results)
-
-
-def _l2_loss(model, params: dict, data: PreparedData) -> float:
-    """Mean squared error on the performance split in scaled units (the thesis's
-    "Total L2 Test Loss", whatever loss the trial trained with)."""
-    return performance_metrics(model, {**params, "loss": "l2"}, data, torch.device("cpu"))["loss"]
 
 
 def _write_outputs(out: Path, config: TrainConfig, data: PreparedData, results, best: TrialResult, perf: dict, seconds: float) -> None:

@@ -196,20 +196,23 @@ def evaluate_loss(model, loss_fn, sampler: WindowSampler, device) -> float:
 
 
 def performance_metrics(model, params: dict, data: PreparedData, device: torch.device | None = None) -> dict:
-    """The thesis's performance-split report: loss (scaled), total MAE in original units
+    """The thesis's performance-split report: loss (scaled; ``l2_loss`` is the mean squared
+    error whatever the trial's loss, the thesis's "Total L2 Test Loss"), total MAE in original units
     ("post-scaled"), MAE per feature ``[v x, v y, v z, w x, w y, w z]`` (mean over bones) and
     per bone."""
     device = device or pick_device()
     x_scaler, y_scaler = fit_scalers(params, data)
     sampler = samplers(params, data, x_scaler, y_scaler)["performance"]
     pred, y = predict(model.to(device), sampler, device)
-    loss = float(loss_function(params["loss"])(torch.from_numpy(pred), torch.from_numpy(y)))
+    pred_t, y_t = torch.from_numpy(pred), torch.from_numpy(y)
+    loss = float(loss_function(params["loss"])(pred_t, y_t))
     err = np.abs(y_scaler.inverse(pred.astype(np.float64)) - y_scaler.inverse(y.astype(np.float64)))
     per = err.reshape(len(err), -1, 6)
     bones = list(data.dataset.spec.bones)
     return {
         "loss": loss,
         "loss_kind": params["loss"],
+        "l2_loss": float(loss_function("l2")(pred_t, y_t)),
         "rows": int(len(err)),
         "mae": float(err.mean()),
         "mae_features": per.mean(axis=(0, 1)).tolist(),
