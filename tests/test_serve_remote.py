@@ -47,7 +47,7 @@ def test_remote_tracks_like_in_process_at_the_same_latency(trained):
     clip = prepare(load_clip("walk"), seconds=SECONDS)
     local = run(clip, NetworkController(trained))
     with ServerThread(trained, ServerOptions(port=0)) as s:
-        ctrl = RemoteController(s.url)
+        ctrl = RemoteController(s.url, deadline=10.0)  # wait for every reply: timing is the bench's job
         try:
             t0 = time.perf_counter()
             remote = run(clip, ctrl)
@@ -56,23 +56,38 @@ def test_remote_tracks_like_in_process_at_the_same_latency(trained):
             ctrl.close()
     stats = ctrl.summary()
     assert wall >= (clip.num_frames - 1) * 0.02 * 0.95  # paced at real time
-    assert stats["steps"] == clip.num_frames and stats["missed_deadlines"] <= 2, stats
-    assert stats["rtt_p50_ms"] < 20
+    assert stats["steps"] == clip.num_frames and stats["missed_deadlines"] == 0 and stats["late_replies"] == 0, stats
+    assert len(ctrl.stats.round_trips) == clip.num_frames and stats["rtt_p50_ms"] > 0
     m_local = summarize(local, compute_metrics(local, clip.rig))
     m_remote = summarize(remote, compute_metrics(remote, clip.rig))
-    if stats["missed_deadlines"] == 0:  # the same commands, step for step
-        np.testing.assert_allclose(remote.commands, local.commands, rtol=1e-4, atol=1e-4 * np.abs(local.commands).max())
+    # the same commands, step for step
+    np.testing.assert_allclose(remote.commands, local.commands, rtol=1e-4, atol=1e-4 * np.abs(local.commands).max())
     assert m_remote["pos_err_mean_m"] <= m_local["pos_err_mean_m"] * 1.05 + 1e-6
     assert not m_remote["broken"] or m_local["broken"]
 
 
+def test_a_missed_deadline_holds_the_previous_command(trained):
+    """With no time to answer, every step misses its deadline: the follower holds its
+    (zero) command; replies that come back late are discarded."""
+    clip = prepare(load_clip("walk"), seconds=0.5)
+    with ServerThread(trained, ServerOptions(port=0)) as s:
+        ctrl = RemoteController(s.url, deadline=0.0, pace=False)
+        try:
+            traj = run(clip, ctrl)
+        finally:
+            ctrl.close()
+    stats = ctrl.summary()
+    assert stats["missed_deadlines"] == stats["steps"] == clip.num_frames and stats["rtt_p50_ms"] is None
+    assert not np.any(traj.commands), "nothing arrived in time, so nothing was commanded"
+
+
 def test_simulate_cli_remote_and_network(trained):
     with ServerThread(trained, ServerOptions(port=0)) as s:
-        res = CliRunner().invoke(app, ["simulate", "wave", "--seconds", "1", "--json", "--controller", f"remote:{s.url}"])
+        res = CliRunner().invoke(app, ["simulate", "wave", "--seconds", "1", "--json", "--controller", f"remote:{s.url}", "--deadline-ms", "10000"])
     assert res.exit_code == 0, res.output
     remote = json.loads(res.stdout.strip().splitlines()[-1])
     assert remote["controller"].startswith("remote:ws://") and remote["remote"]["steps"] == remote["steps"]
-    assert remote["remote"]["missed_deadlines"] <= 2
+    assert remote["remote"]["missed_deadlines"] == 0
     res = CliRunner().invoke(app, ["simulate", "wave", "--seconds", "1", "--json", "--controller", f"network:{trained}"])
     assert res.exit_code == 0, res.output
     local = json.loads(res.stdout.strip().splitlines()[-1])

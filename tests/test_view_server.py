@@ -169,7 +169,7 @@ def test_live_hook_paces_the_run_at_real_time():
     assert hook.frames_sent == traj.num_steps
     t0 = time.perf_counter()
     run(clip, AnalyticController())
-    assert time.perf_counter() - t0 < 0.2, "without the hook the loop is not paced"
+    assert time.perf_counter() - t0 < elapsed / 2, "without the hook the loop is not paced"
 
 
 def test_live_events_over_http_backlog_and_stop():

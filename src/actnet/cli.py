@@ -54,7 +54,7 @@ def clips() -> None:
     out.print(table)
 
 
-def _controller(spec: str, gain: float):
+def _controller(spec: str, gain: float, deadline_ms: float | None = None):
     from .sim.controllers import AnalyticController, PlaybackController
 
     if spec == "analytic":
@@ -68,7 +68,8 @@ def _controller(spec: str, gain: float):
     if spec.startswith("remote:"):
         from .serve.client import RemoteController
 
-        return RemoteController(spec.split(":", 1)[1], token=os.environ.get("ACTNET_TOKEN"))
+        deadline = None if deadline_ms is None else deadline_ms / 1e3
+        return RemoteController(spec.split(":", 1)[1], token=os.environ.get("ACTNET_TOKEN"), deadline=deadline)
     raise typer.BadParameter(f"unknown controller {spec!r}: use 'analytic', 'playback:FILE', 'network:BUNDLE' or 'remote:ws://HOST:PORT'", param_hint="--controller")
 
 
@@ -85,6 +86,7 @@ def simulate(
     mirror: Annotated[bool, typer.Option("--mirror", help="Also run the left/right mirrored copy of every clip.")] = False,
     controller: Annotated[str, typer.Option(help="'analytic', 'playback:FILE' (commands CSV/.npy, see --save-commands), 'network:BUNDLE' (in-process) or 'remote:ws://HOST:PORT' (an `actnet serve` server, real time; token from $ACTNET_TOKEN).")] = "analytic",
     gain: Annotated[float, typer.Option(help="Analytic controller gain k (1 = deadbeat, the thesis).")] = 1.0,
+    deadline_ms: Annotated[Optional[float], typer.Option(min=0.0, help="With remote: how long each step waits for its ACTION before holding the previous command, ms (default: one step, dt).")] = None,
     latency_steps: Annotated[int, typer.Option(min=0, help="Observation latency in control steps (the controller acts on N-step-old state).")] = 0,
     seconds: Annotated[Optional[float], typer.Option(help="Simulate at most this many seconds of each clip (default: whole clip).")] = None,
     dt: Annotated[float, typer.Option(min=1e-5, help="Control and physics step, seconds.")] = 0.02,
@@ -118,7 +120,7 @@ def simulate(
 
     bvh = BvhOptions(mapping=mapping, units=units, up=up, root_translation=root_translation, skip_first_frame=_skip_option(skip_first_frame), body_mass=body_mass)
     try:
-        ctrl = _controller(controller, gain)
+        ctrl = _controller(controller, gain, deadline_ms)
         loaded = load_clips(clip_specs, bvh)
         runs = [prepare(c, dt, in_place=not keep_root_motion, seconds=seconds) for c in loaded]
         for path in (out_path, save_commands):
