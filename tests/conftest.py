@@ -6,10 +6,17 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import settings
 
 from actnet import transforms as tf
 from actnet.motion import MotionClip
 from actnet.rig import Rig
+
+# Property tests draw the same examples on every run (a green main stays green); search new
+# ones with `pytest --hypothesis-profile=explore`.
+settings.register_profile("default", derandomize=True)
+settings.register_profile("explore", derandomize=False)
+settings.load_profile("default")
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_MOCAP = REPO.parent / "shared" / "mocap"

@@ -1,6 +1,6 @@
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import example, given
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
@@ -84,6 +84,7 @@ def test_bad_euler_order():
 
 
 @given(vec3.filter(lambda v: np.linalg.norm(v) > 1e-3), vec3.filter(lambda v: np.linalg.norm(v) > 1e-3))
+@example(np.array([1.0, 1e-5, 1e-5]), np.array([-1.0, 0.0, 0.0]))  # nearly opposite
 def test_from_two_vectors(a, b):
     q = tf.quat_from_two_vectors(a, b)
     assert np.allclose(tf.quat_rotate(q, tf.normalize(a)), tf.normalize(b), atol=1e-7)

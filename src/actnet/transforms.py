@@ -147,15 +147,19 @@ def quat_from_two_vectors(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """
     a = normalize(a)
     b = normalize(b)
-    w = 1.0 + np.sum(a * b, axis=-1)
-    axis = np.cross(a, b)
-    opposite = w < 1e-9
+    # Via the half-way direction h: q = (a·h, a×h). Unlike (1 + a·b, a×b) it keeps full
+    # precision when a and b are nearly opposite (a + b loses no digits there).
+    half = a + b
+    norm = np.linalg.norm(half, axis=-1, keepdims=True)
+    opposite = norm[..., 0] < 1e-12
     if np.any(opposite):
         # Any axis perpendicular to a: cross with the coordinate axis least aligned with a.
         helper = np.eye(3)[np.argmin(np.abs(a), axis=-1)]
-        perp = normalize(np.cross(a, helper))
-        axis = np.where(opposite[..., None], perp, axis)
-        w = np.where(opposite, 0.0, w)
+        half = np.where(opposite[..., None], normalize(np.cross(a, helper)), half)
+        norm = np.where(opposite[..., None], 1.0, norm)
+    h = half / norm
+    w = np.where(opposite, 0.0, np.sum(a * h, axis=-1))
+    axis = np.where(opposite[..., None], h, np.cross(a, h))
     return quat_positive(normalize(np.concatenate([w[..., None], axis], axis=-1)))
 
 
