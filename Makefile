@@ -8,6 +8,8 @@ UV     := $(shell command -v uv 2>/dev/null || echo python3 -m uv)
 WEB_OUT  := src/actnet/view/static/index.html
 WEB_SRC  := $(wildcard web/src/*) web/index.html web/build.mjs web/package.json web/tsconfig.json
 WEB_DEPS := web/node_modules/.package-lock.json
+# A real Ubi Interact master node for `actnet ubii`'s integration test and bench (Node 14).
+UBII_DEPS := tools/ubii-master/node_modules/.package-lock.json
 
 .PHONY: install demo test bench clean
 
@@ -22,15 +24,16 @@ $(STAMP): pyproject.toml
 demo: $(STAMP) $(WEB_OUT)
 	$(VENV)/bin/actnet demo --out out/demo --config configs/tiny.toml
 
-test: $(STAMP) $(WEB_OUT)
+test: $(STAMP) $(WEB_OUT) $(UBII_DEPS)
 	cd web && npm test --silent
 	$(PY) -m pytest -q
 
-bench: $(STAMP)
+bench: $(STAMP) $(UBII_DEPS)
 	$(PY) bench/sim_speed.py
 	$(PY) bench/record_speed.py
 	$(PY) bench/train_speed.py
 	$(PY) bench/serve_latency.py
+	$(PY) bench/ubii_latency.py
 
 clean:
 	rm -rf $(VENV) build src/*.egg-info .pytest_cache
@@ -49,3 +52,21 @@ $(WEB_OUT): $(WEB_DEPS) $(WEB_SRC)
 clean: clean-web
 clean-web:
 	rm -rf web/node_modules web/build src/actnet/view/static
+
+# The Ubi master: npm ci from tools/ubii-master/package-lock.json. --ignore-scripts: zeromq@5
+# ships prebuilt binaries, and the backend's optional TensorFlow add-ons (which would download
+# libtensorflow) are not used by tools/ubii-master/launch.js.
+.PHONY: ubii-master ubii-messages clean-ubii
+ubii-master: $(UBII_DEPS)
+
+$(UBII_DEPS): tools/ubii-master/package-lock.json
+	cd tools/ubii-master && npm ci --ignore-scripts --no-audit --no-fund --loglevel=error
+	@touch $@
+
+# Recompile the shipped Ubi message descriptors from the master's .proto files (grpcio-tools).
+ubii-messages: $(STAMP) $(UBII_DEPS)
+	$(PY) -m actnet.ubii.messages tools/ubii-master/node_modules/@tum-far/ubii-msg-formats/src
+
+clean: clean-ubii
+clean-ubii:
+	rm -rf tools/ubii-master/node_modules

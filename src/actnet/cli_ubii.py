@@ -1,0 +1,55 @@
+"""``actnet ubii``: serve a bundle through a Ubi Interact master node (docs/UBII.md)."""
+
+from __future__ import annotations
+
+import json
+import logging
+import signal
+import threading
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from .cli_common import USER_ERRORS, console, fail
+
+
+def ubii_command(
+    bundle: Annotated[Path, typer.Argument(help="Model bundle folder.", show_default=False)],
+    master: Annotated[str, typer.Option(help="The master's service endpoint, HOST[:PORT] (ZeroMQ; port 8101 unless given).")] = "127.0.0.1:8101",
+    input_topic: Annotated[str, typer.Option(help="Topic of \\[time step, features] float lists; '*' matches one path segment (one avatar each).")] = "/actnet/state",
+    output_topic: Annotated[str, typer.Option(help="Topic the \\[time step, velocities] answers go to ('*' as in --input-topic).")] = "/actnet/action",
+    frame: Annotated[str, typer.Option(help="'unity' (the thesis's client: Unity axes, Euler-degree features) or 'world' (actnet's frame).")] = "unity",
+    name: Annotated[str, typer.Option(help="Client name shown by the master.")] = "actnet",
+    threads: Annotated[int, typer.Option(min=0, help="ONNX Runtime intra-op threads.")] = 1,
+    timeout: Annotated[float, typer.Option(min=0.01, help="Seconds to wait for each of the master's service replies.")] = 3.0,
+    liveness: Annotated[float, typer.Option(min=0.1, help="Seconds of silence after which the master is asked whether it still knows this client (it re-registers after a restart).")] = 2.0,
+    forget_after: Annotated[float, typer.Option(min=0.0, help="Forget an avatar (its window and last step) after its topic was silent this many seconds.")] = 5.0,
+    verbose: Annotated[bool, typer.Option("--verbose", help="Log every new avatar and reconnect.")] = False,
+) -> None:
+    """Register with a Ubi master, subscribe to the input topic and answer every record
+    \\[time step, features] newer than the last answered on its topic with \\[time step,
+    velocities] on the output topic. Re-registers when the master restarts; deregisters on
+    Ctrl-C or SIGTERM and prints its counts."""
+    from .ubii.bridge import TopicRoute, UbiiBridge
+    from .ubii.client import UbiiClient, UbiiError
+
+    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING, format="actnet ubii: %(message)s")
+    try:
+        bridge = UbiiBridge(bundle, TopicRoute(input_topic, output_topic), frame=frame, threads=threads, forget_after=forget_after)
+        client = UbiiClient(master, name=name, timeout=timeout, liveness=liveness)
+        client.register()
+    except UbiiError as exc:
+        fail(exc, code=1)
+    except USER_ERRORS as exc:
+        fail(exc)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    print(f"actnet ubii: {bridge.bundle.path} as client {client.id} of {client.host}:{client.service_port}: {input_topic} -> {output_topic}", flush=True)
+    try:
+        bridge.serve(client, should_stop=stop.is_set)
+    finally:
+        client.close(deregister=True)
+    summary = bridge.summary() | {"reconnects": client.reconnects}
+    console.print(f"actnet ubii: stopped {json.dumps(summary)}", highlight=False)
