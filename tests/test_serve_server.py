@@ -348,3 +348,32 @@ def test_health_and_stats_over_http(server):
     for key in ("sessions", "frames", "actions", "dropped", "errors", "latency_ms", "inference_ms", "batches"):
         assert key in stats
     assert stats["latency_ms"]["p50"] is not None and stats["frames"] >= 1
+
+
+def test_a_client_that_stops_reading_is_disconnected_and_others_are_served(bundles):
+    """A client sends STATEs but never reads its ACTIONs: once its outbox is full the server
+    drops it (counted as a stalled disconnect), frees its sessions, and keeps serving others."""
+    with ServerThread(bundles["thesis"], ServerOptions(port=0, outbox=4, max_pending=100_000)) as s:
+        host, port = s.url.removeprefix("ws://").split(":")
+        sock = socket.create_connection((host, int(port)))
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)  # fill up fast
+        with Client(s.url) as healthy:
+            ws = connect(s.url, sock=sock, open_timeout=TIMEOUT, compression=None, max_size=None, proxy=None, legacy=True)
+            ws.send(P.encode_hello({"protocol": P.VERSION, "frame": "world"}))
+            ws.recv(timeout=TIMEOUT)  # WELCOME; from here on it never reads
+            row = np.zeros(96, np.float32)
+            step, closed, deadline = 0, False, time.monotonic() + 30
+            while not closed and time.monotonic() < deadline:
+                try:
+                    ws.send(P.encode_states([(0, step + i, row) for i in range(50)]))
+                except (ConnectionClosed, OSError):
+                    closed = True
+                step += 50
+                if step % 2000 == 0:
+                    closed = closed or s.stats()["stalled_disconnects"] == 1
+                    time.sleep(0.01)  # let replies pile up in their own batches
+            assert closed, "the stalled client was never disconnected"
+            assert isinstance(healthy.request(7, 0, row), P.Action), "the other client is still served"
+            stats = s.stats()
+            assert stats["stalled_disconnects"] == 1 and stats["connections"] == 1 and stats["sessions"] == 1
+        ws.close()

@@ -489,3 +489,53 @@ def test_live_run_streams_frames_to_the_page_in_real_time(browser):
         rc = s.stop()
         page.close()
     assert rc == 0, "SIGTERM stops the live viewer cleanly"
+
+
+def test_browser_client_against_a_live_server(browser, pair, tmp_path):
+    """web/src/protocol.ts's ActnetClient in Chromium, talking to a real `actnet serve`
+    (in a thread): per-session windows, the unity frame, stale drops and an ERROR frame; the
+    actions equal the server's bundle run in-process."""
+    from actnet.data.features import FeatureSpec
+    from actnet.nn.bundle import OnnxRunner, load_bundle
+    from actnet.serve.convert import FrameConverter
+    from actnet.serve.server import ServerOptions, ServerThread
+    from actnet.sim.network import History
+
+    from conftest import linear_bundle
+
+    bundle = load_bundle(linear_bundle(tmp_path / "b", FeatureSpec("rotvec")))
+    rng = np.random.default_rng(0)
+    rows = (rng.normal(size=(3, 96)) * 0.01).astype(np.float32)
+    page = browser.open(pair.url + "?rollout=rollouts/0/walk.rollout")
+    _ready(page)
+    with ServerThread(bundle, ServerOptions(port=0)) as server:
+        script = """(async () => {
+          const rows = %s;
+          const c = await window.actnetViewer.ActnetClient.connect("%s", { frame: "unity" });
+          const got = [], errs = [];
+          c.onAction = (s, k, v) => got.push({ s, k, v: Array.from(v) });
+          c.onError = (s, k, code, m) => errs.push({ s, k, code, m });
+          c.send([{ session: 0, step: 0, features: rows[0] }, { session: 1, step: 0, features: rows[2] }]);
+          c.send([{ session: 0, step: 1, features: rows[1] }]);
+          c.send([{ session: 0, step: 1, features: rows[2] }]);  // not newer: dropped
+          c.send([{ session: 3, step: 0, features: [1, 2, 3] }]);  // wrong length: ERROR
+          const t0 = performance.now();
+          while ((got.length < 3 || errs.length < 1) && performance.now() - t0 < 10000) await new Promise((r) => setTimeout(r, 10));
+          await new Promise((r) => setTimeout(r, 200));  // nothing more comes
+          c.close();
+          return { welcome: c.welcome, got, errs };
+        })()""" % (json.dumps(rows.tolist()), server.url)
+        res = page.eval(script)
+        dropped = server.stats()["dropped"]
+    assert res["welcome"]["num_features"] == 96 and res["welcome"]["frame"] == "unity"
+    assert sorted((g["s"], g["k"]) for g in res["got"]) == [(0, 0), (0, 1), (1, 0)], res["got"]
+    assert [(e["s"], e["code"]) for e in res["errs"]] == [(3, 5)] and "96" in res["errs"][0]["m"]
+    assert dropped == 1
+    conv, runner = FrameConverter(bundle.spec, "unity"), OnnxRunner(bundle)
+    hist = History(bundle.seq_length, 96)
+    want0 = conv.velocities_out(runner.predict(np.stack([hist.push(conv.features_in(r)).copy() for r in rows[:2]])))
+    want1 = conv.velocities_out(runner.predict(History(bundle.seq_length, 96).push(conv.features_in(rows[2]))[None].copy()))
+    by = {(g["s"], g["k"]): np.asarray(g["v"]) for g in res["got"]}
+    np.testing.assert_allclose(np.stack([by[(0, 0)], by[(0, 1)], by[(1, 0)]]), np.concatenate([want0, want1]), rtol=1e-5, atol=1e-6)
+    _no_errors(page)
+    page.close()

@@ -6,6 +6,7 @@ import { VRButton } from "three/examples/jsm/webxr/VRButton.js";
 import { RolloutFigure } from "./avatar";
 import { followLive, sessionInfo, streamRollout } from "./loader";
 import { ErrorPlot, type PlotLine } from "./plot";
+import { ActnetClient } from "./protocol";
 import type { Rollout } from "./rollout";
 
 const SPEEDS = [0.1, 0.25, 0.5, 1, 2, 4, 8];
@@ -552,6 +553,8 @@ window.actnetViewer = {
   seek,
   step,
   setSpeed,
+  /** The browser client of `actnet serve` (docs/PROTOCOL.md), for scripts and the console. */
+  ActnetClient,
 };
 
 // ---------------------------------------------------------------- start
