@@ -22,7 +22,7 @@ $(STAMP): pyproject.toml
 	@touch $(STAMP)
 
 demo: $(STAMP) $(WEB_OUT)
-	$(VENV)/bin/actnet demo --out out/demo --config configs/tiny.toml
+	$(VENV)/bin/actnet demo --out out/demo --config configs/demo.toml
 
 test: $(STAMP) $(WEB_OUT) $(UBII_DEPS)
 	cd web && npm test --silent

@@ -6,7 +6,8 @@ C9-shaped AllForOne, trained bundles from out/results when present, else untrain
 the same shape) and per avatar count: every 20 ms (50 Hz) each connection sends one message
 with a STATE per avatar; the round trip of each avatar is the time from that send to the
 arrival of its ACTION. Next to it, in-process ``OnnxRunner.predict`` (1 thread) on the same
-batch, and the ratio. Then the largest number of avatars served at 50 Hz with p99 < 20 ms and
+batch, and the ratio. First the host's own floor: a raw TCP echo at 50 Hz between the same
+cores (what any server on this machine pays before doing anything). Then the largest number of avatars served at 50 Hz with p99 < 20 ms and
 no lost reply, and a soak run (32 B2 avatars at 50 Hz): lost replies and the server's memory.
 
 Goals (issue 6): one avatar's p99 within 0.5 ms of in-process inference; >= 64 B2 avatars at
@@ -173,6 +174,45 @@ def inprocess(bundle: Path, avatars: int, seconds: float) -> dict:
     return out
 
 
+def _echo_server(sock, core) -> None:
+    import socket as so
+
+    if core is not None:
+        os.sched_setaffinity(0, {core})
+    conn, _ = sock.accept()
+    conn.setsockopt(so.IPPROTO_TCP, so.TCP_NODELAY, 1)
+    while data := conn.recv(65536):
+        conn.sendall(data)
+
+
+def host_floor(server_core: int | None, seconds: float, size: int = 8 + 12 + 4 * 96) -> dict:
+    """The host's own floor: a raw TCP echo of one STATE-sized message at 50 Hz between the
+    same two cores (a process each, no WebSocket, no Python event loop, no inference)."""
+    import multiprocessing as mp
+    import socket as so
+
+    sock = so.socket()
+    sock.bind(("127.0.0.1", 0))
+    sock.listen()
+    proc = mp.get_context("fork").Process(target=_echo_server, args=(sock, server_core), daemon=True)
+    proc.start()
+    c = so.create_connection(sock.getsockname())
+    c.setsockopt(so.IPPROTO_TCP, so.TCP_NODELAY, 1)
+    msg, times = b"x" * size, []
+    for _ in range(int(seconds / DT)):
+        time.sleep(DT)
+        t = time.perf_counter()
+        c.sendall(msg)
+        got = 0
+        while got < size:
+            got += len(c.recv(65536))
+        times.append(time.perf_counter() - t)
+    c.close()
+    proc.join(5)
+    a = np.asarray(times) * 1e3
+    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99))}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="short runs (1.5 s per level, 20 s soak)")
@@ -189,7 +229,9 @@ def main() -> None:
     print(f"serve latency: server pinned to core {server_core}, clients on core {cores[1] if len(cores) >= 2 else '-'}; "
           f"ONNX Runtime 1 thread; {seconds:g} s per level at 50 Hz", flush=True)  # fmt: skip
     tmp = Path(tempfile.mkdtemp(prefix="actnet-bench-"))
-    results = {}
+    floor = host_floor(server_core, max(seconds, 3.0))
+    print(f"host floor (raw TCP echo at 50 Hz, same cores): p50 {floor['p50']:.3f} ms, p99 {floor['p99']:.3f} ms", flush=True)
+    results = {"host_floor": floor}
     for name in args.models.split(","):
         bundle = shaped_bundle(name, tmp)
         meta = load_bundle(bundle)

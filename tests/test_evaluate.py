@@ -5,6 +5,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from actnet.data.features import FeatureSpec
 from actnet.evaluate.harness import evaluate_run
 from actnet.evaluate.report import write_report
@@ -17,14 +19,16 @@ from conftest import linear_bundle
 def test_all_controllers_under_identical_conditions(tmp_path):
     bundle = linear_bundle(tmp_path / "b", FeatureSpec("rotvec"))
     clip = prepare(load_clip("walk"), seconds=3.0)
-    ev = evaluate_run(clip, bundle, latency_steps=2)
+    ev = evaluate_run(clip, bundle, latency_steps=2, predict=False)
     assert set(ev.outcomes) == {"network", "analytic", "compensated"}
     s = {k: o.summary for k, o in ev.outcomes.items()}
-    # The exact linear bundle is the deadbeat controller: it breaks with 2 steps of latency
-    # exactly like the analytic one; the compensated reference holds together.
+    # The exact linear bundle is the deadbeat controller: without its predictor it breaks with
+    # 2 steps of latency exactly like the analytic one; the compensated reference holds together.
     assert s["network"]["broken"] and s["analytic"]["broken"] and not s["compensated"]["broken"]
     assert s["network"]["first_break_s"] == s["analytic"]["first_break_s"]
     assert ev.ratios["pos_err_mean_m"] > 1.0
+    # With it (the default), it is the compensated controller: ratio 1.
+    assert evaluate_run(clip, bundle, latency_steps=2).ratios["pos_err_mean_m"] == pytest.approx(1.0, rel=1e-3)
     # With the dome every controller meets the same boxes: the first contact is at the same step.
     hit = evaluate_run(clip, bundle, latency_steps=0, dome=DomeOptions(seed=1))
     firsts = {k: int(o.traj.contact.argmax()) for k, o in hit.outcomes.items()}

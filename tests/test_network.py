@@ -8,6 +8,7 @@ from actnet.motion.library import load_clip, prepare
 from actnet.sim.controllers import AnalyticController
 from actnet.sim.loop import run
 from actnet.sim.metrics import compute_metrics, summarize
+from actnet.sim.compensated import CompensatedController
 from actnet.sim.network import History, NetworkController
 
 from conftest import linear_bundle
@@ -49,5 +50,10 @@ def test_bones_outside_a_subset_bundle_are_commanded_analytically(tmp_path):
 def test_latency_is_applied_to_the_network_controller(tmp_path):
     bundle = linear_bundle(tmp_path / "b", FeatureSpec("rotvec"))
     clip = prepare(load_clip("walk"), seconds=4.0)
-    late = run(clip, NetworkController(bundle), latency_steps=2)
+    late = run(clip, NetworkController(bundle, predict=False), latency_steps=2)
     assert summarize(late, compute_metrics(late, clip.rig))["broken"], "the exact deadbeat copy breaks like the analytic one"
+    # With the predictor it acts on the predicted present: the compensated controller exactly.
+    predicted = run(clip, NetworkController(bundle), latency_steps=2)
+    reference = run(clip, CompensatedController(2), latency_steps=2)
+    assert not summarize(predicted, compute_metrics(predicted, clip.rig))["broken"]
+    np.testing.assert_allclose(predicted.commands, reference.commands, rtol=1e-4, atol=1e-4 * np.abs(reference.commands).max())

@@ -61,16 +61,17 @@ def _controller(spec: str, gain: float, deadline_ms: float | None = None):
         return AnalyticController(gain)
     if spec.startswith("playback:"):
         return PlaybackController.from_file(spec.split(":", 1)[1])
-    if spec.startswith("network:"):
+    if spec == "network" or spec.startswith("network:"):
+        from .nn.bundle import resolve_bundle
         from .sim.network import NetworkController
 
-        return NetworkController(spec.split(":", 1)[1])
+        return NetworkController(resolve_bundle(spec.partition(":")[2]))
     if spec.startswith("remote:"):
         from .serve.client import RemoteController
 
         deadline = None if deadline_ms is None else deadline_ms / 1e3
         return RemoteController(spec.split(":", 1)[1], token=os.environ.get("ACTNET_TOKEN"), deadline=deadline)
-    raise typer.BadParameter(f"unknown controller {spec!r}: use 'analytic', 'playback:FILE', 'network:BUNDLE' or 'remote:ws://HOST:PORT'", param_hint="--controller")
+    raise typer.BadParameter(f"unknown controller {spec!r}: use 'analytic', 'playback:FILE', 'network', 'network:BUNDLE' or 'remote:ws://HOST:PORT'", param_hint="--controller")
 
 
 def _skip_option(value: str) -> str | bool:
@@ -84,7 +85,7 @@ def _skip_option(value: str) -> str | bool:
 def simulate(
     clip_specs: Annotated[list[str], typer.Argument(metavar="CLIP...", help="Built-in clip name, bundled clip, .bvh file or folder of .bvh files.")],
     mirror: Annotated[bool, typer.Option("--mirror", help="Also run the left/right mirrored copy of every clip.")] = False,
-    controller: Annotated[str, typer.Option(help="'analytic', 'playback:FILE' (commands CSV/.npy, see --save-commands), 'network:BUNDLE' (in-process) or 'remote:ws://HOST:PORT' (an `actnet serve` server, real time; token from $ACTNET_TOKEN).")] = "analytic",
+    controller: Annotated[str, typer.Option(help="'analytic', 'playback:FILE' (commands CSV/.npy, see --save-commands), 'network' (the pretrained bundle, in-process), 'network:BUNDLE' or 'remote:ws://HOST:PORT' (an `actnet serve` server, real time; token from $ACTNET_TOKEN).")] = "analytic",
     gain: Annotated[float, typer.Option(help="Analytic controller gain k (1 = deadbeat, the thesis).")] = 1.0,
     deadline_ms: Annotated[Optional[float], typer.Option(min=0.0, help="With remote: how long each step waits for its ACTION before holding the previous command, ms (default: one step, dt).")] = None,
     latency_steps: Annotated[int, typer.Option(min=0, help="Observation latency in control steps (the controller acts on N-step-old state).")] = 0,
@@ -319,7 +320,7 @@ def _names(text: str | None) -> list[str]:
 
 @app.command()
 def serve(
-    bundle: Annotated[Path, typer.Argument(help="Model bundle directory (actnet train).", show_default=False)],
+    bundle: Annotated[Optional[Path], typer.Argument(help="Model bundle directory (actnet train); default: the pretrained bundle.", show_default=False)] = None,
     host: Annotated[str, typer.Option(help="Address to bind (127.0.0.1: this machine only).")] = "127.0.0.1",
     port: Annotated[int, typer.Option(help="Port (0: any free port, printed).")] = 8770,
     token: Annotated[Optional[str], typer.Option(help="Clients must send this token in HELLO (default: $ACTNET_TOKEN, else none).")] = None,
@@ -329,7 +330,10 @@ def serve(
     Stops cleanly on Ctrl-C or SIGTERM."""
     import asyncio
 
+    from .nn.bundle import resolve_bundle
     from .serve.server import ServerOptions, serve_forever
+
+    bundle = resolve_bundle(bundle)
 
     token = token if token is not None else os.environ.get("ACTNET_TOKEN")
     if host not in ("127.0.0.1", "localhost", "::1") and not token:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 from typing import Annotated
@@ -12,11 +13,16 @@ from .cli_common import out
 
 def demo_command(
     out_dir: Annotated[Path, typer.Option("--out", help="Folder for the demo's dataset and training run.")] = Path("out/demo"),
-    config: Annotated[Path, typer.Option(help="Training config (TOML).")] = Path("configs/tiny.toml"),
+    config: Annotated[Path, typer.Option(help="Training config (TOML).")] = Path("configs/demo.toml"),
 ) -> None:
-    """The main job on the built-in clips: simulate every clip (plain and mirrored) with the
-    analytic controller, record a dataset from them, train a tiny model and check its bundle."""
+    """The whole pipeline on the built-in clips: simulate every clip (plain and mirrored) with
+    the analytic controller, record a dataset from them (perturbed), train a small model, check
+    its bundle, and evaluate it in closed loop on the clips it never saw (plain and mirrored)
+    against the analytic references; ends with a summary table and OUT/report/report.html."""
     from .cli import _simulate_one, summary_table
+    from .cli_evaluate import _table as _evaluation_table
+    from .evaluate.harness import evaluate_run
+    from .evaluate.report import write_report
     from .data.recorder import RecordOptions, record
     from .data.store import save_dataset
     from .motion.library import builtin_names, load_clip, prepare
@@ -48,5 +54,21 @@ def demo_command(
     out.print(f"3. trained {config} -> {run.folder}")
     out.print((run.folder / "log.txt").read_text())
     report = check_bundle(run.bundle)
-    out.print(f"4. bundle {run.bundle}: ONNX Runtime matches PyTorch (max relative difference {report['max_rel_diff']:.1e}), opset {report['opset']}")
+    out.print(f"4. bundle {run.bundle}: ONNX Runtime matches PyTorch (max relative difference {report['max_rel_diff']:.1e}), opset {report['opset']}\n")
+
+    held_out = _held_out_clips(run.folder)
+    evaluations = [evaluate_run(c, run.bundle) for name in held_out for c in (prepare(load_clip(name)), prepare(load_clip(name)).mirror())]
+    report_path = write_report(evaluations, out_dir / "report", f"actnet demo: {run.bundle} on held-out clips")
+    out.print(_evaluation_table(evaluations))
+    net = [ev.outcomes["network"].summary for ev in evaluations]
+    broken = sum(s["broken"] for s in net)
+    out.print(f"5. closed loop on the held-out clips {', '.join(held_out)} (plain and mirrored): {len(net) - broken} of {len(net)} runs hold together; "
+              f"network position error {max(s['pos_err_mean_m'] for s in net) * 1e3:.2f} mm at most (mean per run), largest joint gap {max(s['gap_max_m'] for s in net) * 100:.2f} cm")  # fmt: skip
+    out.print(f"report: {report_path}")
     out.print(f"demo done in {time.perf_counter() - t0:.0f} s")
+
+
+def _held_out_clips(run_folder: Path) -> list[str]:
+    """The clips of the run's test and performance splits (never trained on)."""
+    clips = json.loads((run_folder / "summary.json").read_text())["splits"]["clips"]
+    return sorted(set(clips["test"]) | set(clips["performance"]))

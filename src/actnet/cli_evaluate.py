@@ -15,17 +15,18 @@ from rich.table import Table
 
 
 def evaluate_command(
-    bundle: Annotated[Path, typer.Argument(help="Model bundle folder.")],
-    clip_specs: Annotated[list[str], typer.Argument(metavar="CLIP...", help="Built-in clips, bundled clips, .bvh files or folders.")],
+    args: Annotated[list[str], typer.Argument(metavar="[BUNDLE] CLIP...", help="A model bundle folder (or 'pretrained', the default when the first argument is not a bundle), then built-in clips, bundled clips, .bvh files or folders.")],
     latency_steps: Annotated[int, typer.Option(min=0, help="Observation latency in control steps, for every controller.")] = 0,
     dome: Annotated[bool, typer.Option("--dome", help="Throw boxes at the follower (same boxes for every controller).")] = False,
     mirror: Annotated[bool, typer.Option("--mirror/--no-mirror", help="Also evaluate the mirrored copy of every clip.")] = True,
     seconds: Annotated[Optional[float], typer.Option(help="At most this many seconds of each clip (default: whole).")] = None,
     seed: Annotated[int, typer.Option(help="Collider dome seed.")] = 0,
+    predict: Annotated[bool, typer.Option("--predict/--no-predict", help="The network acts on the present predicted from its commands in flight (default), or on the late observation as it is (the thesis's setting).")] = True,
+    sequence_minutes: Annotated[Optional[float], typer.Option(min=0.0, help="Instead of one run per clip: one continuous run of the clips (and, with --mirror, their mirrored copies) played one after another with 0.5 s blends, repeated to at least this many minutes.")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="One JSON object per run.")] = False,
     report: Annotated[Optional[Path], typer.Option(help="Write error-over-time plots and report.html into this folder.")] = None,
 ) -> None:
-    """Run each clip whole with the bundle's network controller and, under identical conditions,
+    """Run each clip whole with the bundle's (default: the pretrained bundle's) network controller and, under identical conditions,
     the analytic and the latency-compensated analytic controller; report the metrics of
     `simulate --json` for each and the ratios network / compensated."""
     from .evaluate.harness import evaluate_run
@@ -35,16 +36,19 @@ def evaluate_command(
     from .sim import kernels
     from .sim.dome import DomeOptions
 
+    bundle, clip_specs = _split_bundle(args)
     try:
         load_bundle(bundle)
         clips = [prepare(c, seconds=seconds) for c in load_clips(clip_specs)]
     except USER_ERRORS as exc:
         fail(exc)
     runs = [r for c in clips for r in ((c, c.mirror()) if mirror else (c,))]
+    if sequence_minutes is not None:
+        runs = [_sequence(runs, sequence_minutes)]
     kernels.warm_up()
     evaluations = []
     for i, clip in enumerate(runs):
-        ev = evaluate_run(clip, bundle, latency_steps, DomeOptions(seed=seed + i) if dome else None)
+        ev = evaluate_run(clip, bundle, latency_steps, DomeOptions(seed=seed + i) if dome else None, predict)
         evaluations.append(ev)
         if as_json:
             print(json.dumps(ev.to_dict()), flush=True)
@@ -53,6 +57,38 @@ def evaluate_command(
     if report:
         path = write_report(evaluations, report, f"actnet evaluate: {bundle} (latency {latency_steps} steps{', dome' if dome else ''})")
         console.print(f"report: {path}")
+
+
+def _sequence(runs: list, minutes: float):
+    """One clip: ``runs`` one after another (0.5 s blends), repeated to ``minutes``."""
+    from .motion.clip import concatenate
+
+    once = sum(r.duration for r in runs)
+    repeats = max(1, int(-(-minutes * 60 // once)))
+    return concatenate(runs * repeats, blend_seconds=0.5, name=f"sequence of {len(runs)} clips x {repeats}")
+
+
+def _split_bundle(args: list[str]) -> tuple[Path, list[str]]:
+    """``[BUNDLE] CLIP...``: when the first argument names clips, every argument is a clip and
+    the pretrained bundle is evaluated; otherwise the first is the bundle."""
+    from .nn.bundle import resolve_bundle
+
+    first = args[0]
+    if _names_clips(first):
+        return resolve_bundle(None), args
+    if len(args) < 2:
+        fail(ValueError(f"name at least one clip after the bundle {first}"))
+    return resolve_bundle(first), args[1:]
+
+
+def _names_clips(arg: str) -> bool:
+    """Whether ``arg`` is a clip (a built-in or bundled name, a .bvh file, a folder of them)."""
+    from .motion.library import builtin_names, bundled_clips
+
+    path = Path(arg)
+    if arg == "pretrained" or (path / "bundle.json").is_file():
+        return False
+    return arg in builtin_names() or arg in bundled_clips() or path.suffix.lower() == ".bvh" or (path.is_dir() and any(path.glob("*.bvh")))
 
 
 def _table(evaluations) -> Table:

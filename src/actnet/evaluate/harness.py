@@ -52,18 +52,19 @@ class RunEvaluation:
         return {"clip": self.clip, **{name: o.summary for name, o in self.outcomes.items()}, "ratio_network_to_compensated": self.ratios}
 
 
-def controllers(bundle: str | Path, latency_steps: int) -> dict[str, Controller]:
+def controllers(bundle: str | Path, latency_steps: int, predict: bool = True) -> dict[str, Controller]:
     return {
-        "network": NetworkController(bundle),
+        "network": NetworkController(bundle, predict=predict),
         "analytic": AnalyticController(),
         "compensated": CompensatedController(latency_steps),
     }
 
 
-def evaluate_run(clip: MotionClip, bundle: str | Path, latency_steps: int = 0, dome: DomeOptions | None = None) -> RunEvaluation:
-    """Every controller on ``clip`` (prepared), under identical conditions."""
+def evaluate_run(clip: MotionClip, bundle: str | Path, latency_steps: int = 0, dome: DomeOptions | None = None, predict: bool = True) -> RunEvaluation:
+    """Every controller on ``clip`` (prepared), under identical conditions (``predict``: the
+    network controller's latency predictor, see :mod:`actnet.sim.network`)."""
     result = RunEvaluation(clip.label)
-    for name, ctrl in controllers(bundle, latency_steps).items():
+    for name, ctrl in controllers(bundle, latency_steps, predict).items():
         hooks = [ColliderDome(dome)] if dome else []
         options = SceneOptions(extra_worldbody=dome.xml() if dome else "")
         traj = run(clip, ctrl, options=options, latency_steps=latency_steps, hooks=hooks)

@@ -183,6 +183,20 @@ class Bundle:
         return _model_with(self.config, state, f"{self.weights_path}: weights do not fit the architecture in {META_FILE}")
 
 
+#: The bundle shipped inside the package (configs/pretrained.toml; how it was made:
+#: its README.md and docs/RESULTS.md). What ``network``, ``serve`` and ``evaluate`` use
+#: when no bundle is named.
+PRETRAINED_BUNDLE = Path(__file__).resolve().parents[1] / "data" / "pretrained"
+
+
+def resolve_bundle(spec: str | Path | None) -> Path:
+    """A bundle folder from a user's argument: None, ``""`` or ``"pretrained"`` → the shipped
+    :data:`PRETRAINED_BUNDLE`; anything else is a path."""
+    if spec is None or str(spec) in ("", "pretrained"):
+        return PRETRAINED_BUNDLE
+    return Path(spec)
+
+
 def load_bundle(path: str | Path) -> Bundle:
     """Read and validate the bundle directory ``path`` (files present, sha256s match, schema
     version, shapes consistent). Raises :class:`BundleError` naming the file and field."""

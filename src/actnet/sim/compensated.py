@@ -19,40 +19,46 @@ from .. import transforms as tf
 from .controllers import Controller, Observation
 
 
-class CompensatedController(Controller):
-    """Deadbeat control on the predicted state (see the module docstring)."""
+class StatePredictor:
+    """The follower's and the groundtruth's state at the current step, predicted from a late
+    observation (see the module docstring); tell it every command with :meth:`sent`.
 
-    def __init__(self, latency_steps: int, gain: float = 1.0, extrapolate: bool = True) -> None:
-        if latency_steps < 0:
-            raise ValueError(f"latency_steps must be >= 0, got {latency_steps}")
-        self.latency = int(latency_steps)
-        self.gain = float(gain)
+    Args:
+        extrapolate: also extrapolate the groundtruth at its last observed velocity.
+    """
+
+    def __init__(self, extrapolate: bool = True) -> None:
         self.extrapolate = extrapolate
-        self.name = f"compensated(latency={self.latency})"
+        self.reset()
+
+    def reset(self) -> None:
         self._sent_v: list[np.ndarray] = []
         self._sent_w: list[np.ndarray] = []
         self._last_target: tuple[np.ndarray, np.ndarray] | None = None
         self._last_obs_step = -1
 
-    def reset(self, num_steps: int) -> None:
-        self._sent_v, self._sent_w = [], []
-        self._last_target, self._last_obs_step = None, -1
-
-    def command(self, obs: Observation, v_out: np.ndarray, w_out: np.ndarray) -> None:
+    def predict(self, obs: Observation) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
+        """``(pos (16, 3), quat (16, 4), target_pos, target_quat, in_flight)`` at ``obs.step``:
+        the observed follower advanced by the commands in flight, and the target extrapolated
+        by as many steps. With no latency: the observation itself."""
         dt = obs.dt
         pos, quat = obs.pos.copy(), obs.quat.copy()
         # Commands issued after the observed state was taken: steps observed_step .. step-1.
-        in_flight = obs.step - obs.observed_step
+        in_flight = min(obs.step - obs.observed_step, len(self._sent_v))
         for v, w in zip(self._sent_v[len(self._sent_v) - in_flight :], self._sent_w[len(self._sent_w) - in_flight :]):
             pos += v * dt
             quat = tf.quat_mul(tf.rotvec_to_quat(w * dt), quat)
         target_pos, target_quat = self._predicted_target(obs, in_flight)
-        k = self.gain / dt
-        v_out[:] = k * (target_pos - pos)
-        w_out[:] = k * tf.quat_to_rotvec(tf.quat_mul(target_quat, tf.quat_conj(quat)))
-        self._sent_v.append(v_out.copy())
-        self._sent_w.append(w_out.copy())
-        keep = self.latency + 1
+        return pos, quat, target_pos, target_quat, in_flight
+
+    def last_sent(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The last command ``(v (16, 3), ω (16, 3))`` (world frame), or None."""
+        return (self._sent_v[-1], self._sent_w[-1]) if self._sent_v else None
+
+    def sent(self, v: np.ndarray, w: np.ndarray, keep: int) -> None:
+        """Record the command just issued; keep the last ``keep`` (latency + 1)."""
+        self._sent_v.append(v.copy())
+        self._sent_w.append(w.copy())
         if len(self._sent_v) > keep:
             del self._sent_v[:-keep], self._sent_w[:-keep]
 
@@ -67,3 +73,25 @@ class CompensatedController(Controller):
         step_p = tp - prev[0]
         step_r = tf.quat_to_rotvec(tf.quat_mul(tq, tf.quat_conj(prev[1])))
         return tp + ahead * step_p, tf.quat_mul(tf.rotvec_to_quat(ahead * step_r), tq)
+
+
+class CompensatedController(Controller):
+    """Deadbeat control on the predicted state (see the module docstring)."""
+
+    def __init__(self, latency_steps: int, gain: float = 1.0, extrapolate: bool = True) -> None:
+        if latency_steps < 0:
+            raise ValueError(f"latency_steps must be >= 0, got {latency_steps}")
+        self.latency = int(latency_steps)
+        self.gain = float(gain)
+        self.predictor = StatePredictor(extrapolate)
+        self.name = f"compensated(latency={self.latency})"
+
+    def reset(self, num_steps: int) -> None:
+        self.predictor.reset()
+
+    def command(self, obs: Observation, v_out: np.ndarray, w_out: np.ndarray) -> None:
+        pos, quat, target_pos, target_quat, _ = self.predictor.predict(obs)
+        k = self.gain / obs.dt
+        v_out[:] = k * (target_pos - pos)
+        w_out[:] = k * tf.quat_to_rotvec(tf.quat_mul(target_quat, tf.quat_conj(quat)))
+        self.predictor.sent(v_out, w_out, keep=self.latency + 1)

@@ -7,6 +7,13 @@ it acts from step 0 on — the thesis waited five steps), runs the ONNX model th
 Runtime (an AllForOne bundle folds the 16 bones into one batch inside the graph: one call per
 step), and turns the predicted velocities back into the world frame. Bones the bundle does not
 model (a bone-subset bundle) are commanded by the analytic controller.
+
+Under observation latency (``--latency-steps N``) the controller by default first predicts the
+present, as a Smith predictor does: the late observation is advanced by its own commands still
+in flight and the groundtruth extrapolated by as many steps (:class:`StatePredictor`, the
+same prediction as the latency-compensated analytic controller's), and the network acts on
+that predicted observation. With no latency the prediction is the observation itself.
+``predict=False`` feeds the late observation to the network as it is (the thesis's setting).
 """
 
 from __future__ import annotations
@@ -16,7 +23,12 @@ from pathlib import Path
 import numpy as np
 
 from ..data.features import FeatureSpec, compute_rows, labels_to_world
+from .. import transforms as tf
+from .compensated import StatePredictor
 from .controllers import AnalyticController, Controller, Observation
+
+#: Commands the predictor remembers: the most observation latency it can bridge.
+MAX_LATENCY_STEPS = 32
 
 
 class History:
@@ -50,7 +62,7 @@ def feature_row(spec: FeatureSpec, obs: Observation) -> np.ndarray:
 class NetworkController(Controller):
     """Commands from a model bundle (see the module docstring)."""
 
-    def __init__(self, bundle: str | Path, threads: int = 1) -> None:
+    def __init__(self, bundle: str | Path, threads: int = 1, predict: bool = True) -> None:
         from ..nn.bundle import OnnxRunner, load_bundle
 
         self.bundle = load_bundle(bundle)
@@ -59,12 +71,37 @@ class NetworkController(Controller):
         self.history = History(self.bundle.seq_length, self.spec.num_features)
         self.bones = self.spec.bone_indices
         self.fallback = AnalyticController() if len(self.bones) < 16 else None
-        self.name = f"network:{Path(bundle).name}"
+        self.name = f"network:{Path(bundle).name}" + ("" if predict else " (no prediction)")
+        self.predictor = StatePredictor() if predict else None
+        self._predicted: Observation | None = None
 
     def reset(self, num_steps: int) -> None:
         self.history.reset()
+        if self.predictor is not None:
+            self.predictor.reset()
 
     def command(self, obs: Observation, v_out: np.ndarray, w_out: np.ndarray) -> None:
+        if self.predictor is not None:
+            obs = self._predict(obs)
+        self._command(obs, v_out, w_out)
+        if self.predictor is not None:
+            self.predictor.sent(v_out, w_out, keep=MAX_LATENCY_STEPS)
+
+    def _predict(self, obs: Observation) -> Observation:
+        """The observation as it is predicted to be now (itself when nothing is in flight)."""
+        pos, quat, target_pos, target_quat, in_flight = self.predictor.predict(obs)
+        if in_flight == 0:
+            return obs
+        p = self._predicted or Observation(obs.dt)
+        self._predicted = p
+        p.step = p.observed_step = obs.step
+        p.qpos = np.concatenate([pos, quat], axis=1)
+        v, w = self.predictor.last_sent()  # the follower moves at its last command
+        p.qvel = np.concatenate([v, tf.quat_rotate(tf.quat_conj(quat), w)], axis=1)
+        p.target_pos, p.target_quat = target_pos, target_quat
+        return p
+
+    def _command(self, obs: Observation, v_out: np.ndarray, w_out: np.ndarray) -> None:
         window = self.history.push(feature_row(self.spec, obs))
         pred = self.runner.predict(window[None])
         vel = labels_to_world(self.spec, pred, obs.qpos[None, 0, 3:])[0]  # (bones, 6)

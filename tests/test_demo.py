@@ -1,0 +1,28 @@
+"""``actnet demo``: the whole pipeline on the built-in clips (with the tiny config for speed):
+simulate, record, train, check the bundle, evaluate on the held-out clips, write the report."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from typer.testing import CliRunner
+
+from actnet.cli import app
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_demo_runs_the_whole_pipeline(tmp_path):
+    res = CliRunner().invoke(app, ["demo", "--out", str(tmp_path), "--config", str(ROOT / "configs" / "tiny.toml")])
+    assert res.exit_code == 0, res.output
+    text = res.stdout
+    for step in ("1. analytic controller", "2. recorded", "3. trained", "4. bundle", "5. closed loop on the held-out clips"):
+        assert step in text, f"missing {step!r}"
+    held_out = json.loads((tmp_path / "run" / "summary.json").read_text())["splits"]["clips"]
+    names = sorted(set(held_out["test"]) | set(held_out["performance"]))
+    assert names and not set(names) & set(held_out["train"])
+    html = (tmp_path / "report" / "report.html").read_text()
+    for name in names:
+        assert name in html and f"{name} (mirrored)" in text
+    assert "demo done in" in text
