@@ -3,7 +3,8 @@
 Per run (a clip, plain or mirrored) three controllers play it with the same latency and, with
 the collider dome, the same boxes (same seed): the network controller of a bundle, the
 analytic (deadbeat) controller and the latency-compensated analytic controller, which is the
-reference for what is achievable under that latency. Ratios are network / compensated.
+reference for what is achievable under that latency; with the dome also the switching
+controller (compensated while free, the network in contact). Ratios are network / compensated.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from ..sim.loop import Trajectory, run
 from ..sim.metrics import Metrics, compute_metrics, summarize
 from ..sim.network import NetworkController
 from ..sim.scene import SceneOptions
+from ..sim.switching import SwitchingController
 
 RATIO_KEYS = ("pos_err_mean_m", "rot_err_mean_deg", "gap_max_m", "track_err_mean_m")
 
@@ -52,19 +54,25 @@ class RunEvaluation:
         return {"clip": self.clip, **{name: o.summary for name, o in self.outcomes.items()}, "ratio_network_to_compensated": self.ratios}
 
 
-def controllers(bundle: str | Path, latency_steps: int, predict: bool = True) -> dict[str, Controller]:
-    return {
+def controllers(bundle: str | Path, latency_steps: int, predict: bool = True, switching: bool = False) -> dict[str, Controller]:
+    """The network controller and the references; with ``switching`` also the switching
+    controller (the compensated controller while free, the network in contact)."""
+    out: dict[str, Controller] = {
         "network": NetworkController(bundle, predict=predict),
         "analytic": AnalyticController(),
         "compensated": CompensatedController(latency_steps),
     }
+    if switching:
+        out["switching"] = SwitchingController(bundle, predict=predict, free=CompensatedController(latency_steps))
+    return out
 
 
 def evaluate_run(clip: MotionClip, bundle: str | Path, latency_steps: int = 0, dome: DomeOptions | None = None, predict: bool = True) -> RunEvaluation:
     """Every controller on ``clip`` (prepared), under identical conditions (``predict``: the
-    network controller's latency predictor, see :mod:`actnet.sim.network`)."""
+    network controller's latency predictor, see :mod:`actnet.sim.network`). With the dome the
+    switching controller (:mod:`actnet.sim.switching`) is evaluated too."""
     result = RunEvaluation(clip.label)
-    for name, ctrl in controllers(bundle, latency_steps, predict).items():
+    for name, ctrl in controllers(bundle, latency_steps, predict, switching=dome is not None).items():
         hooks = [ColliderDome(dome)] if dome else []
         options = SceneOptions(extra_worldbody=dome.xml() if dome else "")
         traj = run(clip, ctrl, options=options, latency_steps=latency_steps, hooks=hooks)

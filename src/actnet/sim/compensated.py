@@ -62,6 +62,11 @@ class StatePredictor:
         if len(self._sent_v) > keep:
             del self._sent_v[:-keep], self._sent_w[:-keep]
 
+    def replace_last(self, v: np.ndarray, w: np.ndarray) -> None:
+        """The last command recorded was not the one applied: this one was."""
+        if self._sent_v:
+            self._sent_v[-1], self._sent_w[-1] = v.copy(), w.copy()
+
     def _predicted_target(self, obs: Observation, ahead: int) -> tuple[np.ndarray, np.ndarray]:
         """The groundtruth ``ahead`` steps after the observed one, at constant velocity."""
         tp, tq = obs.target_pos.copy(), obs.target_quat.copy()

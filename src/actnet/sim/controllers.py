@@ -33,15 +33,18 @@ class Observation:
             *body* frame (see :meth:`angular_velocity`).
         target_pos: ``(16, 3)`` m, groundtruth joints.
         target_quat: ``(16, 4)`` groundtruth orientations.
+        contact: whether the follower touched anything during the step that led to the
+            observed state (as late as the state itself).
         dt: control step, seconds.
     """
 
-    __slots__ = ("step", "observed_step", "qpos", "qvel", "target_pos", "target_quat", "dt")
+    __slots__ = ("step", "observed_step", "qpos", "qvel", "target_pos", "target_quat", "contact", "dt")
 
     def __init__(self, dt: float) -> None:
         self.dt = dt
         self.step = 0
         self.observed_step = 0
+        self.contact = False
 
     @property
     def pos(self) -> np.ndarray:

@@ -192,6 +192,7 @@ def _step_all(scene: Scene, controller: Controller, traj: Trajectory, latency: i
         obs.qvel = qvel[k]
         obs.target_pos = tpos[k]
         obs.target_quat = tquat[k]
+        obs.contact = bool(contact[k - 1]) if k > 0 else False
         v, w = v_all[t], w_all[t]
         command(obs, v, w)
         apply(v, w)

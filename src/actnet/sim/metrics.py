@@ -9,6 +9,10 @@
   the child's joint and where its parent's segment places it.
 - broken: any gap above ``break_threshold`` (default 5 cm); ``first_break_s`` is the time
   ``(t + 1) dt`` of the first such state.
+- hits: contact episodes (runs of steps in contact, e.g. a box of the collider dome);
+  recovery: the time from the end of a hit until every bone's ``pos_err`` is below
+  ``RECOVERY_THRESHOLD_M`` (1 cm) again; ``recovery_max_s`` is the longest over the hits that
+  recovered, ``unrecovered_hits`` counts those that never did before the run ended.
 """
 
 from __future__ import annotations
@@ -23,6 +27,23 @@ from . import kernels
 from .loop import Trajectory
 
 DEFAULT_BREAK_THRESHOLD_M = 0.05
+RECOVERY_THRESHOLD_M = 0.01
+
+
+def hit_recoveries(contact: np.ndarray, pos_err: np.ndarray, dt: float, threshold: float = RECOVERY_THRESHOLD_M) -> list[float | None]:
+    """Per contact episode of ``contact (T,)``: seconds from its last contact step until
+    ``pos_err (T, 16)`` is below ``threshold`` for every bone (0 if it already is), or None
+    if that never happens before the next hit or the end of the run."""
+    contact = np.asarray(contact, dtype=bool)
+    good = np.asarray(pos_err).max(axis=1) < threshold
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], contact.astype(np.int8), [0]])))
+    starts, ends = edges[::2], edges[1::2]  # episode i covers steps starts[i] .. ends[i] - 1
+    out: list[float | None] = []
+    for i, end in enumerate(ends):
+        until = starts[i + 1] if i + 1 < len(starts) else len(contact)
+        ok = np.flatnonzero(good[end - 1 : until])
+        out.append(None if len(ok) == 0 else float(ok[0] * dt))
+    return out
 
 
 @dataclass
@@ -70,6 +91,12 @@ def reference_metrics(traj: Trajectory, rig: Rig, break_threshold: float = DEFAU
     return Metrics(pos_err, track_err, rot_err, gap, break_threshold, traj.dt)
 
 
+def _hit_summary(traj: Trajectory, metrics: Metrics) -> dict:
+    rec = hit_recoveries(traj.contact[: len(metrics.pos_err)], metrics.pos_err, metrics.dt)
+    done = [r for r in rec if r is not None]
+    return {"hits": len(rec), "recovery_max_s": max(done) if done else None, "unrecovered_hits": len(rec) - len(done)}
+
+
 def summarize(traj: Trajectory, metrics: Metrics) -> dict:
     """The per-run summary of ``actnet simulate --json`` (units in the key names)."""
     first_break = metrics.first_break_s
@@ -91,6 +118,7 @@ def summarize(traj: Trajectory, metrics: Metrics) -> dict:
         "broken": first_break is not None,
         "first_break_s": first_break,
         "contact_steps": int(traj.contact.sum()),
+        **_hit_summary(traj, metrics),
         "diverged": traj.diverged_step is not None,
         "diverged_at_s": None if traj.diverged_step is None else round(traj.diverged_step * traj.dt, 6),
     }

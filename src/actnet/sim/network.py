@@ -99,7 +99,14 @@ class NetworkController(Controller):
         v, w = self.predictor.last_sent()  # the follower moves at its last command
         p.qvel = np.concatenate([v, tf.quat_rotate(tf.quat_conj(quat), w)], axis=1)
         p.target_pos, p.target_quat = target_pos, target_quat
+        p.contact = obs.contact
         return p
+
+    def applied(self, v: np.ndarray, w: np.ndarray) -> None:
+        """Tell the predictor that another command than this controller's was applied this
+        step (a :class:`~actnet.sim.switching.SwitchingController` chose another)."""
+        if self.predictor is not None:
+            self.predictor.replace_last(v, w)
 
     def _command(self, obs: Observation, v_out: np.ndarray, w_out: np.ndarray) -> None:
         window = self.history.push(feature_row(self.spec, obs))
