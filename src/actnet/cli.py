@@ -367,11 +367,12 @@ def view(
 from .cli_data import data_app  # noqa: E402
 from .cli_demo import demo_command  # noqa: E402
 from .cli_evaluate import evaluate_command  # noqa: E402
-from .cli_train import bundle_app, train_command  # noqa: E402
+from .cli_train import bundle_app, dagger_command, train_command  # noqa: E402
 from .cli_ubii import ubii_command  # noqa: E402
 
 app.add_typer(data_app, name="data")
 app.command("train")(train_command)
+app.command("dagger")(dagger_command)
 app.command("demo")(demo_command)
 app.command("evaluate")(evaluate_command)
 app.add_typer(bundle_app, name="bundle")

@@ -78,3 +78,33 @@ def bundle_check(bundle: Annotated[Path, typer.Argument(help="Bundle folder.")])
     for k, v in report.items():
         table.add_row(str(k), str(v))
     out.print(table)
+
+
+def dagger_command(
+    config: Annotated[Path, typer.Argument(help="Training config (TOML), used in every round.")],
+    clip_specs: Annotated[list[str], typer.Argument(metavar="CLIP...", help="The clips the dataset was recorded from (only those of the training split are rolled out).")],
+    data: Annotated[Path, typer.Option("--data", help="Dataset file (Parquet) from `actnet record`: round 0's training data.")],
+    out_dir: Annotated[Path, typer.Option("--out", help="Folder for round<i>/data.parquet and round<i>/run/.")],
+    rounds: Annotated[int, typer.Option(min=0, help="DAgger rounds after the first training.")] = 3,
+    expert_fraction: Annotated[float, typer.Option(min=0.0, max=1.0, help="β of round 1: the fraction of steps on which the analytic command is applied during a rollout.")] = 0.5,
+    decay: Annotated[float, typer.Option(min=0.0, max=1.0, help="β is multiplied by this from round to round.")] = 0.5,
+    threads: Annotated[int, typer.Option(help="PyTorch CPU threads (0: the config's setting).")] = 0,
+) -> None:
+    """DAgger: train, roll out the bundle on the training clips (its network drives, the
+    analytic controller labels every visited state), add those rows, train again; repeat."""
+    from .motion.library import load_clips, prepare
+    from .nn.config import load_config
+    from .nn.dagger import dagger
+
+    try:
+        cfg = load_config(config)
+        clips = [prepare(c, dt=0.02) for c in load_clips(clip_specs)]
+    except USER_ERRORS as exc:
+        fail(exc)
+    if threads > 0:
+        cfg.threads = threads
+    try:
+        done = dagger(cfg, data, clips, out_dir, rounds, expert_fraction, decay, log=lambda m: console.print(m, highlight=False))
+    except USER_ERRORS as exc:
+        fail(exc)
+    out.print(f"DAgger: {len(done) - 1} rounds; final bundle {done[-1].run.bundle}")

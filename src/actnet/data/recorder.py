@@ -18,7 +18,7 @@ import numpy as np
 from .. import __version__
 from .. import transforms as tf
 from ..motion.clip import MotionClip
-from ..sim.controllers import AnalyticController
+from ..sim.controllers import AnalyticController, Controller
 from ..sim.dome import ColliderDome, DomeOptions
 from ..sim.loop import Trajectory, run
 from ..sim.perturb import PerturbedController, PerturbOptions
@@ -43,6 +43,11 @@ class RecordOptions:
         perturb: random pushes while recording (None: off).
         seed: base seed; each run derives its own from (seed, run index, mirrored).
         scene: other physics settings (dt is taken from ``dt``).
+        driver: a model bundle whose network controller drives the follower instead of the
+            analytic controller (DAgger: the states a network visits, labelled by the
+            analytic controller). None: the analytic controller drives.
+        expert_fraction: with a driver, the fraction of steps (drawn at random, seeded) on
+            which the analytic command is applied instead (DAgger's β).
     """
 
     spec: FeatureSpec = field(default_factory=FeatureSpec)
@@ -52,6 +57,8 @@ class RecordOptions:
     perturb: PerturbOptions | None = None
     seed: int = 0
     scene: SceneOptions = field(default_factory=SceneOptions)
+    driver: str | None = None
+    expert_fraction: float = 0.0
 
     def to_dict(self) -> dict:
         return {
@@ -59,6 +66,7 @@ class RecordOptions:
             "dome": None if self.dome is None else {**asdict(self.dome), "target_bones": list(self.dome.target_bones)},
             "perturb": None if self.perturb is None else asdict(self.perturb),
             "gravity": list(self.scene.gravity), "self_collision": self.scene.self_collision,
+            **({"driver": self.driver, "expert_fraction": self.expert_fraction} if self.driver else {}),
         }  # fmt: skip
 
 
@@ -95,11 +103,41 @@ def simulate_for_recording(clip: MotionClip, options: RecordOptions, index: int)
         hooks.append(ColliderDome(dome_opts))
         extra = dome_opts.xml()
     scene_opts = SceneOptions(**{**asdict(options.scene), "dt": options.dt, "extra_worldbody": extra})
-    controller = AnalyticController()
+    controller = AnalyticController() if options.driver is None else _driver(options, perturb_seed)
     if options.perturb is not None:
         controller = PerturbedController(controller, PerturbOptions(**{**asdict(options.perturb), "seed": perturb_seed}), options.dt)
     start = (clip.positions[0], clip.rotations[0])
     return run(clip.slice(1), controller, options=scene_opts, hooks=hooks, start_pose=start)
+
+
+def _driver(options: RecordOptions, seed: int) -> "Controller":
+    from ..sim.network import NetworkController
+
+    return MixedController(NetworkController(options.driver), AnalyticController(), options.expert_fraction, seed)
+
+
+class MixedController(Controller):
+    """Applies ``expert``'s command on a random ``expert_fraction`` of the steps and
+    ``learner``'s on the others (both run every step, so their state stays current)."""
+
+    def __init__(self, learner: Controller, expert: Controller, expert_fraction: float, seed: int) -> None:
+        if not 0.0 <= expert_fraction <= 1.0:
+            raise ValueError(f"expert_fraction must be in [0, 1], got {expert_fraction}")
+        self.learner, self.expert, self.fraction = learner, expert, float(expert_fraction)
+        self.rng = np.random.default_rng(seed)
+        self.name = f"{learner.name}+{expert.name}({self.fraction:g})"
+        self._v, self._w = np.zeros((16, 3)), np.zeros((16, 3))
+
+    def reset(self, num_steps: int) -> None:
+        self.learner.reset(num_steps)
+        self.expert.reset(num_steps)
+
+    def command(self, obs, v_out: np.ndarray, w_out: np.ndarray) -> None:
+        self.learner.command(obs, v_out, w_out)
+        if self.fraction > 0 and self.rng.random() < self.fraction:
+            self.expert.command(obs, v_out, w_out)
+            if hasattr(self.learner, "applied"):
+                self.learner.applied(v_out, w_out)
 
 
 def rows_from_trajectory(traj: Trajectory, spec: FeatureSpec) -> tuple[np.ndarray, np.ndarray]:
@@ -142,14 +180,18 @@ def target_moves(traj: Trajectory, tolerance: float = 1e-9) -> np.ndarray:
 def record_run(clip: MotionClip, options: RecordOptions, index: int) -> RunRows:
     """Record one run; ``clip`` is prepared (resampled to ``options.dt``)."""
     traj = simulate_for_recording(clip, options, index)
+    keep = traj.num_steps
     if traj.diverged_step is not None:
-        raise RecordingError(f"{clip.label}: step {traj.diverged_step}: the simulation diverged (unstable physics)")
+        if options.driver is None:
+            raise RecordingError(f"{clip.label}: step {traj.diverged_step}: the simulation diverged (unstable physics)")
+        keep = max(traj.diverged_step - 1, 1)  # a network that lost the body: keep the rows before
     X, y = rows_from_trajectory(traj, options.spec)
-    validate_rows(clip.label, X, y, lambda: target_moves(traj))
+    X, y = X[:keep], y[:keep]
+    validate_rows(clip.label, X, y, lambda: target_moves(traj)[:keep])
     return RunRows(
         label=clip.label, clip=clip.name, mirrored=clip.mirrored,
-        X=X.astype(np.float32), y=y.astype(np.float32), contact=traj.contact.copy(),
-        duration_s=traj.num_steps * traj.dt, source=str(clip.meta.get("source", "")),
+        X=X.astype(np.float32), y=y.astype(np.float32), contact=traj.contact[:keep].copy(),
+        duration_s=keep * traj.dt, source=str(clip.meta.get("source", "")),
     )  # fmt: skip
 
 

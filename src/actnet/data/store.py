@@ -84,6 +84,23 @@ class Dataset:
         return f"{r['clip']} (mirrored)" if r["mirrored"] else r["clip"]
 
 
+def concat_datasets(first: Dataset, *more: Dataset) -> Dataset:
+    """The runs of ``first`` followed by those of ``more`` (same features and dt); the meta is
+    ``first``'s, with the others' recorder options listed under ``"appended"``."""
+    for d in more:
+        if d.spec.to_dict() != first.spec.to_dict():
+            raise ValueError(f"cannot concatenate datasets of different features ({first.spec.name} and {d.spec.name})")
+        if abs(d.dt - first.dt) > 1e-12:
+            raise ValueError(f"cannot concatenate datasets of different dt ({first.dt} and {d.dt})")
+    parts = (first, *more)
+    meta = {**first.meta, "appended": first.meta.get("appended", []) + [d.meta.get("recorder", {}) for d in more]}
+    return Dataset(
+        spec=first.spec, X=np.concatenate([d.X for d in parts]), y=np.concatenate([d.y for d in parts]),
+        runs=[r for d in parts for r in d.runs], step=np.concatenate([d.step for d in parts]),
+        time=np.concatenate([d.time for d in parts]), contact=np.concatenate([d.contact for d in parts]), meta=meta,
+    )  # fmt: skip
+
+
 def save_dataset(dataset: Dataset, path: str | Path) -> Path:
     """Write ``dataset`` as Parquet (temporary file, then rename)."""
     spec = dataset.spec
