@@ -218,7 +218,7 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="short runs (1.5 s per level, 20 s soak)")
     ap.add_argument("--seconds", type=float, default=5.0, help="seconds per avatar level")
     ap.add_argument("--soak", type=float, default=600.0, help="soak duration, s (0: skip)")
-    ap.add_argument("--models", default="b2,c9")
+    ap.add_argument("--models", default="b2,c9", help="comma-separated model shapes (b2, c9); '' for the soak alone")
     args = ap.parse_args()
     seconds = 1.5 if args.quick else args.seconds
     soak = min(args.soak, 20.0) if args.quick else args.soak
@@ -232,7 +232,7 @@ def main() -> None:
     floor = host_floor(server_core, max(seconds, 3.0))
     print(f"host floor (raw TCP echo at 50 Hz, same cores): p50 {floor['p50']:.3f} ms, p99 {floor['p99']:.3f} ms", flush=True)
     results = {"host_floor": floor}
-    for name in args.models.split(","):
+    for name in [m for m in args.models.split(",") if m]:  # --models '' : the soak alone
         bundle = shaped_bundle(name, tmp)
         meta = load_bundle(bundle)
         print(f"\n{name.upper()}-shaped: {bundle} ({meta.config.kind}, {meta.meta.get('params'):,} params)", flush=True)

@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 
 from actnet.data.features import FeatureSpec
@@ -39,3 +40,16 @@ def test_one_round(tmp_path):
     X, y = data.X[start : start + added[0]["rows"]], data.y[start : start + added[0]["rows"]]
     np.testing.assert_allclose(y, X / data.dt, rtol=1e-4, atol=1e-4)
     assert np.abs(X).max() > 0
+
+
+def test_a_pinned_split_is_kept_and_checked():
+    from actnet.data.splits import PINNED_SPLIT_KEY, split_dataset
+
+    clips = [prepare(load_clip(n), seconds=1.0) for n in ("walk", "wave", "squat")]
+    data = record(clips, RecordOptions(spec=FeatureSpec("rotvec")))
+    data.meta[PINNED_SPLIT_KEY] = {"train": ["walk", "wave"], "test": ["squat"], "performance": []}
+    s = split_dataset(data, (0.1, 0.1, 0.8))  # the fractions do not move a pinned clip
+    assert s.info["clips"] == {"train": ["walk", "wave"], "test": ["squat"], "performance": []} and s.sizes()["performance"] == 0
+    data.meta[PINNED_SPLIT_KEY] = {"train": ["walk"], "test": ["squat"]}
+    with pytest.raises(ValueError, match="wave"):
+        split_dataset(data)

@@ -50,7 +50,11 @@ def test_serve_command_without_a_bundle():
     import sys
     import urllib.request
 
+    import threading
+
     proc = subprocess.Popen([sys.executable, "-m", "actnet.cli", "serve", "--port", "0"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    guard = threading.Timer(60, proc.kill)  # never hang the suite
+    guard.start()
     try:
         line = proc.stdout.readline()
         assert "pretrained on ws://127.0.0.1:" in line, line + proc.stderr.read()
@@ -59,5 +63,6 @@ def test_serve_command_without_a_bundle():
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=15) == 0
     finally:
+        guard.cancel()
         if proc.poll() is None:
             proc.kill()

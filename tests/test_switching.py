@@ -43,3 +43,20 @@ def test_harness_evaluates_it_under_the_dome(tmp_path):
     s = ev.outcomes["switching"].summary
     assert s["hits"] >= 1 and s["unrecovered_hits"] == 0 and s["recovery_max_s"] is not None
     assert "switching" not in evaluate_run(clip, bundle).outcomes
+
+
+def test_under_latency_the_free_controller_keeps_predicting(tmp_path):
+    """With the compensated controller as the free one and the exact linear bundle (which,
+    with its predictor, is the compensated controller too), switching back and forth gives the
+    compensated run exactly: both predict from the commands really applied."""
+    from actnet.sim.compensated import CompensatedController
+
+    bundle = linear_bundle(tmp_path / "b", FeatureSpec("rotvec"))
+    clip = prepare(load_clip("walk"), seconds=4.0)
+    dome = DomeOptions(seed=1)
+    opts = SceneOptions(extra_worldbody=dome.xml())
+    ctrl = SwitchingController(bundle, hold_s=0.1, free=CompensatedController(2))
+    traj = run(clip, ctrl, options=opts, hooks=[ColliderDome(dome)], latency_steps=2)
+    ref = run(clip, CompensatedController(2), options=opts, hooks=[ColliderDome(dome)], latency_steps=2)
+    assert 0 < ctrl.network_steps < traj.num_steps
+    np.testing.assert_allclose(traj.commands, ref.commands, rtol=1e-4, atol=1e-4 * np.abs(ref.commands).max())

@@ -200,12 +200,12 @@ def test_in_thread_bridge_plain_topic_and_world_frame(master, bundle):
     bridge = UbiiBridge(bundle, TopicRoute("/t/in", "/t/out"), frame="world")
     client = UbiiClient(master.address, name="bridge-thread")
     client.register()
+    bridge.subscribe(client)
     stop = threading.Event()
     thread = threading.Thread(target=bridge.serve, args=(client,), kwargs={"should_stop": stop.is_set}, daemon=True)
     thread.start()
     unity = Unity(master, "/t/out")
     try:
-        time.sleep(0.3)  # the bridge's subscription is in
         rows = states(5, 6)
         got = publish_and_collect(unity, "/t/in", rows)
     finally:
@@ -234,6 +234,8 @@ def test_topic_routes_and_master_addresses():
     assert TopicRoute("/in.x", "/out").output("/inAx") is None, "topic text is literal, not a regexp"
     with pytest.raises(ValueError, match="same"):
         TopicRoute("/a", "/a")
+    with pytest.raises(ValueError, match="its own answers"):
+        TopicRoute("/avatar/*", "/avatar/*_action")  # /avatar/7_action would be an input again
     assert parse_master("10.0.0.2") == ("10.0.0.2", 8101) and parse_master("host:9000") == ("host", 9000)
     for bad in ("host:x", "host:0", ":8101"):
         with pytest.raises(ValueError, match="--master"):
@@ -266,7 +268,7 @@ def test_shipped_messages_match_the_masters_proto_files():
 
 def test_bridge_rules_without_a_master(bundle):
     """handle(): per-topic windows, the stale rule, rejections, and forgetting silent topics."""
-    bridge = UbiiBridge(bundle, TopicRoute("/a/*/in", "/a/*/out"), frame="unity", forget_after=0.0)
+    bridge = UbiiBridge(bundle, TopicRoute("/a/*/in", "/a/*/out"), frame="unity", forget_after=1e-6)
     rows = states(6, 3)
 
     def rec(topic, step, row):

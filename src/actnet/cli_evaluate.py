@@ -76,6 +76,8 @@ def _split_bundle(args: list[str]) -> tuple[Path, list[str]]:
     first = args[0]
     if _names_clips(first):
         return resolve_bundle(None), args
+    if first != "pretrained" and not Path(first).exists():
+        fail(ValueError(f"{first!r} is neither a clip (built-in, bundled, .bvh file or folder) nor a bundle folder"))
     if len(args) < 2:
         fail(ValueError(f"name at least one clip after the bundle {first}"))
     return resolve_bundle(first), args[1:]

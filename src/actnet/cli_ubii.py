@@ -24,7 +24,7 @@ def ubii_command(
     threads: Annotated[int, typer.Option(min=0, help="ONNX Runtime intra-op threads.")] = 1,
     timeout: Annotated[float, typer.Option(min=0.01, help="Seconds to wait for each of the master's service replies.")] = 3.0,
     liveness: Annotated[float, typer.Option(min=0.1, help="Seconds of silence after which the master is asked whether it still knows this client (it re-registers after a restart).")] = 2.0,
-    forget_after: Annotated[float, typer.Option(min=0.0, help="Forget an avatar (its window and last step) after its topic was silent this many seconds.")] = 5.0,
+    forget_after: Annotated[float, typer.Option(min=0.01, help="Forget an avatar (its window and last step) after its topic was silent this many seconds.")] = 5.0,
     verbose: Annotated[bool, typer.Option("--verbose", help="Log every new avatar and reconnect.")] = False,
 ) -> None:
     """Register with a Ubi master, subscribe to the input topic and answer every record
@@ -39,6 +39,7 @@ def ubii_command(
         bridge = UbiiBridge(bundle, TopicRoute(input_topic, output_topic), frame=frame, threads=threads, forget_after=forget_after)
         client = UbiiClient(master, name=name, timeout=timeout, liveness=liveness)
         client.register()
+        bridge.subscribe(client)
     except UbiiError as exc:
         fail(exc, code=1)
     except USER_ERRORS as exc:
@@ -49,6 +50,8 @@ def ubii_command(
     print(f"actnet ubii: {bridge.bundle.path} as client {client.id} of {client.host}:{client.service_port}: {input_topic} -> {output_topic}", flush=True)
     try:
         bridge.serve(client, should_stop=stop.is_set)
+    except UbiiError as exc:  # not a master restart (that is survived): report it, still deregister
+        console.print(f"[red]error:[/red] {exc}")
     finally:
         client.close(deregister=True)
     summary = bridge.summary() | {"reconnects": client.reconnects}

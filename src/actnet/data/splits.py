@@ -121,7 +121,31 @@ def split_dataset(
         raise ValueError("cannot split an empty dataset (0 rows)")
     if contiguous:
         return _split_contiguous(dataset, fr)
+    pinned = dataset.meta.get(PINNED_SPLIT_KEY)
+    if pinned is not None:
+        return _split_pinned(dataset, pinned, fr, seed)
     return _split_by_clip(dataset, fr, seed)
+
+
+#: Dataset meta key: ``{split: [clip group, ...]}``, a clip split fixed by whoever made the
+#: dataset (``actnet dagger`` keeps the first round's split, so rows added to the training
+#: clips cannot move another clip out of its split).
+PINNED_SPLIT_KEY = "clip_split"
+
+
+def _split_pinned(dataset: Dataset, pinned: dict, fr: tuple[float, float, float], seed: int) -> Splits:
+    where = {g: name for name in SPLIT_NAMES for g in pinned.get(name, [])}
+    groups = _groups(dataset)
+    missing = sorted(set(groups) - set(where))
+    if missing:
+        raise ValueError(f"the dataset pins its clip split ({PINNED_SPLIT_KEY!r}) but not for the clip group(s) {missing}")
+    b = dataset.boundaries
+    out: dict[str, list[Segment]] = {n: [] for n in SPLIT_NAMES}
+    for name, runs in groups.items():
+        out[where[name]] += [(int(b[i]), int(b[i + 1])) for i in runs]
+    clips = {n: sorted(g for g in groups if where[g] == n) for n in SPLIT_NAMES}
+    info = {"mode": "clip", "seed": int(seed), "fractions": list(fr), "clips": clips, "pinned": True}
+    return Splits(**{n: sorted(seg) for n, seg in out.items()}, info=info)
 
 
 def _check_fractions(fractions: Sequence[float]) -> tuple[float, float, float]:

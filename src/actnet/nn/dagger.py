@@ -8,20 +8,25 @@ a function of the state, so they are exact), appends those runs to the dataset a
 again. β halves from round to round by default.
 
 Only clips of the training split are rolled out, and their runs are named ``clip#<k>`` so
-they join their clip's group: the split of clips into train / test / performance is the same
-in every round, and held-out clips stay held out.
+they join their clip's group; the merged dataset pins round 0's clip split (dataset meta
+``clip_split``), so the split is the same in every round however many rows are added, and
+held-out clips stay held out. Rollouts use the base recording's settings (features, dt,
+mirroring, perturbations, dome).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import json
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable
 
 from ..data.recorder import RecordOptions, record
-from ..data.splits import group_key
+from ..data.splits import PINNED_SPLIT_KEY, group_key
 from ..data.store import concat_datasets, load_dataset, save_dataset
 from ..motion.clip import MotionClip
+from ..sim.dome import DomeOptions
+from ..sim.perturb import PerturbOptions
 from .config import TrainConfig
 from .experiment import RunOutput, train
 
@@ -52,16 +57,20 @@ def dagger(
     dataset ``data.parquet`` and run folder ``run/``)."""
     if rounds < 0:
         raise ValueError(f"rounds must be >= 0, got {rounds}")
+    if config.data["split"] != "clip":
+        raise ValueError("actnet dagger needs a split by clip ([data] split = \"clip\"): rolled-out rows must stay with their clip")
     out = Path(out_dir)
     data = load_dataset(dataset_path)
     run = train(config, dataset_path, out / "round0" / "run")
+    split = json.loads((run.folder / "summary.json").read_text())["splits"]["clips"]
+    data.meta[PINNED_SPLIT_KEY] = {k: list(v) for k, v in split.items()}
     done = [DaggerRound(0, 1.0, 0, len(data), run)]
     log(f"round 0: trained on {len(data)} rows -> {run.bundle}")
+    train_clips = _training_clips(split["train"], clips)
     for i in range(1, rounds + 1):
-        train_clips = _training_clips(run, clips)
         beta = expert_fraction * decay ** (i - 1)
-        options = RecordOptions(spec=data.spec, dt=data.dt, seed=i, driver=str(run.bundle), expert_fraction=beta)
-        renamed = [c.renamed(f"{c.name}#{ROUND_NAME_OFFSET + i}") for c in train_clips]
+        options = replace(_base_options(data), seed=i, driver=str(run.bundle), expert_fraction=beta)
+        renamed = [c.renamed(f"{group_key(c.name)}#{ROUND_NAME_OFFSET + i}") for c in train_clips]
         added = record(renamed, options)
         data = concat_datasets(data, added)
         path = save_dataset(data, out / f"round{i}" / "data.parquet")
@@ -71,11 +80,27 @@ def dagger(
     return done
 
 
-def _training_clips(run: RunOutput, clips: list[MotionClip]) -> list[MotionClip]:
-    import json
-
-    train_groups = set(json.loads((run.folder / "summary.json").read_text())["splits"]["clips"]["train"])
-    chosen = [c for c in clips if group_key(c.name) in train_groups]
+def _training_clips(train_groups: list[str], clips: list[MotionClip]) -> list[MotionClip]:
+    """The clips of the training split, each once."""
+    chosen, seen = [], set()
+    for c in clips:
+        key = group_key(c.name)
+        if key in train_groups and key not in seen:
+            chosen.append(c)
+            seen.add(key)
     if not chosen:
         raise ValueError(f"none of the clips {[c.name for c in clips]} is in the run's training split {sorted(train_groups)}")
     return chosen
+
+
+def _base_options(data) -> RecordOptions:
+    """The recording settings of the dataset's first recording (features, dt, mirroring,
+    perturbations, dome)."""
+    rec = data.meta.get("recorder", {})
+    perturb = PerturbOptions(**{k: v for k, v in rec["perturb"].items() if k != "seed"}) if rec.get("perturb") else None
+    dome = None
+    if rec.get("dome"):
+        d = dict(rec["dome"])
+        d["target_bones"] = tuple(d["target_bones"])
+        dome = DomeOptions(**{k: v for k, v in d.items() if k != "seed"})
+    return RecordOptions(spec=data.spec, dt=data.dt, mirror=bool(rec.get("mirror", True)), perturb=perturb, dome=dome)

@@ -94,6 +94,11 @@ class CompensatedController(Controller):
     def reset(self, num_steps: int) -> None:
         self.predictor.reset()
 
+    def applied(self, v: np.ndarray, w: np.ndarray) -> None:
+        """Another command than this controller's was applied this step (see
+        :class:`~actnet.sim.switching.SwitchingController`): predict with that one."""
+        self.predictor.replace_last(v, w)
+
     def command(self, obs: Observation, v_out: np.ndarray, w_out: np.ndarray) -> None:
         pos, quat, target_pos, target_quat, _ = self.predictor.predict(obs)
         k = self.gain / obs.dt

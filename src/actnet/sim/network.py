@@ -27,7 +27,7 @@ from .. import transforms as tf
 from .compensated import StatePredictor
 from .controllers import AnalyticController, Controller, Observation
 
-#: Commands the predictor remembers: the most observation latency it can bridge.
+#: Commands the predictor keeps at least (more when the latency is longer).
 MAX_LATENCY_STEPS = 32
 
 
@@ -85,7 +85,7 @@ class NetworkController(Controller):
             obs = self._predict(obs)
         self._command(obs, v_out, w_out)
         if self.predictor is not None:
-            self.predictor.sent(v_out, w_out, keep=MAX_LATENCY_STEPS)
+            self.predictor.sent(v_out, w_out, keep=max(MAX_LATENCY_STEPS, obs.step - obs.observed_step + 1))
 
     def _predict(self, obs: Observation) -> Observation:
         """The observation as it is predicted to be now (itself when nothing is in flight)."""

@@ -37,8 +37,8 @@ class SwitchingController(Controller):
         self.hold_s = float(hold_s)
         self.name = f"switching:{Path(bundle).name}"
         self._last_contact = -np.inf
-        self._v = np.zeros((16, 3))
-        self._w = np.zeros((16, 3))
+        self._v, self._w = np.zeros((16, 3)), np.zeros((16, 3))
+        self._fv, self._fw = np.zeros((16, 3)), np.zeros((16, 3))
         self.network_steps = 0
 
     def reset(self, num_steps: int) -> None:
@@ -51,9 +51,13 @@ class SwitchingController(Controller):
         if obs.contact:
             self._last_contact = obs.observed_step
         self.network.command(obs, self._v, self._w)
+        self.free.command(obs, self._fv, self._fw)
         if (obs.observed_step - self._last_contact) * obs.dt <= self.hold_s:
             v_out[:], w_out[:] = self._v, self._w
             self.network_steps += 1
         else:
-            self.free.command(obs, v_out, w_out)
-            self.network.applied(v_out, w_out)
+            v_out[:], w_out[:] = self._fv, self._fw
+        # Whichever was applied, both predict the present from the commands really sent.
+        for ctrl in (self.network, self.free):
+            if hasattr(ctrl, "applied"):
+                ctrl.applied(v_out, w_out)

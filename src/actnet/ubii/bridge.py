@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import logging
 import re
+from collections import deque
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -56,11 +57,20 @@ class TopicRoute:
         parts = [re.escape(p) for p in input_topic.split("*")]
         self.regexp = "^" + "([^/]+)".join(parts) + "$"
         self._match = re.compile(self.regexp).match
+        out_parts = [re.escape(p) for p in output_topic.split("*")]
+        self._is_output = re.compile("^" + "([^/]+)".join(out_parts) + "$").match
+        probe = output_topic.replace("*", "x")
+        if self._match(probe):
+            raise ValueError(f"--output-topic {output_topic!r} is itself an input topic of {input_topic!r}: the bridge would answer its own answers")
+
+    def is_output(self, topic: str) -> bool:
+        """Whether ``topic`` is one the bridge publishes on."""
+        return self._is_output(topic) is not None
 
     def output(self, topic: str) -> str | None:
         """The output topic answering ``topic``, or None if ``topic`` is not an input."""
         m = self._match(topic)
-        if m is None:
+        if m is None or self.is_output(topic):
             return None
         out = self.output_topic
         for segment in m.groups():
@@ -76,13 +86,13 @@ class BridgeStats:
     answered: int = 0  # velocity records published
     stale: int = 0  # steps not newer than the last answered on their topic
     rejected: dict = field(default_factory=dict)  # reason → count (wrong length, NaN/Inf, ...)
-    inference_ms: list = field(default_factory=list)
+    inference_ms: deque = field(default_factory=lambda: deque(maxlen=10_000))  # the last batches
 
     def reject(self, reason: str) -> None:
         self.rejected[reason] = self.rejected.get(reason, 0) + 1
 
     def summary(self) -> dict:
-        ms = np.asarray(self.inference_ms[-10_000:])
+        ms = np.asarray(self.inference_ms)
         p = (lambda q: round(float(np.percentile(ms, q)), 3)) if len(ms) else (lambda q: None)
         return {"records": self.records, "answered": self.answered, "stale": self.stale, "rejected": dict(self.rejected),
                 "avatars": None, "inference_p50_ms": p(50), "inference_p99_ms": p(99)}  # fmt: skip
@@ -118,6 +128,8 @@ class UbiiBridge:
         self.route = route
         self.seq = self.bundle.seq_length
         self.width = self.bundle.spec.num_features
+        if not forget_after > 0:
+            raise ValueError(f"forget_after must be > 0 seconds, got {forget_after}")
         self.forget_after = forget_after
         self.avatars: dict[str, _Avatar] = {}
         self.stats = BridgeStats()
@@ -193,13 +205,16 @@ class UbiiBridge:
         out["avatars"] = len(self.avatars)
         return out
 
-    def serve(self, client: UbiiClient, should_stop=lambda: False, poll: float = 0.05) -> None:
-        """Subscribe ``client`` (registered) to the input topic(s) and answer until
-        ``should_stop()`` is true; survives master restarts (:meth:`UbiiClient.keepalive`)."""
+    def subscribe(self, client: UbiiClient) -> None:
+        """Subscribe ``client`` (registered) to the input topic(s)."""
         if self.route.wildcard:
             client.subscribe(regexps=[self.route.regexp])
         else:
             client.subscribe(topics=[self.route.input_topic])
+
+    def serve(self, client: UbiiClient, should_stop=lambda: False, poll: float = 0.05) -> None:
+        """Answer until ``should_stop()`` is true (``client`` registered and subscribed, see
+        :meth:`subscribe`); survives master restarts (:meth:`UbiiClient.keepalive`)."""
         while not should_stop():
             if not client.keepalive():
                 time.sleep(poll)

@@ -89,6 +89,8 @@ class UbiiClient:
         self._monitor: zmq.Socket | None = None
         self._heard = time.monotonic()
         self._dropped = False
+        self._resubscribe = False  # registered, but the subscriptions are not (yet) renewed
+        self._next_probe = 0.0
 
     # -- services ----------------------------------------------------------------------------
 
@@ -104,7 +106,10 @@ class UbiiClient:
             if not sock.poll(int(self.timeout * 1000)):
                 raise UbiiError(f"no reply to {request.topic} from {self.host}:{self.service_port} within {self.timeout} s")
             reply = M.ServiceReply()
-            reply.ParseFromString(sock.recv())
+            try:
+                reply.ParseFromString(sock.recv())
+            except Exception as exc:  # noqa: BLE001 - protobuf's DecodeError
+                raise UbiiError(f"{request.topic}: the reply is not a ServiceReply ({exc})") from None
         finally:
             sock.close()
         if reply.WhichOneof("type") == "error":
@@ -117,7 +122,10 @@ class UbiiClient:
         config = self.call(M.ServiceRequest(topic=M.SERVER_CONFIG))
         if config.WhichOneof("type") != "server":
             raise UbiiError(f"{M.SERVER_CONFIG}: expected a server, got {config.WhichOneof('type')}")
-        topic_port = int(config.server.port_topic_data_zmq)
+        try:
+            topic_port = int(config.server.port_topic_data_zmq)
+        except ValueError:
+            raise UbiiError(f"{M.SERVER_CONFIG}: topic-data port {config.server.port_topic_data_zmq!r} is not a number") from None
         request = M.ServiceRequest(topic=M.CLIENT_REGISTRATION)
         request.client.name = self.name
         if self.id is not None:
@@ -129,8 +137,10 @@ class UbiiClient:
             self._connect_dealer(reply.client.id, topic_port)
         self.id = reply.client.id
         self._heard = time.monotonic()
-        if self.topics or self.regexps:
+        self._resubscribe = bool(self.topics or self.regexps)
+        if self._resubscribe:
             self._subscribe(self.topics, self.regexps)
+            self._resubscribe = False
         return self.id
 
     def subscribe(self, topics: list[str] = (), regexps: list[str] = ()) -> None:
@@ -241,19 +251,28 @@ class UbiiClient:
         return Record(rec.topic, np.asarray(rec.float_list.elements, dtype=np.float32))
 
     def keepalive(self) -> bool:
-        """Make sure the master still knows this client; call it often (it is cheap).
+        """Make sure the master still knows this client and its subscriptions; call it often
+        (it is cheap).
 
         After ``liveness`` seconds without a message from the master, or at once when the
         topic-data connection dropped, it asks the master (an empty subscription request,
         which fails for a client the master does not know). A master that restarted gets a
         new registration under the same id and the subscriptions again. Returns False while
-        the master does not answer (it tries again after ``liveness`` seconds)."""
-        if not self._dropped and time.monotonic() - self._heard <= self.liveness:
+        that does not succeed; it tries again ``liveness`` seconds later."""
+        now = time.monotonic()
+        due = self._dropped or self._resubscribe or now - self._heard > self.liveness
+        if not due:
             return True
-        self._heard = time.monotonic()
+        if now < self._next_probe:
+            return False
+        self._next_probe = now + self.liveness  # back off while the master does not answer
         try:
-            self._subscribe([], [])
-            self._dropped = False
+            if self._resubscribe:
+                self._subscribe(self.topics, self.regexps)
+            else:
+                self._subscribe([], [])
+            self._dropped = self._resubscribe = False
+            self._heard = time.monotonic()
             return True
         except UbiiError as exc:
             if "no client registered" not in str(exc):

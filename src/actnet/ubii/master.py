@@ -49,7 +49,9 @@ class MasterProcess:
         if not self.node.is_file() or not backend.is_dir():
             raise FileNotFoundError(f"{self.folder}: the Ubi master is not installed (run `make ubii-master`)")
         self.ports = ports if ports is not None else free_ports(4)
-        self.log_path = Path(tempfile.mkstemp(prefix="ubii-master-", suffix=".log")[1])
+        fd, log_path = tempfile.mkstemp(prefix="ubii-master-", suffix=".log")
+        os.close(fd)
+        self.log_path = Path(log_path)
         self.proc: subprocess.Popen | None = None
 
     @property

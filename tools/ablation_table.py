@@ -1,0 +1,56 @@
+"""Summarise tools/ablation.sh's evaluations into the markdown table of docs/RESULTS.md.
+
+    .venv/bin/python tools/ablation_table.py out/ablation
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+VARIANTS = [
+    ("thesis", "thesis features (per-axis Unity Euler deltas)"),
+    ("plain", "rotvec features"),
+    ("heading", "rotvec, heading frame"),
+    ("perturb", "rotvec, perturbed recordings"),
+    ("dagger", "rotvec, perturbed + DAgger (2 rounds)"),
+]
+
+
+def rows(path: Path) -> list[dict]:
+    return [json.loads(line) for line in path.read_text().splitlines() if line.startswith("{")]
+
+
+def broken(runs: list[dict], who: str = "network") -> str:
+    return f"{sum(r[who]['broken'] for r in runs)} / {len(runs)}"
+
+
+def main(folder: str) -> None:
+    out = Path(folder)
+    print("| training | latency 0: broken | median pos err mm | largest gap cm | latency 2: broken (no predictor) | broken (predictor) | median ratio to compensated | dome: broken (network / switching) | longest recovery s | unrecovered hits |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    ref = None
+    for key, label in VARIANTS:
+        files = {k: out / f"eval_{key}_{k}.jsonl" for k in ("latency0", "latency2", "latency2_nopredict", "dome")}
+        if not all(f.is_file() for f in files.values()):
+            print(f"| {label} | (not run) |||||||||")
+            continue
+        l0, l2, l2n, dome = (rows(files[k]) for k in ("latency0", "latency2", "latency2_nopredict", "dome"))
+        ref = ref or (l2, dome)
+        pos = np.median([r["network"]["pos_err_mean_m"] for r in l0]) * 1e3
+        gap = max(r["network"]["gap_max_m"] for r in l0) * 100
+        ratios = [r["ratio_network_to_compensated"]["pos_err_mean_m"] for r in l2 if r["ratio_network_to_compensated"]["pos_err_mean_m"] is not None]
+        rec = [r["network"]["recovery_max_s"] for r in dome if r["network"]["recovery_max_s"] is not None]
+        unrec = sum(r["network"]["unrecovered_hits"] for r in dome)
+        print(f"| {label} | {broken(l0)} | {pos:.2f} | {gap:.1f} | {broken(l2n)} | {broken(l2)} | {np.median(ratios):.3f} | {broken(dome)} / {broken(dome, 'switching')} | {max(rec) if rec else float('nan'):.2f} | {unrec} |")
+    if ref:
+        l2, dome = ref
+        rec = [r["compensated"]["recovery_max_s"] for r in dome if r["compensated"]["recovery_max_s"] is not None]
+        print(f"| *reference: compensated analytic* | 0 / {len(l2)} | 0 | 0 | | {broken(l2, 'compensated')} | 1 | {broken(dome, 'compensated')} | {max(rec) if rec else float('nan'):.2f} | {sum(r['compensated']['unrecovered_hits'] for r in dome)} |")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1] if len(sys.argv) > 1 else "out/ablation")
