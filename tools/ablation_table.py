@@ -28,9 +28,15 @@ def broken(runs: list[dict], who: str = "network") -> str:
     return f"{sum(r[who]['broken'] for r in runs)} / {len(runs)}"
 
 
+def recovery(runs: list[dict], who: str) -> tuple[str, int]:
+    """(longest recovery s, unrecovered hits) of controller ``who`` over the runs."""
+    rec = [r[who]["recovery_max_s"] for r in runs if r[who]["recovery_max_s"] is not None]
+    return (f"{max(rec):.2f}" if rec else "–"), sum(r[who]["unrecovered_hits"] for r in runs)
+
+
 def main(folder: str) -> None:
     out = Path(folder)
-    print("| training | latency 0: broken | median pos err mm | largest gap cm | latency 2: broken (no predictor) | broken (predictor) | median ratio to compensated | dome: broken (network / switching) | longest recovery s | unrecovered hits |")
+    print("| training | latency 0: broken | median pos err mm | largest gap cm | latency 2: broken (no predictor) | broken (predictor) | median ratio to compensated | dome: broken network / switching | longest recovery s network / switching | unrecovered hits network / switching |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     ref = None
     for key, label in VARIANTS:
@@ -43,13 +49,14 @@ def main(folder: str) -> None:
         pos = np.median([r["network"]["pos_err_mean_m"] for r in l0]) * 1e3
         gap = max(r["network"]["gap_max_m"] for r in l0) * 100
         ratios = [r["ratio_network_to_compensated"]["pos_err_mean_m"] for r in l2 if r["ratio_network_to_compensated"]["pos_err_mean_m"] is not None]
-        rec = [r["network"]["recovery_max_s"] for r in dome if r["network"]["recovery_max_s"] is not None]
-        unrec = sum(r["network"]["unrecovered_hits"] for r in dome)
-        print(f"| {label} | {broken(l0)} | {pos:.2f} | {gap:.1f} | {broken(l2n)} | {broken(l2)} | {np.median(ratios):.3f} | {broken(dome)} / {broken(dome, 'switching')} | {max(rec) if rec else float('nan'):.2f} | {unrec} |")
+        (rn, un), (rs, us) = recovery(dome, "network"), recovery(dome, "switching")
+        print(f"| {label} | {broken(l0)} | {pos:.2f} | {gap:.1f} | {broken(l2n)} | {broken(l2)} | {np.median(ratios):.3f} | "
+              f"{broken(dome).split()[0]} / {broken(dome, 'switching')} | {rn} / {rs} | {un} / {us} |")  # fmt: skip
     if ref:
         l2, dome = ref
-        rec = [r["compensated"]["recovery_max_s"] for r in dome if r["compensated"]["recovery_max_s"] is not None]
-        print(f"| *reference: compensated analytic* | 0 / {len(l2)} | 0 | 0 | | {broken(l2, 'compensated')} | 1 | {broken(dome, 'compensated')} | {max(rec) if rec else float('nan'):.2f} | {sum(r['compensated']['unrecovered_hits'] for r in dome)} |")
+        rc, uc = recovery(dome, "compensated")
+        hits = sum(r["compensated"]["hits"] for r in dome)
+        print(f"| *reference: compensated analytic* | 0 / {len(l2)} | 0 | 0 | | {broken(l2, 'compensated')} | 1 | {broken(dome, 'compensated')} | {rc} | {uc} (of {hits} hits) |")
 
 
 if __name__ == "__main__":
