@@ -295,7 +295,7 @@ def test_fuzz_then_well_formed_clients_are_answered_correctly(server, runner):
     rng = np.random.default_rng(6)
     good = [P.encode_state(1, 3, np.zeros(96)), P.encode_hello({"protocol": 1}), P.encode_reset(1),
             P.encode_states([(0, 1, np.ones(96)), (2, 2, np.ones(96))]), P.encode_action(0, 0, np.zeros(96))]  # fmt: skip
-    sent = 0
+    sent = reconnects = 0
     ws = raw(server, {"protocol": 1})
     for i in range(3000):
         kind = i % 4
@@ -317,6 +317,7 @@ def test_fuzz_then_well_formed_clients_are_answered_correctly(server, runner):
             sent += 1
         except ConnectionClosed:
             ws = raw(server, {"protocol": 1})  # a fatal error closed it: reconnect and go on
+            reconnects += 1
         try:  # drain replies (the fuzzer must not stall) and notice a close
             while True:
                 ws.recv(timeout=0 if i % 20 else 0.01)
@@ -324,11 +325,14 @@ def test_fuzz_then_well_formed_clients_are_answered_correctly(server, runner):
             pass
         except ConnectionClosed:
             ws = raw(server, {"protocol": 1})
+            reconnects += 1
     ws.close()
     assert sent > 2000
     wait_for(lambda: server.stats()["connections"] == 0)
     stats = server.stats()
-    assert stats["sessions"] == 0 and stats["errors_total"] > 200  # most fuzz frames are fatal: the rest go to closing connections
+    # Every close was a fatal error the server counted (frames sent after one went to a
+    # closing connection; how many depends on timing, so only the lower bound is checked).
+    assert stats["sessions"] == 0 and stats["errors_total"] >= reconnects >= 20, (stats["errors_total"], reconnects)
     # Afterwards: well-formed clients get exactly the in-process answers.
     r = rows(rng, 4)
     with Client(server.url) as a, Client(server.url, frame="unity") as b:

@@ -168,3 +168,14 @@ def test_bad_trial_options_fail_before_training(tmp_path):
             TrainConfig(fixed=fixed).validate()
     with pytest.raises(ValueError, match="device"):
         train(TrainConfig(), tmp_path / "none.parquet", tmp_path / "out", device="gpu")
+
+
+def test_training_on_every_clip(dataset_path, tmp_path):
+    """fractions [1, 0, 0]: no held-out clips; test and performance fall back to the training
+    split (a model to ship, not to measure)."""
+    cfg = tiny(seq_length=2, rnn_units=[8])
+    cfg.data = {**cfg.data, "fractions": [1.0, 0.0, 0.0]}
+    run = train(cfg, dataset_path, tmp_path / "run", device="cpu")
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["rows"]["test"] == summary["rows"]["performance"] == 0
+    assert len(summary["splits"]["clips"]["train"]) == 6 and np.isfinite(run.best.best_loss)

@@ -5,7 +5,7 @@
 # and the built-in walk and dance; plain and mirrored) at no latency, at 2 steps of latency
 # (with and without the network controller's predictor) and under the collider dome.
 #
-#   bash tools/ablation.sh            # about 15 minutes on 2 cores; writes out/ablation/
+#   bash tools/ablation.sh            # about 6 minutes on 2 cores; writes out/ablation/
 #   .venv/bin/python tools/ablation_table.py out/ablation
 set -euo pipefail
 cd "$(dirname "$0")/.."

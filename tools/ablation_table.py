@@ -36,7 +36,7 @@ def recovery(runs: list[dict], who: str) -> tuple[str, int]:
 
 def main(folder: str) -> None:
     out = Path(folder)
-    print("| training | latency 0: broken | median pos err mm | largest gap cm | latency 2: broken (no predictor) | broken (predictor) | median ratio to compensated | dome: broken network / switching | longest recovery s network / switching | unrecovered hits network / switching |")
+    print("| training | latency 0: broken | median pos err mm | largest gap cm | latency 2: broken (no predictor) | broken (predictor) | median ratio to compensated | dome: broken network / switching (of 10) | longest recovery s network / switching | unrecovered hits network / switching |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     ref = None
     for key, label in VARIANTS:
@@ -51,12 +51,12 @@ def main(folder: str) -> None:
         ratios = [r["ratio_network_to_compensated"]["pos_err_mean_m"] for r in l2 if r["ratio_network_to_compensated"]["pos_err_mean_m"] is not None]
         (rn, un), (rs, us) = recovery(dome, "network"), recovery(dome, "switching")
         print(f"| {label} | {broken(l0)} | {pos:.2f} | {gap:.1f} | {broken(l2n)} | {broken(l2)} | {np.median(ratios):.3f} | "
-              f"{broken(dome).split()[0]} / {broken(dome, 'switching')} | {rn} / {rs} | {un} / {us} |")  # fmt: skip
+              f"{broken(dome).split()[0]} / {broken(dome, 'switching').split()[0]} | {rn} / {rs} | {un} / {us} |")  # fmt: skip
     if ref:
         l2, dome = ref
         rc, uc = recovery(dome, "compensated")
         hits = sum(r["compensated"]["hits"] for r in dome)
-        print(f"| *reference: compensated analytic* | 0 / {len(l2)} | 0 | 0 | | {broken(l2, 'compensated')} | 1 | {broken(dome, 'compensated')} | {rc} | {uc} (of {hits} hits) |")
+        print(f"| *reference: compensated analytic* | 0 / {len(l2)} | 0 | 0 | | {broken(l2, 'compensated')} | 1 | {broken(dome, 'compensated').split()[0]} | {rc} | {uc} (of {hits} hits) |")
 
 
 if __name__ == "__main__":

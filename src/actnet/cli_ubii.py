@@ -7,7 +7,7 @@ import logging
 import signal
 import threading
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Optional
 
 import typer
 
@@ -15,11 +15,11 @@ from .cli_common import USER_ERRORS, console, fail
 
 
 def ubii_command(
-    bundle: Annotated[Path, typer.Argument(help="Model bundle folder.", show_default=False)],
+    bundle: Annotated[Optional[Path], typer.Argument(help="Model bundle folder (default: the pretrained bundle).", show_default=False)] = None,
     master: Annotated[str, typer.Option(help="The master's service endpoint, HOST[:PORT] (ZeroMQ; port 8101 unless given).")] = "127.0.0.1:8101",
     input_topic: Annotated[str, typer.Option(help="Topic of \\[time step, features] float lists; '*' matches one path segment (one avatar each).")] = "/actnet/state",
     output_topic: Annotated[str, typer.Option(help="Topic the \\[time step, velocities] answers go to ('*' as in --input-topic).")] = "/actnet/action",
-    frame: Annotated[str, typer.Option(help="'unity' (the thesis's client: Unity axes, Euler-degree features) or 'world' (actnet's frame).")] = "unity",
+    frame: Annotated[str, typer.Option(help="'unity' (the thesis's client: Unity axes; the bundle's features, Euler degrees for a thesis bundle, rotation vectors for a rotvec one) or 'world' (actnet's frame).")] = "unity",
     name: Annotated[str, typer.Option(help="Client name shown by the master.")] = "actnet",
     threads: Annotated[int, typer.Option(min=0, help="ONNX Runtime intra-op threads.")] = 1,
     timeout: Annotated[float, typer.Option(min=0.01, help="Seconds to wait for each of the master's service replies.")] = 3.0,
@@ -31,12 +31,13 @@ def ubii_command(
     \\[time step, features] newer than the last answered on its topic with \\[time step,
     velocities] on the output topic. Re-registers when the master restarts; deregisters on
     Ctrl-C or SIGTERM and prints its counts."""
+    from .nn.bundle import resolve_bundle
     from .ubii.bridge import TopicRoute, UbiiBridge
     from .ubii.client import UbiiClient, UbiiError
 
     logging.basicConfig(level=logging.INFO if verbose else logging.WARNING, format="actnet ubii: %(message)s")
     try:
-        bridge = UbiiBridge(bundle, TopicRoute(input_topic, output_topic), frame=frame, threads=threads, forget_after=forget_after)
+        bridge = UbiiBridge(resolve_bundle(bundle), TopicRoute(input_topic, output_topic), frame=frame, threads=threads, forget_after=forget_after)
         client = UbiiClient(master, name=name, timeout=timeout, liveness=liveness)
         client.register()
         bridge.subscribe(client)

@@ -114,11 +114,17 @@ def pick_device(name: str = "auto") -> torch.device:
 
 
 def samplers(params: dict, data: PreparedData, x_scaler: Scaler, y_scaler: Scaler) -> dict[str, WindowSampler]:
-    """Window samplers over the scaled train / test / performance splits."""
+    """Window samplers over the scaled train / test / performance splits. A split with a
+    fraction of 0 falls back to the one before it (performance → test → train): with
+    ``fractions = [1, 0, 0]`` every clip is trained on and the checkpoint is chosen by the
+    training loss (for a model meant to ship, not to be measured)."""
     X = x_scaler.transform(data.dataset.X)
     y = y_scaler.transform(data.dataset.y)
     seq, thesis = int(params["seq_length"]), bool(params["thesis_window"])
-    return {name: WindowSampler.from_segments(X, y, data.segments(name), seq, thesis) for name in ("train", "test", "performance")}
+    segs = {name: data.segments(name) for name in ("train", "test", "performance")}
+    segs["test"] = segs["test"] or segs["train"]
+    segs["performance"] = segs["performance"] or segs["test"]
+    return {name: WindowSampler.from_segments(X, y, seg, seq, thesis) for name, seg in segs.items()}
 
 
 def run_trial(trial: int, params: dict, data: PreparedData, device: torch.device | None = None, progress: Callable[[int, float, float], None] | None = None) -> TrialResult:

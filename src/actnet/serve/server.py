@@ -368,7 +368,12 @@ class InferenceServer:
             while self._pending:
                 batch = self._pending[: self.options.max_batch]
                 del self._pending[: len(batch)]
-                await self._run_batch(loop, batch)
+                live = [b for b in batch if not b[0].closed]  # a client that left costs no inference
+                for b in batch:
+                    if b[0].closed:
+                        b[0].pending -= 1
+                if live:
+                    await self._run_batch(loop, live)
 
     async def _run_batch(self, loop, batch: list) -> None:
         x = np.stack([b[3] for b in batch])
