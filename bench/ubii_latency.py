@@ -76,7 +76,7 @@ def drive_ubii(master: MasterProcess, avatars: int, seconds: float, width: int) 
         for i in range(avatars):
             if k >= warm:
                 sent[(f"/bench/{avatars}-{i}/action", k)] = time.perf_counter()
-            unity.publish(f"/bench/{avatars}-{i}/state", np.concatenate([[k], row]))
+            unity.publish(f"/bench/{avatars}-{i}/state", np.concatenate([[k], row]).astype(np.float32))  # a float_list, as Unity sends
     deadline = time.perf_counter() + 2.0
     while sent and time.perf_counter() < deadline:
         take(0.05)

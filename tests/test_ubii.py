@@ -115,9 +115,14 @@ def bridge_cli(master, bundle):
         proc.wait(10)
 
 
+def msg(step, row) -> np.ndarray:
+    """A float_list record ``[step, features]`` (what Unity's float[] becomes)."""
+    return np.concatenate([[step], row]).astype(np.float32)
+
+
 def publish_and_collect(unity: Unity, topic: str, rows: np.ndarray, first_step: int = 0) -> list[Record]:
     for i, row in enumerate(rows):
-        unity.client.publish(topic, np.concatenate([[first_step + i], row]))
+        unity.client.publish(topic, msg(first_step + i, row))
         time.sleep(0.002)
     return unity.collect(len(rows))
 
@@ -128,8 +133,8 @@ def test_answers_match_in_process_inference_per_avatar(bridge_cli, bundle, maste
     try:
         a, b = states(1, 12), states(2, 12)
         for i in range(12):  # two avatars interleaved, each with its own window
-            unity.client.publish("/avatar/a/state", np.concatenate([[i], a[i]]))
-            unity.client.publish("/avatar/b/state", np.concatenate([[i], b[i]]))
+            unity.client.publish("/avatar/a/state", msg(i, a[i]))
+            unity.client.publish("/avatar/b/state", msg(i, b[i]))
             time.sleep(0.002)
         got = unity.collect(24)
     finally:
@@ -149,12 +154,12 @@ def test_stale_and_bad_records_are_not_answered(bridge_cli, master):
         rows = states(3, 4)
         topic = "/avatar/c/state"
         for step, row in ((10, rows[0]), (10, rows[1]), (7, rows[2])):  # a repeat and an older step
-            unity.client.publish(topic, np.concatenate([[step], row]))
+            unity.client.publish(topic, msg(step, row))
         unity.client.publish(topic, np.ones(50, np.float32))  # wrong length
-        bad = np.concatenate([[20], rows[3]])
+        bad = msg(20, rows[3])
         bad[5] = np.nan
         unity.client.publish(topic, bad)
-        unity.client.publish(topic, np.concatenate([[11], rows[3]]))
+        unity.client.publish(topic, msg(11, rows[3]))
         got = unity.collect(2, timeout=5.0) + unity.collect(1, timeout=1.0)
     finally:
         unity.close()
@@ -178,7 +183,7 @@ def test_master_restart_is_survived_and_exit_deregisters(bridge_cli, bundle, mas
         step = 5
         while not got and time.monotonic() < deadline:  # Unity re-registers too and keeps sending
             unity.client.keepalive()
-            unity.client.publish("/avatar/d/state", np.concatenate([[step], rows[step % 20]]))
+            unity.client.publish("/avatar/d/state", msg(step, rows[step % 20]))
             got = unity.client.receive(0.2)
             step += 1
         assert got, "no answer after the master restarted:\n" + master.log_tail()
@@ -218,6 +223,30 @@ def test_in_thread_bridge_plain_topic_and_world_frame(master, bundle):
     want = runner.predict(np.stack([hist.push(r).copy() for r in rows]))
     np.testing.assert_allclose(np.stack([r.values[1:] for r in got]), want, rtol=1e-5, atol=1e-5)
     assert bridge.summary()["avatars"] == 1 and bridge.summary()["answered"] == 6
+    assert all(r.values.dtype == np.float32 for r in got)
+
+
+def test_a_double_list_is_answered_with_a_double_list(master, bundle):
+    bridge = UbiiBridge(bundle, TopicRoute("/d/in", "/d/out"), frame="world")
+    client = UbiiClient(master.address, name="bridge-double")
+    client.register()
+    bridge.subscribe(client)
+    stop = threading.Event()
+    thread = threading.Thread(target=bridge.serve, args=(client,), kwargs={"should_stop": stop.is_set}, daemon=True)
+    thread.start()
+    unity = Unity(master, "/d/out")
+    try:
+        row = states(7, 1)[0].astype(np.float64)
+        unity.client.publish("/d/in", np.concatenate([[2**30 + 1], row]))  # beyond float32's exact integers
+        got = unity.collect(1)
+    finally:
+        unity.close()
+        stop.set()
+        thread.join(5)
+        client.close()
+    assert len(got) == 1 and got[0].values.dtype == np.float64 and got[0].values[0] == 2**30 + 1
+    want = OnnxRunner(bundle).predict(History(bundle.seq_length, 96).push(row.astype(np.float32))[None].copy())[0]
+    np.testing.assert_allclose(got[0].values[1:], want, rtol=1e-5, atol=1e-6)
 
 
 def test_unreachable_master_is_a_clear_error(bundle):

@@ -4,9 +4,10 @@ The thesis's Unity client published each physics step's features on a Ubi topic 
 network's velocities from another (its ``TensorflowEvaluateService``). The bridge does that
 with a bundle:
 
-- in: a ``TopicDataRecord`` on an input topic whose ``float_list`` is ``[time step, F
-  features]`` (F = the bundle's features per step, 96 for 16 bones);
-- out: ``[time step, 6·bones velocities]`` on the matching output topic (m/s, rad/s);
+- in: a ``TopicDataRecord`` on an input topic whose ``float_list`` (or ``double_list``) is
+  ``[time step, F features]`` (F = the bundle's features per step, 96 for 16 bones);
+- out: ``[time step, 6·bones velocities]`` on the matching output topic (m/s, rad/s), in the
+  same list type;
 - it answers only steps newer than the last one it answered on that topic (older or repeated
   steps are counted as stale and dropped), and keeps one input window per input topic; a
   topic silent for ``forget_after`` seconds is forgotten (a new session may count from 0).
@@ -141,7 +142,7 @@ class UbiiBridge:
         Records of other topics are ignored; bad ones are counted in ``stats.rejected`` and
         logged, never raised: one client's bad input does not stop the others."""
         self._forget_silent()
-        batch: list[tuple[_Avatar, float, np.ndarray]] = []
+        batch: list[tuple[_Avatar, float, np.ndarray, np.dtype]] = []
         for rec in records:
             avatar = self._avatar(rec.topic)
             if avatar is None:
@@ -155,7 +156,7 @@ class UbiiBridge:
                 self.stats.stale += 1
                 continue
             avatar.last_step = step
-            batch.append((avatar, step, avatar.history.push(self.converter.features_in(row)).copy()))
+            batch.append((avatar, step, avatar.history.push(self.converter.features_in(row)).copy(), rec.values.dtype))
         if not batch:
             return []
         t0 = time.perf_counter()
@@ -163,7 +164,8 @@ class UbiiBridge:
         self.stats.inference_ms.append((time.perf_counter() - t0) * 1e3)
         y = self.converter.velocities_out(y)
         self.stats.answered += len(batch)
-        return [(avatar.output, np.concatenate([[step], y[i]]).astype(np.float32)) for i, (avatar, step, _) in enumerate(batch)]
+        # Answered in the list type asked in (float_list → float32, double_list → float64).
+        return [(avatar.output, np.concatenate([[step], y[i]]).astype(dtype)) for i, (avatar, step, _, dtype) in enumerate(batch)]
 
     def _forget_silent(self) -> None:
         now = time.monotonic()

@@ -44,7 +44,8 @@ class UbiiError(RuntimeError):
 
 @dataclass(frozen=True)
 class Record:
-    """One topic-data record of a float-list topic: ``topic`` and ``values`` ``(N,)`` float32."""
+    """One topic-data record of a number-list topic: ``topic`` and ``values`` ``(N,)``,
+    float32 for a ``float_list``, float64 for a ``double_list``."""
 
     topic: str
     values: np.ndarray
@@ -193,11 +194,16 @@ class UbiiClient:
         return self.id
 
     def publish(self, topic: str, values) -> None:
-        """Publish a float list on ``topic``."""
+        """Publish ``values`` on ``topic``: a ``double_list`` for a float64 array, else a
+        ``float_list``."""
         self._require_id()
         data = M.TopicData()
         data.topic_data_record.topic = topic
-        data.topic_data_record.float_list.elements.extend(np.asarray(values, dtype=np.float32).tolist())
+        values = np.asarray(values)
+        if values.dtype == np.float64:
+            data.topic_data_record.double_list.elements.extend(values.tolist())
+        else:
+            data.topic_data_record.float_list.elements.extend(values.astype(np.float32).tolist())
         self._dealer.send(data.SerializeToString(), copy=False)
 
     def publish_many(self, records: list[tuple[str, np.ndarray]]) -> None:
@@ -207,7 +213,7 @@ class UbiiClient:
     def receive(self, timeout: float) -> list[Record]:
         """Records that arrive within ``timeout`` seconds (returns as soon as any are there).
 
-        Answers PINGs, skips records that are not float lists (logged), and notes a dropped
+        Answers PINGs, skips records that are not float or double lists (logged), and notes a dropped
         connection for :meth:`keepalive`."""
         self._require_id()
         poller = zmq.Poller()
@@ -245,10 +251,13 @@ class UbiiClient:
         if kind != "topic_data_record":
             return None
         rec = data.topic_data_record
-        if rec.WhichOneof("type") != "float_list":
-            log.warning("%s: a %s record was skipped (expected float_list)", rec.topic, rec.WhichOneof("type"))
-            return None
-        return Record(rec.topic, np.asarray(rec.float_list.elements, dtype=np.float32))
+        kind = rec.WhichOneof("type")
+        if kind == "float_list":
+            return Record(rec.topic, np.asarray(rec.float_list.elements, dtype=np.float32))
+        if kind == "double_list":
+            return Record(rec.topic, np.asarray(rec.double_list.elements, dtype=np.float64))
+        log.warning("%s: a %s record was skipped (expected float_list or double_list)", rec.topic, kind)
+        return None
 
     def keepalive(self) -> bool:
         """Make sure the master still knows this client and its subscriptions; call it often
