@@ -6,6 +6,7 @@ come back against the bundle's in-process output for the same input windows."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -200,24 +201,32 @@ def test_master_restart_is_survived_and_exit_deregisters(bridge_cli, bundle, mas
     assert '"reconnects": 1' in proc.stderr.read()
 
 
-def test_in_thread_bridge_plain_topic_and_world_frame(master, bundle):
-    """The library path: one fixed topic pair, actnet's own frame."""
-    bridge = UbiiBridge(bundle, TopicRoute("/t/in", "/t/out"), frame="world")
-    client = UbiiClient(master.address, name="bridge-thread")
+@contextlib.contextmanager
+def bridge_thread(master, bundle, input_topic: str, output_topic: str):
+    """A world-frame bridge serving one topic pair in a thread (the library path), and the
+    Unity side subscribed to its answers."""
+    bridge = UbiiBridge(bundle, TopicRoute(input_topic, output_topic), frame="world")
+    client = UbiiClient(master.address, name=f"bridge{input_topic}")
     client.register()
     bridge.subscribe(client)
     stop = threading.Event()
     thread = threading.Thread(target=bridge.serve, args=(client,), kwargs={"should_stop": stop.is_set}, daemon=True)
     thread.start()
-    unity = Unity(master, "/t/out")
+    unity = Unity(master, output_topic)
     try:
-        rows = states(5, 6)
-        got = publish_and_collect(unity, "/t/in", rows)
+        yield bridge, unity
     finally:
         unity.close()
         stop.set()
         thread.join(5)
         client.close()
+
+
+def test_in_thread_bridge_plain_topic_and_world_frame(master, bundle):
+    """The library path: one fixed topic pair, actnet's own frame."""
+    rows = states(5, 6)
+    with bridge_thread(master, bundle, "/t/in", "/t/out") as (bridge, unity):
+        got = publish_and_collect(unity, "/t/in", rows)
     runner = OnnxRunner(bundle)
     hist = History(bundle.seq_length, bundle.spec.num_features)
     want = runner.predict(np.stack([hist.push(r).copy() for r in rows]))
@@ -227,23 +236,10 @@ def test_in_thread_bridge_plain_topic_and_world_frame(master, bundle):
 
 
 def test_a_double_list_is_answered_with_a_double_list(master, bundle):
-    bridge = UbiiBridge(bundle, TopicRoute("/d/in", "/d/out"), frame="world")
-    client = UbiiClient(master.address, name="bridge-double")
-    client.register()
-    bridge.subscribe(client)
-    stop = threading.Event()
-    thread = threading.Thread(target=bridge.serve, args=(client,), kwargs={"should_stop": stop.is_set}, daemon=True)
-    thread.start()
-    unity = Unity(master, "/d/out")
-    try:
-        row = states(7, 1)[0].astype(np.float64)
+    row = states(7, 1)[0].astype(np.float64)
+    with bridge_thread(master, bundle, "/d/in", "/d/out") as (_, unity):
         unity.client.publish("/d/in", np.concatenate([[2**30 + 1], row]))  # beyond float32's exact integers
         got = unity.collect(1)
-    finally:
-        unity.close()
-        stop.set()
-        thread.join(5)
-        client.close()
     assert len(got) == 1 and got[0].values.dtype == np.float64 and got[0].values[0] == 2**30 + 1
     want = OnnxRunner(bundle).predict(History(bundle.seq_length, 96).push(row.astype(np.float32))[None].copy())[0]
     np.testing.assert_allclose(got[0].values[1:], want, rtol=1e-5, atol=1e-6)

@@ -57,7 +57,8 @@ def demo_command(
     out.print(f"4. bundle {run.bundle}: ONNX Runtime matches PyTorch (max relative difference {report['max_rel_diff']:.1e}), opset {report['opset']}\n")
 
     held_out = _held_out_clips(run.folder)
-    evaluations = [evaluate_run(c, run.bundle) for name in held_out for c in (prepare(load_clip(name)), prepare(load_clip(name)).mirror())]
+    held_clips = [prepare(load_clip(name)) for name in held_out]
+    evaluations = [evaluate_run(c, run.bundle) for clip in held_clips for c in (clip, clip.mirror())]
     report_path = write_report(evaluations, out_dir / "report", f"actnet demo: {run.bundle} on held-out clips")
     out.print(_evaluation_table(evaluations))
     net = [ev.outcomes["network"].summary for ev in evaluations]

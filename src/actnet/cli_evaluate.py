@@ -86,9 +86,10 @@ def _split_bundle(args: list[str]) -> tuple[Path, list[str]]:
 def _names_clips(arg: str) -> bool:
     """Whether ``arg`` is a clip (a built-in or bundled name, a .bvh file, a folder of them)."""
     from .motion.library import builtin_names, bundled_clips
+    from .nn.bundle import META_FILE
 
     path = Path(arg)
-    if arg == "pretrained" or (path / "bundle.json").is_file():
+    if arg == "pretrained" or (path / META_FILE).is_file():
         return False
     return arg in builtin_names() or arg in bundled_clips() or path.suffix.lower() == ".bvh" or (path.is_dir() and any(path.glob("*.bvh")))
 

@@ -110,34 +110,11 @@ def simulate_for_recording(clip: MotionClip, options: RecordOptions, index: int)
     return run(clip.slice(1), controller, options=scene_opts, hooks=hooks, start_pose=start)
 
 
-def _driver(options: RecordOptions, seed: int) -> "Controller":
+def _driver(options: RecordOptions, seed: int) -> Controller:
     from ..sim.network import NetworkController
+    from ..sim.switching import MixedController
 
     return MixedController(NetworkController(options.driver), AnalyticController(), options.expert_fraction, seed)
-
-
-class MixedController(Controller):
-    """Applies ``expert``'s command on a random ``expert_fraction`` of the steps and
-    ``learner``'s on the others (both run every step, so their state stays current)."""
-
-    def __init__(self, learner: Controller, expert: Controller, expert_fraction: float, seed: int) -> None:
-        if not 0.0 <= expert_fraction <= 1.0:
-            raise ValueError(f"expert_fraction must be in [0, 1], got {expert_fraction}")
-        self.learner, self.expert, self.fraction = learner, expert, float(expert_fraction)
-        self.rng = np.random.default_rng(seed)
-        self.name = f"{learner.name}+{expert.name}({self.fraction:g})"
-        self._v, self._w = np.zeros((16, 3)), np.zeros((16, 3))
-
-    def reset(self, num_steps: int) -> None:
-        self.learner.reset(num_steps)
-        self.expert.reset(num_steps)
-
-    def command(self, obs, v_out: np.ndarray, w_out: np.ndarray) -> None:
-        self.learner.command(obs, v_out, w_out)
-        if self.fraction > 0 and self.rng.random() < self.fraction:
-            self.expert.command(obs, v_out, w_out)
-            if hasattr(self.learner, "applied"):
-                self.learner.applied(v_out, w_out)
 
 
 def rows_from_trajectory(traj: Trajectory, spec: FeatureSpec) -> tuple[np.ndarray, np.ndarray]:

@@ -53,16 +53,15 @@ class FrameConverter:
 
     def velocities_out(self, y: np.ndarray) -> np.ndarray:
         """Predicted velocities ``(..., 6·bones)`` in actnet's frame → the session's frame."""
-        if self.identity:
-            return y
-        per = np.asarray(y, dtype=np.float64).reshape(*y.shape[:-1], -1, 6)
-        out = np.concatenate([unity.position_to_unity(per[..., :3]), unity.axial_to_unity(per[..., 3:])], axis=-1)
-        return out.reshape(y.shape).astype(np.float32)
+        return y if self.identity else _map_velocities(y, unity.position_to_unity, unity.axial_to_unity)
 
     def velocities_in(self, y: np.ndarray) -> np.ndarray:
         """Inverse of :meth:`velocities_out`."""
-        if self.identity:
-            return y
-        per = np.asarray(y, dtype=np.float64).reshape(*y.shape[:-1], -1, 6)
-        out = np.concatenate([unity.position_from_unity(per[..., :3]), unity.axial_from_unity(per[..., 3:])], axis=-1)
-        return out.reshape(y.shape).astype(np.float32)
+        return y if self.identity else _map_velocities(y, unity.position_from_unity, unity.axial_from_unity)
+
+
+def _map_velocities(y: np.ndarray, linear, angular) -> np.ndarray:
+    """``[v xyz, ω xyz]`` per bone of ``y (..., 6·bones)``: ``linear`` on v, ``angular`` on ω; float32."""
+    per = np.asarray(y, dtype=np.float64).reshape(*y.shape[:-1], -1, 6)
+    out = np.concatenate([linear(per[..., :3]), angular(per[..., 3:])], axis=-1)
+    return out.reshape(y.shape).astype(np.float32)

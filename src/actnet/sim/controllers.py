@@ -82,6 +82,10 @@ class Controller:
     def command(self, obs: Observation, v_out: np.ndarray, w_out: np.ndarray) -> None:
         raise NotImplementedError
 
+    def applied(self, v: np.ndarray, w: np.ndarray) -> None:
+        """Another command than this controller's was applied this step (a controller that
+        combines several tells the others); controllers that remember their commands use it."""
+
 
 class AnalyticController(Controller):
     """The thesis's deadbeat controller: the velocity that closes the error in one step,

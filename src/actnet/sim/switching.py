@@ -1,7 +1,9 @@
-"""The switching controller (after Chen & Narendra's switching between a fixed and an
+"""Controllers that combine two.
+
+:class:`SwitchingController` (after Chen & Narendra's switching between a fixed and an
 adaptive controller): the analytic controller (or, under latency, the compensated one) while
 the follower is free, a network controller while it is in contact and for ``hold_s`` seconds
-after.
+after. :class:`MixedController`: DAgger's random mixture of a learner and an expert.
 
 The analytic controller is exact without contact (the follower sits on the commanded pose one
 step later); contact is where a learned controller can add something, because the deadbeat
@@ -58,6 +60,28 @@ class SwitchingController(Controller):
         else:
             v_out[:], w_out[:] = self._fv, self._fw
         # Whichever was applied, both predict the present from the commands really sent.
-        for ctrl in (self.network, self.free):
-            if hasattr(ctrl, "applied"):
-                ctrl.applied(v_out, w_out)
+        self.network.applied(v_out, w_out)
+        self.free.applied(v_out, w_out)
+
+
+class MixedController(Controller):
+    """Applies ``expert``'s command on a random ``expert_fraction`` of the steps (seeded) and
+    ``learner``'s on the others (DAgger's β mixture); the learner runs every step and is told
+    which command was applied."""
+
+    def __init__(self, learner: Controller, expert: Controller, expert_fraction: float, seed: int) -> None:
+        if not 0.0 <= expert_fraction <= 1.0:
+            raise ValueError(f"expert_fraction must be in [0, 1], got {expert_fraction}")
+        self.learner, self.expert, self.fraction = learner, expert, float(expert_fraction)
+        self.rng = np.random.default_rng(seed)
+        self.name = f"{learner.name}+{expert.name}({self.fraction:g})"
+
+    def reset(self, num_steps: int) -> None:
+        self.learner.reset(num_steps)
+        self.expert.reset(num_steps)
+
+    def command(self, obs: Observation, v_out: np.ndarray, w_out: np.ndarray) -> None:
+        self.learner.command(obs, v_out, w_out)
+        if self.fraction > 0 and self.rng.random() < self.fraction:
+            self.expert.command(obs, v_out, w_out)
+            self.learner.applied(v_out, w_out)
