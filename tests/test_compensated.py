@@ -41,3 +41,24 @@ def test_two_steps_of_latency_on_a_moving_clip():
     assert analytic["broken"]
     assert not comp["broken"] and comp["gap_max_m"] < 0.02
     assert comp["pos_err_mean_m"] < comp_flat["pos_err_mean_m"], "extrapolating the target helps"
+
+
+def test_the_predicted_groundtruth_is_a_connected_body():
+    """The target is extrapolated in joint space, so a deadbeat follower that reaches it holds
+    together however fast the limbs swing (bone by bone, the kick's shin left the knee)."""
+    from actnet import transforms as tf
+    from actnet.sim.compensated import extrapolate_pose
+
+    from conftest import synthetic_clip
+
+    clip = synthetic_clip(amplitude=2.0)
+    pos, quat = extrapolate_pose(clip.positions[9], clip.rotations[9], clip.positions[10], clip.rotations[10], 3)
+    assert clip.rig.joint_gaps(pos, quat).max() < 1e-9
+    # Constant joint rates: the extrapolated local rotation continues the observed one.
+    from actnet.sim.compensated import local_rotations
+
+    step = tf.quat_mul(local_rotations(clip.rotations[10]), tf.quat_conj(local_rotations(clip.rotations[9])))
+    expected = tf.quat_mul(tf.rotvec_to_quat(3 * tf.quat_to_rotvec(step)), local_rotations(clip.rotations[10]))
+    assert np.degrees(tf.quat_between(local_rotations(quat), expected)).max() < 1e-6
+    _, s = metrics(prepare(clip), CompensatedController(2), 2)
+    assert not s["broken"] and s["gap_max_m"] < 1e-6

@@ -35,8 +35,8 @@ def one_step(scene, v, w):
 
 @pytest.mark.parametrize(
     "options",
-    [SceneOptions(), SceneOptions(gravity=(0, 0, -9.81)), SceneOptions(linear_damping=3.0, angular_damping=0.5), SceneOptions(dt=0.005)],
-    ids=["default", "gravity", "damping", "dt=0.005"],
+    [SceneOptions(), SceneOptions(gravity=(0, 0, -9.81)), SceneOptions(linear_damping=3.0, angular_damping=0.5), SceneOptions(dt=0.005), SceneOptions(servo_stiffness=0.0), SceneOptions(servo_stiffness=50.0)],
+    ids=["default", "gravity", "damping", "dt=0.005", "explicit", "stiff"],
 )
 def test_actuation_reaches_commanded_velocity_exactly(options):
     scene = build_scene(RIG, options)
@@ -260,3 +260,31 @@ def test_a_diverging_run_is_cut_and_reported():
     import json
 
     json.dumps(s, allow_nan=False)
+
+
+def test_servo_stiffness_makes_a_box_push_a_bone_less():
+    """In contact a bone answers like one ``1 + k`` times as heavy: the same boxes open smaller
+    joint gaps, and the deadbeat command still closes them after the contact."""
+    from actnet.sim.controllers import AnalyticController
+    from actnet.sim.dome import ColliderDome, DomeOptions
+    from actnet.sim.loop import run
+    from actnet.sim.metrics import compute_metrics, summarize
+
+    from conftest import static_clip
+
+    clip = static_clip(seconds=3.0)
+    dome = DomeOptions(target_bones=("LeftHand", "RightForeArm"), seed=2)
+    gaps = {}
+    for k in (0.0, 4.0):
+        options = SceneOptions(extra_worldbody=dome.xml(), servo_stiffness=k)
+        traj = run(clip, AnalyticController(), options=options, hooks=[ColliderDome(dome)])
+        s = summarize(traj, compute_metrics(traj, clip.rig))
+        assert s["hits"] >= 2 and s["unrecovered_hits"] == 0
+        gaps[k] = s["gap_max_m"]
+    assert gaps[4.0] < 0.5 * gaps[0.0]
+
+
+def test_servo_stiffness_is_validated():
+    for bad in (-1.0, float("inf"), float("nan")):
+        with pytest.raises(ValueError, match="servo_stiffness"):
+            SceneOptions(servo_stiffness=bad)

@@ -3,9 +3,10 @@
 # (configs/demo.toml) trained on the developer mocap set in several ways, each evaluated in
 # closed loop on the clips it never saw (the split's performance clips 006_02, 007_04, kick,
 # and the built-in walk and dance; plain and mirrored) at no latency, at 2 steps of latency
-# (with and without the network controller's predictor) and under the collider dome.
+# (with and without the network controller's predictor) and under the collider dome (with the
+# default servo stiffness, and once with 0, the thesis's explicit forces).
 #
-#   bash tools/ablation.sh            # about 6 minutes on 2 cores; writes out/ablation/
+#   bash tools/ablation.sh            # about 25 minutes on 2 cores; writes out/ablation/
 #   .venv/bin/python tools/ablation_table.py out/ablation
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -29,6 +30,12 @@ train heading & train thesis & wait
 [ -f "$OUT/dagger/round2/run/bundle/bundle.json" ] || \
   $A dagger "$CONFIG" "$MOCAP" --data "$OUT/perturb.parquet" --out "$OUT/dagger" --rounds 2 --threads 1 > "$OUT/dagger.log"
 
+# Unroll fine-tuning of the perturbed model, on the clips of its training split only, with and
+# without the joint-gap penalty.
+read -r -a TRAIN <<< "$(.venv/bin/python -c "import json,sys; s=json.load(open('$OUT/perturb/summary.json'))['splits']['clips']['train']; print(' '.join('$MOCAP/'+c+'.bvh' for c in s))")"
+unroll() { [ -f "$OUT/$1/bundle.json" ] || $A unroll "$OUT/perturb/bundle" "${TRAIN[@]}" --out "$OUT/$1" --threads 1 "${@:2}" > "$OUT/$1.log" 2>&1; }
+unroll unroll --gap-weight 1 & unroll unroll_nogap --gap-weight 0 & wait
+
 evaluate() {  # variant bundle
   $A evaluate "$2" "${HELD[@]}" --json > "$OUT/eval_$1_latency0.jsonl"
   $A evaluate "$2" "${HELD[@]}" --latency-steps 2 --json > "$OUT/eval_$1_latency2.jsonl"
@@ -37,5 +44,7 @@ evaluate() {  # variant bundle
 }
 evaluate thesis "$OUT/thesis/bundle" & evaluate plain "$OUT/plain/bundle" & wait
 evaluate perturb "$OUT/perturb/bundle" & evaluate heading "$OUT/heading/bundle" & wait
-evaluate dagger "$OUT/dagger/round2/run/bundle"
+evaluate dagger "$OUT/dagger/round2/run/bundle" & evaluate unroll "$OUT/unroll" & wait
+evaluate unroll_nogap "$OUT/unroll_nogap" &
+$A evaluate "$OUT/perturb/bundle" "${HELD[@]}" --dome --servo-stiffness 0 --json > "$OUT/eval_perturb_dome_stiffness0.jsonl" & wait
 echo "done: .venv/bin/python tools/ablation_table.py $OUT"

@@ -17,6 +17,8 @@ VARIANTS = [
     ("heading", "rotvec, heading frame"),
     ("perturb", "rotvec, perturbed recordings"),
     ("dagger", "rotvec, perturbed + DAgger (2 rounds)"),
+    ("unroll_nogap", "rotvec, perturbed + unroll fine-tuning, no gap penalty"),
+    ("unroll", "rotvec, perturbed + unroll fine-tuning with the gap penalty"),
 ]
 
 
@@ -57,6 +59,12 @@ def main(folder: str) -> None:
         rc, uc = recovery(dome, "compensated")
         hits = sum(r["compensated"]["hits"] for r in dome)
         print(f"| *reference: compensated analytic* | 0 / {len(l2)} | 0 | 0 | | {broken(l2, 'compensated')} | 1 | {broken(dome, 'compensated').split()[0]} | {rc} | {uc} (of {hits} hits) |")
+    stiff0 = out / "eval_perturb_dome_stiffness0.jsonl"
+    if stiff0.is_file():
+        runs = rows(stiff0)
+        print(f"\nDome with servo stiffness 0 (the thesis's explicit forces), perturbed model: broken network {broken(runs)}, "
+              f"switching {broken(runs, 'switching')}, compensated {broken(runs, 'compensated')}; largest gap "
+              f"{max(r['network']['gap_max_m'] for r in runs) * 100:.1f} / {max(r['compensated']['gap_max_m'] for r in runs) * 100:.1f} cm (network / compensated).")
 
 
 if __name__ == "__main__":

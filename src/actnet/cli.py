@@ -9,7 +9,8 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
-from .cli_common import USER_ERRORS, console, fail, out
+from .cli_common import USER_ERRORS, ServoStiffness, console, fail, out
+from .sim import DEFAULT_SERVO_STIFFNESS
 from rich.table import Table
 
 from . import __version__
@@ -94,6 +95,7 @@ def simulate(
     keep_root_motion: Annotated[bool, typer.Option("--keep-root-motion", help="Keep horizontal root motion (default: play in place).")] = False,
     gravity: Annotated[bool, typer.Option("--gravity", help="Turn gravity on (-9.81 m/s^2 along z); off by default.")] = False,
     self_collision: Annotated[bool, typer.Option("--self-collision", help="Non-adjacent follower segments collide.")] = False,
+    servo_stiffness: ServoStiffness = DEFAULT_SERVO_STIFFNESS,
     dome: Annotated[bool, typer.Option("--dome", help="Throw boxes at the follower (the collider dome, default settings; see `actnet record --help`); stored in the rollout.")] = False,
     seed: Annotated[int, typer.Option(help="Random seed of the collider dome.")] = 0,
     break_threshold: Annotated[float, typer.Option(help="A joint gap above this many metres counts as broken.")] = 0.05,
@@ -133,7 +135,7 @@ def simulate(
         console.print(f"[yellow]note:[/yellow] the commands file has {limit} steps; longer clips stop there")
     if mirror:
         runs = [r for c in runs for r in (c, c.mirror())]
-    options = SceneOptions(dt=dt, gravity=(0.0, 0.0, -9.81) if gravity else (0.0, 0.0, 0.0), self_collision=self_collision)
+    options = SceneOptions(dt=dt, gravity=(0.0, 0.0, -9.81) if gravity else (0.0, 0.0, 0.0), self_collision=self_collision, servo_stiffness=servo_stiffness)
     kernels.warm_up()
     summaries = []
     live = None
@@ -257,6 +259,7 @@ def record(
     perturb_rate: Annotated[float, typer.Option(help="Pushes per second.")] = 4.0,
     perturb_linear: Annotated[float, typer.Option(help="Largest pushed linear velocity, m/s.")] = 1.0,
     perturb_angular: Annotated[float, typer.Option(help="Largest pushed angular velocity, rad/s.")] = 6.0,
+    servo_stiffness: ServoStiffness = DEFAULT_SERVO_STIFFNESS,
     seed: Annotated[int, typer.Option(help="Random seed (dome, pushes).")] = 0,
     seconds: Annotated[Optional[float], typer.Option(help="Record at most this many seconds of each clip.")] = None,
     dt: Annotated[float, typer.Option(min=1e-5, help="Control step, seconds.")] = 0.02,
@@ -279,6 +282,7 @@ def record(
     from .sim import kernels
     from .sim.dome import DomeOptions
     from .sim.perturb import PerturbOptions
+    from .sim.scene import SceneOptions
 
     try:
         spec = FeatureSpec(features, heading_frame, velocities, tuple(_names(bones)) if bones else BONES)
@@ -287,7 +291,7 @@ def record(
             lifetime=box_lifetime, target_bones=tuple(_names(box_targets)) if box_targets else BONES,
         ) if dome else None  # fmt: skip
         perturb_opts = PerturbOptions(perturb_rate, perturb_linear, perturb_angular) if perturb else None
-        options = RecordOptions(spec=spec, mirror=mirror, dt=dt, dome=dome_opts, perturb=perturb_opts, seed=seed)
+        options = RecordOptions(spec=spec, mirror=mirror, dt=dt, dome=dome_opts, perturb=perturb_opts, seed=seed, scene=SceneOptions(servo_stiffness=servo_stiffness))
         bvh = BvhOptions(mapping=mapping, units=units, up=up, root_translation=root_translation, skip_first_frame=_skip_option(skip_first_frame))
         _check_writable(out_path, 1)
         clips = [prepare(c, dt, in_place=not keep_root_motion, seconds=seconds) for c in load_clips(clip_specs, bvh)]
@@ -367,12 +371,13 @@ def view(
 from .cli_data import data_app  # noqa: E402
 from .cli_demo import demo_command  # noqa: E402
 from .cli_evaluate import evaluate_command  # noqa: E402
-from .cli_train import bundle_app, dagger_command, train_command  # noqa: E402
+from .cli_train import bundle_app, dagger_command, train_command, unroll_command  # noqa: E402
 from .cli_ubii import ubii_command  # noqa: E402
 
 app.add_typer(data_app, name="data")
 app.command("train")(train_command)
 app.command("dagger")(dagger_command)
+app.command("unroll")(unroll_command)
 app.command("demo")(demo_command)
 app.command("evaluate")(evaluate_command)
 app.add_typer(bundle_app, name="bundle")

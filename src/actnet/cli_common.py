@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import sys
-from typing import NoReturn
+from typing import Annotated, NoReturn
 
 import typer
 from rich.console import Console
@@ -17,6 +17,18 @@ out = Console(soft_wrap=True, width=None if sys.stdout.isatty() else 200)
 #: Errors caused by the user's input or files (actnet's own errors are ValueError subclasses):
 #: reported as one line, exit status 2, no traceback.
 USER_ERRORS = (ValueError, OSError)
+
+
+#: ``--servo-stiffness``, shared by the commands that build a scene.
+ServoStiffness = Annotated[
+    float,
+    typer.Option(
+        min=0.0,
+        help="How hard follower bones resist pushes within a step (a box, a collision), in multiples of the deadbeat gain: "
+        "implicit damping k*M/dt with the matching force, so without contact the commanded velocity is still reached exactly. "
+        "0: the thesis's explicit forces.",
+    ),
+]
 
 
 def fail(exc: BaseException, code: int = 2) -> NoReturn:

@@ -9,7 +9,8 @@ from typing import Annotated, Optional
 import typer
 from rich.console import Console
 
-from .cli_common import USER_ERRORS, console, fail
+from .cli_common import USER_ERRORS, ServoStiffness, console, fail
+from .sim import DEFAULT_SERVO_STIFFNESS
 from rich.table import Table
 
 
@@ -22,6 +23,7 @@ def evaluate_command(
     seconds: Annotated[Optional[float], typer.Option(help="At most this many seconds of each clip (default: whole).")] = None,
     seed: Annotated[int, typer.Option(help="Collider dome seed.")] = 0,
     predict: Annotated[bool, typer.Option("--predict/--no-predict", help="The network acts on the present predicted from its commands in flight (default), or on the late observation as it is (the thesis's setting).")] = True,
+    servo_stiffness: ServoStiffness = DEFAULT_SERVO_STIFFNESS,
     sequence_minutes: Annotated[Optional[float], typer.Option(min=0.0, help="Instead of one run per clip: one continuous run of the clips (and, with --mirror, their mirrored copies) played one after another with 0.5 s blends, repeated to at least this many minutes.")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="One JSON object per run.")] = False,
     report: Annotated[Optional[Path], typer.Option(help="Write error-over-time plots and report.html into this folder.")] = None,
@@ -35,6 +37,7 @@ def evaluate_command(
     from .nn.bundle import load_bundle
     from .sim import kernels
     from .sim.dome import DomeOptions
+    from .sim.scene import SceneOptions
 
     bundle, clip_specs = _split_bundle(args)
     try:
@@ -48,7 +51,7 @@ def evaluate_command(
     kernels.warm_up()
     evaluations = []
     for i, clip in enumerate(runs):
-        ev = evaluate_run(clip, bundle, latency_steps, DomeOptions(seed=seed + i) if dome else None, predict)
+        ev = evaluate_run(clip, bundle, latency_steps, DomeOptions(seed=seed + i) if dome else None, predict, SceneOptions(servo_stiffness=servo_stiffness))
         evaluations.append(ev)
         if as_json:
             print(json.dumps(ev.to_dict()), flush=True)

@@ -108,3 +108,35 @@ def dagger_command(
     except USER_ERRORS as exc:
         fail(exc)
     out.print(f"DAgger: {len(done) - 1} rounds; final bundle {done[-1].run.bundle}")
+
+
+def unroll_command(
+    bundle: Annotated[Path, typer.Argument(help="The bundle to fine-tune (rotvec features, no velocities).")],
+    clip_specs: Annotated[list[str], typer.Argument(metavar="CLIP...", help="Clips the unrolls start in: built-in names, bundled clips, .bvh files or folders.")],
+    out_dir: Annotated[Path, typer.Option("--out", help="The fine-tuned bundle folder to write.")],
+    mirror: Annotated[bool, typer.Option("--mirror/--no-mirror", help="Also start unrolls in the mirrored copy of every clip.")] = True,
+    iterations: Annotated[int, typer.Option(min=1, help="Optimiser steps.")] = 300,
+    steps: Annotated[int, typer.Option(min=1, help="Control steps per unroll.")] = 8,
+    batch_size: Annotated[int, typer.Option(min=1, help="Unrolls per optimiser step.")] = 32,
+    learning_rate: Annotated[float, typer.Option(min=0.0, help="Adam learning rate.")] = 1e-4,
+    gap_weight: Annotated[float, typer.Option(min=0.0, help="Weight of the joint-gap penalty (per cm) against position (per cm) and rotation error (per degree); 0: none.")] = 1.0,
+    push_m: Annotated[float, typer.Option(min=0.0, help="Standard deviation of each bone's starting position offset, m.")] = 0.01,
+    push_deg: Annotated[float, typer.Option(min=0.0, help="Standard deviation of each bone's starting rotation offset, degrees.")] = 5.0,
+    seed: Annotated[int, typer.Option(help="Sampling seed.")] = 0,
+    threads: Annotated[int, typer.Option(min=0, help="PyTorch CPU threads (0: PyTorch's default).")] = 0,
+) -> None:
+    """Fine-tune a bundle on short closed-loop unrolls through a differentiable free-body model
+    of the follower, scored on position and rotation error and joint gaps; writes a new bundle."""
+    from .motion.library import load_clips, prepare
+    from .nn.bundle import load_bundle
+    from .nn.unroll import UnrollOptions, finetune
+
+    try:
+        options = UnrollOptions(iterations, steps, batch_size, learning_rate, gap_weight, push_m, push_deg, seed, threads)
+        dt = load_bundle(bundle).dt
+        clips = [prepare(c, dt=dt) for c in load_clips(clip_specs)]
+        clips = [r for c in clips for r in ((c, c.mirror()) if mirror else (c,))]
+        path, scores = finetune(bundle, clips, out_dir, options, log=lambda m: console.print(m, highlight=False))
+    except USER_ERRORS as exc:
+        fail(exc)
+    out.print(f"wrote {path}: unroll score {scores['before_loss']:.4f} -> {scores['after_loss']:.4f} (position {scores['before_pos_err_mm']:.3f} -> {scores['after_pos_err_mm']:.3f} mm, gap {scores['before_gap_mm']:.3f} -> {scores['after_gap_mm']:.3f} mm)")

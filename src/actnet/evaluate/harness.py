@@ -9,7 +9,7 @@ controller (compensated while free, the network in contact). Ratios are network 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -67,14 +67,17 @@ def controllers(bundle: str | Path, latency_steps: int, predict: bool = True, sw
     return out
 
 
-def evaluate_run(clip: MotionClip, bundle: str | Path, latency_steps: int = 0, dome: DomeOptions | None = None, predict: bool = True) -> RunEvaluation:
+def evaluate_run(
+    clip: MotionClip, bundle: str | Path, latency_steps: int = 0, dome: DomeOptions | None = None, predict: bool = True, scene: SceneOptions = SceneOptions()
+) -> RunEvaluation:
     """Every controller on ``clip`` (prepared), under identical conditions (``predict``: the
-    network controller's latency predictor, see :mod:`actnet.sim.network`). With the dome the
-    switching controller (:mod:`actnet.sim.switching`) is evaluated too."""
+    network controller's latency predictor, see :mod:`actnet.sim.network`; ``scene``: the
+    physics settings, the dome's box added). With the dome the switching controller
+    (:mod:`actnet.sim.switching`) is evaluated too."""
     result = RunEvaluation(clip.label)
     for name, ctrl in controllers(bundle, latency_steps, predict, switching=dome is not None).items():
         hooks = [ColliderDome(dome)] if dome else []
-        options = SceneOptions(extra_worldbody=dome.xml() if dome else "")
+        options = replace(scene, extra_worldbody=dome.xml() if dome else "")
         traj = run(clip, ctrl, options=options, latency_steps=latency_steps, hooks=hooks)
         m = compute_metrics(traj, clip.rig)
         result.outcomes[name] = Outcome(ctrl.name, traj, m, summarize(traj, m))

@@ -6,7 +6,15 @@ At step ``t`` it observes ``s_{t-N}`` and ``g_{t-N}``. Its own commands of steps
 predicts the follower's state at ``t`` by integrating them exactly as the physics does
 (``p += v dt``; ``q = exp(ω dt) q``, world frame), extrapolates the groundtruth ``N`` steps
 ahead at its last observed velocity, and commands the deadbeat velocity from the predicted
-state to the predicted target. With ``N = 0`` it is the analytic controller; without contact
+state to the predicted target.
+
+The groundtruth is extrapolated as a body, not bone by bone: the root's position and
+rotation and every joint's rotation relative to its parent advance at their last observed
+rates, and the pose is rebuilt by forward kinematics with the bone offsets the observation
+shows (each child's joint in its parent's frame). The prediction is wrong where the motion
+accelerates, but it is always a connected body; extrapolating each bone's world position
+on its own would tear fast limbs apart (a swinging shin moves on an arc, its tangent leaves
+the knee), and a deadbeat follower copies such a tear as a joint gap. With ``N = 0`` it is the analytic controller; without contact
 its prediction of the follower is exact, so any remaining error comes from the motion the
 delayed observation could not show.
 """
@@ -16,7 +24,18 @@ from __future__ import annotations
 import numpy as np
 
 from .. import transforms as tf
+from ..rig import PARENTS
 from .controllers import Controller, Observation
+
+_PARENTS = np.asarray(PARENTS)
+
+
+def _depth(b: int) -> int:
+    return 0 if PARENTS[b] < 0 else 1 + _depth(PARENTS[b])
+
+
+#: Non-root bones grouped by depth in the tree, for forward kinematics one level at a time.
+_LEVELS = [np.array([b for b in range(1, 16) if _depth(b) == d]) for d in range(1, 1 + max(map(_depth, range(16))))]
 
 
 class StatePredictor:
@@ -68,16 +87,40 @@ class StatePredictor:
             self._sent_v[-1], self._sent_w[-1] = v.copy(), w.copy()
 
     def _predicted_target(self, obs: Observation, ahead: int) -> tuple[np.ndarray, np.ndarray]:
-        """The groundtruth ``ahead`` steps after the observed one, at constant velocity."""
+        """The groundtruth ``ahead`` steps after the observed one, at constant joint rates."""
         tp, tq = obs.target_pos.copy(), obs.target_quat.copy()
         prev = self._last_target if obs.observed_step == self._last_obs_step + 1 else None
         if obs.observed_step != self._last_obs_step:
             self._last_target, self._last_obs_step = (tp, tq), obs.observed_step
         if not self.extrapolate or ahead == 0 or prev is None:
             return tp, tq
-        step_p = tp - prev[0]
-        step_r = tf.quat_to_rotvec(tf.quat_mul(tq, tf.quat_conj(prev[1])))
-        return tp + ahead * step_p, tf.quat_mul(tf.rotvec_to_quat(ahead * step_r), tq)
+        return extrapolate_pose(prev[0], prev[1], tp, tq, ahead)
+
+
+def local_rotations(quat: np.ndarray) -> np.ndarray:
+    """Each bone's rotation relative to its parent ``(..., 16, 4)`` (the root's: world)."""
+    local = quat.copy()
+    local[..., 1:, :] = tf.quat_mul(tf.quat_conj(quat[..., _PARENTS[1:], :]), quat[..., 1:, :])
+    return local
+
+
+def extrapolate_pose(prev_pos: np.ndarray, prev_quat: np.ndarray, pos: np.ndarray, quat: np.ndarray, ahead: int) -> tuple[np.ndarray, np.ndarray]:
+    """The pose ``(pos (16, 3), quat (16, 4))`` ``ahead`` steps after ``pos, quat``, given the
+    pose one step before (``prev_*``), at constant root velocity and joint angular rates; the
+    bone offsets are those of ``pos, quat`` (see the module docstring)."""
+    prev_local, local = local_rotations(prev_quat), local_rotations(quat)
+    # Joint rates in the parent's frame (root: world), as one step's rotation vector.
+    rate = tf.quat_to_rotvec(tf.quat_mul(local, tf.quat_conj(prev_local)))
+    new_local = tf.quat_mul(tf.rotvec_to_quat(ahead * rate), local)
+    offsets = tf.quat_rotate(tf.quat_conj(quat[_PARENTS[1:]]), pos[1:] - pos[_PARENTS[1:]])
+    out_pos, out_quat = np.empty_like(pos), np.empty_like(quat)
+    out_pos[0] = pos[0] + ahead * (pos[0] - prev_pos[0])
+    out_quat[0] = new_local[0]
+    for level in _LEVELS:  # each level's parents are done
+        parent = _PARENTS[level]
+        out_quat[level] = tf.quat_mul(out_quat[parent], new_local[level])
+        out_pos[level] = out_pos[parent] + tf.quat_rotate(out_quat[parent], offsets[level - 1])
+    return out_pos, out_quat
 
 
 class CompensatedController(Controller):

@@ -19,6 +19,7 @@ import mujoco
 import numpy as np
 
 from ..rig import BONES, PARENTS, Rig
+from . import DEFAULT_SERVO_STIFFNESS
 
 #: Collision bits. Follower geoms collide with ``EXTERNAL`` objects (e.g. dome boxes), which
 #: do not collide with each other; ``SELF`` bits are set on the follower for self-collision.
@@ -49,6 +50,14 @@ class SceneOptions:
         gravity: ``(3,)`` m/s^2, world frame; off by default.
         linear_damping: N·s/m on each follower body's translational DOFs (0 = none).
         angular_damping: N·m·s/rad on each follower body's rotational DOFs (0 = none).
+        servo_stiffness: how hard the follower resists what pushes it *during* a step, in
+            multiples ``k`` of the deadbeat gain: each follower DOF gets the damping
+            ``k·M_ii/dt`` (``M_ii``: the DOF's diagonal mass-matrix entry; body mass and
+            inertia about the joint), which MuJoCo's Euler integrator treats implicitly.
+            Actuation adds the matching force, so without contact the commanded velocity is
+            still reached exactly; in contact the bone answers like one ``1 + k`` times as
+            heavy (the velocity servo evaluated at the end of the step, as stable PD
+            control does). 0 is the thesis's explicit forces.
         self_collision: follower segments collide with non-adjacent follower segments.
         floor: add a visual floor plane (never collides).
     """
@@ -57,6 +66,7 @@ class SceneOptions:
     gravity: tuple[float, float, float] = (0.0, 0.0, 0.0)
     linear_damping: float = 0.0
     angular_damping: float = 0.0
+    servo_stiffness: float = DEFAULT_SERVO_STIFFNESS
     self_collision: bool = False
     floor: bool = True
     extra_worldbody: str = field(default="", repr=False)
@@ -66,6 +76,8 @@ class SceneOptions:
             raise ValueError(f"dt must be positive, got {self.dt}")
         if self.linear_damping < 0 or self.angular_damping < 0:
             raise ValueError("damping must be non-negative")
+        if not 0 <= self.servo_stiffness < float("inf"):
+            raise ValueError(f"servo_stiffness must be a finite number >= 0, got {self.servo_stiffness}")
 
 
 @dataclass
@@ -159,17 +171,20 @@ def adjacent_pairs() -> list[tuple[int, int]]:
 
 
 @functools.lru_cache(maxsize=32)
-def _compile(xml: str, linear_damping: float, angular_damping: float) -> mujoco.MjModel:
+def _compile(xml: str, linear_damping: float, angular_damping: float, servo_stiffness: float) -> mujoco.MjModel:
     model = mujoco.MjModel.from_xml_string(xml)
     # Damping per DOF: 3 translational then 3 rotational per follower free joint.
-    model.dof_damping[: 16 * 6] = np.tile(np.r_[np.full(3, linear_damping), np.full(3, angular_damping)], 16)
+    damping = np.tile(np.r_[np.full(3, linear_damping), np.full(3, angular_damping)], 16)
+    # dof_M0: the mass matrix's diagonal (constant for a free joint: body mass, inertia about
+    # the joint in the body frame).
+    model.dof_damping[: 16 * 6] = damping + servo_stiffness * model.dof_M0[: 16 * 6] / model.opt.timestep
     return model
 
 
 def build_scene(rig: Rig, options: SceneOptions = SceneOptions()) -> Scene:
     """Compile the scene for ``rig`` (compiled models are cached; each scene gets its own
     copy of the model and fresh data)."""
-    model = copy.copy(_compile(scene_xml(rig, options), options.linear_damping, options.angular_damping))
+    model = copy.copy(_compile(scene_xml(rig, options), options.linear_damping, options.angular_damping, options.servo_stiffness))
     data = mujoco.MjData(model)
     follower = np.array([model.body(f"follower/{n}").id for n in BONES])
     mocap = np.array([model.body_mocapid[model.body(f"groundtruth/{n}").id] for n in BONES])

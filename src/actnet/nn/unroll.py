@@ -1,0 +1,313 @@
+"""Fine-tuning a bundle on short closed-loop unrolls through a differentiable free-body model.
+
+Supervised training shows the network states recorded under the analytic controller; in
+closed loop it meets the states its own errors create. Here the network drives a model of the
+follower that PyTorch can differentiate: gravity off and no joints make every bone a free
+body that the actuation brings exactly to the commanded velocity, so one control step is
+
+    p' = p + v dt,    q' = exp(ω dt) q          (world frame, as the physics does it)
+
+and the features of the next step follow from the new state and the next target. An unroll
+starts from a tracked state pushed off the target (random per-bone offsets and rotations),
+runs ``steps`` control steps with the network in the loop (its input window filled by its own
+rows) and is scored on every state it reaches: the position error (cm) and rotation error
+(degrees) against the pose each command was for, plus ``gap_weight`` times the joint gaps (cm),
+the thesis's proposed penalty on bones drifting apart. Gradients flow through the states, so a
+command is also judged by what it does to the later inputs. The analytic controller scores 0.
+
+Only ``rotvec`` bundles without velocity features are supported (the thesis features are not
+differentiable: per-axis Euler deltas wrap). Bones the bundle does not model follow their
+target exactly, as the network controller's analytic fallback makes them.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+from ..data.features import FeatureSpec
+from ..motion.clip import MotionClip
+from ..rig import PARENTS
+from .bundle import Bundle, ExportModule, load_bundle, save_bundle
+
+_PARENTS = torch.tensor(PARENTS[1:])
+_CM, _DEG = 0.01, math.radians(1.0)
+
+
+@dataclass(frozen=True)
+class UnrollOptions:
+    """Fine-tuning settings.
+
+    Attributes:
+        iterations: optimiser steps.
+        steps: control steps per unroll (each 0.02 s at the bundle's dt).
+        batch_size: unrolls per optimiser step.
+        learning_rate: Adam's.
+        gap_weight: weight of the joint-gap term (per cm) against the tracking terms (per cm
+            and per degree).
+        push_m: standard deviation of the starting position offset of each bone, m.
+        push_deg: standard deviation of the starting rotation offset of each bone, degrees.
+        seed: sampling and initialisation seed.
+        threads: PyTorch CPU threads (0: leave as is).
+    """
+
+    iterations: int = 300
+    steps: int = 8
+    batch_size: int = 32
+    learning_rate: float = 1e-4
+    gap_weight: float = 1.0
+    push_m: float = 0.01
+    push_deg: float = 5.0
+    seed: int = 0
+    threads: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("iterations", "steps", "batch_size"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"unroll {name} must be >= 1, got {getattr(self, name)}")
+        for name in ("learning_rate",):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"unroll {name} must be positive, got {getattr(self, name)}")
+        for name in ("gap_weight", "push_m", "push_deg"):
+            if not 0 <= getattr(self, name) < math.inf:
+                raise ValueError(f"unroll {name} must be a finite number >= 0, got {getattr(self, name)}")
+
+
+# ------------------------------------------------------------------------------------------
+# Rotation maths in PyTorch (unit quaternions w, x, y, z; float64), as in actnet.transforms
+
+
+def qmul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Hamilton product ``a * b`` of ``(..., 4)`` quaternions."""
+    aw, ax, ay, az = a.unbind(-1)
+    bw, bx, by, bz = b.unbind(-1)
+    return torch.stack(
+        [aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw],
+        dim=-1,
+    )
+
+
+def qconj(q: torch.Tensor) -> torch.Tensor:
+    return q * q.new_tensor([1.0, -1.0, -1.0, -1.0])
+
+
+def qrotate(q: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """Rotate vectors ``v (..., 3)`` by ``q (..., 4)``."""
+    w, u = q[..., :1], q[..., 1:]
+    t = 2.0 * torch.cross(u, v, dim=-1)
+    return v + w * t + torch.cross(u, t, dim=-1)
+
+
+def _safe_norm(v: torch.Tensor) -> torch.Tensor:
+    """``|v|`` over the last axis with a finite gradient at 0."""
+    return torch.sqrt(torch.clamp((v * v).sum(-1, keepdim=True), min=1e-30))
+
+
+def rotvec_to_quat(r: torch.Tensor) -> torch.Tensor:
+    """Unit quaternions ``(..., 4)`` of rotation vectors ``(..., 3)`` (radians)."""
+    angle = _safe_norm(r)
+    # sin(a/2)/a = sinc(a / 2π) / 2, smooth at 0 (torch.sinc(x) = sin(πx)/(πx)).
+    return torch.cat([torch.cos(angle / 2), 0.5 * torch.sinc(angle / (2 * math.pi)) * r], dim=-1)
+
+
+def quat_to_rotvec(q: torch.Tensor) -> torch.Tensor:
+    """Shortest-arc rotation vectors ``(..., 3)`` of ``q (..., 4)``."""
+    q = torch.where(q[..., :1] < 0, -q, q)
+    s = _safe_norm(q[..., 1:])
+    angle = 2.0 * torch.atan2(s, q[..., :1])
+    return q[..., 1:] * (angle / s)
+
+
+def heading(hips_quat: torch.Tensor) -> torch.Tensor:
+    """Yaw-only quaternions ``(..., 4)`` of Hips rotations (see ``features.heading_quat``)."""
+    fwd = qrotate(hips_quat, hips_quat.new_tensor([1.0, 0.0, 0.0]).expand(hips_quat.shape[:-1] + (3,)))
+    half = 0.5 * torch.atan2(fwd[..., 1], fwd[..., 0])
+    zero = torch.zeros_like(half)
+    return torch.stack([torch.cos(half), zero, zero, torch.sin(half)], dim=-1)
+
+
+# ------------------------------------------------------------------------------------------
+# The free-body model
+
+
+class FreeBodyModel:
+    """Features, commands and one control step of the follower, differentiable.
+
+    Args:
+        spec: the bundle's features (``rotvec``, no velocities).
+        dt: control step, s.
+    """
+
+    def __init__(self, spec: FeatureSpec, dt: float) -> None:
+        if spec.name != "rotvec" or spec.velocities:
+            raise ValueError(f"unroll fine-tuning needs a 'rotvec' bundle without velocity features, got {spec.name!r}{' with velocities' if spec.velocities else ''}")
+        self.spec, self.dt = spec, float(dt)
+        self.idx = torch.tensor(spec.bone_indices)
+
+    def features(self, pos: torch.Tensor, quat: torch.Tensor, tpos: torch.Tensor, tquat: torch.Tensor) -> torch.Tensor:
+        """Feature rows ``(B, F)`` of states ``(B, 16, 3)``, ``(B, 16, 4)`` against targets of
+        the same shapes (``data.features.compute_rows``)."""
+        e_p = tpos[:, self.idx] - pos[:, self.idx]
+        r = quat_to_rotvec(qmul(tquat[:, self.idx], qconj(quat[:, self.idx])))
+        if self.spec.heading_frame:
+            h = qconj(heading(quat[:, 0]))[:, None].expand(-1, len(self.idx), -1)
+            e_p, r = qrotate(h, e_p), qrotate(h, r)
+        return torch.cat([e_p, r], dim=-1).reshape(len(pos), -1)
+
+    def step(self, pos: torch.Tensor, quat: torch.Tensor, y: torch.Tensor, tpos: torch.Tensor, tquat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The state after commanding ``y (B, 6·bones)`` (the bundle's frame); bones the bundle
+        does not model land on their target ``tpos, tquat``."""
+        y = y.reshape(len(pos), len(self.idx), 6)
+        v, w = y[..., :3], y[..., 3:]
+        if self.spec.heading_frame:
+            h = heading(quat[:, 0])[:, None].expand(-1, len(self.idx), -1)
+            v, w = qrotate(h, v), qrotate(h, w)
+        new_pos, new_quat = tpos.clone(), tquat.clone()
+        new_pos[:, self.idx] = pos[:, self.idx] + v * self.dt
+        q = qmul(rotvec_to_quat(w * self.dt), quat[:, self.idx])
+        new_quat[:, self.idx] = q / torch.linalg.norm(q, dim=-1, keepdim=True)
+        return new_pos, new_quat
+
+
+def joint_gaps(pos: torch.Tensor, quat: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
+    """Joint gaps ``(B, 15)`` m of states ``(B, 16, 3/4)`` for rig offsets ``(B, 16, 3)``
+    (``Rig.joint_gaps``)."""
+    expected = pos[:, _PARENTS] + qrotate(quat[:, _PARENTS], offsets[:, 1:])
+    return _safe_norm(pos[:, 1:] - expected)[..., 0]
+
+
+# ------------------------------------------------------------------------------------------
+# Unrolls
+
+
+@dataclass
+class UnrollBatch:
+    """Starting points of ``B`` unrolls: the input window's first rows, the pushed starting
+    state, the targets of the ``K`` steps and the rigs' offsets."""
+
+    window: torch.Tensor  # (B, seq - 1, F) float32, raw features of the tracked steps before
+    pos: torch.Tensor  # (B, 16, 3) m
+    quat: torch.Tensor  # (B, 16, 4)
+    target_pos: torch.Tensor  # (B, K, 16, 3) m
+    target_quat: torch.Tensor  # (B, K, 16, 4)
+    offsets: torch.Tensor  # (B, 16, 3) m
+
+
+class UnrollSampler:
+    """Draws unroll starting points from clips (prepared at the bundle's dt)."""
+
+    def __init__(self, clips: list[MotionClip], body: FreeBodyModel, seq_length: int, options: UnrollOptions) -> None:
+        self.body, self.seq, self.options = body, seq_length, options
+        self.steps = options.steps
+        need = seq_length + options.steps + 1
+        self.clips = [c for c in clips if c.num_frames >= need]
+        if not self.clips:
+            raise ValueError(f"unroll fine-tuning needs a clip of at least {need} frames ({need * body.dt:.2f} s)")
+        self.pos = [torch.tensor(np.asarray(c.positions, dtype=np.float64)) for c in self.clips]
+        self.quat = [torch.tensor(np.asarray(c.rotations, dtype=np.float64)) for c in self.clips]
+        self.offsets = [torch.tensor(np.asarray(c.rig.offsets, dtype=np.float64)) for c in self.clips]
+        weights = np.array([c.num_frames - need + 1 for c in self.clips], dtype=np.float64)
+        self.weights = weights / weights.sum()
+
+    def sample(self, rng: np.random.Generator, batch_size: int) -> UnrollBatch:
+        picks = rng.choice(len(self.clips), size=batch_size, p=self.weights)
+        parts = [self._one(int(c), rng) for c in picks]
+        return UnrollBatch(*(torch.stack(x) for x in zip(*parts)))
+
+    def _one(self, c: int, rng: np.random.Generator):
+        pos, quat, seq, k = self.pos[c], self.quat[c], self.seq, self.steps
+        t0 = int(rng.integers(seq, len(pos) - k))  # first commanded target: frame t0
+        # The tracked steps before: the follower sat on the previous frame's pose.
+        hist = range(t0 - seq + 1, t0)
+        window = self.body.features(pos[[t - 1 for t in hist]], quat[[t - 1 for t in hist]], pos[list(hist)], quat[list(hist)]).float() if seq > 1 else torch.zeros(0, self.body.spec.num_features)
+        push_p = torch.from_numpy(rng.normal(0.0, self.options.push_m, size=(16, 3)))
+        push_r = torch.from_numpy(rng.normal(0.0, math.radians(self.options.push_deg), size=(16, 3)))
+        start_q = qmul(rotvec_to_quat(push_r), quat[t0 - 1])
+        return window, pos[t0 - 1] + push_p, start_q, pos[t0 : t0 + k], quat[t0 : t0 + k], self.offsets[c]
+
+
+def unroll_loss(net: ExportModule, body: FreeBodyModel, batch: UnrollBatch, gap_weight: float) -> tuple[torch.Tensor, dict[str, float]]:
+    """Mean per-step score of the unrolls (see the module docstring) and its parts: position
+    error (mm), rotation error (degrees), joint gap (mm), all means over steps and bones."""
+    pos, quat, window = batch.pos, batch.quat, batch.window
+    pos_terms, rot_terms, gap_terms = [], [], []
+    for k in range(batch.target_pos.shape[1]):
+        tpos, tquat = batch.target_pos[:, k], batch.target_quat[:, k]
+        row = body.features(pos, quat, tpos, tquat).float()
+        window = torch.cat([window, row[:, None]], dim=1)
+        y = net(window).double()
+        window = window[:, 1:]
+        pos, quat = body.step(pos, quat, y, tpos, tquat)
+        pos_terms.append(_safe_norm(tpos - pos)[..., 0])
+        rot_terms.append(_safe_norm(quat_to_rotvec(qmul(tquat, qconj(quat))))[..., 0])
+        gap_terms.append(joint_gaps(pos, quat, batch.offsets))
+    e_p, e_r, gap = torch.stack(pos_terms).mean(), torch.stack(rot_terms).mean(), torch.stack(gap_terms).mean()
+    loss = e_p / _CM + e_r / _DEG + gap_weight * gap / _CM
+    return loss, {"pos_err_mm": 1e3 * e_p.item(), "rot_err_deg": math.degrees(e_r.item()), "gap_mm": 1e3 * gap.item()}
+
+
+def finetune(
+    bundle_path: str | Path,
+    clips: list[MotionClip],
+    out_dir: str | Path,
+    options: UnrollOptions = UnrollOptions(),
+    log: Callable[[str], None] = lambda message: None,
+) -> tuple[Path, dict]:
+    """Fine-tune the bundle at ``bundle_path`` on unrolls from ``clips`` (prepared at its dt)
+    and write the result as a new bundle ``out_dir``; returns its path and the scores on a
+    fixed set of held-back unrolls before and after (``before_*``, ``after_*``)."""
+    bundle = load_bundle(bundle_path)
+    body = FreeBodyModel(bundle.spec, bundle.dt)
+    if options.threads > 0:
+        torch.set_num_threads(options.threads)
+    torch.manual_seed(options.seed)
+    rng = np.random.default_rng(options.seed)
+    sampler = UnrollSampler(clips, body, bundle.seq_length, options)
+    probe = sampler.sample(np.random.default_rng(options.seed + 1), 4 * options.batch_size)
+    net = _trainable(bundle)
+    before = _score(net, body, probe, options.gap_weight)
+    log(f"unroll fine-tuning: {len(sampler.clips)} clips, {options.iterations} iterations of {options.batch_size} unrolls x {options.steps} steps; before: {_fmt(before)}")
+    opt = torch.optim.Adam(net.model.parameters(), lr=options.learning_rate)
+    t0 = time.perf_counter()
+    for it in range(1, options.iterations + 1):
+        net.model.train()
+        loss, _ = unroll_loss(net, body, sampler.sample(rng, options.batch_size), options.gap_weight)
+        if not torch.isfinite(loss):
+            raise ValueError(f"unroll loss is not finite at iteration {it}; lower --learning-rate")
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(net.model.parameters(), 1.0)
+        opt.step()
+        if it % max(1, options.iterations // 5) == 0 or it == options.iterations:
+            log(f"  iteration {it}: {_fmt(_score(net, body, probe, options.gap_weight))} ({time.perf_counter() - t0:.0f} s)")
+    after = _score(net, body, probe, options.gap_weight)
+    scores = {**{f"before_{k}": v for k, v in before.items()}, **{f"after_{k}": v for k, v in after.items()}}
+    training = {**bundle.meta.get("training", {}), "unroll": {**asdict(options), "base_bundle": str(bundle_path), "base_onnx_sha256": bundle.meta["sha256"]["onnx"], "clips": [c.label for c in sampler.clips], **scores}}
+    metrics = {**bundle.meta.get("metrics", {}), **{f"unroll_{k}": v for k, v in scores.items()}}
+    path = save_bundle(out_dir, net.model.eval(), bundle.config, bundle.spec, bundle.x_scaler, bundle.y_scaler, bundle.dt, metrics=metrics, data_fingerprint=bundle.meta.get("data_fingerprint", ""), training=training)
+    return path, scores
+
+
+def _trainable(bundle: Bundle) -> ExportModule:
+    """The bundle's network with its scalers around it (raw in, raw out), float32, trainable."""
+    net = ExportModule(bundle.torch_model(), bundle.x_scaler, bundle.y_scaler)
+    for p in net.model.parameters():
+        p.requires_grad_(True)
+    return net
+
+
+def _score(net: ExportModule, body: FreeBodyModel, batch: UnrollBatch, gap_weight: float) -> dict[str, float]:
+    net.model.eval()
+    with torch.no_grad():
+        loss, parts = unroll_loss(net, body, batch, gap_weight)
+    return {"loss": float(loss), **parts}
+
+
+def _fmt(score: dict[str, float]) -> str:
+    return f"loss {score['loss']:.4f}, position {score['pos_err_mm']:.3f} mm, rotation {score['rot_err_deg']:.3f} deg, gap {score['gap_mm']:.3f} mm"
