@@ -12,7 +12,7 @@ import torch
 
 from actnet import transforms as tf
 from actnet.data.features import FeatureSpec, compute_rows
-from actnet.nn.bundle import check_bundle, load_bundle, save_bundle
+from actnet.nn.bundle import ExportModule, OnnxRunner, check_bundle, load_bundle, save_bundle
 from actnet.nn.unroll import (
     FreeBodyModel,
     UnrollOptions,
@@ -24,7 +24,7 @@ from actnet.nn.unroll import (
     quat_to_rotvec,
     rotvec_to_quat,
     unroll_loss,
-    _trainable,
+    with_inflight_inputs,
 )
 from actnet.sim.actuation import VelocityActuation
 from actnet.sim.scene import build_scene
@@ -79,12 +79,15 @@ def test_a_step_matches_mujoco(heading):
     scene.reset(pos[0], quat[0])
     y = RNG.normal(0, 1.0, (1, 96))
     body = FreeBodyModel(spec, scene.model.opt.timestep)
-    new_pos, new_quat = body.step(torch.tensor(pos), torch.tensor(quat), torch.tensor(y), torch.tensor(pos), torch.tensor(quat))
+    tp, tq = torch.tensor(pos), torch.tensor(quat)
+    cmd = body.command(torch.tensor(y), tq, tp, tq, tp, tq)
+    new_pos, new_quat = body.step(tp, tq, cmd)
     world = y.reshape(16, 6)
     if heading:
         from actnet.data.features import labels_to_world
 
         world = labels_to_world(spec, y, quat[:, 0])[0]
+    assert np.abs(cmd.numpy()[0] - world).max() < 1e-12
     act = VelocityActuation(scene)
     mujoco.mj_step1(scene.model, scene.data)
     act.apply(world[:, :3], world[:, 3:])
@@ -106,8 +109,8 @@ def test_the_analytic_controller_scores_zero(tmp_path):
     bundle = load_bundle(linear_bundle(tmp_path / "b", spec))
     body = FreeBodyModel(spec, bundle.dt)
     batch = UnrollSampler([synthetic_clip()], body, bundle.seq_length, UnrollOptions(steps=4)).sample(np.random.default_rng(0), 8)
-    assert batch.window.shape == (8, bundle.seq_length - 1, 96) and batch.target_pos.shape == (8, 4, 16, 3)
-    loss, parts = unroll_loss(_trainable(bundle), body, batch, gap_weight=1.0)
+    assert batch.pre_pos.shape == (8, bundle.seq_length - 1, 16, 3) and batch.target_pos.shape == (8, 4, 16, 3)
+    loss, parts = unroll_loss(ExportModule(bundle.torch_model(), bundle.x_scaler, bundle.y_scaler), body, batch, gap_weight=1.0)
     assert parts["pos_err_mm"] < 1e-3 and parts["gap_mm"] < 1e-3 and parts["rot_err_deg"] < 1e-3
     assert loss.item() < 1e-3
 
@@ -142,3 +145,80 @@ def test_bad_bundles_and_options_are_refused(tmp_path):
     body = FreeBodyModel(FeatureSpec("rotvec"), 0.02)
     with pytest.raises(ValueError, match="at least"):
         UnrollSampler([synthetic_clip(seconds=0.1)], body, 3, UnrollOptions())
+
+
+# ------------------------------------------------------------------------------------------
+# In-flight command inputs (latency made learnable)
+
+
+def test_inflight_features_layout_and_mirror():
+    from actnet.data.features import mirror_features
+
+    clip = synthetic_clip()
+    spec = FeatureSpec("rotvec", inflight_steps=2)
+    assert spec.per_bone == 18 and spec.feature_columns()[6:9] == ["Hips.inflight0_vel.x", "Hips.inflight0_vel.y", "Hips.inflight0_vel.z"]
+    assert FeatureSpec.from_dict(spec.to_dict()) == spec
+    pos, quat = _pushed(clip, 10)
+    qpos = np.concatenate([pos, quat], axis=-1)
+    cmds = RNG.normal(size=(10, 2, 16, 6))
+    X, _ = compute_rows(spec, qpos, np.zeros((10, 16, 6)), clip.positions[1:11], clip.rotations[1:11], inflight=cmds)
+    per = X.reshape(10, 16, 18)
+    assert np.array_equal(per[:, :, 6:12], cmds[:, 0]) and np.array_equal(per[:, :, 12:], cmds[:, 1])
+    ours = FreeBodyModel(spec, 0.02).features(*(torch.tensor(a) for a in (pos, quat, clip.positions[1:11], clip.rotations[1:11])), inflight=torch.tensor(cmds))
+    assert np.abs(ours.numpy() - X).max() < 1e-12
+    assert np.allclose(mirror_features(spec, mirror_features(spec, X)), X)
+    with pytest.raises(ValueError, match="in-flight"):
+        compute_rows(spec, qpos, np.zeros((10, 16, 6)), clip.positions[1:11], clip.rotations[1:11])
+
+
+def test_inflight_inputs_cannot_be_recorded():
+    from actnet.data.recorder import RecordOptions
+
+    with pytest.raises(ValueError, match="unroll"):
+        RecordOptions(spec=FeatureSpec("rotvec", inflight_steps=2))
+
+
+@pytest.mark.parametrize("kind,rnn", [("allforone", (8,)), ("actnet", ()), ("allforone", ())])
+def test_added_inflight_inputs_start_with_no_effect(tmp_path, kind, rnn):
+    from actnet.data.scaling import fit_scaler
+    from actnet.nn.models import ModelConfig, build_model
+
+    spec = FeatureSpec("rotvec")
+    cfg = ModelConfig(kind=kind, per_bone=6, seq_length=3, rnn_units=rnn, dnn_units=(16,), bone_identity=kind == "allforone")
+    xs = fit_scaler("standard", RNG.normal(size=(50, 96)))
+    ys = fit_scaler("standard", RNG.normal(size=(50, 96)))
+    bundle = load_bundle(save_bundle(tmp_path / "b", build_model(cfg), cfg, spec, xs, ys, 0.02))
+    model, cfg2, spec2, xs2 = with_inflight_inputs(bundle, 2)
+    assert spec2.inflight_steps == 2 and cfg2.per_bone == 18
+    X = RNG.normal(size=(4, 3, 16, 6))
+    wide = np.concatenate([X, RNG.normal(size=(4, 3, 16, 12))], axis=-1).reshape(4, 3, -1)
+    a = ExportModule(bundle.torch_model(), xs, ys)(torch.tensor(X.reshape(4, 3, -1), dtype=torch.float32))
+    b = ExportModule(model, xs2, ys)(torch.tensor(wide, dtype=torch.float32))
+    assert torch.allclose(a, b, atol=1e-5)
+    assert np.allclose(xs2.scale.reshape(16, 18)[:, 6:12], ys.scale.reshape(16, 6))
+
+
+def test_a_latency_bundle_learns_and_drives_the_network_controller(tmp_path):
+    """Fine-tuning at 2 steps of latency adds the in-flight inputs, lowers the score, and the
+    bundle runs in the network controller on the late observation and its own commands."""
+    from actnet.motion.library import prepare
+    from actnet.sim.loop import run
+    from actnet.sim.network import NetworkController
+
+    spec = FeatureSpec("rotvec")
+    base = linear_bundle(tmp_path / "exact", spec)
+    opts = UnrollOptions(iterations=25, steps=6, batch_size=8, learning_rate=3e-3, latency_steps=2, seed=2)
+    clips = [synthetic_clip(amplitude=0.3)]
+    path, scores = finetune(base, clips, tmp_path / "latency", opts)
+    assert scores["after_loss"] < scores["before_loss"]
+    tuned = load_bundle(path)
+    assert tuned.spec.inflight_steps == 2 and tuned.config.per_bone == 18
+    ctrl = NetworkController(path)
+    assert ctrl.predictor is None
+    traj = run(prepare(clips[0], seconds=1.0), ctrl, latency_steps=2)
+    # The controller's rows carry its own last two commands (world frame, oldest first).
+    assert np.allclose(ctrl._sent, traj.commands[-2:].reshape(2, 16, 6), atol=1e-6)
+    assert np.isfinite(traj.qpos).all()
+    with pytest.raises(ValueError, match="latency_steps 2"):
+        finetune(path, clips, tmp_path / "again", UnrollOptions(iterations=1))
+    assert OnnxRunner(tuned).predict(np.zeros((1, 3, 16 * 18), np.float32)).shape == (1, 96)

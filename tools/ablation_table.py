@@ -54,6 +54,11 @@ def main(folder: str) -> None:
         (rn, un), (rs, us) = recovery(dome, "network"), recovery(dome, "switching")
         print(f"| {label} | {broken(l0)} | {pos:.2f} | {gap:.1f} | {broken(l2n)} | {broken(l2)} | {np.median(ratios):.3f} | "
               f"{broken(dome).split()[0]} / {broken(dome, 'switching').split()[0]} | {rn} / {rs} | {un} / {us} |")  # fmt: skip
+    inflight = out / "eval_inflight_latency2.jsonl"
+    if inflight.is_file():
+        runs = rows(inflight)
+        ratios = [r["ratio_network_to_compensated"]["pos_err_mean_m"] for r in runs]
+        print(f"| rotvec, perturbed + in-flight command inputs, unrolls at latency 2 (no predictor) | | | | {broken(runs)} | | {np.median(ratios):.3f} | | | |")
     if ref:
         l2, dome = ref
         rc, uc = recovery(dome, "compensated")

@@ -14,11 +14,13 @@ from .cli_common import out
 def demo_command(
     out_dir: Annotated[Path, typer.Option("--out", help="Folder for the demo's dataset and training run.")] = Path("out/demo"),
     config: Annotated[Path, typer.Option(help="Training config (TOML).")] = Path("configs/demo.toml"),
+    unroll_iterations: Annotated[int, typer.Option(min=1, help="Optimiser steps of the unroll fine-tuning.")] = 200,
 ) -> None:
     """The whole pipeline on the built-in clips: simulate every clip (plain and mirrored) with
     the analytic controller, record a dataset from them (perturbed), train a small model, check
-    its bundle, and evaluate it in closed loop on the clips it never saw (plain and mirrored)
-    against the analytic references; ends with a summary table and OUT/report/report.html."""
+    its bundle, fine-tune it on closed-loop unrolls of its training clips, and evaluate both in
+    closed loop on the clips they never saw (plain and mirrored) against the analytic
+    references; ends with a summary table and OUT/report/report.html."""
     from .cli import _simulate_one, summary_table
     from .cli_evaluate import _table as _evaluation_table
     from .evaluate.harness import evaluate_run
@@ -29,6 +31,7 @@ def demo_command(
     from .nn.bundle import check_bundle
     from .nn.config import load_config
     from .nn.experiment import train
+    from .nn.unroll import UnrollOptions, finetune
     from .sim import kernels
     from .sim.controllers import AnalyticController
     from .sim.perturb import PerturbOptions
@@ -57,14 +60,22 @@ def demo_command(
     out.print(f"4. bundle {run.bundle}: ONNX Runtime matches PyTorch (max relative difference {report['max_rel_diff']:.1e}), opset {report['opset']}\n")
 
     held_out = _held_out_clips(run.folder)
+    training_clips = [c for c in clips if c.name not in held_out]
+    tuned, scores = finetune(run.bundle, [r for c in training_clips for r in (c, c.mirror())], out_dir / "unroll", UnrollOptions(iterations=unroll_iterations))
+    out.print(f"5. fine-tuned on closed-loop unrolls of the {len(training_clips)} training clips -> {tuned}: unroll score {scores['before_loss']:.3f} -> {scores['after_loss']:.3f} "
+              f"(position {scores['before_pos_err_mm']:.3f} -> {scores['after_pos_err_mm']:.3f} mm, gap {scores['before_gap_mm']:.3f} -> {scores['after_gap_mm']:.3f} mm)\n")  # fmt: skip
+
     held_clips = [prepare(load_clip(name)) for name in held_out]
-    evaluations = [evaluate_run(c, run.bundle) for clip in held_clips for c in (clip, clip.mirror())]
-    report_path = write_report(evaluations, out_dir / "report", f"actnet demo: {run.bundle} on held-out clips")
+    runs = [c for clip in held_clips for c in (clip, clip.mirror())]
+    trained = [evaluate_run(c, run.bundle).outcomes["network"].summary for c in runs]
+    evaluations = [evaluate_run(c, tuned) for c in runs]
+    report_path = write_report(evaluations, out_dir / "report", f"actnet demo: {tuned} on held-out clips")
     out.print(_evaluation_table(evaluations))
-    net = [ev.outcomes["network"].summary for ev in evaluations]
-    broken = sum(s["broken"] for s in net)
-    out.print(f"5. closed loop on the held-out clips {', '.join(held_out)} (plain and mirrored): {len(net) - broken} of {len(net)} runs hold together; "
-              f"network position error {max(s['pos_err_mean_m'] for s in net) * 1e3:.2f} mm at most (mean per run), largest joint gap {max(s['gap_max_m'] for s in net) * 100:.2f} cm")  # fmt: skip
+    out.print(f"6. closed loop on the held-out clips {', '.join(held_out)} (plain and mirrored):")
+    for name, net in (("trained", trained), ("fine-tuned", [ev.outcomes["network"].summary for ev in evaluations])):
+        broken = sum(s["broken"] for s in net)
+        out.print(f"   {name}: {len(net) - broken} of {len(net)} runs hold together; position error {max(s['pos_err_mean_m'] for s in net) * 1e3:.2f} mm at most "
+                  f"(mean per run), largest joint gap {max(s['gap_max_m'] for s in net) * 100:.2f} cm")  # fmt: skip
     out.print(f"report: {report_path}")
     out.print(f"demo done in {time.perf_counter() - t0:.0f} s")
 

@@ -19,7 +19,11 @@ Options: ``heading_frame`` expresses every vector (errors, velocities and labels
 follower's heading frame — the world frame turned about z by the yaw of the follower's Hips —
 so facing direction does not matter; for ``thesis`` both rotations are turned by the same
 yaw before taking Euler angles. ``velocities`` appends the follower's current linear (m/s)
-and angular (rad/s) velocity per bone (the thesis's "62MV" dataset).
+and angular (rad/s) velocity per bone (the thesis's "62MV" dataset). ``inflight_steps = N``
+appends the follower's last ``N`` commands per bone, oldest first, ``[v xyz (m/s), ω xyz
+(rad/s)]`` each, in the same frame: under ``N`` steps of observation latency these are the
+commands still in flight, which a network needs to learn to compensate the delay
+(datasets cannot record them; ``actnet unroll --latency-steps N`` trains on them).
 
 Labels ``y``: per bone ``[v xyz (m/s), ω xyz (rad/s)]``, the analytic controller's command
 for the visited state (gain 1), world or heading frame.
@@ -47,12 +51,14 @@ class FeatureSpec:
         heading_frame: vectors in the follower's heading frame instead of the world frame.
         velocities: append current linear and angular velocity per bone.
         bones: the bones recorded (rig order), default all 16.
+        inflight_steps: append the last this many commands per bone (see the module docstring).
     """
 
     name: str = "rotvec"
     heading_frame: bool = False
     velocities: bool = False
     bones: tuple[str, ...] = field(default=BONES)
+    inflight_steps: int = 0
 
     def __post_init__(self) -> None:
         if self.name not in FEATURE_SETS:
@@ -62,6 +68,9 @@ class FeatureSpec:
         if idx != sorted(set(idx)):
             raise ValueError(f"bones must be distinct and in rig order {list(BONES)}, got {list(bones)}")
         object.__setattr__(self, "bones", bones)
+        if not 0 <= int(self.inflight_steps) <= 32:
+            raise ValueError(f"inflight_steps must be in 0..32, got {self.inflight_steps}")
+        object.__setattr__(self, "inflight_steps", int(self.inflight_steps))
 
     @property
     def version(self) -> int:
@@ -73,8 +82,8 @@ class FeatureSpec:
 
     @property
     def per_bone(self) -> int:
-        """Feature values per bone (6, or 12 with velocities)."""
-        return 12 if self.velocities else 6
+        """Feature values per bone (6, +6 with velocities, +6 per in-flight command)."""
+        return 6 * (1 + int(self.velocities) + self.inflight_steps)
 
     @property
     def num_features(self) -> int:
@@ -86,6 +95,7 @@ class FeatureSpec:
 
     def feature_columns(self) -> list[str]:
         kinds = ["err_pos", "err_rot"] + (["cur_vel", "cur_angvel"] if self.velocities else [])
+        kinds += [f"inflight{i}_{k}" for i in range(self.inflight_steps) for k in ("vel", "angvel")]
         return [f"{b}.{k}.{a}" for b in self.bones for k in kinds for a in "xyz"]
 
     def label_columns(self) -> list[str]:
@@ -93,7 +103,8 @@ class FeatureSpec:
 
     def units(self) -> dict[str, str]:
         rot = "deg (Unity Euler delta)" if self.name == "thesis" else "rad (rotation vector)"
-        return {"err_pos": "m", "err_rot": rot, "cur_vel": "m/s", "cur_angvel": "rad/s", "vel": "m/s", "angvel": "rad/s"}
+        units = {"err_pos": "m", "err_rot": rot, "cur_vel": "m/s", "cur_angvel": "rad/s", "vel": "m/s", "angvel": "rad/s"}
+        return units | {f"inflight{i}_{k}": units[k] for i in range(self.inflight_steps) for k in ("vel", "angvel")}
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -103,7 +114,7 @@ class FeatureSpec:
 
     @classmethod
     def from_dict(cls, d: dict) -> "FeatureSpec":
-        spec = cls(name=d["name"], heading_frame=bool(d["heading_frame"]), velocities=bool(d["velocities"]), bones=tuple(d["bones"]))
+        spec = cls(name=d["name"], heading_frame=bool(d["heading_frame"]), velocities=bool(d["velocities"]), bones=tuple(d["bones"]), inflight_steps=int(d.get("inflight_steps", 0)))
         if int(d.get("version", spec.version)) != spec.version:
             raise ValueError(f"feature set {spec.name!r} version {d['version']} is not supported (this actnet has {spec.version})")
         return spec
@@ -128,9 +139,12 @@ def compute_labels(spec: FeatureSpec, qpos: np.ndarray, target_pos: np.ndarray, 
     return compute_rows(spec, qpos, None, target_pos, target_quat, dt)[1]
 
 
-def compute_rows(spec: FeatureSpec, qpos: np.ndarray, qvel: np.ndarray | None, target_pos: np.ndarray, target_quat: np.ndarray, dt: float | None = None) -> tuple[np.ndarray | None, np.ndarray | None]:
+def compute_rows(
+    spec: FeatureSpec, qpos: np.ndarray, qvel: np.ndarray | None, target_pos: np.ndarray, target_quat: np.ndarray, dt: float | None = None, inflight: np.ndarray | None = None
+) -> tuple[np.ndarray | None, np.ndarray | None]:
     """``(X, y)`` together, sharing the work: features need ``qvel`` (None: skip X), labels
-    need ``dt`` (None: skip y)."""
+    need ``dt`` (None: skip y); with ``spec.inflight_steps`` features also need ``inflight
+    (T, N, 16, 6)``, the last N commands (world frame, oldest first)."""
     idx = spec.bone_indices
     pos, quat = qpos[..., idx, :3], qpos[..., idx, 3:]
     tpos, tquat = target_pos[..., idx, :], target_quat[..., idx, :]
@@ -147,6 +161,12 @@ def compute_rows(spec: FeatureSpec, qpos: np.ndarray, qvel: np.ndarray | None, t
     if spec.velocities:
         v = qvel[..., idx, :]
         parts += [_to_frame(frame, v[..., :3]), _to_frame(frame, tf.quat_rotate(quat, v[..., 3:]))]
+    if spec.inflight_steps:
+        if inflight is None or inflight.shape[-3:] != (spec.inflight_steps, 16, 6):
+            raise ValueError(f"features with {spec.inflight_steps} in-flight commands need them as (T, {spec.inflight_steps}, 16, 6), got {None if inflight is None else inflight.shape}")
+        for i in range(spec.inflight_steps):
+            cmd = inflight[..., i, idx, :]
+            parts += [_to_frame(frame, cmd[..., :3]), _to_frame(frame, cmd[..., 3:])]
     return _flatten(parts), y
 
 
@@ -172,6 +192,7 @@ _MIRROR_SIGNS = {
 def mirror_features(spec: FeatureSpec, X: np.ndarray) -> np.ndarray:
     """Features ``(T, F)`` of the left/right mirror image of the same states."""
     kinds = ["polar", "unity_euler" if spec.name == "thesis" else "axial"] + (["polar", "axial"] if spec.velocities else [])
+    kinds += ["polar", "axial"] * spec.inflight_steps
     return _mirror(spec, X, kinds)
 
 

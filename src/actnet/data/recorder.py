@@ -60,12 +60,16 @@ class RecordOptions:
     driver: str | None = None
     expert_fraction: float = 0.0
 
+    def __post_init__(self) -> None:
+        if self.spec.inflight_steps:
+            raise ValueError("in-flight command inputs cannot be recorded (the analytic controller has none in flight); train them with `actnet unroll --latency-steps N`")
+
     def to_dict(self) -> dict:
         return {
             "mirror": self.mirror, "dt": self.dt, "seed": self.seed,
             "dome": None if self.dome is None else {**asdict(self.dome), "target_bones": list(self.dome.target_bones)},
             "perturb": None if self.perturb is None else asdict(self.perturb),
-            "gravity": list(self.scene.gravity), "self_collision": self.scene.self_collision,
+            "gravity": list(self.scene.gravity), "self_collision": self.scene.self_collision, "servo_stiffness": self.scene.servo_stiffness,
             **({"driver": self.driver, "expert_fraction": self.expert_fraction} if self.driver else {}),
         }  # fmt: skip
 

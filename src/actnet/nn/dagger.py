@@ -27,6 +27,7 @@ from ..data.store import concat_datasets, load_dataset, save_dataset
 from ..motion.clip import MotionClip
 from ..sim.dome import DomeOptions
 from ..sim.perturb import PerturbOptions
+from ..sim.scene import SceneOptions
 from .config import TrainConfig
 from .experiment import RunOutput, train
 
@@ -103,4 +104,5 @@ def _base_options(data) -> RecordOptions:
         d = dict(rec["dome"])
         d["target_bones"] = tuple(d["target_bones"])
         dome = DomeOptions(**{k: v for k, v in d.items() if k != "seed"})
-    return RecordOptions(spec=data.spec, dt=data.dt, mirror=bool(rec.get("mirror", True)), perturb=perturb, dome=dome)
+    scene = SceneOptions(servo_stiffness=float(rec.get("servo_stiffness", SceneOptions().servo_stiffness)))
+    return RecordOptions(spec=data.spec, dt=data.dt, mirror=bool(rec.get("mirror", True)), perturb=perturb, dome=dome, scene=scene)

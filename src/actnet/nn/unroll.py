@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Callable
 
@@ -32,9 +32,11 @@ import numpy as np
 import torch
 
 from ..data.features import FeatureSpec
+from ..data.scaling import Scaler
 from ..motion.clip import MotionClip
 from ..rig import PARENTS
 from .bundle import Bundle, ExportModule, load_bundle, save_bundle
+from .models import ModelConfig, build_model
 
 _PARENTS = torch.tensor(PARENTS[1:])
 _CM, _DEG = 0.01, math.radians(1.0)
@@ -55,6 +57,10 @@ class UnrollOptions:
         push_deg: standard deviation of the starting rotation offset of each bone, degrees.
         seed: sampling and initialisation seed.
         threads: PyTorch CPU threads (0: leave as is).
+        latency_steps: observation latency of the unrolls, control steps. Above 0 the
+            network gets the commands still in flight as inputs (``FeatureSpec.inflight_steps``;
+            a bundle without them gets them added, their weights zero, so it starts out as
+            the base network acting on the late observation) and learns the compensation.
     """
 
     iterations: int = 300
@@ -66,8 +72,11 @@ class UnrollOptions:
     push_deg: float = 5.0
     seed: int = 0
     threads: int = 0
+    latency_steps: int = 0
 
     def __post_init__(self) -> None:
+        if not 0 <= self.latency_steps <= 32:
+            raise ValueError(f"unroll latency_steps must be in 0..32, got {self.latency_steps}")
         for name in ("iterations", "steps", "batch_size"):
             if getattr(self, name) < 1:
                 raise ValueError(f"unroll {name} must be >= 1, got {getattr(self, name)}")
@@ -140,39 +149,54 @@ class FreeBodyModel:
     """Features, commands and one control step of the follower, differentiable.
 
     Args:
-        spec: the bundle's features (``rotvec``, no velocities).
+        spec: the bundle's features (``rotvec``, no velocities; in-flight commands allowed).
         dt: control step, s.
     """
 
     def __init__(self, spec: FeatureSpec, dt: float) -> None:
         if spec.name != "rotvec" or spec.velocities:
             raise ValueError(f"unroll fine-tuning needs a 'rotvec' bundle without velocity features, got {spec.name!r}{' with velocities' if spec.velocities else ''}")
+        if spec.inflight_steps and len(spec.bones) < 16:
+            raise ValueError("in-flight command inputs need a bundle of all 16 bones")
         self.spec, self.dt = spec, float(dt)
         self.idx = torch.tensor(spec.bone_indices)
 
-    def features(self, pos: torch.Tensor, quat: torch.Tensor, tpos: torch.Tensor, tquat: torch.Tensor) -> torch.Tensor:
+    def features(self, pos: torch.Tensor, quat: torch.Tensor, tpos: torch.Tensor, tquat: torch.Tensor, inflight: torch.Tensor | None = None) -> torch.Tensor:
         """Feature rows ``(B, F)`` of states ``(B, 16, 3)``, ``(B, 16, 4)`` against targets of
-        the same shapes (``data.features.compute_rows``)."""
-        e_p = tpos[:, self.idx] - pos[:, self.idx]
-        r = quat_to_rotvec(qmul(tquat[:, self.idx], qconj(quat[:, self.idx])))
+        the same shapes, with the last commands ``inflight (B, N, 16, 6)`` (world frame) when
+        the spec has them (``data.features.compute_rows``)."""
+        parts = [tpos[:, self.idx] - pos[:, self.idx], quat_to_rotvec(qmul(tquat[:, self.idx], qconj(quat[:, self.idx])))]
+        for i in range(self.spec.inflight_steps):
+            parts += [inflight[:, i, self.idx, :3], inflight[:, i, self.idx, 3:]]
         if self.spec.heading_frame:
             h = qconj(heading(quat[:, 0]))[:, None].expand(-1, len(self.idx), -1)
-            e_p, r = qrotate(h, e_p), qrotate(h, r)
-        return torch.cat([e_p, r], dim=-1).reshape(len(pos), -1)
+            parts = [qrotate(h, v) for v in parts]
+        return torch.cat(parts, dim=-1).reshape(len(pos), -1)
 
-    def step(self, pos: torch.Tensor, quat: torch.Tensor, y: torch.Tensor, tpos: torch.Tensor, tquat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The state after commanding ``y (B, 6·bones)`` (the bundle's frame); bones the bundle
-        does not model land on their target ``tpos, tquat``."""
+    def command(self, y: torch.Tensor, observed_quat: torch.Tensor, pos: torch.Tensor, quat: torch.Tensor, tpos: torch.Tensor, tquat: torch.Tensor) -> torch.Tensor:
+        """World-frame commands ``(B, 16, 6)`` from the network's ``y (B, 6·bones)`` (heading
+        frame of the observed Hips, ``observed_quat (B, 16, 4)``); bones the bundle does not
+        model get the analytic command from ``pos, quat`` to ``tpos, tquat``."""
         y = y.reshape(len(pos), len(self.idx), 6)
         v, w = y[..., :3], y[..., 3:]
         if self.spec.heading_frame:
-            h = heading(quat[:, 0])[:, None].expand(-1, len(self.idx), -1)
+            h = heading(observed_quat[:, 0])[:, None].expand(-1, len(self.idx), -1)
             v, w = qrotate(h, v), qrotate(h, w)
-        new_pos, new_quat = tpos.clone(), tquat.clone()
-        new_pos[:, self.idx] = pos[:, self.idx] + v * self.dt
-        q = qmul(rotvec_to_quat(w * self.dt), quat[:, self.idx])
-        new_quat[:, self.idx] = q / torch.linalg.norm(q, dim=-1, keepdim=True)
-        return new_pos, new_quat
+        if len(self.idx) == 16:
+            return torch.cat([v, w], dim=-1)
+        cmd = torch.cat([(tpos - pos) / self.dt, quat_to_rotvec(qmul(tquat, qconj(quat))) / self.dt], dim=-1)
+        cmd[:, self.idx] = torch.cat([v, w], dim=-1)
+        return cmd
+
+    def step(self, pos: torch.Tensor, quat: torch.Tensor, cmd: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The state after the world-frame commands ``cmd (B, 16, 6)``."""
+        q = qmul(rotvec_to_quat(cmd[..., 3:] * self.dt), quat)
+        return pos + cmd[..., :3] * self.dt, q / torch.linalg.norm(q, dim=-1, keepdim=True)
+
+    def tracked_command(self, prev_pos: torch.Tensor, prev_quat: torch.Tensor, pos: torch.Tensor, quat: torch.Tensor) -> torch.Tensor:
+        """The command ``(..., 16, 6)`` that moves a follower on pose ``prev`` onto pose ``pos,
+        quat`` in one step (perfect tracking)."""
+        return torch.cat([(pos - prev_pos) / self.dt, quat_to_rotvec(qmul(quat, qconj(prev_quat))) / self.dt], dim=-1)
 
 
 def joint_gaps(pos: torch.Tensor, quat: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
@@ -188,10 +212,14 @@ def joint_gaps(pos: torch.Tensor, quat: torch.Tensor, offsets: torch.Tensor) -> 
 
 @dataclass
 class UnrollBatch:
-    """Starting points of ``B`` unrolls: the input window's first rows, the pushed starting
+    """Starting points of ``B`` unrolls: the ``P = seq - 1 + latency`` tracked steps before
+    (the follower on the previous frame's pose, commanded onto the next), the pushed starting
     state, the targets of the ``K`` steps and the rigs' offsets."""
 
-    window: torch.Tensor  # (B, seq - 1, F) float32, raw features of the tracked steps before
+    pre_pos: torch.Tensor  # (B, P, 16, 3) m, follower
+    pre_quat: torch.Tensor  # (B, P, 16, 4)
+    pre_target_pos: torch.Tensor  # (B, P, 16, 3) m
+    pre_target_quat: torch.Tensor  # (B, P, 16, 4)
     pos: torch.Tensor  # (B, 16, 3) m
     quat: torch.Tensor  # (B, 16, 4)
     target_pos: torch.Tensor  # (B, K, 16, 3) m
@@ -203,9 +231,9 @@ class UnrollSampler:
     """Draws unroll starting points from clips (prepared at the bundle's dt)."""
 
     def __init__(self, clips: list[MotionClip], body: FreeBodyModel, seq_length: int, options: UnrollOptions) -> None:
-        self.body, self.seq, self.options = body, seq_length, options
-        self.steps = options.steps
-        need = seq_length + options.steps + 1
+        self.body, self.options = body, options
+        self.steps, self.pre = options.steps, seq_length - 1 + options.latency_steps
+        need = self.pre + options.steps + 1
         self.clips = [c for c in clips if c.num_frames >= need]
         if not self.clips:
             raise ValueError(f"unroll fine-tuning needs a clip of at least {need} frames ({need * body.dt:.2f} s)")
@@ -221,29 +249,42 @@ class UnrollSampler:
         return UnrollBatch(*(torch.stack(x) for x in zip(*parts)))
 
     def _one(self, c: int, rng: np.random.Generator):
-        pos, quat, seq, k = self.pos[c], self.quat[c], self.seq, self.steps
-        t0 = int(rng.integers(seq, len(pos) - k))  # first commanded target: frame t0
-        # The tracked steps before: the follower sat on the previous frame's pose.
-        hist = range(t0 - seq + 1, t0)
-        window = self.body.features(pos[[t - 1 for t in hist]], quat[[t - 1 for t in hist]], pos[list(hist)], quat[list(hist)]).float() if seq > 1 else torch.zeros(0, self.body.spec.num_features)
+        pos, quat, k = self.pos[c], self.quat[c], self.steps
+        t0 = int(rng.integers(self.pre + 1, len(pos) - k + 1))  # first commanded target: frame t0
+        pre = torch.arange(t0 - self.pre, t0)
         push_p = torch.from_numpy(rng.normal(0.0, self.options.push_m, size=(16, 3)))
         push_r = torch.from_numpy(rng.normal(0.0, math.radians(self.options.push_deg), size=(16, 3)))
         start_q = qmul(rotvec_to_quat(push_r), quat[t0 - 1])
-        return window, pos[t0 - 1] + push_p, start_q, pos[t0 : t0 + k], quat[t0 : t0 + k], self.offsets[c]
+        return pos[pre - 1], quat[pre - 1], pos[pre], quat[pre], pos[t0 - 1] + push_p, start_q, pos[t0 : t0 + k], quat[t0 : t0 + k], self.offsets[c]
 
 
-def unroll_loss(net: ExportModule, body: FreeBodyModel, batch: UnrollBatch, gap_weight: float) -> tuple[torch.Tensor, dict[str, float]]:
+def unroll_loss(net: ExportModule, body: FreeBodyModel, batch: UnrollBatch, gap_weight: float, latency_steps: int = 0) -> tuple[torch.Tensor, dict[str, float]]:
     """Mean per-step score of the unrolls (see the module docstring) and its parts: position
-    error (mm), rotation error (degrees), joint gap (mm), all means over steps and bones."""
-    pos, quat, window = batch.pos, batch.quat, batch.window
+    error (mm), rotation error (degrees), joint gap (mm), all means over steps and bones.
+
+    With ``latency_steps = N`` the network acts at step t on the state and target of step
+    ``t - N`` (and, if its features have them, its commands of steps ``t - N .. t - 1``)."""
+    n, seq = latency_steps, batch.pre_pos.shape[1] - latency_steps + 1
+    # Per step: (follower pos, quat, target pos, quat) and the command given, oldest first.
+    states = list(zip(batch.pre_pos.unbind(1), batch.pre_quat.unbind(1), batch.pre_target_pos.unbind(1), batch.pre_target_quat.unbind(1)))
+    commands = [body.tracked_command(p, q, tp, tq) for p, q, tp, tq in states]
+
+    def row(t: int) -> torch.Tensor:  # the network's input row at step index t
+        inflight = torch.stack(commands[t - n : t], dim=1) if body.spec.inflight_steps else None
+        return body.features(*states[t - n], inflight=inflight).float()
+
+    window = torch.stack([row(t) for t in range(n, n + seq - 1)], dim=1) if seq > 1 else None
+    pos, quat = batch.pos, batch.quat
     pos_terms, rot_terms, gap_terms = [], [], []
     for k in range(batch.target_pos.shape[1]):
         tpos, tquat = batch.target_pos[:, k], batch.target_quat[:, k]
-        row = body.features(pos, quat, tpos, tquat).float()
-        window = torch.cat([window, row[:, None]], dim=1)
-        y = net(window).double()
-        window = window[:, 1:]
-        pos, quat = body.step(pos, quat, y, tpos, tquat)
+        states.append((pos, quat, tpos, tquat))
+        newest = row(len(states) - 1)[:, None]
+        window = newest if window is None else torch.cat([window, newest], dim=1)
+        cmd = body.command(net(window).double(), states[-1 - n][1], pos, quat, tpos, tquat)
+        window = window[:, 1:] if seq > 1 else None
+        commands.append(cmd)
+        pos, quat = body.step(pos, quat, cmd)
         pos_terms.append(_safe_norm(tpos - pos)[..., 0])
         rot_terms.append(_safe_norm(quat_to_rotvec(qmul(tquat, qconj(quat))))[..., 0])
         gap_terms.append(joint_gaps(pos, quat, batch.offsets))
@@ -263,21 +304,25 @@ def finetune(
     and write the result as a new bundle ``out_dir``; returns its path and the scores on a
     fixed set of held-back unrolls before and after (``before_*``, ``after_*``)."""
     bundle = load_bundle(bundle_path)
-    body = FreeBodyModel(bundle.spec, bundle.dt)
     if options.threads > 0:
         torch.set_num_threads(options.threads)
     torch.manual_seed(options.seed)
     rng = np.random.default_rng(options.seed)
+    n = options.latency_steps
+    if bundle.spec.inflight_steps not in (0, n) or (n == 0 and bundle.spec.inflight_steps):
+        raise ValueError(f"{bundle_path}: the bundle has {bundle.spec.inflight_steps} in-flight command inputs; fine-tune it with latency_steps {bundle.spec.inflight_steps}, not {n}")
+    model, config, spec, x_scaler = with_inflight_inputs(bundle, n) if n and not bundle.spec.inflight_steps else (bundle.torch_model(), bundle.config, bundle.spec, bundle.x_scaler)
+    body = FreeBodyModel(spec, bundle.dt)
     sampler = UnrollSampler(clips, body, bundle.seq_length, options)
     probe = sampler.sample(np.random.default_rng(options.seed + 1), 4 * options.batch_size)
-    net = _trainable(bundle)
-    before = _score(net, body, probe, options.gap_weight)
+    net = ExportModule(model, x_scaler, bundle.y_scaler)
+    before = _score(net, body, probe, options)
     log(f"unroll fine-tuning: {len(sampler.clips)} clips, {options.iterations} iterations of {options.batch_size} unrolls x {options.steps} steps; before: {_fmt(before)}")
     opt = torch.optim.Adam(net.model.parameters(), lr=options.learning_rate)
     t0 = time.perf_counter()
     for it in range(1, options.iterations + 1):
         net.model.train()
-        loss, _ = unroll_loss(net, body, sampler.sample(rng, options.batch_size), options.gap_weight)
+        loss, _ = unroll_loss(net, body, sampler.sample(rng, options.batch_size), options.gap_weight, n)
         if not torch.isfinite(loss):
             raise ValueError(f"unroll loss is not finite at iteration {it}; lower --learning-rate")
         opt.zero_grad()
@@ -285,27 +330,63 @@ def finetune(
         torch.nn.utils.clip_grad_norm_(net.model.parameters(), 1.0)
         opt.step()
         if it % max(1, options.iterations // 5) == 0 or it == options.iterations:
-            log(f"  iteration {it}: {_fmt(_score(net, body, probe, options.gap_weight))} ({time.perf_counter() - t0:.0f} s)")
-    after = _score(net, body, probe, options.gap_weight)
+            log(f"  iteration {it}: {_fmt(_score(net, body, probe, options))} ({time.perf_counter() - t0:.0f} s)")
+    after = _score(net, body, probe, options)
     scores = {**{f"before_{k}": v for k, v in before.items()}, **{f"after_{k}": v for k, v in after.items()}}
     training = {**bundle.meta.get("training", {}), "unroll": {**asdict(options), "base_bundle": str(bundle_path), "base_onnx_sha256": bundle.meta["sha256"]["onnx"], "clips": [c.label for c in sampler.clips], **scores}}
     metrics = {**bundle.meta.get("metrics", {}), **{f"unroll_{k}": v for k, v in scores.items()}}
-    path = save_bundle(out_dir, net.model.eval(), bundle.config, bundle.spec, bundle.x_scaler, bundle.y_scaler, bundle.dt, metrics=metrics, data_fingerprint=bundle.meta.get("data_fingerprint", ""), training=training)
+    path = save_bundle(out_dir, net.model.eval(), config, spec, x_scaler, bundle.y_scaler, bundle.dt, metrics=metrics, data_fingerprint=bundle.meta.get("data_fingerprint", ""), training=training)
     return path, scores
 
 
-def _trainable(bundle: Bundle) -> ExportModule:
-    """The bundle's network with its scalers around it (raw in, raw out), float32, trainable."""
-    net = ExportModule(bundle.torch_model(), bundle.x_scaler, bundle.y_scaler)
-    for p in net.model.parameters():
-        p.requires_grad_(True)
-    return net
+def with_inflight_inputs(bundle: Bundle, steps: int) -> tuple[torch.nn.Module, ModelConfig, FeatureSpec, Scaler]:
+    """The bundle's network, architecture, features and x scaler with ``steps`` in-flight
+    commands added to every bone's inputs: the new inputs' first-layer weights are zero (the
+    network computes what it did), and they are scaled like the labels (same units)."""
+    spec = replace(bundle.spec, inflight_steps=steps)
+    config = replace(bundle.config, per_bone=spec.per_bone)
+    old_per, new_per, nb = bundle.config.per_bone, spec.per_bone, config.num_bones
+    if config.kind == "allforone":  # per bone: features, then the optional one-hot bone id
+        cols = list(range(old_per)) + [new_per + i for i in range(nb if config.bone_identity else 0)]
+    else:  # every bone's features, contiguous
+        cols = [b * new_per + j for b in range(nb) for j in range(old_per)]
+    old_state = bundle.torch_model().state_dict()
+    model = build_model(config)
+    state = model.state_dict()
+    first = _first_layer_weight(config)
+    for key, value in old_state.items():
+        if key != first:
+            state[key] = value
+    width = state[first].shape[1] // (1 if config.cnn_units or config.rnn_units else config.seq_length)
+    flat = cols if config.cnn_units or config.rnn_units else [s * width + c for s in range(config.seq_length) for c in cols]
+    state[first] = torch.zeros_like(state[first])
+    state[first][:, flat] = old_state[first]
+    model.load_state_dict(state)
+    # The x scaler: old columns as they were; a command column like its label column.
+    xs, ys = bundle.x_scaler, bundle.y_scaler
+    new_cols = [b * new_per + j for b in range(nb) for j in range(old_per)]
+    offset, scale = np.zeros(spec.num_features), np.ones(spec.num_features)
+    offset[new_cols], scale[new_cols] = xs.offset, xs.scale
+    for b in range(nb):
+        for i in range(steps):
+            at = b * new_per + old_per + 6 * i
+            offset[at : at + 6], scale[at : at + 6] = ys.offset[6 * b : 6 * b + 6], ys.scale[6 * b : 6 * b + 6]
+    return model.eval(), config, spec, Scaler(xs.kind, offset, scale, dict(xs.params))
 
 
-def _score(net: ExportModule, body: FreeBodyModel, batch: UnrollBatch, gap_weight: float) -> dict[str, float]:
+def _first_layer_weight(config: ModelConfig) -> str:
+    """The key of the weight that reads the network's inputs."""
+    if config.cnn_units:
+        return "core.convs.0.weight"
+    if config.rnn_units:
+        return "core.lstms.0.weight_ih_l0"
+    return "core.dense.0.weight" if config.dnn_units else "core.out.weight"
+
+
+def _score(net: ExportModule, body: FreeBodyModel, batch: UnrollBatch, options: UnrollOptions) -> dict[str, float]:
     net.model.eval()
     with torch.no_grad():
-        loss, parts = unroll_loss(net, body, batch, gap_weight)
+        loss, parts = unroll_loss(net, body, batch, options.gap_weight, options.latency_steps)
     return {"loss": float(loss), **parts}
 
 

@@ -14,6 +14,9 @@ in flight and the groundtruth extrapolated by as many steps (:class:`StatePredic
 same prediction as the latency-compensated analytic controller's), and the network acts on
 that predicted observation. With no latency the prediction is the observation itself.
 ``predict=False`` feeds the late observation to the network as it is (the thesis's setting).
+A bundle whose features include the commands in flight (``inflight_steps``, trained by
+``actnet unroll --latency-steps N``) learned the compensation itself: it gets the late
+observation and its own last ``N`` commands, and no predictor.
 """
 
 from __future__ import annotations
@@ -53,9 +56,10 @@ class History:
         self.count = 0
 
 
-def feature_row(spec: FeatureSpec, obs: Observation) -> np.ndarray:
-    """The feature row ``(F,)`` float32 of one observation."""
-    X, _ = compute_rows(spec, obs.qpos[None], obs.qvel[None], obs.target_pos[None], obs.target_quat[None])
+def feature_row(spec: FeatureSpec, obs: Observation, inflight: np.ndarray | None = None) -> np.ndarray:
+    """The feature row ``(F,)`` float32 of one observation (``inflight``: the last
+    ``spec.inflight_steps`` commands ``(N, 16, 6)``, world frame, oldest first)."""
+    X, _ = compute_rows(spec, obs.qpos[None], obs.qvel[None], obs.target_pos[None], obs.target_quat[None], inflight=None if inflight is None else inflight[None])
     return X[0].astype(np.float32)
 
 
@@ -72,11 +76,14 @@ class NetworkController(Controller):
         self.bones = self.spec.bone_indices
         self.fallback = AnalyticController() if len(self.bones) < 16 else None
         self.name = f"network:{Path(bundle).name}" + ("" if predict else " (no prediction)")
-        self.predictor = StatePredictor() if predict else None
+        self.predictor = StatePredictor() if predict and not self.spec.inflight_steps else None
         self._predicted: Observation | None = None
+        # The last commands, oldest first (the follower is at rest before the first one).
+        self._sent = np.zeros((self.spec.inflight_steps, 16, 6))
 
     def reset(self, num_steps: int) -> None:
         self.history.reset()
+        self._sent[:] = 0.0
         if self.predictor is not None:
             self.predictor.reset()
 
@@ -84,6 +91,7 @@ class NetworkController(Controller):
         if self.predictor is not None:
             obs = self._predict(obs)
         self._command(obs, v_out, w_out)
+        self._remember(v_out, w_out)
         if self.predictor is not None:
             self.predictor.sent(v_out, w_out, keep=max(MAX_LATENCY_STEPS, obs.step - obs.observed_step + 1))
 
@@ -107,9 +115,16 @@ class NetworkController(Controller):
         step (a :class:`~actnet.sim.switching.SwitchingController` chose another)."""
         if self.predictor is not None:
             self.predictor.replace_last(v, w)
+        if len(self._sent):
+            self._sent[-1] = np.concatenate([v, w], axis=1)
+
+    def _remember(self, v: np.ndarray, w: np.ndarray) -> None:
+        if len(self._sent):
+            self._sent[:-1] = self._sent[1:]
+            self._sent[-1] = np.concatenate([v, w], axis=1)
 
     def _command(self, obs: Observation, v_out: np.ndarray, w_out: np.ndarray) -> None:
-        window = self.history.push(feature_row(self.spec, obs))
+        window = self.history.push(feature_row(self.spec, obs, self._sent if len(self._sent) else None))
         pred = self.runner.predict(window[None])
         vel = labels_to_world(self.spec, pred, obs.qpos[None, 0, 3:])[0]  # (bones, 6)
         if self.fallback is not None:
