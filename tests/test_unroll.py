@@ -217,8 +217,22 @@ def test_a_latency_bundle_learns_and_drives_the_network_controller(tmp_path):
     assert ctrl.predictor is None
     traj = run(prepare(clips[0], seconds=1.0), ctrl, latency_steps=2)
     # The controller's rows carry its own last two commands (world frame, oldest first).
-    assert np.allclose(ctrl._sent, traj.commands[-2:].reshape(2, 16, 6), atol=1e-6)
+    assert np.allclose(ctrl.sent.commands, traj.commands[-2:].reshape(2, 16, 6), atol=1e-6)
     assert np.isfinite(traj.qpos).all()
     with pytest.raises(ValueError, match="latency_steps 2"):
         finetune(path, clips, tmp_path / "again", UnrollOptions(iterations=1))
     assert OnnxRunner(tuned).predict(np.zeros((1, 3, 16 * 18), np.float32)).shape == (1, 96)
+    # Trained for 2 steps of latency: another latency is refused, not fed other inputs.
+    with pytest.raises(ValueError, match="2 steps of latency"):
+        run(prepare(clips[0], seconds=0.5), NetworkController(path), latency_steps=0)
+
+
+def test_inflight_columns_convert_to_unity_and_back():
+    from actnet.serve.convert import FrameConverter
+
+    conv = FrameConverter(FeatureSpec("rotvec", inflight_steps=2), "unity")
+    row = RNG.normal(size=16 * 18).astype(np.float32)
+    assert np.allclose(conv.features_in(conv.features_out(row)), row, atol=1e-6)
+    # The command columns are velocities: converted like the outputs.
+    per = conv.features_out(row).reshape(16, 18)
+    assert np.allclose(per[:, 6:12].reshape(-1), conv.velocities_out(row.reshape(16, 18)[:, 6:12].reshape(-1)), atol=1e-6)

@@ -36,7 +36,8 @@ read -r -a TRAIN <<< "$(.venv/bin/python -c "import json,sys; s=json.load(open('
 unroll() { [ -f "$OUT/$1/bundle.json" ] || $A unroll "$OUT/perturb/bundle" "${TRAIN[@]}" --out "$OUT/$1" --threads 1 "${@:2}" > "$OUT/$1.log" 2>&1; }
 unroll unroll --gap-weight 1 & unroll unroll_nogap --gap-weight 0 & wait
 # Latency made learnable: the commands in flight as inputs, unrolls at 2 steps of latency.
-unroll inflight --latency-steps 2 --iterations 1500 --learning-rate 1e-3 --gap-weight GAPW
+L2=(--latency-steps 2 --iterations 1500 --learning-rate 1e-3)
+unroll inflight "${L2[@]}" --gap-weight 4 & unroll inflight_nogap "${L2[@]}" --gap-weight 0 & wait
 
 evaluate() {  # variant bundle
   $A evaluate "$2" "${HELD[@]}" --json > "$OUT/eval_$1_latency0.jsonl"
@@ -48,6 +49,6 @@ evaluate thesis "$OUT/thesis/bundle" & evaluate plain "$OUT/plain/bundle" & wait
 evaluate perturb "$OUT/perturb/bundle" & evaluate heading "$OUT/heading/bundle" & wait
 evaluate dagger "$OUT/dagger/round2/run/bundle" & evaluate unroll "$OUT/unroll" & wait
 evaluate unroll_nogap "$OUT/unroll_nogap" &
-$A evaluate "$OUT/inflight" "${HELD[@]}" --latency-steps 2 --json > "$OUT/eval_inflight_latency2.jsonl" &
+for v in inflight inflight_nogap; do $A evaluate "$OUT/$v" "${HELD[@]}" --latency-steps 2 --json > "$OUT/eval_${v}_latency2.jsonl" & done
 $A evaluate "$OUT/perturb/bundle" "${HELD[@]}" --dome --servo-stiffness 0 --json > "$OUT/eval_perturb_dome_stiffness0.jsonl" & wait
 echo "done: .venv/bin/python tools/ablation_table.py $OUT"

@@ -21,6 +21,13 @@ VARIANTS = [
     ("unroll", "rotvec, perturbed + unroll fine-tuning with the gap penalty"),
 ]
 
+#: Bundles that learned the latency themselves (in-flight command inputs): evaluated at 2 steps
+#: of latency only, where they get no predictor.
+INFLIGHT_VARIANTS = [
+    ("inflight_nogap", "rotvec, perturbed + in-flight command inputs, unrolls at latency 2, no gap penalty"),
+    ("inflight", "rotvec, perturbed + in-flight command inputs, unrolls at latency 2, gap penalty 4"),
+]
+
 
 def rows(path: Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.startswith("{")]
@@ -54,11 +61,13 @@ def main(folder: str) -> None:
         (rn, un), (rs, us) = recovery(dome, "network"), recovery(dome, "switching")
         print(f"| {label} | {broken(l0)} | {pos:.2f} | {gap:.1f} | {broken(l2n)} | {broken(l2)} | {np.median(ratios):.3f} | "
               f"{broken(dome).split()[0]} / {broken(dome, 'switching').split()[0]} | {rn} / {rs} | {un} / {us} |")  # fmt: skip
-    inflight = out / "eval_inflight_latency2.jsonl"
-    if inflight.is_file():
-        runs = rows(inflight)
-        ratios = [r["ratio_network_to_compensated"]["pos_err_mean_m"] for r in runs]
-        print(f"| rotvec, perturbed + in-flight command inputs, unrolls at latency 2 (no predictor) | | | | {broken(runs)} | | {np.median(ratios):.3f} | | | |")
+    for key, label in INFLIGHT_VARIANTS:
+        path = out / f"eval_{key}_latency2.jsonl"
+        if path.is_file():
+            runs = rows(path)
+            ratios = [r["ratio_network_to_compensated"]["pos_err_mean_m"] for r in runs]
+            gap = max(r["network"]["gap_max_m"] for r in runs) * 100
+            print(f"| {label} | | | | {broken(runs)} (largest gap {gap:.1f} cm) | | {np.median(ratios):.3f} | | | |")
     if ref:
         l2, dome = ref
         rc, uc = recovery(dome, "compensated")

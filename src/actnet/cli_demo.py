@@ -67,7 +67,7 @@ def demo_command(
 
     held_clips = [prepare(load_clip(name)) for name in held_out]
     runs = [c for clip in held_clips for c in (clip, clip.mirror())]
-    trained = [evaluate_run(c, run.bundle).outcomes["network"].summary for c in runs]
+    trained = [_network_summary(c, run.bundle) for c in runs]
     evaluations = [evaluate_run(c, tuned) for c in runs]
     report_path = write_report(evaluations, out_dir / "report", f"actnet demo: {tuned} on held-out clips")
     out.print(_evaluation_table(evaluations))
@@ -78,6 +78,16 @@ def demo_command(
                   f"(mean per run), largest joint gap {max(s['gap_max_m'] for s in net) * 100:.2f} cm")  # fmt: skip
     out.print(f"report: {report_path}")
     out.print(f"demo done in {time.perf_counter() - t0:.0f} s")
+
+
+def _network_summary(clip, bundle: Path) -> dict:
+    """The metrics of ``bundle``'s network controller alone on ``clip``."""
+    from .sim.loop import run
+    from .sim.metrics import compute_metrics, summarize
+    from .sim.network import NetworkController
+
+    traj = run(clip, NetworkController(bundle))
+    return summarize(traj, compute_metrics(traj, clip.rig))
 
 
 def _held_out_clips(run_folder: Path) -> list[str]:

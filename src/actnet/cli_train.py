@@ -111,7 +111,7 @@ def dagger_command(
 
 
 def unroll_command(
-    bundle: Annotated[Path, typer.Argument(help="The bundle to fine-tune (rotvec features, no velocities).")],
+    bundle: Annotated[str, typer.Argument(help="The bundle to fine-tune (rotvec features, no velocities), or 'pretrained'.")],
     clip_specs: Annotated[list[str], typer.Argument(metavar="CLIP...", help="Clips the unrolls start in: built-in names, bundled clips, .bvh files or folders.")],
     out_dir: Annotated[Path, typer.Option("--out", help="The fine-tuned bundle folder to write.")],
     mirror: Annotated[bool, typer.Option("--mirror/--no-mirror", help="Also start unrolls in the mirrored copy of every clip.")] = True,
@@ -129,9 +129,10 @@ def unroll_command(
     """Fine-tune a bundle on short closed-loop unrolls through a differentiable free-body model
     of the follower, scored on position and rotation error and joint gaps; writes a new bundle."""
     from .motion.library import load_clips, prepare
-    from .nn.bundle import load_bundle
+    from .nn.bundle import load_bundle, resolve_bundle
     from .nn.unroll import UnrollOptions, finetune
 
+    bundle = resolve_bundle(bundle)
     try:
         options = UnrollOptions(iterations, steps, batch_size, learning_rate, gap_weight, push_m, push_deg, seed, threads, latency_steps)
         dt = load_bundle(bundle).dt

@@ -68,9 +68,10 @@ class FeatureSpec:
         if idx != sorted(set(idx)):
             raise ValueError(f"bones must be distinct and in rig order {list(BONES)}, got {list(bones)}")
         object.__setattr__(self, "bones", bones)
-        if not 0 <= int(self.inflight_steps) <= 32:
-            raise ValueError(f"inflight_steps must be in 0..32, got {self.inflight_steps}")
-        object.__setattr__(self, "inflight_steps", int(self.inflight_steps))
+        n = self.inflight_steps
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 0 <= n <= 32:
+            raise ValueError(f"inflight_steps must be an integer in 0..32, got {n!r}")
+        object.__setattr__(self, "inflight_steps", int(n))
 
     @property
     def version(self) -> int:
@@ -110,11 +111,13 @@ class FeatureSpec:
         d = asdict(self)
         d["bones"] = list(self.bones)
         d["version"] = self.version
+        if not self.inflight_steps:  # written only when used: older specs read and hash the same
+            del d["inflight_steps"]
         return d
 
     @classmethod
     def from_dict(cls, d: dict) -> "FeatureSpec":
-        spec = cls(name=d["name"], heading_frame=bool(d["heading_frame"]), velocities=bool(d["velocities"]), bones=tuple(d["bones"]), inflight_steps=int(d.get("inflight_steps", 0)))
+        spec = cls(name=d["name"], heading_frame=bool(d["heading_frame"]), velocities=bool(d["velocities"]), bones=tuple(d["bones"]), inflight_steps=d.get("inflight_steps", 0))
         if int(d.get("version", spec.version)) != spec.version:
             raise ValueError(f"feature set {spec.name!r} version {d['version']} is not supported (this actnet has {spec.version})")
         return spec

@@ -104,5 +104,6 @@ def _base_options(data) -> RecordOptions:
         d = dict(rec["dome"])
         d["target_bones"] = tuple(d["target_bones"])
         dome = DomeOptions(**{k: v for k, v in d.items() if k != "seed"})
-    scene = SceneOptions(servo_stiffness=float(rec.get("servo_stiffness", SceneOptions().servo_stiffness)))
+    # Recordings from before the option existed were made with explicit forces (0).
+    scene = SceneOptions(servo_stiffness=float(rec.get("servo_stiffness", 0.0)))
     return RecordOptions(spec=data.spec, dt=data.dt, mirror=bool(rec.get("mirror", True)), perturb=perturb, dome=dome, scene=scene)

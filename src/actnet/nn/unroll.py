@@ -237,6 +237,9 @@ class UnrollSampler:
         self.clips = [c for c in clips if c.num_frames >= need]
         if not self.clips:
             raise ValueError(f"unroll fine-tuning needs a clip of at least {need} frames ({need * body.dt:.2f} s)")
+        for c in self.clips:
+            if abs(c.fps * body.dt - 1.0) > 1e-9:
+                raise ValueError(f"clip {c.label!r} is at {c.fps:g} frames/s; the bundle's step is {body.dt:g} s (prepare the clips at its dt)")
         self.pos = [torch.tensor(np.asarray(c.positions, dtype=np.float64)) for c in self.clips]
         self.quat = [torch.tensor(np.asarray(c.rotations, dtype=np.float64)) for c in self.clips]
         self.offsets = [torch.tensor(np.asarray(c.rig.offsets, dtype=np.float64)) for c in self.clips]
@@ -265,6 +268,8 @@ def unroll_loss(net: ExportModule, body: FreeBodyModel, batch: UnrollBatch, gap_
     With ``latency_steps = N`` the network acts at step t on the state and target of step
     ``t - N`` (and, if its features have them, its commands of steps ``t - N .. t - 1``)."""
     n, seq = latency_steps, batch.pre_pos.shape[1] - latency_steps + 1
+    if n and len(body.idx) < 16:
+        raise ValueError("unrolls with latency need a bundle of all 16 bones (the analytic fallback of the others would act on late observations)")
     # Per step: (follower pos, quat, target pos, quat) and the command given, oldest first.
     states = list(zip(batch.pre_pos.unbind(1), batch.pre_quat.unbind(1), batch.pre_target_pos.unbind(1), batch.pre_target_quat.unbind(1)))
     commands = [body.tracked_command(p, q, tp, tq) for p, q, tp, tq in states]
@@ -320,8 +325,10 @@ def finetune(
     log(f"unroll fine-tuning: {len(sampler.clips)} clips, {options.iterations} iterations of {options.batch_size} unrolls x {options.steps} steps; before: {_fmt(before)}")
     opt = torch.optim.Adam(net.model.parameters(), lr=options.learning_rate)
     t0 = time.perf_counter()
+    # Eval mode throughout: no dropout inside the unroll, batch-norm statistics stay those of
+    # the recorded data (gradients flow all the same).
+    net.model.eval()
     for it in range(1, options.iterations + 1):
-        net.model.train()
         loss, _ = unroll_loss(net, body, sampler.sample(rng, options.batch_size), options.gap_weight, n)
         if not torch.isfinite(loss):
             raise ValueError(f"unroll loss is not finite at iteration {it}; lower --learning-rate")
@@ -333,10 +340,21 @@ def finetune(
             log(f"  iteration {it}: {_fmt(_score(net, body, probe, options))} ({time.perf_counter() - t0:.0f} s)")
     after = _score(net, body, probe, options)
     scores = {**{f"before_{k}": v for k, v in before.items()}, **{f"after_{k}": v for k, v in after.items()}}
-    training = {**bundle.meta.get("training", {}), "unroll": {**asdict(options), "base_bundle": str(bundle_path), "base_onnx_sha256": bundle.meta["sha256"]["onnx"], "clips": [c.label for c in sampler.clips], **scores}}
-    metrics = {**bundle.meta.get("metrics", {}), **{f"unroll_{k}": v for k, v in scores.items()}}
+    base_training = bundle.meta.get("training", {})
+    unroll = {**asdict(options), "base_bundle": _bundle_name(bundle_path), "base_onnx_sha256": bundle.meta["sha256"]["onnx"], "base_metrics": bundle.meta.get("metrics", {}), "clips": [c.label for c in sampler.clips], **scores}
+    if "unroll" in base_training:  # fine-tuned before: keep the chain
+        unroll["previous"] = base_training["unroll"]
+    training = {**base_training, "unroll": unroll}
+    metrics = {f"unroll_{k}": v for k, v in scores.items()}  # the base's metrics describe another network
     path = save_bundle(out_dir, net.model.eval(), config, spec, x_scaler, bundle.y_scaler, bundle.dt, metrics=metrics, data_fingerprint=bundle.meta.get("data_fingerprint", ""), training=training)
     return path, scores
+
+
+def _bundle_name(path: str | Path) -> str:
+    """How provenance names a base bundle: "pretrained" for the shipped one, else the path given."""
+    from .bundle import PRETRAINED_BUNDLE
+
+    return "pretrained" if Path(path).resolve() == PRETRAINED_BUNDLE.resolve() else str(path)
 
 
 def with_inflight_inputs(bundle: Bundle, steps: int) -> tuple[torch.nn.Module, ModelConfig, FeatureSpec, Scaler]:
@@ -384,7 +402,6 @@ def _first_layer_weight(config: ModelConfig) -> str:
 
 
 def _score(net: ExportModule, body: FreeBodyModel, batch: UnrollBatch, options: UnrollOptions) -> dict[str, float]:
-    net.model.eval()
     with torch.no_grad():
         loss, parts = unroll_loss(net, body, batch, options.gap_weight, options.latency_steps)
     return {"loss": float(loss), **parts}

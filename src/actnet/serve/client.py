@@ -167,6 +167,7 @@ class RemoteController(Controller):
     def __init__(self, url: str, token: str | None = None, pace: bool = True, deadline: float | None = None, session: int = 0, timeout: float = 5.0) -> None:
         from ..data.features import FeatureSpec
         from ..sim.controllers import AnalyticController
+        from ..sim.network import SentCommands
 
         self.url = url
         self.client = Client(url, token=token, timeout=timeout)
@@ -179,6 +180,7 @@ class RemoteController(Controller):
         self.name = f"remote:{url}"
         self.stats = RemoteStats()
         self._last = np.zeros((len(self.bones), 6))
+        self.sent = SentCommands(self.spec.inflight_steps)  # the bundle's in-flight inputs, if any
         self._t0 = 0.0
         self._episode = 0
 
@@ -189,6 +191,7 @@ class RemoteController(Controller):
         self.client.reset(self.session)  # a new run: forget the server-side window
         self.stats = RemoteStats()
         self._last[:] = 0.0
+        self.sent.reset()
         self._t0 = time.perf_counter()
 
     def summary(self) -> dict:
@@ -206,7 +209,8 @@ class RemoteController(Controller):
             wait = self._t0 + obs.step * dt - time.perf_counter()
             if wait > 0:
                 time.sleep(wait)
-        row = feature_row(self.spec, obs)
+        self.sent.check_latency(obs)
+        row = feature_row(self.spec, obs, self.sent.inputs)
         sent = time.perf_counter()
         self.client.send_states([(self.session, obs.step, row)])
         deadline = sent + (self.deadline if self.deadline is not None else dt)
@@ -237,3 +241,4 @@ class RemoteController(Controller):
             self.fallback.command(obs, v_out, w_out)
         v_out[self.bones] = self._last[:, :3]
         w_out[self.bones] = self._last[:, 3:]
+        self.sent.push(v_out, w_out)

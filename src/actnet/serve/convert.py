@@ -33,7 +33,7 @@ class FrameConverter:
         self.frame = frame
         self.identity = frame == "world"
         kinds = ["polar", "euler" if spec.name == "thesis" else "axial"] + (["polar", "axial"] if spec.velocities else [])
-        self.kinds = kinds
+        self.kinds = kinds + ["polar", "axial"] * spec.inflight_steps  # in-flight commands: v, ω
 
     def features_in(self, row: np.ndarray) -> np.ndarray:
         """One client feature row ``(F,)`` → actnet's frame, float32."""

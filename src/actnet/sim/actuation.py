@@ -57,7 +57,10 @@ class VelocityActuation:
 
     def wrench_at_com(self) -> tuple[np.ndarray, np.ndarray]:
         """The applied generalised force as forces ``(16, 3)`` N and torques ``(16, 3)`` N·m
-        acting at each body's centre of mass, world frame (MuJoCo's ``xfrc_applied`` layout)."""
+        acting at each body's centre of mass, world frame (MuJoCo's ``xfrc_applied`` layout).
+        With servo stiffness (or damping) it includes ``D·qvel_des``, which reaches the
+        commanded velocity only together with MuJoCo's implicit damping ``D``: an engine
+        without it should take the force of a scene with ``servo_stiffness = 0``."""
         d = self.scene.data
         ids = self.scene.follower_body_ids
         f = self._applied.reshape(16, 6)

@@ -56,6 +56,38 @@ class History:
         self.count = 0
 
 
+class SentCommands:
+    """The last ``steps`` commands ``(steps, 16, 6)`` (world frame, ``[v, ω]``, oldest first),
+    the inputs of a bundle with in-flight command features; zero before the first (the
+    follower starts at rest). With ``steps = 0`` it keeps nothing and :attr:`inputs` is None."""
+
+    def __init__(self, steps: int) -> None:
+        self.commands = np.zeros((steps, 16, 6))
+
+    @property
+    def inputs(self) -> np.ndarray | None:
+        return self.commands if len(self.commands) else None
+
+    def reset(self) -> None:
+        self.commands[:] = 0.0
+
+    def push(self, v: np.ndarray, w: np.ndarray) -> None:
+        if len(self.commands):
+            self.commands[:-1] = self.commands[1:]
+            self.commands[-1] = np.concatenate([v, w], axis=1)
+
+    def replace_last(self, v: np.ndarray, w: np.ndarray) -> None:
+        if len(self.commands):
+            self.commands[-1] = np.concatenate([v, w], axis=1)
+
+    def check_latency(self, obs: Observation) -> None:
+        """A bundle trained for ``N`` steps of latency reads its last ``N`` commands as the ones
+        in flight: refuse a run with another latency instead of feeding it other inputs."""
+        n = len(self.commands)
+        if n and obs.step >= n and obs.step - obs.observed_step != n:
+            raise ValueError(f"this bundle's in-flight command inputs were trained for {n} steps of latency; the run has {obs.step - obs.observed_step} (use --latency-steps {n})")
+
+
 def feature_row(spec: FeatureSpec, obs: Observation, inflight: np.ndarray | None = None) -> np.ndarray:
     """The feature row ``(F,)`` float32 of one observation (``inflight``: the last
     ``spec.inflight_steps`` commands ``(N, 16, 6)``, world frame, oldest first)."""
@@ -78,12 +110,11 @@ class NetworkController(Controller):
         self.name = f"network:{Path(bundle).name}" + ("" if predict else " (no prediction)")
         self.predictor = StatePredictor() if predict and not self.spec.inflight_steps else None
         self._predicted: Observation | None = None
-        # The last commands, oldest first (the follower is at rest before the first one).
-        self._sent = np.zeros((self.spec.inflight_steps, 16, 6))
+        self.sent = SentCommands(self.spec.inflight_steps)
 
     def reset(self, num_steps: int) -> None:
         self.history.reset()
-        self._sent[:] = 0.0
+        self.sent.reset()
         if self.predictor is not None:
             self.predictor.reset()
 
@@ -91,7 +122,7 @@ class NetworkController(Controller):
         if self.predictor is not None:
             obs = self._predict(obs)
         self._command(obs, v_out, w_out)
-        self._remember(v_out, w_out)
+        self.sent.push(v_out, w_out)
         if self.predictor is not None:
             self.predictor.sent(v_out, w_out, keep=max(MAX_LATENCY_STEPS, obs.step - obs.observed_step + 1))
 
@@ -115,16 +146,11 @@ class NetworkController(Controller):
         step (a :class:`~actnet.sim.switching.SwitchingController` chose another)."""
         if self.predictor is not None:
             self.predictor.replace_last(v, w)
-        if len(self._sent):
-            self._sent[-1] = np.concatenate([v, w], axis=1)
-
-    def _remember(self, v: np.ndarray, w: np.ndarray) -> None:
-        if len(self._sent):
-            self._sent[:-1] = self._sent[1:]
-            self._sent[-1] = np.concatenate([v, w], axis=1)
+        self.sent.replace_last(v, w)
 
     def _command(self, obs: Observation, v_out: np.ndarray, w_out: np.ndarray) -> None:
-        window = self.history.push(feature_row(self.spec, obs, self._sent if len(self._sent) else None))
+        self.sent.check_latency(obs)
+        window = self.history.push(feature_row(self.spec, obs, self.sent.inputs))
         pred = self.runner.predict(window[None])
         vel = labels_to_world(self.spec, pred, obs.qpos[None, 0, 3:])[0]  # (bones, 6)
         if self.fallback is not None:
