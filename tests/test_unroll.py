@@ -236,3 +236,17 @@ def test_inflight_columns_convert_to_unity_and_back():
     # The command columns are velocities: converted like the outputs.
     per = conv.features_out(row).reshape(16, 18)
     assert np.allclose(per[:, 6:12].reshape(-1), conv.velocities_out(row.reshape(16, 18)[:, 6:12].reshape(-1)), atol=1e-6)
+
+
+def test_commands_refuse_an_inflight_bundle_at_another_latency(tmp_path):
+    from typer.testing import CliRunner
+
+    from actnet.cli import app
+
+    base = linear_bundle(tmp_path / "exact", FeatureSpec("rotvec"))
+    path, _ = finetune(base, [synthetic_clip()], tmp_path / "l1", UnrollOptions(iterations=1, steps=2, batch_size=2, latency_steps=1))
+    for args in (["evaluate", str(path), "walk", "--seconds", "0.5"], ["simulate", "walk", "--seconds", "0.5", "--controller", f"network:{path}"]):
+        res = CliRunner().invoke(app, args)
+        assert res.exit_code == 2 and "trained for 1 steps of latency" in res.output, res.output
+    res = CliRunner().invoke(app, ["simulate", "walk", "--seconds", "0.5", "--controller", f"network:{path}", "--latency-steps", "1", "--json"])
+    assert res.exit_code == 0, res.output

@@ -37,11 +37,12 @@ def evaluate_command(
     from .nn.bundle import load_bundle
     from .sim import kernels
     from .sim.dome import DomeOptions
+    from .sim.network import check_latency
     from .sim.scene import SceneOptions
 
     bundle, clip_specs = _split_bundle(args)
     try:
-        load_bundle(bundle)
+        check_latency(load_bundle(bundle).spec.inflight_steps, latency_steps)
         clips = [prepare(c, seconds=seconds) for c in load_clips(clip_specs)]
     except USER_ERRORS as exc:
         fail(exc)

@@ -81,11 +81,16 @@ class SentCommands:
             self.commands[-1] = np.concatenate([v, w], axis=1)
 
     def check_latency(self, obs: Observation) -> None:
-        """A bundle trained for ``N`` steps of latency reads its last ``N`` commands as the ones
-        in flight: refuse a run with another latency instead of feeding it other inputs."""
-        n = len(self.commands)
-        if n and obs.step >= n and obs.step - obs.observed_step != n:
-            raise ValueError(f"this bundle's in-flight command inputs were trained for {n} steps of latency; the run has {obs.step - obs.observed_step} (use --latency-steps {n})")
+        """Refuse a run whose latency is not the one the in-flight inputs were trained for."""
+        if obs.step >= len(self.commands):
+            check_latency(len(self.commands), obs.step - obs.observed_step)
+
+
+def check_latency(inflight_steps: int, latency_steps: int) -> None:
+    """A bundle trained for ``N`` steps of latency reads its last ``N`` commands as the ones in
+    flight: a run with another latency would feed it other inputs, so it is refused."""
+    if inflight_steps and latency_steps != inflight_steps:
+        raise ValueError(f"the bundle's in-flight command inputs were trained for {inflight_steps} steps of latency, not {latency_steps} (use --latency-steps {inflight_steps})")
 
 
 def feature_row(spec: FeatureSpec, obs: Observation, inflight: np.ndarray | None = None) -> np.ndarray:
