@@ -115,3 +115,27 @@ def test_serve_command_health_and_sigterm(trained):
         if proc.poll() is None:
             proc.kill()
             proc.wait(5)
+
+
+def test_a_bundle_with_inflight_inputs_is_served_like_in_process(tmp_path):
+    """A bundle that reads its last commands (trained at 1 step of latency): the remote
+    controller sends its own last commands with each row, and the server's answers drive the
+    follower step for step as the in-process controller does."""
+    from actnet.data.features import FeatureSpec
+    from actnet.nn.unroll import UnrollOptions, finetune
+
+    from conftest import linear_bundle, synthetic_clip
+
+    base = linear_bundle(tmp_path / "exact", FeatureSpec("rotvec"))
+    bundle, _ = finetune(base, [synthetic_clip()], tmp_path / "l1", UnrollOptions(iterations=3, steps=3, batch_size=4, learning_rate=1e-2, latency_steps=1))
+    clip = prepare(load_clip("walk"), seconds=1.0)
+    local = run(clip, NetworkController(bundle), latency_steps=1)
+    with ServerThread(bundle, ServerOptions(port=0)) as s:
+        ctrl = RemoteController(s.url, deadline=10.0, pace=False)
+        try:
+            assert ctrl.spec.inflight_steps == 1
+            remote = run(clip, ctrl, latency_steps=1)
+        finally:
+            ctrl.close()
+    assert ctrl.summary()["missed_deadlines"] == 0
+    np.testing.assert_allclose(remote.commands, local.commands, rtol=1e-4, atol=1e-4 * np.abs(local.commands).max())
