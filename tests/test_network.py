@@ -57,3 +57,13 @@ def test_latency_is_applied_to_the_network_controller(tmp_path):
     reference = run(clip, CompensatedController(2), latency_steps=2)
     assert not summarize(predicted, compute_metrics(predicted, clip.rig))["broken"]
     np.testing.assert_allclose(predicted.commands, reference.commands, rtol=1e-4, atol=1e-4 * np.abs(reference.commands).max())
+
+
+def test_the_predictor_keeps_every_command_in_flight_at_long_latency(tmp_path):
+    """At 40 steps of latency the predictor still integrates all 40 commands in flight (it
+    once kept at most 32): its commands stay the compensated controller's."""
+    bundle = linear_bundle(tmp_path / "b", FeatureSpec("rotvec"))
+    clip = prepare(load_clip("idle"), seconds=2.0)
+    predicted = run(clip, NetworkController(bundle), latency_steps=40)
+    reference = run(clip, CompensatedController(40), latency_steps=40)
+    np.testing.assert_allclose(predicted.commands, reference.commands, rtol=1e-4, atol=1e-4 * np.abs(reference.commands).max())

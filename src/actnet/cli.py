@@ -124,10 +124,7 @@ def simulate(
     bvh = BvhOptions(mapping=mapping, units=units, up=up, root_translation=root_translation, skip_first_frame=_skip_option(skip_first_frame), body_mass=body_mass)
     try:
         ctrl = _controller(controller, gain, deadline_ms)
-        if hasattr(ctrl, "sent"):  # a network (in-process or remote): in-flight inputs need their latency
-            from .sim.network import check_latency
-
-            check_latency(ctrl.spec.inflight_steps, latency_steps)
+        ctrl.check_latency(latency_steps)
         loaded = load_clips(clip_specs, bvh)
         runs = [prepare(c, dt, in_place=not keep_root_motion, seconds=seconds) for c in loaded]
         for path in (out_path, save_commands):

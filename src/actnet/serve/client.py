@@ -187,6 +187,11 @@ class RemoteController(Controller):
     def max_steps(self):
         return None
 
+    def check_latency(self, latency_steps: int) -> None:
+        from ..sim.network import check_latency
+
+        check_latency(self.spec.inflight_steps, latency_steps)
+
     def reset(self, num_steps: int) -> None:
         self.client.reset(self.session)  # a new run: forget the server-side window
         self.stats = RemoteStats()
@@ -209,7 +214,6 @@ class RemoteController(Controller):
             wait = self._t0 + obs.step * dt - time.perf_counter()
             if wait > 0:
                 time.sleep(wait)
-        self.sent.check_latency(obs)
         row = feature_row(self.spec, obs, self.sent.inputs)
         sent = time.perf_counter()
         self.client.send_states([(self.session, obs.step, row)])

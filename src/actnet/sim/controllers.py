@@ -79,6 +79,10 @@ class Controller:
         """The most steps this controller can command (None: no limit)."""
         return None
 
+    def check_latency(self, latency_steps: int) -> None:
+        """Called once before a run with its observation latency; raise ValueError if this
+        controller cannot act under it (one trained for another latency)."""
+
     def command(self, obs: Observation, v_out: np.ndarray, w_out: np.ndarray) -> None:
         raise NotImplementedError
 

@@ -128,6 +128,7 @@ def run(
         start_pos = start_pos + np.asarray(initial_offset)
     scene.reset(start_pos, start_quat)
     traj = _allocate(clip.label, controller.name, dt, latency_steps, target_pos, target_quat)
+    controller.check_latency(latency_steps)
     controller.reset(n)
     for hook in hooks:
         if hasattr(hook, "reset"):

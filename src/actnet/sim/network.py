@@ -30,10 +30,6 @@ from .. import transforms as tf
 from .compensated import StatePredictor
 from .controllers import AnalyticController, Controller, Observation
 
-#: Commands the predictor keeps at least (more when the latency is longer).
-MAX_LATENCY_STEPS = 32
-
-
 class History:
     """The last ``seq_length`` feature rows ``(seq, F)`` float32, oldest first. Until it is
     full, the first row pushed fills the older slots (edge padding, as in training)."""
@@ -80,10 +76,6 @@ class SentCommands:
         if len(self.commands):
             self.commands[-1] = np.concatenate([v, w], axis=1)
 
-    def check_latency(self, obs: Observation) -> None:
-        """Refuse a run whose latency is not the one the in-flight inputs were trained for."""
-        if obs.step >= len(self.commands):
-            check_latency(len(self.commands), obs.step - obs.observed_step)
 
 
 def check_latency(inflight_steps: int, latency_steps: int) -> None:
@@ -123,13 +115,17 @@ class NetworkController(Controller):
         if self.predictor is not None:
             self.predictor.reset()
 
+    def check_latency(self, latency_steps: int) -> None:
+        check_latency(self.spec.inflight_steps, latency_steps)
+
     def command(self, obs: Observation, v_out: np.ndarray, w_out: np.ndarray) -> None:
+        in_flight = obs.step - obs.observed_step  # of the observation as it came, before predicting
         if self.predictor is not None:
             obs = self._predict(obs)
         self._command(obs, v_out, w_out)
         self.sent.push(v_out, w_out)
         if self.predictor is not None:
-            self.predictor.sent(v_out, w_out, keep=max(MAX_LATENCY_STEPS, obs.step - obs.observed_step + 1))
+            self.predictor.sent(v_out, w_out, keep=in_flight + 1)
 
     def _predict(self, obs: Observation) -> Observation:
         """The observation as it is predicted to be now (itself when nothing is in flight)."""
@@ -154,7 +150,6 @@ class NetworkController(Controller):
         self.sent.replace_last(v, w)
 
     def _command(self, obs: Observation, v_out: np.ndarray, w_out: np.ndarray) -> None:
-        self.sent.check_latency(obs)
         window = self.history.push(feature_row(self.spec, obs, self.sent.inputs))
         pred = self.runner.predict(window[None])
         vel = labels_to_world(self.spec, pred, obs.qpos[None, 0, 3:])[0]  # (bones, 6)

@@ -54,6 +54,9 @@ class PerturbedController(Controller):
     def max_steps(self) -> int | None:
         return self.inner.max_steps()
 
+    def check_latency(self, latency_steps: int) -> None:
+        self.inner.check_latency(latency_steps)
+
     def command(self, obs: Observation, v_out: np.ndarray, w_out: np.ndarray) -> None:
         self.inner.command(obs, v_out, w_out)
         push = self.pushes[obs.step]

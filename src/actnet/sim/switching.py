@@ -43,6 +43,10 @@ class SwitchingController(Controller):
         self._fv, self._fw = np.zeros((16, 3)), np.zeros((16, 3))
         self.network_steps = 0
 
+    def check_latency(self, latency_steps: int) -> None:
+        self.network.check_latency(latency_steps)
+        self.free.check_latency(latency_steps)
+
     def reset(self, num_steps: int) -> None:
         self.network.reset(num_steps)
         self.free.reset(num_steps)
@@ -75,6 +79,10 @@ class MixedController(Controller):
         self.learner, self.expert, self.fraction = learner, expert, float(expert_fraction)
         self.rng = np.random.default_rng(seed)
         self.name = f"{learner.name}+{expert.name}({self.fraction:g})"
+
+    def check_latency(self, latency_steps: int) -> None:
+        self.learner.check_latency(latency_steps)
+        self.expert.check_latency(latency_steps)
 
     def reset(self, num_steps: int) -> None:
         self.learner.reset(num_steps)
