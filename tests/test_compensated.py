@@ -55,7 +55,7 @@ def test_the_predicted_groundtruth_is_a_connected_body():
     pos, quat = extrapolate_pose(clip.positions[9], clip.rotations[9], clip.positions[10], clip.rotations[10], 3)
     assert clip.rig.joint_gaps(pos, quat).max() < 1e-9
     # Constant joint rates: the extrapolated local rotation continues the observed one.
-    from actnet.sim.compensated import local_rotations
+    from actnet.rig import local_rotations
 
     step = tf.quat_mul(local_rotations(clip.rotations[10]), tf.quat_conj(local_rotations(clip.rotations[9])))
     expected = tf.quat_mul(tf.rotvec_to_quat(3 * tf.quat_to_rotvec(step)), local_rotations(clip.rotations[10]))

@@ -78,3 +78,15 @@ def test_bad_rig_inputs():
         Rig.from_rest_joints(np.zeros((16, 3)))
     with pytest.raises(ValueError, match="unknown bone"):
         bone_indices(["Hips", "Tail"])
+
+
+def test_world_and_local_rotations_are_inverses():
+    from actnet import transforms as tf
+    from actnet.rig import PARENTS, local_rotations, world_rotations
+
+    rng = np.random.default_rng(5)
+    local = tf.rotvec_to_quat(rng.normal(size=(7, 16, 3)))
+    world = world_rotations(local)
+    for b in range(1, 16):  # the definition, bone by bone
+        assert np.allclose(world[:, b], tf.quat_mul(world[:, PARENTS[b]], local[:, b]), atol=1e-12)
+    assert np.degrees(tf.quat_between(local_rotations(world), local)).max() < 1e-6

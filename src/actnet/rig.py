@@ -123,6 +123,32 @@ def bone_indices(names: list[str] | tuple[str, ...]) -> list[int]:
     return [BONE_INDEX[n] for n in names]
 
 
+def _depth(b: int) -> int:
+    return 0 if PARENTS[b] < 0 else 1 + _depth(PARENTS[b])
+
+
+_PARENT_INDEX = np.asarray(PARENTS)
+#: Non-root bones grouped by depth in the tree (each group's parents are in the groups before).
+_LEVELS = [np.array([b for b in range(1, len(PARENTS)) if _depth(b) == d]) for d in range(1, 1 + max(map(_depth, range(len(PARENTS)))))]
+
+
+def world_rotations(local: np.ndarray) -> np.ndarray:
+    """World rotations ``(..., 16, 4)`` from rotations relative to each bone's parent (the
+    root's: world), composed down the tree one depth level at a time."""
+    world = np.array(local, dtype=np.float64)
+    for level in _LEVELS:
+        world[..., level, :] = tf.quat_mul(world[..., _PARENT_INDEX[level], :], world[..., level, :])
+    return world
+
+
+def local_rotations(world: np.ndarray) -> np.ndarray:
+    """Each bone's rotation relative to its parent ``(..., 16, 4)`` (the root's: world); the
+    inverse of :func:`world_rotations`."""
+    local = np.array(world, dtype=np.float64)
+    local[..., 1:, :] = tf.quat_mul(tf.quat_conj(local[..., _PARENT_INDEX[1:], :]), local[..., 1:, :])
+    return local
+
+
 @dataclass(frozen=True)
 class Rig:
     """Segment geometry and masses of one body.

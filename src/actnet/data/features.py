@@ -94,10 +94,18 @@ class FeatureSpec:
     def num_labels(self) -> int:
         return 6 * len(self.bones)
 
+    def vectors(self) -> list[tuple[str, str]]:
+        """The 3-vectors of each bone's features, in order: ``(name, kind)`` with kind
+        ``"polar"`` (positions, linear velocities), ``"axial"`` (rotation vectors, angular
+        velocities) or ``"euler"`` (the thesis's Unity Euler deltas). Column names, mirroring
+        and frame conversion all follow from it."""
+        out = [("err_pos", "polar"), ("err_rot", "euler" if self.name == "thesis" else "axial")]
+        if self.velocities:
+            out += [("cur_vel", "polar"), ("cur_angvel", "axial")]
+        return out + [(f"inflight{i}_{k}", kind) for i in range(self.inflight_steps) for k, kind in (("vel", "polar"), ("angvel", "axial"))]
+
     def feature_columns(self) -> list[str]:
-        kinds = ["err_pos", "err_rot"] + (["cur_vel", "cur_angvel"] if self.velocities else [])
-        kinds += [f"inflight{i}_{k}" for i in range(self.inflight_steps) for k in ("vel", "angvel")]
-        return [f"{b}.{k}.{a}" for b in self.bones for k in kinds for a in "xyz"]
+        return [f"{b}.{name}.{a}" for b in self.bones for name, _ in self.vectors() for a in "xyz"]
 
     def label_columns(self) -> list[str]:
         return [f"{b}.{k}.{a}" for b in self.bones for k in ("vel", "angvel") for a in "xyz"]
@@ -188,15 +196,13 @@ def labels_to_world(spec: FeatureSpec, y: np.ndarray, hips_quat: np.ndarray) -> 
 _MIRROR_SIGNS = {
     "polar": MIRROR_POLAR,
     "axial": MIRROR_AXIAL,
-    "unity_euler": np.array([1.0, -1.0, -1.0]),
+    "euler": np.array([1.0, -1.0, -1.0]),
 }
 
 
 def mirror_features(spec: FeatureSpec, X: np.ndarray) -> np.ndarray:
     """Features ``(T, F)`` of the left/right mirror image of the same states."""
-    kinds = ["polar", "unity_euler" if spec.name == "thesis" else "axial"] + (["polar", "axial"] if spec.velocities else [])
-    kinds += ["polar", "axial"] * spec.inflight_steps
-    return _mirror(spec, X, kinds)
+    return _mirror(spec, X, [kind for _, kind in spec.vectors()])
 
 
 def mirror_labels(spec: FeatureSpec, y: np.ndarray) -> np.ndarray:

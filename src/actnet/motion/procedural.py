@@ -43,7 +43,7 @@ from collections.abc import Callable
 import numpy as np
 
 from .. import transforms as tf
-from ..rig import BONE_INDEX, MIRROR_POLAR, MIRROR_QUAT, NUM_BONES, PARENTS, Rig, mirror_bones
+from ..rig import BONE_INDEX, MIRROR_POLAR, MIRROR_QUAT, NUM_BONES, Rig, mirror_bones, world_rotations
 from .clip import MotionClip
 
 __all__ = ["BUILTIN_CLIPS", "builtin_clip"]
@@ -437,14 +437,6 @@ def _local_rotations(p: dict[str, np.ndarray]) -> np.ndarray:
     return local
 
 
-def _world_rotations(local: np.ndarray) -> np.ndarray:
-    world = np.empty_like(local)
-    world[:, 0] = local[:, 0]
-    for b in range(1, NUM_BONES):
-        world[:, b] = tf.quat_mul(world[:, PARENTS[b]], local[:, b])
-    return world
-
-
 def _foot_points(rig: Rig, pos: np.ndarray, rot: np.ndarray) -> np.ndarray:
     """Ankle and toe of each foot ``(T, 2, 2, 3)`` metres: [left, right] x [ankle, toe]."""
     feet = [BONE_INDEX["LeftFoot"], BONE_INDEX["RightFoot"]]
@@ -461,14 +453,14 @@ def _softmin(x: np.ndarray, tau: float, axis: int) -> np.ndarray:
 
 def _build(p: dict[str, np.ndarray], rig: Rig) -> tuple[np.ndarray, np.ndarray]:
     """Root positions ``(T, 3)`` m and world rotations ``(T, 16, 4)`` of a parameter set."""
-    rot = _world_rotations(_local_rotations(p))
+    rot = world_rotations(_local_rotations(p))
     T = rot.shape[0]
     rest_root = np.asarray(rig.offsets[0], dtype=np.float64)
     # Foot points with the root at its rest position: heights are compared with the T-pose's
     # (feet on the floor), horizontal positions with the neutral standing pose's.
     ident = tf.quat_identity((1, NUM_BONES))
     rest = _foot_points(rig, rig.forward_kinematics(rest_root[None], ident), ident)
-    neutral_rot = _world_rotations(_local_rotations(_params(np.zeros(1))))
+    neutral_rot = world_rotations(_local_rotations(_params(np.zeros(1))))
     neutral = _foot_points(rig, rig.forward_kinematics(rest_root[None], neutral_rot), neutral_rot)
     pts = _foot_points(rig, rig.forward_kinematics(np.broadcast_to(rest_root, (T, 3)), rot), rot)
     clearance = pts[..., 2] - rest[..., 2]  # (T, 2 feet, 2 points), metres above rest height

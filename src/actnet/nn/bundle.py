@@ -503,7 +503,7 @@ def _metadata(cfg, spec, xs, ys, dt, ops, opset, params, common) -> dict:
                 "model.onnx); window of seq_length rows, oldest first, the last row is the current "
                 f"step; per bone, contiguous, rig order: {', '.join(spec.feature_columns()[: spec.per_bone])} ..."
             ),
-            "column_units": {k: units[k] for k in units if k not in ("vel", "angvel") and (spec.velocities or not k.startswith("cur_"))},
+            "column_units": {name: units[name] for name, _ in spec.vectors()},
             "columns": spec.feature_columns(),
         },
         "outputs": {

@@ -32,8 +32,7 @@ class FrameConverter:
         self.spec = spec
         self.frame = frame
         self.identity = frame == "world"
-        kinds = ["polar", "euler" if spec.name == "thesis" else "axial"] + (["polar", "axial"] if spec.velocities else [])
-        self.kinds = kinds + ["polar", "axial"] * spec.inflight_steps  # in-flight commands: v, ω
+        self.kinds = [kind for _, kind in spec.vectors()]
 
     def features_in(self, row: np.ndarray) -> np.ndarray:
         """One client feature row ``(F,)`` → actnet's frame, float32."""

@@ -24,18 +24,11 @@ from __future__ import annotations
 import numpy as np
 
 from .. import transforms as tf
-from ..rig import PARENTS
+from .. import fastkin
+from ..rig import PARENTS, local_rotations, world_rotations
 from .controllers import Controller, Observation
 
 _PARENTS = np.asarray(PARENTS)
-
-
-def _depth(b: int) -> int:
-    return 0 if PARENTS[b] < 0 else 1 + _depth(PARENTS[b])
-
-
-#: Non-root bones grouped by depth in the tree, for forward kinematics one level at a time.
-_LEVELS = [np.array([b for b in range(1, 16) if _depth(b) == d]) for d in range(1, 1 + max(map(_depth, range(16))))]
 
 
 class StatePredictor:
@@ -97,13 +90,6 @@ class StatePredictor:
         return extrapolate_pose(prev[0], prev[1], tp, tq, ahead)
 
 
-def local_rotations(quat: np.ndarray) -> np.ndarray:
-    """Each bone's rotation relative to its parent ``(..., 16, 4)`` (the root's: world)."""
-    local = quat.copy()
-    local[..., 1:, :] = tf.quat_mul(tf.quat_conj(quat[..., _PARENTS[1:], :]), quat[..., 1:, :])
-    return local
-
-
 def extrapolate_pose(prev_pos: np.ndarray, prev_quat: np.ndarray, pos: np.ndarray, quat: np.ndarray, ahead: int) -> tuple[np.ndarray, np.ndarray]:
     """The pose ``(pos (16, 3), quat (16, 4))`` ``ahead`` steps after ``pos, quat``, given the
     pose one step before (``prev_*``), at constant root velocity and joint angular rates; the
@@ -111,16 +97,11 @@ def extrapolate_pose(prev_pos: np.ndarray, prev_quat: np.ndarray, pos: np.ndarra
     prev_local, local = local_rotations(prev_quat), local_rotations(quat)
     # Joint rates in the parent's frame (root: world), as one step's rotation vector.
     rate = tf.quat_to_rotvec(tf.quat_mul(local, tf.quat_conj(prev_local)))
-    new_local = tf.quat_mul(tf.rotvec_to_quat(ahead * rate), local)
-    offsets = tf.quat_rotate(tf.quat_conj(quat[_PARENTS[1:]]), pos[1:] - pos[_PARENTS[1:]])
-    out_pos, out_quat = np.empty_like(pos), np.empty_like(quat)
-    out_pos[0] = pos[0] + ahead * (pos[0] - prev_pos[0])
-    out_quat[0] = new_local[0]
-    for level in _LEVELS:  # each level's parents are done
-        parent = _PARENTS[level]
-        out_quat[level] = tf.quat_mul(out_quat[parent], new_local[level])
-        out_pos[level] = out_pos[parent] + tf.quat_rotate(out_quat[parent], offsets[level - 1])
-    return out_pos, out_quat
+    out_quat = world_rotations(tf.quat_mul(tf.rotvec_to_quat(ahead * rate), local))
+    offsets = np.zeros_like(pos)  # each joint in its parent's frame, as observed
+    offsets[1:] = tf.quat_rotate(tf.quat_conj(quat[_PARENTS[1:]]), pos[1:] - pos[_PARENTS[1:]])
+    root = pos[0] + ahead * (pos[0] - prev_pos[0])
+    return fastkin.fk(root, out_quat, offsets, PARENTS), out_quat
 
 
 class CompensatedController(Controller):
