@@ -33,8 +33,17 @@ def rows(path: Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.startswith("{")]
 
 
+def count_broken(runs: list[dict], who: str = "network") -> int:
+    return sum(r[who]["broken"] for r in runs)
+
+
 def broken(runs: list[dict], who: str = "network") -> str:
-    return f"{sum(r[who]['broken'] for r in runs)} / {len(runs)}"
+    return f"{count_broken(runs, who)} / {len(runs)}"
+
+
+def median_ratio(runs: list[dict]) -> float:
+    """Median network / compensated mean position error (runs without a ratio left out)."""
+    return float(np.median([r["ratio_network_to_compensated"]["pos_err_mean_m"] for r in runs if r["ratio_network_to_compensated"]["pos_err_mean_m"] is not None]))
 
 
 def recovery(runs: list[dict], who: str) -> tuple[str, int]:
@@ -54,25 +63,26 @@ def main(folder: str) -> None:
             print(f"| {label} | (not run) |||||||||")
             continue
         l0, l2, l2n, dome = (rows(files[k]) for k in ("latency0", "latency2", "latency2_nopredict", "dome"))
-        ref = ref or (l2, dome)
+        ref = ref or (l0, l2, dome)
         pos = np.median([r["network"]["pos_err_mean_m"] for r in l0]) * 1e3
         gap = max(r["network"]["gap_max_m"] for r in l0) * 100
-        ratios = [r["ratio_network_to_compensated"]["pos_err_mean_m"] for r in l2 if r["ratio_network_to_compensated"]["pos_err_mean_m"] is not None]
         (rn, un), (rs, us) = recovery(dome, "network"), recovery(dome, "switching")
-        print(f"| {label} | {broken(l0)} | {pos:.2f} | {gap:.1f} | {broken(l2n)} | {broken(l2)} | {np.median(ratios):.3f} | "
-              f"{broken(dome).split()[0]} / {broken(dome, 'switching').split()[0]} | {rn} / {rs} | {un} / {us} |")  # fmt: skip
+        print(f"| {label} | {broken(l0)} | {pos:.2f} | {gap:.1f} | {broken(l2n)} | {broken(l2)} | {median_ratio(l2):.3f} | "
+              f"{count_broken(dome)} / {count_broken(dome, 'switching')} | {rn} / {rs} | {un} / {us} |")  # fmt: skip
     for key, label in INFLIGHT_VARIANTS:
         path = out / f"eval_{key}_latency2.jsonl"
         if path.is_file():
             runs = rows(path)
-            ratios = [r["ratio_network_to_compensated"]["pos_err_mean_m"] for r in runs]
             gap = max(r["network"]["gap_max_m"] for r in runs) * 100
-            print(f"| {label} | | | | {broken(runs)} (largest gap {gap:.1f} cm) | | {np.median(ratios):.3f} | | | |")
+            print(f"| {label} | | | | {broken(runs)} (largest gap {gap:.1f} cm) | | {median_ratio(runs):.3f} | | | |")
     if ref:
-        l2, dome = ref
+        l0, l2, dome = ref
         rc, uc = recovery(dome, "compensated")
         hits = sum(r["compensated"]["hits"] for r in dome)
-        print(f"| *reference: compensated analytic* | 0 / {len(l2)} | 0 | 0 | | {broken(l2, 'compensated')} | 1 | {broken(dome, 'compensated').split()[0]} | {rc} | {uc} (of {hits} hits) |")
+        pos = np.median([r["compensated"]["pos_err_mean_m"] for r in l0]) * 1e3
+        gap = max(r["compensated"]["gap_max_m"] for r in l0) * 100
+        print(f"| *reference: compensated analytic* | {broken(l0, 'compensated')} | {pos:.2f} | {gap:.1f} | | {broken(l2, 'compensated')} | 1 | "
+              f"{count_broken(dome, 'compensated')} | {rc} | {uc} (of {hits} hits) |")  # fmt: skip
     stiff0 = out / "eval_perturb_dome_stiffness0.jsonl"
     if stiff0.is_file():
         runs = rows(stiff0)

@@ -34,6 +34,7 @@ def demo_command(
     from .nn.unroll import UnrollOptions, finetune
     from .sim import kernels
     from .sim.controllers import AnalyticController
+    from .sim.network import NetworkController
     from .sim.perturb import PerturbOptions
     from .sim.scene import SceneOptions
 
@@ -65,9 +66,9 @@ def demo_command(
     out.print(f"5. fine-tuned on closed-loop unrolls of the {len(training_clips)} training clips -> {tuned}: unroll score {scores['before_loss']:.3f} -> {scores['after_loss']:.3f} "
               f"(position {scores['before_pos_err_mm']:.3f} -> {scores['after_pos_err_mm']:.3f} mm, gap {scores['before_gap_mm']:.3f} -> {scores['after_gap_mm']:.3f} mm)\n")  # fmt: skip
 
-    held_clips = [prepare(load_clip(name)) for name in held_out]
-    runs = [c for clip in held_clips for c in (clip, clip.mirror())]
-    trained = [_network_summary(c, run.bundle) for c in runs]
+    prepared = {c.name: c for c in clips}
+    runs = [c for name in held_out for c in (prepared[name], prepared[name].mirror())]
+    trained = [_simulate_one(c, NetworkController(run.bundle), SceneOptions(), 0, 0.05, None, None) for c in runs]
     evaluations = [evaluate_run(c, tuned) for c in runs]
     report_path = write_report(evaluations, out_dir / "report", f"actnet demo: {tuned} on held-out clips")
     out.print(_evaluation_table(evaluations))
@@ -78,16 +79,6 @@ def demo_command(
                   f"(mean per run), largest joint gap {max(s['gap_max_m'] for s in net) * 100:.2f} cm")  # fmt: skip
     out.print(f"report: {report_path}")
     out.print(f"demo done in {time.perf_counter() - t0:.0f} s")
-
-
-def _network_summary(clip, bundle: Path) -> dict:
-    """The metrics of ``bundle``'s network controller alone on ``clip``."""
-    from .sim.loop import run
-    from .sim.metrics import compute_metrics, summarize
-    from .sim.network import NetworkController
-
-    traj = run(clip, NetworkController(bundle))
-    return summarize(traj, compute_metrics(traj, clip.rig))
 
 
 def _held_out_clips(run_folder: Path) -> list[str]:

@@ -122,7 +122,7 @@ def unroll_command(
     gap_weight: Annotated[float, typer.Option(min=0.0, help="Weight of the joint-gap penalty (per cm) against position (per cm) and rotation error (per degree); 0: none.")] = 1.0,
     push_m: Annotated[float, typer.Option(min=0.0, help="Standard deviation of each bone's starting position offset, m.")] = 0.01,
     push_deg: Annotated[float, typer.Option(min=0.0, help="Standard deviation of each bone's starting rotation offset, degrees.")] = 5.0,
-    latency_steps: Annotated[int, typer.Option(min=0, max=32, help="Observation latency of the unrolls, steps. Above 0 the network gets its commands still in flight as inputs (added to a bundle without them, starting with no effect) and learns to compensate the delay itself.")] = 0,
+    latency_steps: Annotated[int, typer.Option(min=0, help="Observation latency of the unrolls, steps. Above 0 the network gets its commands still in flight as inputs (added to a bundle without them, starting with no effect) and learns to compensate the delay itself.")] = 0,
     seed: Annotated[int, typer.Option(help="Sampling seed.")] = 0,
     threads: Annotated[int, typer.Option(min=0, help="PyTorch CPU threads (0: PyTorch's default).")] = 0,
 ) -> None:
@@ -134,7 +134,10 @@ def unroll_command(
 
     bundle = resolve_bundle(bundle)
     try:
-        options = UnrollOptions(iterations, steps, batch_size, learning_rate, gap_weight, push_m, push_deg, seed, threads, latency_steps)
+        options = UnrollOptions(
+            iterations=iterations, steps=steps, batch_size=batch_size, learning_rate=learning_rate, gap_weight=gap_weight,
+            push_m=push_m, push_deg=push_deg, seed=seed, threads=threads, latency_steps=latency_steps,
+        )  # fmt: skip
         dt = load_bundle(bundle).dt
         clips = [prepare(c, dt=dt) for c in load_clips(clip_specs)]
         clips = [r for c in clips for r in ((c, c.mirror()) if mirror else (c,))]

@@ -40,6 +40,8 @@ from .. import unity
 from ..rig import BONES, MIRROR_AXIAL, MIRROR_POLAR, bone_indices
 
 FEATURE_SETS: dict[str, int] = {"thesis": 1, "rotvec": 1}
+#: The most commands in flight a feature row may carry (``FeatureSpec.inflight_steps``).
+MAX_INFLIGHT_STEPS = 32
 
 
 @dataclass(frozen=True)
@@ -69,8 +71,8 @@ class FeatureSpec:
             raise ValueError(f"bones must be distinct and in rig order {list(BONES)}, got {list(bones)}")
         object.__setattr__(self, "bones", bones)
         n = self.inflight_steps
-        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 0 <= n <= 32:
-            raise ValueError(f"inflight_steps must be an integer in 0..32, got {n!r}")
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 0 <= n <= MAX_INFLIGHT_STEPS:
+            raise ValueError(f"inflight_steps must be an integer in 0..{MAX_INFLIGHT_STEPS}, got {n!r}")
         object.__setattr__(self, "inflight_steps", int(n))
 
     @property

@@ -31,11 +31,11 @@ from typing import Callable
 import numpy as np
 import torch
 
-from ..data.features import FeatureSpec
+from ..data.features import MAX_INFLIGHT_STEPS, FeatureSpec
 from ..data.scaling import Scaler
 from ..motion.clip import MotionClip
 from ..rig import PARENTS
-from .bundle import Bundle, ExportModule, load_bundle, save_bundle
+from .bundle import PRETRAINED_BUNDLE, Bundle, ExportModule, load_bundle, save_bundle
 from .models import ModelConfig, build_model
 
 _PARENTS = torch.tensor(PARENTS[1:])
@@ -75,14 +75,13 @@ class UnrollOptions:
     latency_steps: int = 0
 
     def __post_init__(self) -> None:
-        if not 0 <= self.latency_steps <= 32:
-            raise ValueError(f"unroll latency_steps must be in 0..32, got {self.latency_steps}")
+        if not 0 <= self.latency_steps <= MAX_INFLIGHT_STEPS:
+            raise ValueError(f"unroll latency_steps must be in 0..{MAX_INFLIGHT_STEPS}, got {self.latency_steps}")
         for name in ("iterations", "steps", "batch_size"):
             if getattr(self, name) < 1:
                 raise ValueError(f"unroll {name} must be >= 1, got {getattr(self, name)}")
-        for name in ("learning_rate",):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"unroll {name} must be positive, got {getattr(self, name)}")
+        if not self.learning_rate > 0:
+            raise ValueError(f"unroll learning_rate must be positive, got {self.learning_rate}")
         for name in ("gap_weight", "push_m", "push_deg"):
             if not 0 <= getattr(self, name) < math.inf:
                 raise ValueError(f"unroll {name} must be a finite number >= 0, got {getattr(self, name)}")
@@ -278,16 +277,14 @@ def unroll_loss(net: ExportModule, body: FreeBodyModel, batch: UnrollBatch, gap_
         inflight = torch.stack(commands[t - n : t], dim=1) if body.spec.inflight_steps else None
         return body.features(*states[t - n], inflight=inflight).float()
 
-    window = torch.stack([row(t) for t in range(n, n + seq - 1)], dim=1) if seq > 1 else None
+    rows = [row(t) for t in range(n, n + seq - 1)]  # the window before the first step
     pos, quat = batch.pos, batch.quat
     pos_terms, rot_terms, gap_terms = [], [], []
     for k in range(batch.target_pos.shape[1]):
         tpos, tquat = batch.target_pos[:, k], batch.target_quat[:, k]
         states.append((pos, quat, tpos, tquat))
-        newest = row(len(states) - 1)[:, None]
-        window = newest if window is None else torch.cat([window, newest], dim=1)
-        cmd = body.command(net(window).double(), states[-1 - n][1], pos, quat, tpos, tquat)
-        window = window[:, 1:] if seq > 1 else None
+        rows.append(row(len(states) - 1))
+        cmd = body.command(net(torch.stack(rows[-seq:], dim=1)).double(), states[-1 - n][1], pos, quat, tpos, tquat)
         commands.append(cmd)
         pos, quat = body.step(pos, quat, cmd)
         pos_terms.append(_safe_norm(tpos - pos)[..., 0])
@@ -314,7 +311,7 @@ def finetune(
     torch.manual_seed(options.seed)
     rng = np.random.default_rng(options.seed)
     n = options.latency_steps
-    if bundle.spec.inflight_steps not in (0, n) or (n == 0 and bundle.spec.inflight_steps):
+    if bundle.spec.inflight_steps and bundle.spec.inflight_steps != n:
         raise ValueError(f"{bundle_path}: the bundle has {bundle.spec.inflight_steps} in-flight command inputs; fine-tune it with latency_steps {bundle.spec.inflight_steps}, not {n}")
     model, config, spec, x_scaler = with_inflight_inputs(bundle, n) if n and not bundle.spec.inflight_steps else (bundle.torch_model(), bundle.config, bundle.spec, bundle.x_scaler)
     body = FreeBodyModel(spec, bundle.dt)
@@ -337,8 +334,8 @@ def finetune(
         torch.nn.utils.clip_grad_norm_(net.model.parameters(), 1.0)
         opt.step()
         if it % max(1, options.iterations // 5) == 0 or it == options.iterations:
-            log(f"  iteration {it}: {_fmt(_score(net, body, probe, options))} ({time.perf_counter() - t0:.0f} s)")
-    after = _score(net, body, probe, options)
+            after = _score(net, body, probe, options)
+            log(f"  iteration {it}: {_fmt(after)} ({time.perf_counter() - t0:.0f} s)")
     scores = {**{f"before_{k}": v for k, v in before.items()}, **{f"after_{k}": v for k, v in after.items()}}
     base_training = bundle.meta.get("training", {})
     unroll = {**asdict(options), "base_bundle": _bundle_name(bundle_path), "base_onnx_sha256": bundle.meta["sha256"]["onnx"], "base_metrics": bundle.meta.get("metrics", {}), "clips": [c.label for c in sampler.clips], **scores}
@@ -352,8 +349,6 @@ def finetune(
 
 def _bundle_name(path: str | Path) -> str:
     """How provenance names a base bundle: "pretrained" for the shipped one, else the path given."""
-    from .bundle import PRETRAINED_BUNDLE
-
     return "pretrained" if Path(path).resolve() == PRETRAINED_BUNDLE.resolve() else str(path)
 
 
