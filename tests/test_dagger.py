@@ -40,6 +40,24 @@ def test_one_round(tmp_path):
     X, y = data.X[start : start + added[0]["rows"]], data.y[start : start + added[0]["rows"]]
     np.testing.assert_allclose(y, X / data.dt, rtol=1e-4, atol=1e-4)
     assert np.abs(X).max() > 0
+    # ... and not the analytic controller's (which the base recording holds for the same clip).
+    clip = added[0]["clip"].split("#")[0]
+    same = next(r for r in data.runs if r["clip"] == clip and r["mirrored"] == added[0]["mirrored"])
+    base_start = sum(r["rows"] for r in data.runs[: data.runs.index(same)])
+    n = min(same["rows"], added[0]["rows"])
+    assert not np.allclose(X[:n], data.X[base_start : base_start + n], atol=1e-6)
+
+
+def test_record_options_round_trip_through_the_dataset_meta():
+    from actnet.sim.dome import DomeOptions
+    from actnet.sim.perturb import PerturbOptions
+    from actnet.sim.scene import SceneOptions
+
+    spec = FeatureSpec("rotvec", heading_frame=True)
+    scene = SceneOptions(gravity=(0.0, 0.0, -9.81), self_collision=True, servo_stiffness=2.0)
+    opts = RecordOptions(spec=spec, mirror=False, dt=0.01, dome=DomeOptions(box_mass=1.0, target_bones=("LeftHand",)), perturb=PerturbOptions(rate=2.0), scene=scene)
+    assert RecordOptions.from_dict(opts.to_dict(), spec, 0.01) == opts
+    assert RecordOptions.from_dict({}, spec, 0.02).scene.servo_stiffness == 0.0, "older recordings: explicit forces"
 
 
 def test_a_pinned_split_is_kept_and_checked():

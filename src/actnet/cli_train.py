@@ -93,12 +93,14 @@ def dagger_command(
     """DAgger: train, roll out the bundle on the training clips (its network drives, the
     analytic controller labels every visited state), add those rows, train again; repeat."""
     from .motion.library import load_clips, prepare
+    from .data.store import read_metadata
     from .nn.config import load_config
     from .nn.dagger import dagger
 
     try:
         cfg = load_config(config)
-        clips = [prepare(c, dt=0.02) for c in load_clips(clip_specs)]
+        dt = float(read_metadata(data)["dt"])  # roll out at the dataset's step
+        clips = [prepare(c, dt=dt) for c in load_clips(clip_specs)]
     except USER_ERRORS as exc:
         fail(exc)
     if threads > 0:

@@ -73,6 +73,19 @@ class RecordOptions:
             **({"driver": self.driver, "expert_fraction": self.expert_fraction} if self.driver else {}),
         }  # fmt: skip
 
+    @classmethod
+    def from_dict(cls, d: dict, spec: FeatureSpec, dt: float) -> "RecordOptions":
+        """The settings :meth:`to_dict` wrote (a dataset's ``recorder`` meta), for recording
+        more rows like them; per-run seeds and a driver are not carried over."""
+        perturb = PerturbOptions(**{k: v for k, v in d["perturb"].items() if k != "seed"}) if d.get("perturb") else None
+        dome = DomeOptions(**{k: (tuple(v) if k == "target_bones" else v) for k, v in d["dome"].items() if k != "seed"}) if d.get("dome") else None
+        scene = SceneOptions(
+            gravity=tuple(d.get("gravity", (0.0, 0.0, 0.0))), self_collision=bool(d.get("self_collision", False)),
+            # Recordings from before the option existed were made with explicit forces (0).
+            servo_stiffness=float(d.get("servo_stiffness", 0.0)),
+        )  # fmt: skip
+        return cls(spec=spec, dt=dt, mirror=bool(d.get("mirror", True)), perturb=perturb, dome=dome, scene=scene)
+
 
 @dataclass
 class RunRows:

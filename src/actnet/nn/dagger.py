@@ -25,9 +25,6 @@ from ..data.recorder import RecordOptions, record
 from ..data.splits import PINNED_SPLIT_KEY, group_key
 from ..data.store import concat_datasets, load_dataset, save_dataset
 from ..motion.clip import MotionClip
-from ..sim.dome import DomeOptions
-from ..sim.perturb import PerturbOptions
-from ..sim.scene import SceneOptions
 from .config import TrainConfig
 from .experiment import RunOutput, train
 
@@ -68,9 +65,10 @@ def dagger(
     done = [DaggerRound(0, 1.0, 0, len(data), run)]
     log(f"round 0: trained on {len(data)} rows -> {run.bundle}")
     train_clips = _training_clips(split["train"], clips)
+    base = RecordOptions.from_dict(data.meta.get("recorder", {}), data.spec, data.dt)
     for i in range(1, rounds + 1):
         beta = expert_fraction * decay ** (i - 1)
-        options = replace(_base_options(data), seed=i, driver=str(run.bundle), expert_fraction=beta)
+        options = replace(base, seed=i, driver=str(run.bundle), expert_fraction=beta)
         renamed = [c.renamed(f"{group_key(c.name)}#{ROUND_NAME_OFFSET + i}") for c in train_clips]
         added = record(renamed, options)
         data = concat_datasets(data, added)
@@ -92,18 +90,3 @@ def _training_clips(train_groups: list[str], clips: list[MotionClip]) -> list[Mo
     if not chosen:
         raise ValueError(f"none of the clips {[c.name for c in clips]} is in the run's training split {sorted(train_groups)}")
     return chosen
-
-
-def _base_options(data) -> RecordOptions:
-    """The recording settings of the dataset's first recording (features, dt, mirroring,
-    perturbations, dome)."""
-    rec = data.meta.get("recorder", {})
-    perturb = PerturbOptions(**{k: v for k, v in rec["perturb"].items() if k != "seed"}) if rec.get("perturb") else None
-    dome = None
-    if rec.get("dome"):
-        d = dict(rec["dome"])
-        d["target_bones"] = tuple(d["target_bones"])
-        dome = DomeOptions(**{k: v for k, v in d.items() if k != "seed"})
-    # Recordings from before the option existed were made with explicit forces (0).
-    scene = SceneOptions(servo_stiffness=float(rec.get("servo_stiffness", 0.0)))
-    return RecordOptions(spec=data.spec, dt=data.dt, mirror=bool(rec.get("mirror", True)), perturb=perturb, dome=dome, scene=scene)
