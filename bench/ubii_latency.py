@@ -33,12 +33,11 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from serve_latency import ServerProcess, drive, inprocess, shaped_bundle  # noqa: E402
+from serve_latency import DT, ServerProcess, drive, inprocess, shaped_bundle  # noqa: E402
 
+from actnet.nn.bundle import load_bundle  # noqa: E402
 from actnet.ubii.client import UbiiClient  # noqa: E402
 from actnet.ubii.master import MasterProcess  # noqa: E402
-
-DT = 0.02
 
 
 def start_bridge(bundle: Path, master: MasterProcess) -> subprocess.Popen:
@@ -96,16 +95,20 @@ def main() -> None:
     with MasterProcess() as master:
         bridge = start_bridge(bundle, master)
         server = ServerProcess(bundle, core=None)
+        width = load_bundle(bundle).num_features
         try:
             for avatars in (1, 16):
-                u = drive_ubii(master, avatars, args.seconds, 96)
-                s = asyncio.run(drive(server.url, avatars, args.seconds, 96, connections=1))
+                u = drive_ubii(master, avatars, args.seconds, width)
+                s = asyncio.run(drive(server.url, avatars, args.seconds, width, connections=1))
                 p = inprocess(bundle, avatars, min(args.seconds, 5.0))["paced"]
                 rows.append((avatars, u, s, p))
         finally:
             server.stop()
             bridge.terminate()
-            bridge.wait(15)
+            try:
+                bridge.wait(15)
+            except subprocess.TimeoutExpired:
+                bridge.kill()
     print()
     print("| avatars | path | replies | lost | p50 ms | p99 ms | ratio p50 / p99 to actnet serve |")
     print("|---|---|---|---|---|---|---|")

@@ -261,6 +261,7 @@ def test_topic_routes_and_master_addresses():
         TopicRoute("/a", "/a")
     with pytest.raises(ValueError, match="its own answers"):
         TopicRoute("/avatar/*", "/avatar/*_action")  # /avatar/7_action would be an input again
+    TopicRoute("/x/*", "/*/out")  # never an input (the check does not depend on what * stands for)
     assert parse_master("10.0.0.2") == ("10.0.0.2", 8101) and parse_master("host:9000") == ("host", 9000)
     for bad in ("host:x", "host:0", ":8101"):
         with pytest.raises(ValueError, match="--master"):
@@ -287,6 +288,7 @@ def test_shipped_messages_match_the_masters_proto_files():
     record = M.TopicData.DESCRIPTOR.fields_by_name["topic_data_record"].message_type
     assert number(M.TopicData, "topic_data_record") == 2 and number(M.TopicData, "error") == 4
     assert record.fields_by_name["topic"].number == 1 and record.fields_by_name["float_list"].number == 26
+    assert record.fields_by_name["double_list"].number == 27
     assert number(M.ServiceRequest, "client") == 2 and number(M.ServiceRequest, "topic_subscription") == 4
     assert number(M.ServiceReply, "client") == 3 and number(M.ServiceReply, "error") == 2 and number(M.ServiceReply, "server") == 5
 
@@ -304,7 +306,7 @@ def test_bridge_rules_without_a_master(bundle):
     np.testing.assert_allclose(np.stack([v[1:] for _, v in out]), expected(bundle, rows[:2]), rtol=1e-5, atol=1e-6)
     assert bridge.stats.stale == 1 and bridge.stats.records == 3, "the foreign topic is not counted"
     assert bridge.handle([Record("/a/x/in", np.ones(3, np.float32))]) == [] and bridge.stats.rejected == {"length": 1}
-    bridge._swept = -1e9  # next call sweeps: with forget_after 0 the silent topic is forgotten
+    # With forget_after 1 µs the silent topic is forgotten by the next call's sweep.
     again = bridge.handle([rec("/a/x/in", 0, rows[0])])
     assert [int(v[0]) for _, v in again] == [0], "a forgotten topic may count from 0 again"
     np.testing.assert_allclose(again[0][1][1:], expected(bundle, rows[:1])[0], rtol=1e-5, atol=1e-6)

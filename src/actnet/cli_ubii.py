@@ -40,8 +40,14 @@ def ubii_command(
         bridge = UbiiBridge(resolve_bundle(bundle), TopicRoute(input_topic, output_topic), frame=frame, threads=threads, forget_after=forget_after)
         client = UbiiClient(master, name=name, timeout=timeout, liveness=liveness)
         client.register()
+    except UbiiError as exc:
+        fail(exc, code=1)
+    except USER_ERRORS as exc:
+        fail(exc)
+    try:
         bridge.subscribe(client)
     except UbiiError as exc:
+        client.close()  # registered: deregister before giving up
         fail(exc, code=1)
     except USER_ERRORS as exc:
         fail(exc)

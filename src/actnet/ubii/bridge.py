@@ -60,7 +60,7 @@ class TopicRoute:
         self._match = re.compile(self.regexp).match
         out_parts = [re.escape(p) for p in output_topic.split("*")]
         self._is_output = re.compile("^" + "([^/]+)".join(out_parts) + "$").match
-        probe = output_topic.replace("*", "x")
+        probe = output_topic.replace("*", "\0")  # a segment no literal part can equal
         if self._match(probe):
             raise ValueError(f"--output-topic {output_topic!r} is itself an input topic of {input_topic!r}: the bridge would answer its own answers")
 
@@ -92,11 +92,12 @@ class BridgeStats:
     def reject(self, reason: str) -> None:
         self.rejected[reason] = self.rejected.get(reason, 0) + 1
 
-    def summary(self) -> dict:
+    def summary(self, avatars: int) -> dict:
+        """The counts and inference percentiles, with the number of ``avatars`` known now."""
         ms = np.asarray(self.inference_ms)
         p = (lambda q: round(float(np.percentile(ms, q)), 3)) if len(ms) else (lambda q: None)
         return {"records": self.records, "answered": self.answered, "stale": self.stale, "rejected": dict(self.rejected),
-                "avatars": None, "inference_p50_ms": p(50), "inference_p99_ms": p(99)}  # fmt: skip
+                "avatars": avatars, "inference_p50_ms": p(50), "inference_p99_ms": p(99)}  # fmt: skip
 
 
 class _Avatar:
@@ -203,9 +204,7 @@ class UbiiBridge:
             log.warning("%s: record rejected (%s); %d so far", topic, message, self.stats.rejected[reason])
 
     def summary(self) -> dict:
-        out = self.stats.summary()
-        out["avatars"] = len(self.avatars)
-        return out
+        return self.stats.summary(len(self.avatars))
 
     def subscribe(self, client: UbiiClient) -> None:
         """Subscribe ``client`` (registered) to the input topic(s)."""

@@ -179,6 +179,9 @@ class UbiiClient:
         self._monitor = dealer.get_monitor_socket(zmq.EVENT_DISCONNECTED)
         dealer.connect(f"tcp://{self.host}:{port}")
         self._dealer = dealer
+        self._poller = zmq.Poller()  # built once per connection: receive() polls it every call
+        self._poller.register(dealer, zmq.POLLIN)
+        self._poller.register(self._monitor, zmq.POLLIN)
 
     def _close_dealer(self) -> None:
         if self._dealer is not None:
@@ -216,10 +219,7 @@ class UbiiClient:
         Answers PINGs, skips records that are not float or double lists (logged), and notes a dropped
         connection for :meth:`keepalive`."""
         self._require_id()
-        poller = zmq.Poller()
-        poller.register(self._dealer, zmq.POLLIN)
-        poller.register(self._monitor, zmq.POLLIN)
-        events = dict(poller.poll(int(timeout * 1000)))
+        events = dict(self._poller.poll(int(timeout * 1000)))
         if self._monitor in events:
             self._monitor.recv_multipart()
             log.warning("the master's topic-data connection dropped")
