@@ -60,3 +60,16 @@ def test_under_latency_the_free_controller_keeps_predicting(tmp_path):
     ref = run(clip, CompensatedController(2), options=opts, hooks=[ColliderDome(dome)], latency_steps=2)
     assert 0 < ctrl.network_steps < traj.num_steps
     np.testing.assert_allclose(traj.commands, ref.commands, rtol=1e-4, atol=1e-4 * np.abs(ref.commands).max())
+
+
+def test_the_network_predicts_from_the_commands_applied_when_it_was_not_chosen(tmp_path):
+    """With a free controller that commands otherwise (gain 0.5), the network's predictor holds
+    the commands really applied, not its own."""
+    from actnet.sim.compensated import CompensatedController
+
+    bundle = linear_bundle(tmp_path / "b", FeatureSpec("rotvec"))
+    clip = prepare(load_clip("walk"), seconds=2.0)
+    ctrl = SwitchingController(bundle, hold_s=0.1, free=CompensatedController(2, gain=0.5))
+    traj = run(clip, ctrl, latency_steps=2)  # no contact: the free controller applies every step
+    sent = np.stack(ctrl.network.predictor._sent_v[-3:])
+    np.testing.assert_allclose(sent, traj.commands[-3:, :, :3], atol=1e-9)
