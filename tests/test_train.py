@@ -179,3 +179,4 @@ def test_training_on_every_clip(dataset_path, tmp_path):
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["rows"]["test"] == summary["rows"]["performance"] == 0
     assert len(summary["splits"]["clips"]["train"]) == 6 and np.isfinite(run.best.best_loss)
+    assert summary["performance"]["split"] == "train" and "(the train split" in (tmp_path / "run" / "log.txt").read_text()

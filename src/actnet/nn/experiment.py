@@ -106,7 +106,7 @@ def thesis_log(config: TrainConfig, results: list[TrialResult], best: TrialResul
     for r, e in saving_events(results):
         lines.append(f"Saving weights with {trial_summary(r.params)}, iter={e['iteration']}, test loss={e['test_loss']:.6g}")
     lines.append(f"Best: trial {best.trial} ({trial_summary(best.params)}), iter={best.best_iteration}, test loss={best.best_loss:.6g}")
-    lines.append(f"Performance set: {perf['rows']} rows")
+    lines.append(f"Performance set: {perf['rows']} rows" + ("" if perf.get("split", "performance") == "performance" else f" (the {perf['split']} split: the performance split is empty)"))
     lines.append(f"Total L2 Test Loss: {perf['l2_loss']:.6g}")
     lines.append(f"Total POSTSCALED MAE: {perf['mae']:.4f}")
     lines.append("Total POSTSCALED MAE Features: [" + " ".join(f"{v:.4f}" for v in perf["mae_features"]) + "]")

@@ -205,7 +205,8 @@ def performance_metrics(model, params: dict, data: PreparedData, device: torch.d
     """The thesis's performance-split report: loss (scaled; ``l2_loss`` is the mean squared
     error whatever the trial's loss, the thesis's "Total L2 Test Loss"), total MAE in original units
     ("post-scaled"), MAE per feature ``[v x, v y, v z, w x, w y, w z]`` (mean over bones) and
-    per bone."""
+    per bone; ``split`` names the rows measured (``"train"`` or ``"test"`` when the
+    performance split is empty, see :func:`samplers`)."""
     device = device or pick_device()
     x_scaler, y_scaler = fit_scalers(params, data)
     sampler = samplers(params, data, x_scaler, y_scaler)["performance"]
@@ -220,6 +221,7 @@ def performance_metrics(model, params: dict, data: PreparedData, device: torch.d
         "loss_kind": params["loss"],
         "l2_loss": float(loss_function("l2")(pred_t, y_t)),
         "rows": int(len(err)),
+        "split": next(name for name in ("performance", "test", "train") if data.segments(name)),
         "mae": float(err.mean()),
         "mae_features": per.mean(axis=(0, 1)).tolist(),
         "mae_per_bone": {b: float(per[:, i].mean()) for i, b in enumerate(bones)},
