@@ -11,6 +11,7 @@ from actnet.rig import Rig
 from actnet.sim import kernels
 from actnet.sim.actuation import VelocityActuation
 from actnet.sim.controllers import AnalyticController, Observation, PlaybackController, read_commands, write_commands
+from actnet.sim.dome import DomeOptions
 from actnet.sim.loop import run
 from actnet.sim.metrics import compute_metrics, summarize
 from actnet.sim.scene import EXTERNAL_CONAFFINITY, EXTERNAL_CONTYPE, SceneOptions, build_scene
@@ -35,7 +36,7 @@ def one_step(scene, v, w):
 
 @pytest.mark.parametrize(
     "options",
-    [SceneOptions(), SceneOptions(gravity=(0, 0, -9.81)), SceneOptions(linear_damping=3.0, angular_damping=0.5), SceneOptions(dt=0.005), SceneOptions(servo_stiffness=0.0), SceneOptions(servo_stiffness=50.0)],
+    [SceneOptions(), SceneOptions(gravity=(0, 0, -9.81)), SceneOptions(linear_damping=3.0, angular_damping=0.5), SceneOptions(dt=0.005), SceneOptions(servo_stiffness=0.0), SceneOptions(servo_stiffness=50.0, extra_worldbody=DomeOptions().xml())],  # the box is parked out of reach
     ids=["default", "gravity", "damping", "dt=0.005", "explicit", "stiff"],
 )
 def test_actuation_reaches_commanded_velocity_exactly(options):
@@ -288,3 +289,10 @@ def test_servo_stiffness_is_validated():
     for bad in (-1.0, float("inf"), float("nan")):
         with pytest.raises(ValueError, match="servo_stiffness"):
             SceneOptions(servo_stiffness=bad)
+
+
+def test_servo_stiffness_applies_only_where_the_follower_can_be_touched():
+    """Without anything to collide with it could change nothing, so it is not paid for."""
+    assert not build_scene(RIG, SceneOptions(servo_stiffness=4.0)).model.dof_damping.any()
+    damped = build_scene(RIG, SceneOptions(servo_stiffness=4.0, self_collision=True)).model
+    assert np.allclose(damped.dof_damping[:96], 4.0 * damped.dof_M0[:96] / damped.opt.timestep)

@@ -57,7 +57,9 @@ class SceneOptions:
             Actuation adds the matching force, so without contact the commanded velocity is
             still reached exactly; in contact the bone answers like one ``1 + k`` times as
             heavy (the velocity servo evaluated at the end of the step, as stable PD
-            control does). 0 is the thesis's explicit forces.
+            control does). 0 is the thesis's explicit forces. Applied only when the
+            follower can touch something (bodies in ``extra_worldbody``, or self-collision):
+            otherwise it changes nothing but would cost MuJoCo's implicit-damping solve.
         self_collision: follower segments collide with non-adjacent follower segments.
         floor: add a visual floor plane (never collides).
     """
@@ -184,7 +186,9 @@ def _compile(xml: str, linear_damping: float, angular_damping: float, servo_stif
 def build_scene(rig: Rig, options: SceneOptions = SceneOptions()) -> Scene:
     """Compile the scene for ``rig`` (compiled models are cached; each scene gets its own
     copy of the model and fresh data)."""
-    model = copy.copy(_compile(scene_xml(rig, options), options.linear_damping, options.angular_damping, options.servo_stiffness))
+    contact = bool(options.extra_worldbody) or options.self_collision
+    stiffness = options.servo_stiffness if contact else 0.0  # see SceneOptions.servo_stiffness
+    model = copy.copy(_compile(scene_xml(rig, options), options.linear_damping, options.angular_damping, stiffness))
     data = mujoco.MjData(model)
     follower = np.array([model.body(f"follower/{n}").id for n in BONES])
     mocap = np.array([model.body_mocapid[model.body(f"groundtruth/{n}").id] for n in BONES])
