@@ -56,9 +56,14 @@ def test_simulate_writes_rollout_and_commands_and_playback_reproduces(tmp_path):
     assert np.allclose(read_rollout(replay).frames["follower_pos"], r.frames["follower_pos"], atol=1e-5)
 
 
-def test_latency_two_is_reported_broken():
-    row = json.loads(actnet("simulate", "walk", "--seconds", "4", "--latency-steps", "2", "--json").stdout)
+def test_latency_two_is_reported_broken_and_diverged_runs_fail():
+    proc = actnet("simulate", "walk", "--seconds", "4", "--latency-steps", "2", "--json", check=False)
+    row = json.loads(proc.stdout)
     assert row["broken"] and row["first_break_s"] is not None
+    assert row["diverged"] and row["diverged_at_s"] > 0
+    assert proc.returncode == 1 and "1 of 1 runs diverged" in proc.stderr and "walk (analytic)" in proc.stderr
+    table = actnet("simulate", "walk", "--seconds", "4", "--latency-steps", "2", check=False)
+    assert table.returncode == 1 and "DIVERGED at" in table.stdout
 
 
 def test_table_output_and_several_rollouts(tmp_path):

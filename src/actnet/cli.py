@@ -9,13 +9,14 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
-from .cli_common import USER_ERRORS, ServoStiffness, console, fail, out
+from .cli_common import SEED_MAX, UNITS_HELP, USER_ERRORS, ActnetGroup, ServoStiffness, console, fail, note, out, cell, check_latency_fits, positive, report_divergence, run_status, warn, warn_unused_seed
 from .sim import DEFAULT_SERVO_STIFFNESS
 from rich.table import Table
 
 from . import __version__
 
 app = typer.Typer(
+    cls=ActnetGroup,
     add_completion=False,
     no_args_is_help=True,
     help=(
@@ -68,10 +69,17 @@ def _controller(spec: str, gain: float, deadline_ms: float | None = None):
 
         return NetworkController(resolve_bundle(spec.partition(":")[2]))
     if spec.startswith("remote:"):
-        from .serve.client import RemoteController
+        from .serve.client import RemoteController, ServerError
+        from .serve.protocol import ErrorCode
 
         deadline = None if deadline_ms is None else deadline_ms / 1e3
-        return RemoteController(spec.split(":", 1)[1], token=os.environ.get("ACTNET_TOKEN"), deadline=deadline)
+        url, token = spec.split(":", 1)[1], os.environ.get("ACTNET_TOKEN")
+        try:
+            return RemoteController(url, token=token, deadline=deadline)
+        except ServerError as exc:
+            if exc.code == ErrorCode.UNAUTHORIZED:
+                raise ServerError(exc.error, f"{exc}: the server wants a token; set $ACTNET_TOKEN to it{' (it is set, to another token)' if token else ''}") from None
+            raise
     raise typer.BadParameter(f"unknown controller {spec!r}: use 'analytic', 'playback:FILE', 'network', 'network:BUNDLE' or 'remote:ws://HOST:PORT'", param_hint="--controller")
 
 
@@ -87,27 +95,27 @@ def simulate(
     clip_specs: Annotated[list[str], typer.Argument(metavar="CLIP...", help="Built-in clip name, bundled clip, .bvh file or folder of .bvh files.")],
     mirror: Annotated[bool, typer.Option("--mirror", help="Also run the left/right mirrored copy of every clip.")] = False,
     controller: Annotated[str, typer.Option(help="'analytic', 'playback:FILE' (commands CSV/.npy, see --save-commands), 'network' (the pretrained bundle, in-process), 'network:BUNDLE' or 'remote:ws://HOST:PORT' (an `actnet serve` server, real time; token from $ACTNET_TOKEN).")] = "analytic",
-    gain: Annotated[float, typer.Option(help="Analytic controller gain k (1 = deadbeat, the thesis).")] = 1.0,
+    gain: Annotated[float, typer.Option(max=2.0, callback=positive, help="Analytic controller gain k, in (0, 2] (1 = deadbeat, the thesis; 2 oscillates without decay).")] = 1.0,
     deadline_ms: Annotated[Optional[float], typer.Option(min=0.0, help="With remote: how long each step waits for its ACTION before holding the previous command, ms (default: one step, dt).")] = None,
     latency_steps: Annotated[int, typer.Option(min=0, help="Observation latency in control steps (the controller acts on N-step-old state).")] = 0,
-    seconds: Annotated[Optional[float], typer.Option(help="Simulate at most this many seconds of each clip (default: whole clip).")] = None,
-    dt: Annotated[float, typer.Option(min=1e-5, help="Control and physics step, seconds.")] = 0.02,
+    seconds: Annotated[Optional[float], typer.Option(callback=positive, help="Simulate at most this many seconds of each clip (default: whole clip).")] = None,
+    dt: Annotated[float, typer.Option(min=1e-5, max=1.0, help="Control and physics step, seconds.")] = 0.02,
     keep_root_motion: Annotated[bool, typer.Option("--keep-root-motion", help="Keep horizontal root motion (default: play in place).")] = False,
     gravity: Annotated[bool, typer.Option("--gravity", help="Turn gravity on (-9.81 m/s^2 along z); off by default.")] = False,
     self_collision: Annotated[bool, typer.Option("--self-collision", help="Non-adjacent follower segments collide.")] = False,
     servo_stiffness: ServoStiffness = DEFAULT_SERVO_STIFFNESS,
     dome: Annotated[bool, typer.Option("--dome", help="Throw boxes at the follower (the collider dome, default settings; see `actnet record --help`); stored in the rollout.")] = False,
-    seed: Annotated[int, typer.Option(help="Random seed of the collider dome.")] = 0,
-    break_threshold: Annotated[float, typer.Option(help="A joint gap above this many metres counts as broken.")] = 0.05,
+    seed: Annotated[Optional[int], typer.Option(min=0, max=SEED_MAX, help="Random seed of the collider dome (with --dome; default 0).", show_default=False)] = None,
+    break_threshold: Annotated[float, typer.Option(callback=positive, help="A joint gap above this many metres counts as broken.")] = 0.05,
     out_path: Annotated[Optional[Path], typer.Option("--out", help="Write a rollout file (a folder when several runs).")] = None,
     save_commands: Annotated[Optional[Path], typer.Option(help="Write the commanded velocities as CSV (a folder when several runs).")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object per run instead of a table.")] = False,
     mapping: Annotated[str, typer.Option(help="BVH joint mapping: auto, a preset (mixamo, cmu, cmu131, cc3, humanik) or a JSON file.")] = "auto",
-    units: Annotated[str, typer.Option(help="BVH units: auto, m, cm, cmu or metres per unit.")] = "auto",
+    units: Annotated[str, typer.Option(help=UNITS_HELP)] = "auto",
     up: Annotated[str, typer.Option(help="BVH up axis: auto, y or z.")] = "auto",
     root_translation: Annotated[str, typer.Option(help="BVH root position: auto, absolute (channels) or offset (OFFSET + channels).")] = "auto",
     skip_first_frame: Annotated[str, typer.Option(help="Drop a BVH's first (T-pose) frame: auto, yes or no.")] = "auto",
-    body_mass: Annotated[float, typer.Option(min=1.0, help="Body mass in kg; segment masses follow de Leva (1996).")] = 75.0,
+    body_mass: Annotated[float, typer.Option(min=1.0, max=1000.0, help="Body mass in kg; segment masses follow de Leva (1996).")] = 75.0,
     view: Annotated[bool, typer.Option("--view", help="Stream the runs live to the browser viewer, paced at real time; then keep serving it until Ctrl-C.")] = False,
     no_browser: Annotated[bool, typer.Option("--no-browser", help="With --view: print the viewer's address instead of opening a browser.")] = False,
 ) -> None:
@@ -127,16 +135,18 @@ def simulate(
         ctrl.check_latency(latency_steps)
         loaded = load_clips(clip_specs, bvh)
         runs = [prepare(c, dt, in_place=not keep_root_motion, seconds=seconds) for c in loaded]
+        check_latency_fits(latency_steps, runs)
         for path in (out_path, save_commands):
             _check_writable(path, len(runs) * (2 if mirror else 1))
     except USER_ERRORS as exc:
         fail(exc)
     limit = ctrl.max_steps()
     if limit is not None and any(c.num_frames > limit for c in runs):
-        console.print(f"[yellow]note:[/yellow] the commands file has {limit} steps; longer clips stop there")
+        note(f"the commands file has {limit} steps; longer clips stop there")
     if mirror:
         runs = [r for c in runs for r in (c, c.mirror())]
     options = SceneOptions(dt=dt, gravity=(0.0, 0.0, -9.81) if gravity else (0.0, 0.0, 0.0), self_collision=self_collision, servo_stiffness=servo_stiffness)
+    seed = warn_unused_seed(seed, dome)
     kernels.warm_up()
     summaries = []
     live = None
@@ -156,8 +166,10 @@ def simulate(
             print(json.dumps(summary), flush=True)
     if not as_json:
         out.print(summary_table(summaries))
+    status = report_divergence(summaries)
     if live:
         live.serve_until_stopped()
+    raise typer.Exit(status)
 
 
 def _check_writable(path: Path | None, runs: int) -> None:
@@ -230,13 +242,14 @@ def summary_table(summaries: list[dict], title: str = "closed-loop tracking") ->
         ("clip", "clip", "{}"), ("controller", "controller", "{}"), ("s", "seconds", "{:.1f}"),
         ("pos err mean m", "pos_err_mean_m", "{:.2e}"), ("track err mean m", "track_err_mean_m", "{:.4f}"),
         ("rot err mean °", "rot_err_mean_deg", "{:.2e}"), ("gap max m", "gap_max_m", "{:.2e}"),
-        ("broken", "broken", "{}"), ("steps/s", "steps_per_second", "{:,.0f}"),
+        ("broken", None, run_status), ("steps/s", "steps_per_second", "{:,.0f}"),
     ]  # fmt: skip
     for head, _, _ in cols:
         table.add_column(head, justify="right" if head not in ("clip", "controller") else "left")
     for s in summaries:
-        table.add_row(*(fmt.format(s[key]) for _, key, fmt in cols))
+        table.add_row(*(fmt(s) if key is None else cell(fmt, s[key]) for _, key, fmt in cols))
     return table
+
 
 
 @app.command()
@@ -249,25 +262,25 @@ def record(
     bones: Annotated[Optional[str], typer.Option(help="Comma-separated subset of bones to record (default: all 16).")] = None,
     mirror: Annotated[bool, typer.Option("--mirror/--no-mirror", help="Also record the mirrored copy of every clip.")] = True,
     dome: Annotated[bool, typer.Option("--dome", help="Throw boxes at the follower from a hemisphere of spawn points.")] = False,
-    dome_radius: Annotated[float, typer.Option(help="Dome radius, m.")] = 1.5,
-    dome_points: Annotated[int, typer.Option(help="Number of Hammersley spawn points.")] = 64,
-    box_size: Annotated[float, typer.Option(help="Box edge length, m.")] = 0.15,
-    box_mass: Annotated[float, typer.Option(help="Box mass, kg.")] = 2.0,
-    box_speed: Annotated[float, typer.Option(help="Box launch speed, m/s.")] = 4.0,
-    box_lifetime: Annotated[float, typer.Option(help="Seconds before a box is removed and the next is thrown.")] = 1.0,
+    dome_radius: Annotated[float, typer.Option(callback=positive, help="Dome radius, m.")] = 1.5,
+    dome_points: Annotated[int, typer.Option(min=1, help="Number of Hammersley spawn points.")] = 64,
+    box_size: Annotated[float, typer.Option(callback=positive, help="Box edge length, m.")] = 0.15,
+    box_mass: Annotated[float, typer.Option(callback=positive, help="Box mass, kg.")] = 2.0,
+    box_speed: Annotated[float, typer.Option(callback=positive, help="Box launch speed, m/s.")] = 4.0,
+    box_lifetime: Annotated[float, typer.Option(callback=positive, help="Seconds before a box is removed and the next is thrown.")] = 1.0,
     box_targets: Annotated[Optional[str], typer.Option(help="Comma-separated bones the boxes aim at (default: all).")] = None,
     perturb: Annotated[bool, typer.Option("--perturb", help="Random pushes to follower bones while recording.")] = False,
-    perturb_rate: Annotated[float, typer.Option(help="Pushes per second.")] = 4.0,
-    perturb_linear: Annotated[float, typer.Option(help="Largest pushed linear velocity, m/s.")] = 1.0,
-    perturb_angular: Annotated[float, typer.Option(help="Largest pushed angular velocity, rad/s.")] = 6.0,
+    perturb_rate: Annotated[float, typer.Option(callback=positive, help="Pushes per second.")] = 4.0,
+    perturb_linear: Annotated[float, typer.Option(min=0.0, help="Largest pushed linear velocity, m/s.")] = 1.0,
+    perturb_angular: Annotated[float, typer.Option(min=0.0, help="Largest pushed angular velocity, rad/s.")] = 6.0,
     servo_stiffness: ServoStiffness = DEFAULT_SERVO_STIFFNESS,
-    seed: Annotated[int, typer.Option(help="Random seed (dome, pushes).")] = 0,
-    seconds: Annotated[Optional[float], typer.Option(help="Record at most this many seconds of each clip.")] = None,
-    dt: Annotated[float, typer.Option(min=1e-5, help="Control step, seconds.")] = 0.02,
+    seed: Annotated[int, typer.Option(min=0, max=SEED_MAX, help="Random seed (dome, pushes).")] = 0,
+    seconds: Annotated[Optional[float], typer.Option(callback=positive, help="Record at most this many seconds of each clip.")] = None,
+    dt: Annotated[float, typer.Option(min=1e-5, max=1.0, help="Control step, seconds.")] = 0.02,
     keep_root_motion: Annotated[bool, typer.Option("--keep-root-motion", help="Keep horizontal root motion.")] = False,
     workers: Annotated[int, typer.Option(min=1, help="Record runs in this many parallel processes.")] = 1,
     mapping: Annotated[str, typer.Option(help="BVH joint mapping: auto, a preset (mixamo, cmu, cmu131, cc3, humanik) or a JSON file.")] = "auto",
-    units: Annotated[str, typer.Option(help="BVH units: auto, m, cm, cmu or metres per unit.")] = "auto",
+    units: Annotated[str, typer.Option(help=UNITS_HELP)] = "auto",
     up: Annotated[str, typer.Option(help="BVH up axis: auto, y or z.")] = "auto",
     root_translation: Annotated[str, typer.Option(help="BVH root position: auto, absolute (channels) or offset (OFFSET + channels).")] = "auto",
     skip_first_frame: Annotated[str, typer.Option(help="Drop a BVH's first (T-pose) frame: auto, yes or no.")] = "auto",
@@ -327,7 +340,7 @@ def _names(text: str | None) -> list[str]:
 def serve(
     bundle: Annotated[Optional[Path], typer.Argument(help="Model bundle directory (actnet train); default: the pretrained bundle.", show_default=False)] = None,
     host: Annotated[str, typer.Option(help="Address to bind (127.0.0.1: this machine only).")] = "127.0.0.1",
-    port: Annotated[int, typer.Option(help="Port (0: any free port, printed).")] = 8770,
+    port: Annotated[int, typer.Option(min=0, max=65535, help="Port (0: any free port, printed).")] = 8770,
     token: Annotated[Optional[str], typer.Option(help="Clients must send this token in HELLO (default: $ACTNET_TOKEN, else none).")] = None,
     threads: Annotated[int, typer.Option(min=0, help="ONNX Runtime intra-op threads.")] = 1,
 ) -> None:
@@ -342,7 +355,7 @@ def serve(
 
     token = token if token is not None else os.environ.get("ACTNET_TOKEN")
     if host not in ("127.0.0.1", "localhost", "::1") and not token:
-        console.print(f"[yellow]warning:[/yellow] binding {host} without a token: anyone who can reach it can use it")
+        warn(f"binding {host} without a token: anyone who can reach it can use it")
 
     def ready(server) -> None:
         print(f"actnet serve: {server.bundle.path} on ws://{host}:{server.port} (GET /health, /stats)", flush=True)
@@ -358,7 +371,7 @@ def serve(
 def view(
     rollout: Annotated[Path, typer.Argument(help="Rollout file (actnet simulate --out).", show_default=False)],
     rollout_b: Annotated[Optional[Path], typer.Argument(help="A second rollout, shown side by side on the same timeline.")] = None,
-    port: Annotated[int, typer.Option(help="Port to serve on (0: any free port; the default falls back to a free one when taken).")] = 8765,
+    port: Annotated[int, typer.Option(min=0, max=65535, help="Port to serve on (0: any free port; the default falls back to a free one when taken).")] = 8765,
     host: Annotated[str, typer.Option(help="Address to bind (127.0.0.1: this machine only).")] = "127.0.0.1",
     no_browser: Annotated[bool, typer.Option("--no-browser", help="Print the address instead of opening a browser.")] = False,
 ) -> None:

@@ -6,7 +6,7 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
-from .cli_common import USER_ERRORS, fail, out
+from .cli_common import USER_ERRORS, fail, out, positive
 from rich.table import Table
 
 data_app = typer.Typer(no_args_is_help=True, help="Inspect and convert datasets (Parquet <-> the thesis's CSV layout).")
@@ -35,7 +35,7 @@ def import_csv_cmd(
     y_csv: Annotated[Path, typer.Argument(help="Labels file (thesis layout).")],
     out_path: Annotated[Path, typer.Option("--out", help="Dataset file to write (Parquet).")],
     features: Annotated[Optional[str], typer.Option(help="Feature set of files without runs.json: thesis (default) or rotvec.")] = None,
-    dt: Annotated[Optional[float], typer.Option(help="Control step of files without runs.json, seconds (default 0.02).")] = None,
+    dt: Annotated[Optional[float], typer.Option(callback=positive, help="Control step of files without runs.json, seconds (default 0.02).")] = None,
 ) -> None:
     """Read X/y CSV files in the thesis layout (run boundaries from runs.json, or where the
     step column restarts) into a dataset."""
@@ -61,6 +61,8 @@ def stats_cmd(
     from .data.stats import feature_stats, plot_histograms, pooled_bone_stats
     from .data.store import load_dataset
 
+    if plots is not None and plots.exists() and not plots.is_dir():
+        fail(f"--plots {plots}: a file of that name exists; name a folder for the histogram PNGs")
     try:
         ds = load_dataset(dataset)
     except USER_ERRORS as exc:

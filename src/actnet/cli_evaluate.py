@@ -7,9 +7,8 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
-from rich.console import Console
 
-from .cli_common import USER_ERRORS, ServoStiffness, console, fail
+from .cli_common import SEED_MAX, USER_ERRORS, ServoStiffness, cell, console, fail, out, check_latency_fits, positive, report_divergence, run_status, warn_unused_seed
 from .sim import DEFAULT_SERVO_STIFFNESS
 from rich.table import Table
 
@@ -20,11 +19,11 @@ def evaluate_command(
     latency_steps: Annotated[int, typer.Option(min=0, help="Observation latency in control steps, for every controller.")] = 0,
     dome: Annotated[bool, typer.Option("--dome", help="Throw boxes at the follower (same boxes for every controller).")] = False,
     mirror: Annotated[bool, typer.Option("--mirror/--no-mirror", help="Also evaluate the mirrored copy of every clip.")] = True,
-    seconds: Annotated[Optional[float], typer.Option(help="At most this many seconds of each clip (default: whole).")] = None,
-    seed: Annotated[int, typer.Option(help="Collider dome seed.")] = 0,
+    seconds: Annotated[Optional[float], typer.Option(callback=positive, help="At most this many seconds of each clip (default: whole).")] = None,
+    seed: Annotated[Optional[int], typer.Option(min=0, max=SEED_MAX, help="Collider dome seed (with --dome; default 0).", show_default=False)] = None,
     predict: Annotated[bool, typer.Option("--predict/--no-predict", help="The network acts on the present predicted from its commands in flight (default), or on the late observation as it is (the thesis's setting).")] = True,
     servo_stiffness: ServoStiffness = DEFAULT_SERVO_STIFFNESS,
-    sequence_minutes: Annotated[Optional[float], typer.Option(min=0.0, help="Instead of one run per clip: one continuous run of the clips (and, with --mirror, their mirrored copies) played one after another with 0.5 s blends, repeated to at least this many minutes.")] = None,
+    sequence_minutes: Annotated[Optional[float], typer.Option(callback=positive, help="Instead of one run per clip: one continuous run of the clips (and, with --mirror, their mirrored copies) played one after another with 0.5 s blends, repeated to at least this many minutes.")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="One JSON object per run.")] = False,
     report: Annotated[Optional[Path], typer.Option(help="Write error-over-time plots and report.html into this folder.")] = None,
 ) -> None:
@@ -44,23 +43,31 @@ def evaluate_command(
     try:
         check_latency(load_bundle(bundle).spec.inflight_steps, latency_steps)
         clips = [prepare(c, seconds=seconds) for c in load_clips(clip_specs)]
+        check_latency_fits(latency_steps, clips)
     except USER_ERRORS as exc:
         fail(exc)
+    seed = warn_unused_seed(seed, dome)
     runs = [r for c in clips for r in ((c, c.mirror()) if mirror else (c,))]
     if sequence_minutes is not None:
         runs = [_sequence(runs, sequence_minutes)]
     kernels.warm_up()
     evaluations = []
     for i, clip in enumerate(runs):
-        ev = evaluate_run(clip, bundle, latency_steps, DomeOptions(seed=seed + i) if dome else None, predict, SceneOptions(servo_stiffness=servo_stiffness))
+        try:
+            ev = evaluate_run(clip, bundle, latency_steps, DomeOptions(seed=seed + i) if dome else None, predict, SceneOptions(servo_stiffness=servo_stiffness))
+        except USER_ERRORS as exc:  # e.g. a model.onnx that ONNX Runtime cannot load
+            fail(exc)
         evaluations.append(ev)
         if as_json:
             print(json.dumps(ev.to_dict()), flush=True)
     if not as_json:
-        Console(width=200).print(_table(evaluations))
+        out.print(_table(evaluations))
     if report:
         path = write_report(evaluations, report, f"actnet evaluate: {bundle} (latency {latency_steps} steps{', dome' if dome else ''})")
         console.print(f"report: {path}")
+    # The references may diverge (the analytic one does at 2 steps of latency): the table says
+    # so. The command fails when the evaluated network's own run diverged.
+    raise typer.Exit(report_divergence([ev.outcomes["network"].summary for ev in evaluations]))
 
 
 def _sequence(runs: list, minutes: float):
@@ -99,13 +106,14 @@ def _names_clips(arg: str) -> bool:
 
 
 def _table(evaluations) -> Table:
-    table = Table(title="closed-loop evaluation (ratio: network / compensated)")
-    for col in ("clip", "controller", "pos err mean m", "rot err mean °", "gap max m", "broken", "first break s", "ratio pos err"):
+    """The evaluation table. The ratio is n/a where the compensated reference's error is at
+    float precision (no latency: it tracks exactly, so a ratio would divide by rounding noise)."""
+    table = Table(title="closed-loop evaluation (ratio: network / compensated; n/a: the reference is exact)")
+    for col in ("clip", "controller", "pos err mean m", "rot err mean °", "gap max m", "broken", "ratio pos err"):
         table.add_column(col, justify="left" if col in ("clip", "controller") else "right")
     for ev in evaluations:
         for name, o in ev.outcomes.items():
             s = o.summary
-            ratio = ev.ratios["pos_err_mean_m"] if name == "network" else None
-            table.add_row(ev.clip, o.controller, f"{s['pos_err_mean_m']:.2e}", f"{s['rot_err_mean_deg']:.3f}", f"{s['gap_max_m']:.3f}",
-                          str(s["broken"]), "" if s["first_break_s"] is None else f"{s['first_break_s']:.2f}", "" if ratio is None else f"{ratio:.2f}")  # fmt: skip
+            ratio = "" if name != "network" else cell("{:.2f}", ev.ratios["pos_err_mean_m"])
+            table.add_row(ev.clip, o.controller, cell("{:.2e}", s["pos_err_mean_m"]), cell("{:.3f}", s["rot_err_mean_deg"]), cell("{:.3f}", s["gap_max_m"]), run_status(s), ratio)
     return table

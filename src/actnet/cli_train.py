@@ -6,7 +6,7 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
-from .cli_common import USER_ERRORS, console, fail, out
+from .cli_common import SEED_MAX, USER_ERRORS, console, fail, out, positive, warn
 from rich.table import Table
 
 bundle_app = typer.Typer(no_args_is_help=True, help="Model bundles: bundle.json + weights.safetensors + model.onnx.")
@@ -14,20 +14,23 @@ bundle_app = typer.Typer(no_args_is_help=True, help="Model bundles: bundle.json 
 
 def train_command(
     config: Annotated[Path, typer.Argument(help="Training config (TOML): \\[fixed] options, \\[search] lists, \\[data] split.")],
-    data: Annotated[Path, typer.Option("--data", help="Dataset file (Parquet) from `actnet record`.")],
+    data: Annotated[Path, typer.Option("--data", help="Dataset file (Parquet) from `actnet record`, or a folder holding one.")],
     out_dir: Annotated[Path, typer.Option("--out", help="Run folder: log, trials, loss curves, bundle/.")],
     ray: Annotated[Optional[str], typer.Option(help="Run the trials with Ray Tune: 'local' (start Ray here), 'auto' or a cluster ADDRESS.")] = None,
     device: Annotated[str, typer.Option(help="auto (CUDA when present), cpu or cuda.")] = "auto",
     progress: Annotated[bool, typer.Option("--progress/--no-progress", help="Progress bar with the losses.")] = True,
-    threads: Annotated[int, typer.Option(help="PyTorch CPU threads (0: the config's setting, else PyTorch's default).")] = 0,
+    threads: Annotated[int, typer.Option(min=0, help="PyTorch CPU threads (0: the config's setting, else PyTorch's default).")] = 0,
 ) -> None:
     """Train networks on a dataset: every combination of the config's search space is one
     trial; the weights with the lowest test loss across all trials become the model bundle."""
+    from .data.store import find_dataset, read_metadata
     from .nn.config import load_config
     from .nn.experiment import train
 
     try:
         cfg = load_config(config)
+        data = find_dataset(data)
+        read_metadata(data)  # a missing or foreign file fails before the trials start
     except USER_ERRORS as exc:
         fail(exc)
     if threads > 0:
@@ -88,17 +91,18 @@ def dagger_command(
     rounds: Annotated[int, typer.Option(min=0, help="DAgger rounds after the first training.")] = 3,
     expert_fraction: Annotated[float, typer.Option(min=0.0, max=1.0, help="β of round 1: the fraction of steps on which the analytic command is applied during a rollout.")] = 0.5,
     decay: Annotated[float, typer.Option(min=0.0, max=1.0, help="β is multiplied by this from round to round.")] = 0.5,
-    threads: Annotated[int, typer.Option(help="PyTorch CPU threads (0: the config's setting).")] = 0,
+    threads: Annotated[int, typer.Option(min=0, help="PyTorch CPU threads (0: the config's setting).")] = 0,
 ) -> None:
     """DAgger: train, roll out the bundle on the training clips (its network drives, the
     analytic controller labels every visited state), add those rows, train again; repeat."""
     from .motion.library import load_clips, prepare
-    from .data.store import read_metadata
+    from .data.store import find_dataset, read_metadata
     from .nn.config import load_config
     from .nn.dagger import dagger
 
     try:
         cfg = load_config(config)
+        data = find_dataset(data)
         dt = float(read_metadata(data)["dt"])  # roll out at the dataset's step
         clips = [prepare(c, dt=dt) for c in load_clips(clip_specs)]
     except USER_ERRORS as exc:
@@ -120,12 +124,12 @@ def unroll_command(
     iterations: Annotated[int, typer.Option(min=1, help="Optimiser steps.")] = 300,
     steps: Annotated[int, typer.Option(min=1, help="Control steps per unroll.")] = 8,
     batch_size: Annotated[int, typer.Option(min=1, help="Unrolls per optimiser step.")] = 32,
-    learning_rate: Annotated[float, typer.Option(min=0.0, help="Adam learning rate.")] = 1e-4,
+    learning_rate: Annotated[float, typer.Option(callback=positive, help="Adam learning rate.")] = 1e-4,
     gap_weight: Annotated[float, typer.Option(min=0.0, help="Weight of the joint-gap penalty (per cm) against position (per cm) and rotation error (per degree); 0: none.")] = 1.0,
     push_m: Annotated[float, typer.Option(min=0.0, help="Standard deviation of each bone's starting position offset, m.")] = 0.01,
     push_deg: Annotated[float, typer.Option(min=0.0, help="Standard deviation of each bone's starting rotation offset, degrees.")] = 5.0,
     latency_steps: Annotated[int, typer.Option(min=0, help="Observation latency of the unrolls, steps. Above 0 the network gets its commands still in flight as inputs (added to a bundle without them, starting with no effect) and learns to compensate the delay itself.")] = 0,
-    seed: Annotated[int, typer.Option(help="Sampling seed.")] = 0,
+    seed: Annotated[int, typer.Option(min=0, max=SEED_MAX, help="Sampling seed.")] = 0,
     threads: Annotated[int, typer.Option(min=0, help="PyTorch CPU threads (0: PyTorch's default).")] = 0,
 ) -> None:
     """Fine-tune a bundle on short closed-loop unrolls through a differentiable free-body model

@@ -138,12 +138,14 @@ def save_dataset(dataset: Dataset, path: str | Path) -> Path:
 def read_metadata(path: str | Path) -> dict:
     """The ``actnet`` metadata of a dataset file, without reading its rows."""
     path = Path(path)
+    if path.is_dir():
+        raise IsADirectoryError(f"{path} is a folder, not a dataset file: {_parquet_hint(path)}")
     if not path.is_file():
         raise FileNotFoundError(f"dataset not found: {path}")
     try:
         schema = pq.read_schema(path)
-    except (pa.ArrowInvalid, OSError) as exc:
-        raise ValueError(f"{path}: not a Parquet file ({exc})") from None
+    except (pa.ArrowException, OSError) as exc:
+        raise ValueError(f"{path}: not a Parquet file ({_one_line(exc)})") from None
     raw = (schema.metadata or {}).get(META_KEY)
     if raw is None:
         raise ValueError(f"{path}: Parquet file without actnet metadata (not an actnet dataset)")
@@ -157,19 +159,64 @@ def load_dataset(path: str | Path) -> Dataset:
     """Read a dataset: X, y as float32 matrices (one copy from the columnar file)."""
     meta = read_metadata(path)
     spec = FeatureSpec.from_dict(meta["features"])
-    table = pq.read_table(path)
-    missing = [c for c in spec.feature_columns() + spec.label_columns() if c not in table.column_names]
+    try:
+        table = pq.read_table(path)
+    except (pa.ArrowException, OSError) as exc:  # a file damaged after its footer was written
+        raise ValueError(f"{path}: the dataset's rows cannot be read, the file is damaged ({_one_line(exc)})") from None
+    if table.num_rows == 0:
+        raise ValueError(f"{path}: the dataset has no rows")
+    missing = [c for c in ["step", "time", "contact"] + spec.feature_columns() + spec.label_columns() if c not in table.column_names]
     if missing:
         raise ValueError(f"{path}: missing columns {missing[:6]}{' ...' if len(missing) > 6 else ''}")
     X = _matrix(table, spec.feature_columns())
     y = _matrix(table, spec.label_columns())
-    return Dataset(
-        spec=spec, X=X, y=y, runs=meta["runs"],
-        step=table.column("step").to_numpy().astype(np.int32),
-        time=table.column("time").to_numpy().astype(np.float32),
-        contact=table.column("contact").to_numpy(zero_copy_only=False).astype(bool),
-        meta={k: v for k, v in meta.items() if k not in ("runs", "features")},
-    )  # fmt: skip
+    for values, names in ((X, spec.feature_columns()), (y, spec.label_columns())):
+        _check_finite(path, values, names, table)
+    try:
+        return Dataset(
+            spec=spec, X=X, y=y, runs=meta["runs"],
+            step=table.column("step").to_numpy().astype(np.int32),
+            time=table.column("time").to_numpy().astype(np.float32),
+            contact=table.column("contact").to_numpy(zero_copy_only=False).astype(bool),
+            meta={k: v for k, v in meta.items() if k not in ("runs", "features")},
+        )  # fmt: skip
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc} (the metadata does not match the rows: file edited or truncated?)") from None
+
+
+def find_dataset(path: str | Path) -> Path:
+    """``path`` itself, or the one ``.parquet`` file in the folder ``path`` (a run folder)."""
+    path = Path(path)
+    if path.is_dir():
+        found = sorted(path.glob("*.parquet"))
+        if len(found) != 1:
+            raise IsADirectoryError(f"{path} is a folder, not a dataset file: {_parquet_hint(path)}")
+        return found[0]
+    return path
+
+
+def _parquet_hint(folder: Path) -> str:
+    found = sorted(p.name for p in folder.glob("*.parquet"))
+    if not found:
+        return "it holds no .parquet file"
+    return f"name one of its .parquet files ({', '.join(found[:5])}{' ...' if len(found) > 5 else ''})"
+
+
+def _check_finite(path: Path, values: np.ndarray, names: list[str], table: pa.Table) -> None:
+    """Refuse NaN or infinity in a dataset, naming the first bad column and row."""
+    bad = ~np.isfinite(values)
+    if not bad.any():
+        return
+    row, col = np.argwhere(bad)[0]
+    clip = table.column("clip")[int(row)].as_py() if "clip" in table.column_names else "?"
+    raise ValueError(
+        f"{path}: non-finite value {values[row, col]} in column {names[col]!r}, row {row} (clip {clip!r}); "
+        f"{int(bad.sum())} non-finite values in all"
+    )
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split())
 
 
 def _matrix(table: pa.Table, names: list[str]) -> np.ndarray:

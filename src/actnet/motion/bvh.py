@@ -15,6 +15,7 @@ files), ``"absolute"`` lets them replace the OFFSET on the axes they name (MASS 
 
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import dataclass
 from importlib import resources
@@ -217,10 +218,12 @@ class _Tokens:
         line = self.line
         tok = self.next(what)
         try:
-            return kind(tok)
+            value = kind(tok)
         except ValueError:
             self.fail(f"expected {what}, found {tok!r}", line)
-        raise AssertionError  # unreachable
+        if not math.isfinite(value):
+            self.fail(f"non-finite value {tok!r} for {what}", line)
+        return value
 
     def rest(self) -> tuple[list[str], int]:
         """The unread tokens of the current line and the index of the line after it."""
@@ -381,6 +384,8 @@ def _parse_frames(toks: _Tokens, n_frames: int, n_channels: int, source: str) ->
         data = np.array(values, dtype=np.float64)
     except ValueError:
         _fail_non_numeric(first, body, next_line, source)
+    if not np.isfinite(data).all():
+        _fail_non_finite(first, body, next_line, source)
     if n_channels == 0:
         if data.size:
             raise BvhParseError(f"{source}: the skeleton has no channels but the MOTION section has values")
@@ -399,6 +404,13 @@ def _fail_non_numeric(first: list[str], body: list[str], next_line: int, source:
             except ValueError:
                 line = next_line + offset
                 raise BvhParseError(f"{source}:{line}: non-numeric value {t!r} in frame data") from None
+
+
+def _fail_non_finite(first: list[str], body: list[str], next_line: int, source: str) -> None:
+    for offset, toks in enumerate([first] + [ln.split() for ln in body]):
+        for t in toks:
+            if not math.isfinite(float(t)):
+                raise BvhParseError(f"{source}:{next_line + offset}: non-finite value {t!r} in frame data")
 
 
 def _fail_count(first, body, next_line, n_frames, n_channels, found, source) -> None:

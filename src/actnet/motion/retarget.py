@@ -33,6 +33,7 @@ limbs (see ``tests/test_retarget.py``).
 from __future__ import annotations
 
 import json
+import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -312,7 +313,7 @@ def detect_units(bvh: BvhFile, joints: dict[str, int], units: str | float = "aut
     ankle-to-head-joint path closest to an adult's (about 1.45 m)."""
     if not isinstance(units, str):
         scale = float(units)
-        if not scale > 0:
+        if not (math.isfinite(scale) and scale > 0):
             raise ValueError(f"units must be positive metres per unit, got {units}")
         return f"{scale:g} m", scale
     if units != "auto":

@@ -113,6 +113,9 @@ class TrainConfig:
             for key in ("cnn_units", "rnn_units", "dnn_units"):
                 if not isinstance(t[key], list) or not all(isinstance(u, int) and u > 0 for u in t[key]):
                     raise ValueError(f"{where}: {key} must be a list of positive integers, got {t[key]!r}")
+            for key, default in DEFAULTS.items():
+                if not _same_kind(t[key], default):
+                    raise ValueError(f"{where}: {key} must be {_KIND_NAMES[_kind(default)]} (like its default {default!r}), got {t[key]!r}")
 
     def trials(self) -> list[dict]:
         """Every combination of the search space over the fixed options, in a stable order."""
@@ -122,6 +125,19 @@ class TrainConfig:
 
     def to_dict(self) -> dict:
         return {"fixed": self.fixed, "search": self.search, "data": self.data, "tensorboard": self.tensorboard, "threads": self.threads}
+
+
+def _kind(value: object) -> type:
+    return bool if isinstance(value, bool) else float if isinstance(value, (int, float)) and not isinstance(value, int) else type(value)
+
+
+_KIND_NAMES = {bool: "true or false", int: "an integer", float: "a number", str: "a string", list: "a list"}
+
+
+def _same_kind(value: object, default: object) -> bool:
+    """Whether ``value`` has the type of ``default`` (an int passes for a float; a bool for neither)."""
+    want, got = _kind(default), _kind(value)
+    return got is want or (want is float and got is int)
 
 
 def load_config(path: str | Path) -> TrainConfig:
@@ -136,9 +152,19 @@ def load_config(path: str | Path) -> TrainConfig:
     unknown = set(raw) - {"fixed", "search", "data", "tensorboard", "threads"}
     if unknown:
         raise ValueError(f"{path}: unknown sections {sorted(unknown)}; expected [fixed], [search], [data], tensorboard, threads")
+    for section in ("fixed", "search", "data"):
+        if not isinstance(raw.get(section, {}), dict):
+            raise ValueError(f"{path}: {section} must be a section ([{section}] with options under it), got {raw[section]!r}")
+    if not raw.get("fixed") and not raw.get("search"):
+        raise ValueError(f"{path}: no training options: name at least one under [fixed] or [search] (configs/demo.toml is an example); an empty config would silently train every default")
+    threads, tensorboard = raw.get("threads", 0), raw.get("tensorboard", False)
+    if not isinstance(threads, int) or isinstance(threads, bool) or threads < 0:
+        raise ValueError(f"{path}: threads must be an integer >= 0 (0: PyTorch's default), got {threads!r}")
+    if not isinstance(tensorboard, bool):
+        raise ValueError(f"{path}: tensorboard must be true or false, got {tensorboard!r}")
     config = TrainConfig(
         fixed=raw.get("fixed", {}), search=raw.get("search", {}), data=raw.get("data", {}),
-        tensorboard=bool(raw.get("tensorboard", False)), threads=int(raw.get("threads", 0)), source=str(path),
+        tensorboard=tensorboard, threads=threads, source=str(path),
     )  # fmt: skip
     config.validate()
     return config

@@ -13,12 +13,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from websockets.exceptions import InvalidHandshake
+
 from ..sim.controllers import Controller
 from . import protocol as P
 
 
-class ServerError(RuntimeError):
-    """The server answered HELLO with an ERROR (or closed)."""
+class ServerError(ConnectionError):
+    """No session with the server: it cannot be reached, or it answered HELLO with an ERROR
+    (``code``: the protocol's ErrorCode), or with something else than WELCOME."""
 
     def __init__(self, error: P.Error | None, message: str) -> None:
         super().__init__(message)
@@ -27,6 +30,12 @@ class ServerError(RuntimeError):
     @property
     def code(self) -> int | None:
         return None if self.error is None else self.error.code
+
+
+def check_url(url: str) -> None:
+    """Refuse an address that is not a WebSocket URL (``ws://HOST:PORT`` or ``wss://...``)."""
+    if not url.startswith(("ws://", "wss://")) or len(url.split("://", 1)[1]) == 0:
+        raise ValueError(f"server address {url!r} is not a WebSocket URL: use ws://HOST:PORT (or wss://), e.g. ws://127.0.0.1:8770")
 
 
 def hello_dict(frame: str = "world", bundle: str | None = None, features=None, token: str | None = None) -> dict:
@@ -57,7 +66,11 @@ class Client:
         from websockets.sync.client import connect
 
         self.timeout = timeout
-        self.ws = connect(url, open_timeout=timeout, close_timeout=2, compression=None, max_size=4 * P.MAX_MESSAGE_BYTES, proxy=None, legacy=True)
+        check_url(url)
+        try:
+            self.ws = connect(url, open_timeout=timeout, close_timeout=2, compression=None, max_size=4 * P.MAX_MESSAGE_BYTES, proxy=None, legacy=True)
+        except (OSError, TimeoutError, InvalidHandshake) as exc:
+            raise ServerError(None, f"cannot connect to {url}: {getattr(exc, 'strerror', None) or exc}") from None
         try:
             self.ws.send(P.encode_hello(hello_dict(frame, bundle, features, token)))
             self.welcome = _welcome(self.ws.recv(timeout=timeout))

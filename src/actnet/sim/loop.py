@@ -121,6 +121,8 @@ def run(
     limit = controller.max_steps()
     if limit is not None:
         n = min(n, limit)
+    if latency_steps >= n:
+        raise ValueError(f"a latency of {latency_steps} steps does not fit {clip.label} ({n} steps): the controller would never see the run")
     target_pos = np.ascontiguousarray(clip.positions[:n])
     target_quat = np.ascontiguousarray(clip.rotations[:n])
     start_pos, start_quat = (target_pos[0], target_quat[0]) if start_pose is None else start_pose
