@@ -145,6 +145,7 @@ def simulate(
         note(f"the commands file has {limit} steps; longer clips stop there")
     if mirror:
         runs = [r for c in runs for r in (c, c.mirror())]
+    rollout_paths, command_paths = _targets(out_path, runs, ".rollout"), _targets(save_commands, runs, ".csv")
     options = SceneOptions(dt=dt, gravity=(0.0, 0.0, -9.81) if gravity else (0.0, 0.0, 0.0), self_collision=self_collision, servo_stiffness=servo_stiffness)
     seed = warn_unused_seed(seed, dome)
     kernels.warm_up()
@@ -156,7 +157,7 @@ def simulate(
         live = LiveView.start(open_browser=not no_browser, log=console.print)
     for i, clip in enumerate(runs):
         dome_hook = _dome(seed + i) if dome else None
-        summary = _simulate_one(clip, ctrl, options, latency_steps, break_threshold, _target(out_path, clip, len(runs), ".rollout"), _target(save_commands, clip, len(runs), ".csv"), live, dome_hook)
+        summary = _simulate_one(clip, ctrl, options, latency_steps, break_threshold, rollout_paths[i], command_paths[i], live, dome_hook)
         if hasattr(ctrl, "summary"):  # the remote controller: measured round trips, missed deadlines
             summary["remote"] = ctrl.summary()
             if not as_json:
@@ -182,13 +183,33 @@ def _check_writable(path: Path | None, runs: int) -> None:
         raise PermissionError(f"cannot write into {folder}")
 
 
-def _target(path: Path | None, clip, runs: int, suffix: str) -> Path | None:
+def _targets(path: Path | None, runs: list, suffix: str) -> list[Path | None]:
+    """Where each run's output goes: ``path`` itself for one run named like a file, else one
+    file per run in the folder ``path``, named after its clip; runs of the same name (the same
+    clip twice, two files called walk.bvh) get ``-2``, ``-3``, ... so none overwrites another."""
     if path is None:
-        return None
-    if runs == 1 and path.suffix:
-        return path
-    stem = clip.name.replace(" ", "_") + ("_mirrored" if clip.mirrored else "")
-    return path / f"{stem}{suffix}"
+        return [None] * len(runs)
+    if len(runs) == 1 and path.suffix:
+        return [path]
+    stems = [c.name.replace(" ", "_") + ("_mirrored" if c.mirrored else "") for c in runs]
+    unique = unique_names(stems)
+    renamed = [f"{a} -> {b}{suffix}" for a, b in zip(stems, unique) if a != b]
+    if renamed:
+        note(f"several runs are named alike; in {path} they are written as {', '.join(renamed)}")
+    return [path / f"{name}{suffix}" for name in unique]
+
+
+def unique_names(names: list[str]) -> list[str]:
+    """``names`` with each repeat suffixed ``-2``, ``-3``, ... (never equal to another name)."""
+    taken, seen, out = set(names), set(), []
+    for name in names:
+        candidate, k = name, 1
+        while candidate in seen or (candidate != name and candidate in taken):
+            k += 1
+            candidate = f"{name}-{k}"
+        seen.add(candidate)
+        out.append(candidate)
+    return out
 
 
 def _dome(seed: int):
@@ -367,19 +388,44 @@ def serve(
     print("actnet serve: stopped", flush=True)
 
 
+#: How many rollouts the viewer shows side by side.
+MAX_SIDE_BY_SIDE = 4
+
+
 @app.command()
 def view(
-    rollout: Annotated[Path, typer.Argument(help="Rollout file (actnet simulate --out).", show_default=False)],
-    rollout_b: Annotated[Optional[Path], typer.Argument(help="A second rollout, shown side by side on the same timeline.")] = None,
+    rollouts: Annotated[list[Path], typer.Argument(metavar="ROLLOUT...", help=f"Rollout files (actnet simulate --out) or folders of them; up to {MAX_SIDE_BY_SIDE}, shown side by side on one timeline.", show_default=False)],
     port: Annotated[int, typer.Option(min=0, max=65535, help="Port to serve on (0: any free port; the default falls back to a free one when taken).")] = 8765,
     host: Annotated[str, typer.Option(help="Address to bind (127.0.0.1: this machine only).")] = "127.0.0.1",
     no_browser: Annotated[bool, typer.Option("--no-browser", help="Print the address instead of opening a browser.")] = False,
 ) -> None:
     """Show rollouts in the browser viewer (three.js): both avatars, a timeline and the error
-    plot. Serves the page locally until Ctrl-C."""
+    plot. A folder (simulate --out DIR) stands for the rollouts in it. Serves the page locally
+    until Ctrl-C."""
     from .view import view as serve_view
 
-    raise typer.Exit(serve_view([p for p in (rollout, rollout_b) if p is not None], host=host, port=port, open_browser=not no_browser, log=console.print))
+    try:
+        files = _rollout_files(rollouts)
+    except USER_ERRORS as exc:
+        fail(exc)
+    raise typer.Exit(serve_view(files, host=host, port=port, open_browser=not no_browser, log=console.print))
+
+
+def _rollout_files(paths: list[Path]) -> list[Path]:
+    """The rollout files named, a folder standing for the ``*.rollout`` files in it (sorted)."""
+    files: list[Path] = []
+    for p in paths:
+        if p.is_dir():
+            found = sorted(p.glob("*.rollout"))
+            if not found:
+                raise FileNotFoundError(f"{p} is a folder without .rollout files (actnet simulate --out {p} writes them)")
+            files += found
+        else:
+            files.append(p)
+    if len(files) > MAX_SIDE_BY_SIDE:
+        names = ", ".join(f.name for f in files[:6]) + (" ..." if len(files) > 6 else "")
+        raise ValueError(f"{len(files)} rollouts ({names}): the viewer shows at most {MAX_SIDE_BY_SIDE} side by side; name the files to compare")
+    return files
 
 
 from .cli_data import data_app  # noqa: E402

@@ -6,7 +6,7 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
-from .cli_common import SEED_MAX, USER_ERRORS, console, fail, out, positive, warn
+from .cli_common import SEED_MAX, USER_ERRORS, console, error, fail, out, positive, warn
 from rich.table import Table
 
 bundle_app = typer.Typer(no_args_is_help=True, help="Model bundles: bundle.json + weights.safetensors + model.onnx.")
@@ -73,7 +73,7 @@ def bundle_check(bundle: Annotated[Path, typer.Argument(help="Bundle folder.")])
     try:
         report = check_bundle(bundle)
     except (BundleError, FileNotFoundError, ValueError) as exc:
-        console.print(f"[red]invalid bundle:[/red] {exc}")
+        error(f"invalid bundle: {exc}")
         raise typer.Exit(1) from None
     table = Table(title=f"bundle {bundle}")
     table.add_column("check")
@@ -151,3 +151,6 @@ def unroll_command(
     except USER_ERRORS as exc:
         fail(exc)
     out.print(f"wrote {path}: unroll score {scores['before_loss']:.4f} -> {scores['after_loss']:.4f} (position {scores['before_pos_err_mm']:.3f} -> {scores['after_pos_err_mm']:.3f} mm, gap {scores['before_gap_mm']:.3f} -> {scores['after_gap_mm']:.3f} mm)")
+    if scores["after_loss"] > scores["before_loss"]:
+        warn(f"the unroll score got worse ({scores['before_loss']:.4f} -> {scores['after_loss']:.4f}): {path} tracks worse than {bundle} on these unrolls; "
+             f"give more --iterations (now {iterations}) or a lower --learning-rate (now {learning_rate:g}), or keep the original")

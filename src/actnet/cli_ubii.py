@@ -11,7 +11,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from .cli_common import USER_ERRORS, console, fail
+from .cli_common import USER_ERRORS, console, error, fail
 
 
 def ubii_command(
@@ -58,7 +58,7 @@ def ubii_command(
     try:
         bridge.serve(client, should_stop=stop.is_set)
     except UbiiError as exc:  # not a master restart (that is survived): report it, still deregister
-        console.print(f"[red]error:[/red] {exc}")
+        error(exc)
     finally:
         client.close(deregister=True)
     summary = bridge.summary() | {"reconnects": client.reconnects}

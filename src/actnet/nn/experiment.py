@@ -62,11 +62,11 @@ def train(
 
     config.validate()
     dev = pick_device(device)  # fail before any work on a bad device name
+    data = prepare_data(dataset_path, config)  # a bad dataset fails before the run folder exists
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     if config.threads > 0:
         torch.set_num_threads(config.threads)
-    data = prepare_data(dataset_path, config)
     trials = config.trials()
     t0 = time.perf_counter()
     results = run_ray(trials, data, ray, dev.type) if ray else run_local(trials, data, dev.type, progress)
