@@ -93,8 +93,10 @@ def _skip_option(value: str) -> str | bool:
 @app.command()
 def simulate(
     clip_specs: Annotated[list[str], typer.Argument(metavar="CLIP...", help="Built-in clip name, bundled clip, .bvh file or folder of .bvh files.")],
+    body: Annotated[str, typer.Option(help="free: 16 free rigid bodies, gravity off (the thesis's setting); jointed: one articulated tree on a floor under gravity, root motion kept (controllers inverse-dynamics and pd).")] = "free",
+    assist: Annotated[str, typer.Option(help="Jointed body: the root assist wrench on the Hips: off, unlimited, or K (force limit in multiples of body weight).")] = "off",
     mirror: Annotated[bool, typer.Option("--mirror", help="Also run the left/right mirrored copy of every clip.")] = False,
-    controller: Annotated[str, typer.Option(help="'analytic', 'playback:FILE' (commands CSV/.npy, see --save-commands), 'network' (the pretrained bundle, in-process), 'network:BUNDLE' or 'remote:ws://HOST:PORT' (an `actnet serve` server, real time; token from $ACTNET_TOKEN).")] = "analytic",
+    controller: Annotated[Optional[str], typer.Option(help="Free body: 'analytic' (default), 'playback:FILE' (commands CSV/.npy, see --save-commands), 'network' (the pretrained bundle, in-process), 'network:BUNDLE' or 'remote:ws://HOST:PORT' (an `actnet serve` server, real time; token from $ACTNET_TOKEN). Jointed body: 'inverse-dynamics' (default) or 'pd'.", show_default=False)] = None,
     gain: Annotated[float, typer.Option(max=2.0, callback=positive, help="Analytic controller gain k, in (0, 2] (1 = deadbeat, the thesis; 2 oscillates without decay).")] = 1.0,
     deadline_ms: Annotated[Optional[float], typer.Option(min=0.0, help="With remote: how long each step waits for its ACTION before holding the previous command, ms (default: one step, dt).")] = None,
     latency_steps: Annotated[int, typer.Option(min=0, help="Observation latency in control steps (the controller acts on N-step-old state).")] = 0,
@@ -130,6 +132,23 @@ def simulate(
     from .sim import kernels
 
     bvh = BvhOptions(mapping=mapping, units=units, up=up, root_translation=root_translation, skip_first_frame=_skip_option(skip_first_frame), body_mass=body_mass)
+    if body == "jointed":
+        from .cli_jointed import refuse_free_body_options, simulate_jointed
+
+        refuse_free_body_options(gain=gain != 1.0, dome=dome, gravity=gravity, self_collision=self_collision, keep_root_motion=keep_root_motion, out=out_path is not None,
+                                 save_commands=save_commands is not None, view=view, deadline_ms=deadline_ms is not None)  # fmt: skip
+        try:
+            loaded = load_clips(clip_specs, bvh)
+            runs = [c.first_seconds(seconds) if seconds else c for c in loaded]
+            runs = [r for c in runs for r in ((c, c.mirror()) if mirror else (c,))]
+        except USER_ERRORS as exc:
+            fail(exc)
+        simulate_jointed(runs, controller or "inverse-dynamics", assist, latency_steps, dt, as_json)
+    if body != "free":
+        raise typer.BadParameter(f"use free or jointed, got {body!r}", param_hint="'--body'")
+    if assist != "off":
+        raise typer.BadParameter("the root assist is for the jointed body (--body jointed)", param_hint="'--assist'")
+    controller = controller or "analytic"
     try:
         ctrl = _controller(controller, gain, deadline_ms)
         ctrl.check_latency(latency_steps)
@@ -433,6 +452,7 @@ from .cli_demo import demo_command  # noqa: E402
 from .cli_evaluate import evaluate_command  # noqa: E402
 from .cli_train import bundle_app, dagger_command, train_command, unroll_command  # noqa: E402
 from .cli_ubii import ubii_command  # noqa: E402
+from .cli_jointed import export_mjcf_command  # noqa: E402
 
 app.add_typer(data_app, name="data")
 app.command("train")(train_command)
@@ -442,6 +462,7 @@ app.command("demo")(demo_command)
 app.command("evaluate")(evaluate_command)
 app.add_typer(bundle_app, name="bundle")
 app.command("ubii")(ubii_command)
+app.command("export-mjcf")(export_mjcf_command)
 
 if __name__ == "__main__":  # pragma: no cover
     app()

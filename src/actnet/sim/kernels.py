@@ -78,6 +78,30 @@ def generalized_force(m_delta, bias, damping, qvel_des, inv_dt, out):  # pragma:
         out[i] = m_delta[i] * inv_dt + bias[i] + damping[i] * qvel_des[i]
 
 
+@_jit
+def spd_solve(mass: np.ndarray, diagonal: np.ndarray, rhs: np.ndarray, work: np.ndarray, out: np.ndarray) -> None:
+    """Solve ``(mass + diag(diagonal)) out = rhs`` for a symmetric positive definite ``(n, n)``
+    ``mass`` (a mass matrix) by Cholesky in ``work (n, n)``; numpy's solver costs ten times
+    more at n = 43 (the jointed body)."""
+    n = mass.shape[0]
+    for i in range(n):
+        for j in range(i + 1):
+            acc = mass[i, j] + (diagonal[i] if i == j else 0.0)
+            for k in range(j):
+                acc -= work[i, k] * work[j, k]
+            work[i, j] = np.sqrt(acc) if i == j else acc / work[j, j]
+    for i in range(n):  # L y = rhs
+        acc = rhs[i]
+        for k in range(i):
+            acc -= work[i, k] * out[k]
+        out[i] = acc / work[i, i]
+    for i in range(n - 1, -1, -1):  # L^T x = y
+        acc = out[i]
+        for k in range(i + 1, n):
+            acc -= work[k, i] * out[k]
+        out[i] = acc / work[i, i]
+
+
 def warm_up() -> None:
     """Compile (or load from cache) every kernel once."""
     z3 = np.zeros((1, 3))
@@ -88,6 +112,7 @@ def warm_up() -> None:
     analytic_command(qpos, z3, q, 1.0, 50.0, np.zeros((1, 3)), np.zeros((1, 3)))
     velocity_delta(qpos, np.zeros((1, 6)), z3, z3, np.zeros((1, 6)), np.zeros((1, 6)))
     generalized_force(np.zeros(6), np.zeros(6), np.zeros(6), np.zeros(6), 50.0, np.zeros(6))
+    spd_solve(np.eye(2), np.ones(2), np.ones(2), np.zeros((2, 2)), np.zeros(2))
     parents = np.array([-1, 0])
     tracking_errors(np.zeros((2, 2, 7)), np.zeros((1, 2, 3)), np.zeros((1, 2, 4)), np.zeros((2, 3)), parents,
                     np.zeros((1, 2)), np.zeros((1, 2)), np.zeros((1, 2)), np.zeros((1, 1)))

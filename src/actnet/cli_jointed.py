@@ -1,0 +1,121 @@
+"""``actnet simulate --body jointed`` and ``actnet export-mjcf``: the jointed avatar on a floor."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.table import Table
+
+from .cli_common import UNITS_HELP, USER_ERRORS, cell, fail, out, report_divergence
+
+#: Controllers of the jointed body (``--controller``).
+JOINTED_CONTROLLERS = ("inverse-dynamics", "pd")
+
+
+def jointed_controller(spec: str, assist_on: bool):
+    """The reference controller ``spec`` names (see :mod:`actnet.control.jointed`)."""
+    from .control.jointed import InverseDynamicsController, StablePDController
+
+    if spec == "inverse-dynamics":
+        return InverseDynamicsController()
+    if spec == "pd":
+        return StablePDController(root=assist_on)
+    raise typer.BadParameter(f"{spec!r} does not drive the jointed body: use {' or '.join(JOINTED_CONTROLLERS)}", param_hint="'--controller'")
+
+
+def refuse_free_body_options(**given: bool) -> None:
+    """Options of the free body that the jointed body does not take (yet) are an error."""
+    wrong = [f"--{name.replace('_', '-')}" for name, on in given.items() if on]
+    if wrong:
+        raise typer.BadParameter(f"{', '.join(wrong)} {'is' if len(wrong) == 1 else 'are'} for the free body; the jointed body does not take {'it' if len(wrong) == 1 else 'them'}", param_hint="'--body'")
+
+
+def simulate_jointed(clips: list, controller_spec: str, assist_text: str, latency_steps: int, dt: float, as_json: bool) -> None:
+    """Run every clip (root motion kept, grounded) on the jointed body; print the summaries;
+    exit 1 if a run diverged."""
+    from .sim import kernels
+    from .sim.joint_space import joint_reference
+    from .sim.jointed_body import build_jointed
+    from .sim.jointed_loop import Assist, run_jointed
+    from .sim.jointed_metrics import summarize_jointed
+
+    kernels.warm_up()
+
+    try:
+        assist = Assist.parse(assist_text)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="'--assist'") from None
+    summaries = []
+    for clip in clips:
+        try:
+            body = build_jointed(clip.rig)
+            reference = joint_reference(clip, body)
+            traj = run_jointed(body, reference, jointed_controller(controller_spec, assist.limit != 0), dt=dt, latency_steps=latency_steps, assist=assist)
+        except USER_ERRORS as exc:
+            fail(exc)
+        summary = summarize_jointed(traj) | {"reference": reference.report}
+        summaries.append(summary)
+        if as_json:
+            print(json.dumps(summary), flush=True)
+    if not as_json:
+        out.print(jointed_table(summaries))
+    raise typer.Exit(report_divergence(summaries))
+
+
+def jointed_table(summaries: list[dict], title: str = "jointed body: tracking under gravity") -> Table:
+    """A table of :func:`~actnet.sim.jointed_metrics.summarize_jointed` dicts."""
+    table = Table(title=title)
+    cols = [
+        ("clip", lambda s: s["clip"]), ("controller", lambda s: s["controller"]), ("assist", lambda s: s["assist"]),
+        ("s", lambda s: f"{s['seconds']:.1f}"), ("mpjpe mm", lambda s: cell("{:.3f}", _mm(s["mpjpe_m"]))),
+        ("local mm", lambda s: cell("{:.3f}", _mm(s["mpjpe_local_m"]))), ("fell", _fall),
+        ("assist ratio", lambda s: cell("{:.3f}", s["assist_ratio"])), ("torque sat", lambda s: f"{s['torque_saturation']:.3f}"),
+        ("foot skate m/s", lambda s: cell("{:.3f}", s["foot_skate_m_s"])), ("steps/s", lambda s: f"{s['steps_per_second']:,.0f}"),
+    ]  # fmt: skip
+    for head, _ in cols:
+        table.add_column(head, justify="left" if head in ("clip", "controller", "assist") else "right")
+    for s in summaries:
+        table.add_row(*(fmt(s) for _, fmt in cols))
+    return table
+
+
+def _mm(metres: float | None) -> float | None:
+    return None if metres is None else metres * 1e3
+
+
+def _fall(summary: dict) -> str:
+    if summary.get("diverged"):
+        return f"DIVERGED at {summary['diverged_at_s']:.2f} s"
+    return "no" if not summary["fell"] else f"at {summary['first_fall_s']:.2f} s"
+
+
+def export_mjcf_command(
+    out_path: Annotated[Path, typer.Argument(metavar="OUT.xml", help="The MJCF file to write.")],
+    body: Annotated[str, typer.Option(help="free (16 free rigid bodies, the thesis's) or jointed (one tree on a floor, under gravity).")] = "jointed",
+    clip: Annotated[Optional[str], typer.Option(help="Size the body from this clip's skeleton (a .bvh file or a clip name); default: the default rig.")] = None,
+    body_mass: Annotated[float, typer.Option(min=1.0, max=1000.0, help="Body mass in kg (de Leva 1996 segment masses).")] = 75.0,
+    units: Annotated[str, typer.Option(help=UNITS_HELP)] = "auto",
+) -> None:
+    """Write the avatar's MuJoCo model. The jointed one loads in MuJoCo's own viewer
+    (`python -m mujoco.viewer --mjcf OUT.xml`), with a motor on every joint DOF (ctrl in
+    [-1, 1] times the joint's torque limit)."""
+    from .io import atomic_path
+    from .motion.library import BvhOptions, load_clip
+    from .rig import Rig
+    from .sim.jointed_body import JointedOptions, build_jointed, jointed_xml
+    from .sim.scene import SceneOptions, build_scene, scene_xml
+
+    if body not in ("free", "jointed"):
+        raise typer.BadParameter(f"use free or jointed, got {body!r}", param_hint="'--body'")
+    try:
+        rig = load_clip(clip, BvhOptions(units=units, body_mass=body_mass)).rig if clip else Rig.default(body_mass=body_mass)
+        xml = jointed_xml(rig, JointedOptions()) if body == "jointed" else scene_xml(rig, SceneOptions())
+        (build_jointed if body == "jointed" else build_scene)(rig)  # it compiles
+        with atomic_path(out_path) as tmp:
+            tmp.write_text(xml)
+    except USER_ERRORS as exc:
+        fail(exc)
+    out.print(f"wrote {out_path}: the {body} body ({rig.height:.2f} m, {float(rig.masses.sum()):.1f} kg); view it with: python -m mujoco.viewer --mjcf {out_path}")

@@ -1,0 +1,148 @@
+"""Reference controllers of the jointed body: computed torque (inverse dynamics) and stable PD.
+
+Both act once per physics step ``h`` toward the reference's next frame ``q*`` (see
+:mod:`actnet.sim.jointed_loop`), on the state they observe ``(q, v)``.
+
+- :class:`InverseDynamicsController`: computed torque. The reference's velocity ``v_ref[k]``
+  takes its frame ``k`` to ``k + 1`` in one step, so on the reference the acceleration
+  ``a = (v_ref[k] - v) / h`` keeps the body on it; off it, the position error
+  ``e = q*_k ⊖ q`` (MuJoCo's ``mj_differentiatePos``) is closed by a fraction ``gain`` per
+  step: ``a = (v_ref[k] + gain e / h - v) / h`` (``gain = 1``: deadbeat, all in one step; a
+  smaller gain keeps a torque that hit its limit from ringing). ``mj_inverse``
+  (discrete-time, contacts included) gives the generalised force for ``a``: its joint rows
+  are the torques (the loop clips them to their limits), its root rows the assist the body
+  would need. With the assist unlimited
+  and nothing clipped the next state is ``q*_{k+1}`` to float precision: the jointed body's
+  analytic controller.
+- :class:`StablePDController`: stable PD (Tan, Liu and Turk 2011, "Stable
+  Proportional-Derivative Controllers", IEEE CG&A 31(4)): the PD law on the state one step
+  ahead, ``tau = -Kp (q + h v ⊖ q*) - Kd (v + h a - v*)``, with the acceleration ``a`` solved
+  together with ``tau`` from ``(M + h Kd) a = -c - Kp (q + h v ⊖ q*) - Kd (v - v*)`` (``c``:
+  bias and passive forces; contacts left out, as in the paper). Gains per DOF from its
+  inertia at rest: ``Kp = M0 w^2``, ``Kd = 2 zeta M0 w`` (``w = 2 pi f``). With the assist on,
+  the root gets the same law (a PD wrench on the Hips); off, its rows are left free.
+"""
+
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+
+from ..sim.joint_space import JointReference
+from ..sim.jointed_body import JointedBody
+from ..sim import kernels
+from ..sim.jointed_loop import JointObservation
+
+
+class InverseDynamicsController:
+    """Computed torque with ``mj_inverse`` along the reference (see the module docstring).
+
+    Args:
+        gain: the fraction of a position error closed per physics step, in (0, 1].
+    """
+
+    name = "inverse-dynamics"
+
+    def __init__(self, gain: float = 0.25) -> None:
+        if not (math.isfinite(gain) and 0 < gain <= 1):
+            raise ValueError(f"gain must be in (0, 1], got {gain}")
+        self.gain = gain
+
+    def reset(self, body: JointedBody, reference: JointReference) -> None:
+        self.model = body.model
+        self.scratch = mujoco.MjData(body.model)
+        self.h = float(body.model.opt.timestep)
+        self._e = np.zeros(body.nv)
+        self._last = len(reference.qpos) - 1
+        # Views of both datas' arrays, taken once (each attribute access builds a new view).
+        self._arrays = {id(d): (d.qacc, d.qfrc_inverse) for d in (body.data, self.scratch)}
+
+    def act(self, obs: JointObservation, torque: np.ndarray, assist: np.ndarray) -> None:
+        k = min(obs.observed_step, self._last)
+        mujoco.mj_differentiatePos(self.model, self._e, 1.0, obs.qpos, obs.reference.qpos[k])  # q*_k ⊖ q
+        d = state_data(obs, self.scratch)
+        qacc, qfrc = self._arrays[id(d)]
+        self._e *= self.gain / self.h
+        self._e += obs.reference.qvel[k]
+        np.subtract(self._e, obs.qvel, out=qacc)
+        qacc /= self.h
+        if obs.live is not None:  # positions and velocities are computed: skip to the inverse
+            mujoco.mj_inverseSkip(self.model, d, mujoco.mjtStage.mjSTAGE_VEL, 0)
+        else:
+            mujoco.mj_inverse(self.model, d)
+        torque[:] = qfrc[6:]
+        assist[:] = qfrc[:6]
+
+
+class StablePDController:
+    """Stable PD toward the reference (see the module docstring).
+
+    Args:
+        frequency_hz: natural frequency ``f`` of each DOF's closed loop at rest.
+        damping_ratio: ``zeta``.
+        root: give the root DOFs the PD law too (the wrench then goes to the assist).
+    """
+
+    def __init__(self, frequency_hz: float = 10.0, damping_ratio: float = 1.0, root: bool = True) -> None:
+        if not (math.isfinite(frequency_hz) and frequency_hz > 0 and math.isfinite(damping_ratio) and damping_ratio >= 0):
+            raise ValueError(f"PD needs a positive frequency and a damping ratio >= 0, got {frequency_hz}, {damping_ratio}")
+        self.frequency_hz = frequency_hz
+        self.damping_ratio = damping_ratio
+        self.root = root
+        self.name = "pd"
+
+    def reset(self, body: JointedBody, reference: JointReference) -> None:
+        m = body.model
+        self.model = m
+        self.scratch = mujoco.MjData(m)
+        self.h = float(m.opt.timestep)
+        w = 2.0 * math.pi * self.frequency_hz
+        self.kp = m.dof_M0 * w * w
+        self.kd = 2.0 * self.damping_ratio * m.dof_M0 * w
+        if not self.root:
+            self.kp[:6] = self.kd[:6] = 0.0
+        self._mass = np.zeros((m.nv, m.nv))
+        self._work = np.zeros((m.nv, m.nv))
+        self._err = np.zeros(m.nv)
+        self._acc = np.zeros(m.nv)
+        self._h_kd = self.h * self.kd
+        self._last = len(reference.qpos) - 1
+
+    def act(self, obs: JointObservation, torque: np.ndarray, assist: np.ndarray) -> None:
+        m, h = self.model, self.h
+        d = state_data(obs, self.scratch)
+        if obs.live is None:
+            mujoco.mj_forward(m, d)
+        ref = obs.reference
+        k = min(obs.observed_step + 1, self._last)
+        mujoco.mj_differentiatePos(m, self._err, 1.0, ref.qpos[k], obs.qpos)  # q ⊖ q*
+        pos_err = self._err + h * obs.qvel
+        vel_err = obs.qvel - ref.qvel[k]
+        full_mass_matrix(m, d, self._mass)
+        pd = -self.kp * pos_err - self.kd * vel_err
+        kernels.spd_solve(self._mass, self._h_kd, pd - d.qfrc_bias + d.qfrc_passive, self._work, self._acc)
+        tau = pd - self._h_kd * self._acc
+        torque[:] = tau[6:]
+        assist[:] = tau[:6]
+
+
+def state_data(obs: JointObservation, scratch: mujoco.MjData) -> mujoco.MjData:
+    """The data to compute with: the body's own (its state's quantities already computed by
+    ``mj_step1``) or, for a late observation, ``scratch`` set to the observed state (the
+    caller runs the stages it needs)."""
+    if obs.live is not None:
+        return obs.live
+    scratch.qpos[:] = obs.qpos
+    scratch.qvel[:] = obs.qvel
+    return scratch
+
+
+def full_mass_matrix(model: mujoco.MjModel, data: mujoco.MjData, out: np.ndarray) -> np.ndarray:
+    """``(nv, nv)`` the dense mass matrix of ``data``'s state (MuJoCo 3's and 4's signatures)."""
+    try:
+        mujoco.mj_fullM(model, data, out)
+    except TypeError:
+        mujoco.mj_fullM(model, out, data.qM)
+    return out

@@ -1,0 +1,224 @@
+"""Groundtruth in joint space: a clip as a ``qpos`` trajectory of the jointed body.
+
+A clip gives each bone's world rotation; the jointed body moves only through its joints. Per
+frame (the clip resampled to the physics step, root motion kept):
+
+1. Joint rotations from bone rotations: each bone's rotation relative to its parent (ball
+   joints take it whole).
+2. Hinges (elbows, knees). A source skeleton's elbow bends about one axis of its own, which
+   in canonical frames lies wherever that skeleton turned the upper arm about its length (30
+   degrees off for CMU's conversions). Per clip, the hinge axis the motion uses (the principal
+   axis of the joint's rotations) is found and the parent bone turned about its own length
+   so that it becomes the body's axis; the forearm turns the same about its own length and
+   the wrist takes the turn back: every joint position and the hand's world rotation stay as
+   they were, only the twists of the two segments change (reported, degrees). Then the hinge keeps
+   the part of the rotation about its axis (the swing-twist decomposition's twist); the rest
+   is lost and reported (degrees, per hinge).
+3. Limits: a ball rotation beyond its cone is shortened to the cone, a hinge angle clamped
+   to its range; the fraction of clamped frames is reported per joint.
+4. Smoothing: every joint's rotation and the root's position are smoothed over time with a
+   Gaussian of ``smoothing_s`` (10 ms; in the tangent space of each frame). Resampling to the
+   physics step interpolates between source frames, which leaves a kink in the velocity at
+   every source frame, and mocap has jitter: both ask for accelerations no torque limit
+   allows. The smoothing keeps motion below about 10 Hz (80 % of 10 Hz, 45 % of 20 Hz);
+   how far it moved the joints is reported (mm).
+5. The pose is rebuilt by forward kinematics, and the clip grounded: the lowest point of the
+   foot boxes over the whole clip goes on the floor (z = 0), so no reference foot is ever in
+   it; the shift is reported, and how high the feet stay above the floor in their stance
+   frames (``stance_clearance_m``: the 10th percentile of the per-frame lowest foot point;
+   mocap noise and floors that are not level in the capture lift it above 0). Putting the
+   stance feet into the floor instead (so that contacts carry the body) asks, through
+   MuJoCo's soft-contact inverse, for contact forces of kilonewtons wherever the recorded
+   foot moves against the contact's own dynamics: no joint torque limit allows them.
+
+Velocities are MuJoCo's own finite differences of consecutive ``qpos`` (``mj_differentiatePos``),
+so integrating them with the physics step reproduces the trajectory.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+from .. import transforms as tf
+from ..motion.clip import MotionClip
+from ..rig import BONES, PARENTS, REST_DIRECTIONS, local_rotations, world_rotations
+from .jointed_body import FOOT_BONES, JOINTS, JointedBody, foot_box
+
+_INSIDE = np.radians(0.01)  # clamp this far inside a limit, so a reference never starts on it
+
+
+@dataclass
+class JointReference:
+    """A clip in the jointed body's coordinates, at the physics step.
+
+    Attributes:
+        name: clip label.
+        dt: physics step, s.
+        qpos: ``(K, nq)`` joint positions (root: Hips position m and quaternion; joints in
+            tree order).
+        qvel: ``(K, nv)`` velocities (root: linear m/s world, angular rad/s body; joints: rad/s).
+        positions: ``(K, 16, 3)`` m, the bones' joints after projection, clamping and grounding.
+        rotations: ``(K, 16, 4)`` world rotations of the bones, likewise.
+        report: ``hinge_retwist_deg`` (per hinge: the parent's turn that aligned the axes),
+            ``hinge_lost_deg`` (per hinge: mean and max angle dropped by the projection),
+            ``clamped`` (per joint: fraction of frames at a limit), ``smoothing``,
+            ``ground_shift_m``, ``stance_clearance_m``.
+    """
+
+    name: str
+    dt: float
+    qpos: np.ndarray
+    qvel: np.ndarray
+    positions: np.ndarray
+    rotations: np.ndarray
+    report: dict = field(default_factory=dict)
+
+    @property
+    def num_frames(self) -> int:
+        return len(self.qpos)
+
+
+def joint_reference(clip: MotionClip, body: JointedBody, smoothing_s: float = 0.02) -> JointReference:
+    """The clip (any frame rate, root motion kept) as a trajectory of ``body``; see the module
+    docstring for each step. ``smoothing_s``: the Gaussian's standard deviation, s (0: none)."""
+    dt = float(body.model.opt.timestep)
+    clip = clip.resample(dt) if abs(clip.fps * dt - 1.0) > 1e-9 else clip
+    local = tf.quat_positive(local_rotations(clip.rotations))
+    root = np.array(clip.root_positions, dtype=np.float64)
+    report: dict = {"hinge_lost_deg": {}, "clamped": {}, "hinge_retwist_deg": {}}
+    for name in (n for n in BONES if JOINTS.get(n) and JOINTS[n].kind == "hinge"):
+        report["hinge_retwist_deg"][name] = round(float(np.degrees(_align_hinge(local, BONES.index(name)))), 4)
+    for b, name in enumerate(BONES[1:], start=1):
+        local[:, b], lost, clamped = _fit_joint(local[:, b], name)
+        report["clamped"][name] = round(float(clamped.mean()), 6)
+        if lost is not None:
+            report["hinge_lost_deg"][name] = {"mean": round(float(np.degrees(lost).mean()), 4), "max": round(float(np.degrees(lost).max()), 4)}
+    if smoothing_s > 0:
+        before = clip.rig.forward_kinematics(root, world_rotations(local))
+        root, local = _smooth(root, local, smoothing_s / dt)
+        for b, name in enumerate(BONES[1:], start=1):
+            local[:, b] = _fit_joint(local[:, b], name)[0]  # smoothing stays inside; make sure
+        moved = np.linalg.norm(clip.rig.forward_kinematics(root, world_rotations(local)) - before, axis=-1)
+        report["smoothing"] = {"sigma_s": smoothing_s, "moved_mean_mm": round(float(moved.mean() * 1e3), 4), "moved_max_mm": round(float(moved.max() * 1e3), 4)}
+    rotations = world_rotations(local)
+    positions = clip.rig.forward_kinematics(root, rotations)
+    lowest = _lowest_foot_points(body, positions, rotations)
+    shift = -float(lowest.min())
+    positions[..., 2] += shift
+    report["ground_shift_m"] = round(shift, 6)
+    report["stance_clearance_m"] = round(float(np.percentile(lowest, 10)) + shift, 6)
+    qpos = _qpos(body, positions[:, 0], local)
+    return JointReference(clip.label, dt, qpos, _qvel(body.model, qpos, dt), positions, rotations, report)
+
+
+def _smooth(root: np.ndarray, local: np.ndarray, sigma_frames: float) -> tuple[np.ndarray, np.ndarray]:
+    """Gaussian smoothing over frames of ``root (K, 3)`` and of the rotations ``(K, 16, 4)``
+    (each frame moved by the weighted mean of its neighbours' offsets from it, in its tangent
+    space); frames past the ends repeat the first and last."""
+    radius = max(1, int(np.ceil(3 * sigma_frames)))
+    offsets = np.arange(-radius, radius + 1)
+    weights = np.exp(-0.5 * (offsets / sigma_frames) ** 2)
+    weights /= weights.sum()
+    n = len(root)
+    index = np.clip(np.arange(n)[:, None] + offsets[None], 0, n - 1)  # (K, W)
+    smooth_root = np.einsum("kw,kwc->kc", np.broadcast_to(weights, index.shape), root[index])
+    inverse = tf.quat_conj(local)
+    mean = np.zeros(local.shape[:-1] + (3,))
+    for j, w in enumerate(weights):
+        mean += w * tf.quat_to_rotvec(tf.quat_positive(tf.quat_mul(inverse, local[index[:, j]])))
+    return smooth_root, tf.quat_mul(local, tf.rotvec_to_quat(mean))
+
+
+def _align_hinge(local: np.ndarray, bone: int) -> float:
+    """Turn the parent of hinge ``bone`` about its own segment so that the clip's hinge axis
+    becomes the body's (in place on ``local (K, 16, 4)``); returns the turn, radians."""
+    parent = PARENTS[bone]
+    along = tf.normalize(np.asarray(local_rest_direction(bone)))  # the parent's segment, its own frame
+    model_axis = np.asarray(JOINTS[BONES[bone]].axis, dtype=np.float64)
+    rotvec = tf.quat_to_rotvec(local[:, bone])
+    if np.sqrt(np.mean(np.sum(rotvec**2, axis=-1))) < np.radians(5.0):
+        return 0.0  # barely bends: the axis is noise
+    _, vectors = np.linalg.eigh(rotvec.T @ rotvec)
+    clip_axis = vectors[:, -1] * (1.0 if np.mean(rotvec @ vectors[:, -1]) >= 0 else -1.0)
+    clip_axis = clip_axis - along * (clip_axis @ along)  # the part a turn about the segment can reach
+    if np.linalg.norm(clip_axis) < 1e-6:
+        return 0.0
+    clip_axis /= np.linalg.norm(clip_axis)
+    angle = float(np.arctan2(np.cross(model_axis, clip_axis) @ along, model_axis @ clip_axis))
+    # The parent and the hinge bone both turn by ``turn`` about their (shared) segment
+    # direction; the hinge's children keep their world rotations.
+    turn = tf.rotvec_to_quat(along * angle)  # takes the body's axis onto the clip's
+    local[:, parent] = tf.quat_mul(local[:, parent], turn)
+    local[:, bone] = tf.quat_mul(tf.quat_mul(tf.quat_conj(turn), local[:, bone]), turn)
+    for child in (c for c, p in enumerate(PARENTS) if p == bone):
+        local[:, child] = tf.quat_mul(tf.quat_conj(turn), local[:, child])
+    return angle
+
+
+def local_rest_direction(bone: int) -> np.ndarray:
+    """The direction from the parent's joint to ``bone``'s joint in the T-pose (= the
+    parent's frame)."""
+    return REST_DIRECTIONS[PARENTS[bone]]
+
+
+def _fit_joint(q: np.ndarray, name: str) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+    """``(K, 4)`` joint rotations the joint can take, the hinge's lost angle (rad) or None, and
+    which frames were clamped."""
+    spec = JOINTS[name]
+    if spec.kind == "hinge":
+        axis = np.asarray(spec.axis)
+        angle = 2.0 * np.arctan2(q[:, 1:] @ axis, q[:, 0])
+        angle = (angle + np.pi) % (2 * np.pi) - np.pi
+        lo, hi = np.radians(spec.range_deg)
+        clamped = (angle < lo) | (angle > hi)
+        twist = tf.rotvec_to_quat(np.clip(angle, lo + _INSIDE, hi - _INSIDE)[:, None] * axis)
+        lost = tf.quat_angle(tf.quat_mul(tf.quat_conj(tf.rotvec_to_quat(angle[:, None] * axis)), q))
+        return twist, lost, clamped
+    rotvec = tf.quat_to_rotvec(q)
+    angle = np.linalg.norm(rotvec, axis=-1)
+    limit = np.radians(spec.range_deg) - _INSIDE
+    clamped = angle > limit
+    scale = np.where(clamped, limit / np.maximum(angle, 1e-12), 1.0)
+    return tf.rotvec_to_quat(rotvec * scale[:, None]), None, clamped
+
+
+def _lowest_foot_points(body: JointedBody, positions: np.ndarray, rotations: np.ndarray) -> np.ndarray:
+    """``(K,)`` m: per frame, the lowest z of the foot boxes' corners."""
+    corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=np.float64)
+    lowest = np.full(len(positions), np.inf)
+    for name in FOOT_BONES:
+        b = BONES.index(name)
+        centre, half = foot_box(body.rig, b)
+        local = centre + corners * half  # (8, 3) in the foot's frame
+        world = positions[:, b, None, :] + tf.quat_rotate(rotations[:, b, None, :], local[None])
+        lowest = np.minimum(lowest, world[..., 2].min(axis=1))
+    return lowest
+
+
+def _qpos(body: JointedBody, root: np.ndarray, local: np.ndarray) -> np.ndarray:
+    """``(K, nq)`` from the Hips positions ``(K, 3)`` and joint rotations ``(K, 16, 4)``."""
+    model = body.model
+    qpos = np.zeros((len(root), model.nq))
+    qpos[:, :3] = root
+    qpos[:, 3:7] = local[:, 0]
+    for b, name in enumerate(BONES[1:], start=1):
+        adr = model.jnt_qposadr[model.joint(name).id]
+        if JOINTS[name].kind == "ball":
+            qpos[:, adr : adr + 4] = local[:, b]
+        else:
+            axis = np.asarray(JOINTS[name].axis)
+            qpos[:, adr] = 2.0 * np.arctan2(local[:, b, 1:] @ axis, local[:, b, 0])
+    return qpos
+
+
+def _qvel(model: mujoco.MjModel, qpos: np.ndarray, dt: float) -> np.ndarray:
+    """``(K, nv)``: the velocity that takes frame k to frame k+1 in one step (the last repeats)."""
+    qvel = np.zeros((len(qpos), model.nv))
+    for k in range(len(qpos) - 1):
+        mujoco.mj_differentiatePos(model, qvel[k], dt, qpos[k], qpos[k + 1])
+    if len(qpos) > 1:
+        qvel[-1] = qvel[-2]
+    return qvel

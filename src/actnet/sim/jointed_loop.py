@@ -1,0 +1,340 @@
+"""The control loop of the jointed body: a joint-space reference, a torque controller, physics
+substeps, and everything a run records.
+
+Control runs at ``dt`` (0.02 s); the physics steps ``N = dt / physics_dt`` times per control
+step. A :class:`TorqueController` acts at every physics step (the reference controllers are
+computed-torque and stable PD, both defined per physics step); a learned policy that acts once
+per control step holds its command over the substeps. At physics step ``k`` the controller
+sees the state of step ``k - latency_steps * N`` and the reference up to one step after it.
+
+Actuation: the joint torques (clipped to each DOF's limit) go on the joint DOFs, the root
+assist (clipped by :class:`Assist`) on the free root's 6 DOFs, both through
+``qfrc_applied``; a joint torque is internal (it acts on parent and child), the assist is the
+only force from outside the body.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import mujoco
+import numpy as np
+
+from .joint_space import JointReference
+from .jointed_body import JointedBody
+
+
+@dataclass(frozen=True)
+class Assist:
+    """The root assist ("hand of god"): a 6-D wrench on the Hips.
+
+    Attributes:
+        limit: ``None`` for unlimited, ``0`` for off, else K: the force is clipped to K times
+            body weight (N) and the torque to K times body weight times half the body height
+            (N·m), each as a vector norm.
+    """
+
+    limit: float | None = 0.0
+
+    @classmethod
+    def parse(cls, text: str) -> "Assist":
+        """``off``, ``unlimited`` or a number K >= 0 (multiples of body weight)."""
+        if text == "off":
+            return cls(0.0)
+        if text == "unlimited":
+            return cls(None)
+        try:
+            k = float(text)
+        except ValueError:
+            raise ValueError(f"assist must be 'off', 'unlimited' or a number K >= 0 (multiples of body weight), got {text!r}") from None
+        if not (math.isfinite(k) and k >= 0):
+            raise ValueError(f"assist K must be a finite number >= 0, got {text!r}")
+        return cls(k)
+
+    @property
+    def label(self) -> str:
+        return "unlimited" if self.limit is None else "off" if self.limit == 0 else f"{self.limit:g}"
+
+    def clip(self, wrench: np.ndarray, body: JointedBody) -> np.ndarray:
+        """``wrench (6,)`` (force N world, torque N·m body frame) within the limit, in place."""
+        if self.limit is None:
+            return wrench
+        if self.limit == 0:
+            wrench[:] = 0.0
+            return wrench
+        force_max = self.limit * body.weight_n
+        for part, limit in ((wrench[:3], force_max), (wrench[3:], force_max * 0.5 * body.rig.height)):
+            norm = float(np.linalg.norm(part))
+            if norm > limit:
+                part *= limit / norm
+        return wrench
+
+
+class JointObservation:
+    """What a torque controller sees at one physics step (views; do not keep them).
+
+    Attributes:
+        step: the physics step being actuated.
+        observed_step: the physics step the state was taken at (``step`` minus the latency).
+        qpos, qvel: ``(nq,)``, ``(nv,)`` the observed state.
+        reference: the run's joint-space reference (the controller reads
+            ``reference.qpos[observed_step + 1]`` as its target).
+        live: with no latency, the body's own ``MjData`` after ``mj_step1`` (positions and
+            velocities computed for this state: mass matrix, bias forces, contacts), so a
+            controller need not recompute them; None when the state is a late copy.
+    """
+
+    __slots__ = ("step", "observed_step", "qpos", "qvel", "reference", "live")
+
+
+class TorqueController(Protocol):
+    """Joint torques and a root wrench for the jointed body, once per physics step."""
+
+    name: str
+
+    def reset(self, body: JointedBody, reference: JointReference) -> None: ...
+
+    def act(self, obs: JointObservation, torque: np.ndarray, assist: np.ndarray) -> None:
+        """Write ``torque (nv - 6,)`` N·m (joint DOFs, tree order) and ``assist (6,)`` (the root
+        wrench the controller would like; the loop clips both)."""
+
+
+@dataclass
+class JointedTrajectory:
+    """Everything a jointed run produced, at the control step (``T`` steps, ``T + 1`` states).
+
+    Attributes:
+        name, controller: clip label and controller name.
+        dt, physics_dt: control and physics steps, s.
+        latency_steps: observation latency, control steps.
+        assist: the assist setting's label.
+        target_qpos: ``(T+1, nq)`` the reference at each control step.
+        target_pos, target_quat: ``(T+1, 16, 3)`` m and ``(T+1, 16, 4)``, the reference's bones.
+        qpos, qvel: ``(T+1, nq)``, ``(T+1, nv)`` the follower's states.
+        pos, quat: ``(T+1, 16, 3)`` m and ``(T+1, 16, 4)``, the follower's bones (world).
+        torque: ``(T, nv-6)`` N·m, applied joint torques (mean over the step's substeps).
+        assist_wrench: ``(T, 6)`` applied root wrench (mean over substeps).
+        foot_contact: ``(T+1, 2)`` whether the left/right foot touches the floor.
+        external_contact: ``(T,)`` whether anything but the floor touched the body.
+        saturated_fraction: joint-DOF physics steps at the torque limit / all of them.
+        assist_impulse_ns: the integral of the assist force's norm, N·s.
+        assist_force_mean_n: mean norm of the assist force over physics steps, N.
+        penetration_max_m: the deepest floor penetration at a control step, m.
+        wall_seconds: time in the loop, s.
+        diverged_step: control step at which the physics went unstable, or None.
+    """
+
+    name: str
+    controller: str
+    dt: float
+    physics_dt: float
+    latency_steps: int
+    assist: str
+    weight_n: float
+    target_qpos: np.ndarray
+    target_pos: np.ndarray
+    target_quat: np.ndarray
+    qpos: np.ndarray
+    qvel: np.ndarray
+    pos: np.ndarray = field(default_factory=lambda: np.zeros((0, 16, 3)))
+    quat: np.ndarray = field(default_factory=lambda: np.zeros((0, 16, 4)))
+    torque: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
+    assist_wrench: np.ndarray = field(default_factory=lambda: np.zeros((0, 6)))
+    foot_contact: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), bool))
+    external_contact: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    saturated_fraction: float = 0.0
+    assist_impulse_ns: float = 0.0
+    assist_force_mean_n: float = 0.0
+    penetration_max_m: float = 0.0
+    wall_seconds: float = 0.0
+    diverged_step: int | None = None
+
+    @property
+    def num_steps(self) -> int:
+        return len(self.qpos) - 1
+
+    @property
+    def steps_per_second(self) -> float:
+        return self.num_steps / self.wall_seconds if self.wall_seconds > 0 else float("inf")
+
+
+def run_jointed(
+    body: JointedBody,
+    reference: JointReference,
+    controller: TorqueController,
+    *,
+    dt: float = 0.02,
+    latency_steps: int = 0,
+    assist: Assist = Assist(0.0),
+    hooks=(),
+) -> JointedTrajectory:
+    """Play ``reference`` with ``controller`` on ``body``, starting at the reference's first
+    frame (at rest velocity of the reference)."""
+    h = float(body.model.opt.timestep)
+    substeps = round(dt / h)
+    if substeps < 1 or abs(substeps * h - dt) > 1e-9:
+        raise ValueError(f"the control step {dt} s is not a whole number of physics steps of {h} s")
+    steps = (reference.num_frames - 1) // substeps
+    if steps < 1:
+        raise ValueError(f"{reference.name}: too short for one control step")
+    if latency_steps >= steps:
+        raise ValueError(f"a latency of {latency_steps} steps does not fit {reference.name} ({steps} steps)")
+    model, data = body.model, body.data
+    mujoco.mj_resetData(model, data)
+    data.qpos[:] = reference.qpos[0]
+    data.qvel[:] = reference.qvel[0]
+    mujoco.mj_forward(model, data)
+    controller.reset(body, reference)
+    for hook in hooks:
+        hook.reset(steps, body)
+    traj = _allocate(body, reference, controller.name, dt, latency_steps, assist, steps, substeps)
+    t0 = time.perf_counter()
+    _step_all(body, reference, controller, traj, substeps, latency_steps * substeps, assist, hooks)
+    traj.wall_seconds = time.perf_counter() - t0
+    if traj.diverged_step is not None:
+        _truncate(traj, traj.diverged_step)
+    _bone_poses(body, traj)
+    return traj
+
+
+def _allocate(body, reference, name, dt, latency, assist, steps, substeps) -> JointedTrajectory:
+    idx = np.arange(steps + 1) * substeps
+    nv = body.nv
+    return JointedTrajectory(
+        name=reference.name, controller=name, dt=dt, physics_dt=float(body.model.opt.timestep), latency_steps=latency,
+        assist=assist.label, weight_n=body.weight_n, target_qpos=reference.qpos[idx], target_pos=reference.positions[idx],
+        target_quat=reference.rotations[idx], qpos=np.empty((steps + 1, body.model.nq)), qvel=np.empty((steps + 1, nv)),
+        torque=np.zeros((steps, nv - 6)), assist_wrench=np.zeros((steps, 6)), foot_contact=np.zeros((steps + 1, 2), bool),
+        external_contact=np.zeros(steps, bool),
+    )  # fmt: skip
+
+
+def _step_all(body, reference, controller, traj, substeps, delay, assist, hooks) -> None:
+    """The run's physics steps (the hot loop: views cached, no allocation per step)."""
+    model, data = body.model, body.data
+    nv = body.nv
+    limit, negative, near_limit = body.torque_limit, -body.torque_limit, body.torque_limit * (1 - 1e-9)
+    qfrc = data.qfrc_applied
+    history = _History(model, delay)
+    obs = JointObservation()
+    obs.reference = reference
+    torque, wrench = np.zeros(nv - 6), np.zeros(6)
+    torque_sum, wrench_sum = np.zeros(nv - 6), np.zeros(6)
+    saturated = 0
+    force_sum = deepest = 0.0
+    bodies_outside = model.nbody > 17  # anything but the world and the 16 bones (a thrown box)
+    unlimited = assist.limit is None
+    traj.qpos[0], traj.qvel[0] = data.qpos, data.qvel
+    deepest, traj.foot_contact[0] = _floor_contacts(body)
+    for t in range(traj.num_steps):
+        for hook in hooks:
+            hook.before_step(t, body)
+        torque_sum[:] = 0.0
+        wrench_sum[:] = 0.0
+        for s in range(substeps):
+            k = t * substeps + s
+            obs.step, obs.observed_step = k, max(k - delay, 0)
+            obs.qpos, obs.qvel = history.observe(k, data)
+            mujoco.mj_step1(model, data)  # this state's kinematics, inertia, contacts, bias forces
+            obs.live = data if delay == 0 else None
+            controller.act(obs, torque, wrench)
+            np.minimum(torque, limit, out=torque)
+            np.maximum(torque, negative, out=torque)
+            if not unlimited:
+                assist.clip(wrench, body)
+            saturated += int(np.count_nonzero(np.abs(torque) >= near_limit))
+            force_sum += math.hypot(wrench[0], wrench[1], wrench[2])
+            qfrc[6:] = torque
+            qfrc[:6] = wrench
+            torque_sum += torque
+            wrench_sum += wrench
+            mujoco.mj_step2(model, data)
+            if bodies_outside and data.ncon:
+                traj.external_contact[t] |= _external_contact(body)
+        traj.torque[t] = torque_sum / substeps
+        traj.assist_wrench[t] = wrench_sum / substeps
+        traj.qpos[t + 1], traj.qvel[t + 1] = data.qpos, data.qvel
+        depth, traj.foot_contact[t + 1] = _floor_contacts(body)
+        deepest = max(deepest, depth)
+        if data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number:  # MuJoCo reset the state
+            traj.diverged_step = t
+            break
+    physics_steps = (traj.num_steps if traj.diverged_step is None else traj.diverged_step + 1) * substeps
+    traj.saturated_fraction = saturated / max(physics_steps * (nv - 6), 1)
+    traj.assist_impulse_ns = force_sum * float(model.opt.timestep)
+    traj.assist_force_mean_n = force_sum / max(physics_steps, 1)
+    traj.penetration_max_m = deepest
+
+
+class _History:
+    """The states a controller observes ``delay`` physics steps late (a ring of copies; with
+    no delay, the live state itself)."""
+
+    def __init__(self, model: mujoco.MjModel, delay: int) -> None:
+        self.delay = delay
+        self.q = np.empty((delay + 1, model.nq))
+        self.v = np.empty((delay + 1, model.nv))
+        self.live: tuple[np.ndarray, np.ndarray] | None = None
+
+    def observe(self, k: int, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
+        """Record step ``k``'s state; return the one of step ``max(k - delay, 0)``."""
+        if self.delay == 0:
+            if self.live is None:
+                self.live = (data.qpos, data.qvel)  # views: they follow the state
+            return self.live
+        slot = k % (self.delay + 1)
+        self.q[slot], self.v[slot] = data.qpos, data.qvel
+        seen = max(k - self.delay, 0) % (self.delay + 1)
+        return self.q[seen], self.v[seen]
+
+
+def _floor_contacts(body: JointedBody) -> tuple[float, np.ndarray]:
+    """Now: the deepest floor penetration (m, 0 if none) and ``(2,)`` whether the left and
+    right foot boxes touch the floor (MuJoCo's contacts of the last step; read once per
+    control step, as reading them costs about as much as a physics step's control)."""
+    feet = np.zeros(2, bool)
+    if not body.data.ncon:
+        return 0.0, feet
+    contact = body.data.contact
+    geoms = contact.geom
+    on_floor = (geoms == body.floor_geom).any(axis=1)
+    if not on_floor.any():
+        return 0.0, feet
+    touching = geoms[on_floor]
+    feet[0], feet[1] = (touching == body.foot_geoms[0]).any(), (touching == body.foot_geoms[1]).any()
+    return float(max(0.0, -contact.dist[on_floor].min())), feet
+
+
+def _external_contact(body: JointedBody) -> bool:
+    """Whether anything but the floor touches the body now (a thrown box)."""
+    geoms = body.data.contact.geom
+    if not len(geoms):
+        return False
+    roots = body.model.body_rootid[body.model.geom_bodyid[geoms]]  # (ncon, 2)
+    other = (geoms != body.floor_geom).all(axis=1) & (roots[:, 0] != roots[:, 1])
+    return bool(other.any())
+
+
+def _bone_poses(body: JointedBody, traj: JointedTrajectory) -> None:
+    """The follower's bone poses from its recorded states (kinematics on a scratch copy)."""
+    scratch = mujoco.MjData(body.model)
+    n = len(traj.qpos)
+    traj.pos = np.empty((n, 16, 3))
+    traj.quat = np.empty((n, 16, 4))
+    for i in range(n):
+        scratch.qpos[:] = traj.qpos[i]
+        mujoco.mj_kinematics(body.model, scratch)
+        traj.pos[i] = scratch.xpos[body.body_ids]
+        traj.quat[i] = scratch.xquat[body.body_ids]
+
+
+def _truncate(traj: JointedTrajectory, steps: int) -> None:
+    """Keep the first ``steps`` control steps (the states before the physics went unstable)."""
+    steps = max(steps, 1)
+    for name in ("target_qpos", "target_pos", "target_quat", "qpos", "qvel", "foot_contact"):
+        setattr(traj, name, getattr(traj, name)[: steps + 1])
+    for name in ("torque", "assist_wrench", "external_contact"):
+        setattr(traj, name, getattr(traj, name)[:steps])

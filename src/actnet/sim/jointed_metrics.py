@@ -1,0 +1,82 @@
+"""Metrics of a jointed run (the keys of ``actnet simulate --body jointed --json``).
+
+- ``mpjpe_m``: mean per-joint position error, metres: the mean over control steps
+  ``t = 1 .. T`` and the 16 joints of ``|p_t - g_t|`` (follower and reference at the same
+  time; world frame). ``mpjpe_local_m``: the same with each pose's Hips subtracted.
+- ``fell``, ``first_fall_s``: the body has fallen at the first step where its head is below
+  half the reference head's height, or its Hips are more than 0.5 m from the reference's.
+- ``assist_ratio``: the mean norm of the root-assist force over physics steps, divided by the
+  body weight (0: physically plausible, nothing from outside held the body);
+  ``assist_impulse_ns``: its integral, N·s.
+- ``torque_saturation``: the fraction of joint-DOF physics steps at the DOF's torque limit.
+- ``foot_skate_m_s``: the mean horizontal speed of a foot while it stays on the floor (from
+  one control step to the next), m/s.
+- ``penetration_max_m``: the deepest floor penetration at the run's control steps, m.
+- ``joint_gap``: a jointed body cannot come apart: its joint gap is zero by construction
+  (``gap_max_m`` and ``broken`` keep their free-body meaning and are ``null``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .jointed_loop import JointedTrajectory
+
+FALL_HEAD_FRACTION = 0.5
+FALL_ROOT_DISTANCE_M = 0.5
+HEAD, LEFT_FOOT, RIGHT_FOOT = 3, 12, 15
+
+
+def fallen(traj: JointedTrajectory) -> np.ndarray:
+    """``(T+1,)`` whether the body counts as fallen at each state."""
+    head_low = traj.pos[:, HEAD, 2] < FALL_HEAD_FRACTION * traj.target_pos[:, HEAD, 2]
+    root_off = np.linalg.norm(traj.pos[:, 0] - traj.target_pos[:, 0], axis=-1) > FALL_ROOT_DISTANCE_M
+    return head_low | root_off
+
+
+def foot_skate(traj: JointedTrajectory) -> float:
+    """Mean horizontal foot speed while the foot stays on the floor, m/s (0 if it never does)."""
+    speeds = []
+    for i, bone in enumerate((LEFT_FOOT, RIGHT_FOOT)):
+        planted = traj.foot_contact[:-1, i] & traj.foot_contact[1:, i]
+        step = np.linalg.norm(np.diff(traj.pos[:, bone, :2], axis=0), axis=-1) / traj.dt
+        speeds.append(step[planted])
+    both = np.concatenate(speeds)
+    return float(both.mean()) if len(both) else 0.0
+
+
+def summarize_jointed(traj: JointedTrajectory) -> dict:
+    """The per-run summary (units in the key names; see the module docstring)."""
+    err = np.linalg.norm(traj.pos[1:] - traj.target_pos[1:], axis=-1)
+    local = (traj.pos[1:] - traj.pos[1:, :1]) - (traj.target_pos[1:] - traj.target_pos[1:, :1])
+    fell = fallen(traj)
+    summary = {
+        "clip": traj.name,
+        "body": "jointed",
+        "controller": traj.controller,
+        "assist": traj.assist,
+        "latency_steps": traj.latency_steps,
+        "steps": traj.num_steps,
+        "seconds": round(traj.num_steps * traj.dt, 6),
+        "physics_dt": traj.physics_dt,
+        "steps_per_second": round(traj.steps_per_second, 1),
+        "realtime_factor": round(traj.steps_per_second * traj.dt, 1),
+        "mpjpe_m": float(err.mean()),
+        "mpjpe_max_m": float(err.max()),
+        "mpjpe_local_m": float(np.linalg.norm(local, axis=-1).mean()),
+        "fell": bool(fell.any()),
+        "first_fall_s": round(float(np.argmax(fell)) * traj.dt, 6) if fell.any() else None,
+        "assist_ratio": traj.assist_force_mean_n / traj.weight_n,
+        "assist_impulse_ns": traj.assist_impulse_ns,
+        "torque_saturation": traj.saturated_fraction,
+        "foot_skate_m_s": foot_skate(traj),
+        "penetration_max_m": traj.penetration_max_m,
+        "joint_gap": "zero by construction (jointed body)",
+        "gap_max_m": None,
+        "broken": None,
+        "first_break_s": None,
+        "contact_steps": int(traj.external_contact.sum()),
+        "diverged": traj.diverged_step is not None,
+        "diverged_at_s": None if traj.diverged_step is None else round(traj.diverged_step * traj.dt, 6),
+    }
+    return {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in summary.items()}

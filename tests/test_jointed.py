@@ -1,0 +1,181 @@
+"""The jointed body: the articulated tree on a floor, its joint-space groundtruth (hinge
+alignment and projection, limits, grounding), the inverse-dynamics and stable-PD references,
+the root assist and the metrics, on built-in clips and the reference mocap set."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pytest
+
+from actnet import transforms as tf
+from actnet.control.jointed import InverseDynamicsController, StablePDController
+from actnet.motion import MotionClip
+from actnet.motion.library import builtin_names, load_clip
+from actnet.rig import BONES, PARENTS, REST_DIRECTIONS, Rig, world_rotations
+from actnet.sim.joint_space import joint_reference
+from actnet.sim.jointed_body import JOINTS, build_jointed, jointed_xml
+from actnet.sim.jointed_loop import Assist, run_jointed
+from actnet.sim.jointed_metrics import summarize_jointed
+
+from conftest import shared_mocap_files
+
+ACTNET = [str(Path(sys.executable).with_name("actnet"))]
+REFERENCE_CLIPS = [*builtin_names(), *(str(p) for p in shared_mocap_files())]
+
+
+def reference_of(spec: str | MotionClip, seconds: float | None = None, **options):
+    clip = load_clip(spec) if isinstance(spec, str) else spec
+    if seconds:
+        clip = clip.first_seconds(seconds)
+    body = build_jointed(clip.rig)
+    return body, joint_reference(clip, body, **options)
+
+
+def test_the_model_is_one_tree_with_the_documented_joints():
+    body = build_jointed(Rig.default())
+    m = body.model
+    balls = [n for n, j in JOINTS.items() if j.kind == "ball"]
+    assert m.njnt == 16 and m.nbody == 17 and m.nv == 6 + 3 * len(balls) + (15 - len(balls))
+    assert m.nu == m.nv - 6 and np.allclose(m.actuator_gear[:, :3].max(axis=1), body.torque_limit)
+    for name in BONES[1:]:
+        j = m.joint(name)
+        assert j.type[0] == (mujoco.mjtJoint.mjJNT_BALL if JOINTS[name].kind == "ball" else mujoco.mjtJoint.mjJNT_HINGE)
+        assert m.jnt_limited[j.id]
+    assert m.opt.gravity[2] == pytest.approx(-9.81)
+    assert body.weight_n == pytest.approx(75.0 * 9.81)
+    heavy = build_jointed(Rig.default(body_mass=150.0))
+    assert np.allclose(heavy.torque_limit, 2 * body.torque_limit)  # limits scale with body mass
+
+
+def test_export_mjcf_writes_a_model_mujoco_loads(tmp_path):
+    for body in ("jointed", "free"):
+        path = tmp_path / f"{body}.xml"
+        proc = subprocess.run(ACTNET + ["export-mjcf", str(path), "--body", body], capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 0, proc.stderr
+        model = mujoco.MjModel.from_xml_path(str(path))
+        assert model.nbody == (17 if body == "jointed" else 33)
+
+
+@pytest.mark.parametrize("spec", REFERENCE_CLIPS, ids=[Path(s).stem for s in REFERENCE_CLIPS])
+def test_reference_respects_limits_is_grounded_and_keeps_hinges(spec):
+    body, ref = reference_of(spec)
+    m = body.model
+    for name in BONES[1:]:
+        j = m.joint(name)
+        adr = m.jnt_qposadr[j.id]
+        if JOINTS[name].kind == "ball":
+            angle = np.degrees(tf.quat_angle(tf.quat_positive(ref.qpos[:, adr : adr + 4])))
+            assert angle.max() <= m.jnt_range[j.id, 1] * 180 / np.pi + 1e-6, name
+        else:
+            lo, hi = m.jnt_range[j.id]
+            assert lo - 1e-9 <= ref.qpos[:, adr].min() and ref.qpos[:, adr].max() <= hi + 1e-9, name
+    # Grounded (MuJoCo's own kinematics): the clip's lowest foot point on the floor.
+    lowest = _lowest_foot_corners(body, ref.qpos)
+    assert lowest.min() == pytest.approx(0.0, abs=1e-6)
+    assert np.percentile(lowest, 10) == pytest.approx(ref.report["stance_clearance_m"], abs=1e-6)
+    assert set(ref.report) >= {"hinge_lost_deg", "hinge_retwist_deg", "clamped", "smoothing", "ground_shift_m", "stance_clearance_m"}
+    # Elbows and knees of real motion are hinges once their axis is found: little is lost.
+    lost = ref.report["hinge_lost_deg"]
+    assert max(v["mean"] for v in lost.values()) < 15.0, lost
+
+
+def _lowest_foot_corners(body, qpos) -> np.ndarray:
+    """Per frame, the lowest foot-box corner (m), from MuJoCo's kinematics."""
+    m, d = body.model, mujoco.MjData(body.model)
+    corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
+    lowest = np.full(len(qpos), np.inf)
+    for k, q in enumerate(qpos):
+        d.qpos[:] = q
+        mujoco.mj_kinematics(m, d)
+        for g in body.foot_geoms:
+            world = d.geom_xpos[g] + (corners * m.geom_size[g]) @ d.geom_xmat[g].reshape(3, 3).T
+            lowest[k] = min(lowest[k], world[:, 2].min())
+    return lowest
+
+
+def test_a_tilted_elbow_axis_is_found_and_positions_are_kept():
+    """A clip whose elbows bend about an axis 30 degrees off the body's (as CMU's conversions
+    do): the reference turns the upper arm about its length, keeps every joint position and
+    loses nothing of the bend."""
+    rig = Rig.default()
+    t = np.arange(200) / 50.0
+    local = tf.quat_identity((200, 16))
+    for bone in ("LeftForeArm", "RightForeArm"):
+        b = BONES.index(bone)
+        along = REST_DIRECTIONS[PARENTS[b]]  # the upper arm's own direction
+        axis = tf.quat_rotate(tf.rotvec_to_quat(along * np.radians(30.0)), np.array(JOINTS[bone].axis))
+        local[:, b] = tf.rotvec_to_quat((0.8 + 0.6 * np.sin(2 * t))[:, None] * axis)
+    world = world_rotations(local)
+    clip = MotionClip("tilted", 50.0, np.tile(rig.offsets[0] + [0, 0, 0.1], (200, 1)), world, rig)
+    body, ref = reference_of(clip, smoothing_s=0.0)
+    assert max(v["max"] for v in ref.report["hinge_lost_deg"].values()) < 1e-6
+    assert abs(ref.report["hinge_retwist_deg"]["LeftForeArm"]) == pytest.approx(30.0, abs=1e-6)
+    expected = rig.forward_kinematics(clip.root_positions, clip.rotations)
+    expected[..., 2] += ref.report["ground_shift_m"]
+    assert np.abs(ref.positions[::4] - expected).max() < 1e-9
+
+
+@pytest.mark.parametrize("spec", REFERENCE_CLIPS, ids=[Path(s).stem for s in REFERENCE_CLIPS])
+def test_inverse_dynamics_with_unlimited_assist_tracks_exactly(spec):
+    body, ref = reference_of(spec)
+    traj = run_jointed(body, ref, InverseDynamicsController(), assist=Assist(None))
+    s = summarize_jointed(traj)
+    assert s["mpjpe_m"] <= 1e-3 and not s["fell"] and not s["diverged"], s
+    assert s["assist_ratio"] > 0  # it holds the body: not physically plausible
+
+
+def test_inverse_dynamics_reproduces_the_reference_accelerations():
+    """One physics step of the computed torques lands on the reference's next frame to float
+    precision, contacts included (the walk's feet are on the floor)."""
+    body, ref = reference_of("walk", seconds=2.0)
+    traj = run_jointed(body, ref, InverseDynamicsController(), assist=Assist(None))
+    assert np.abs(traj.qpos - traj.target_qpos).max() < 1e-8
+
+
+def test_pd_tracks_with_assist_and_falls_without():
+    body, ref = reference_of("walk", seconds=4.0)
+    held = summarize_jointed(run_jointed(body, ref, StablePDController(root=True), assist=Assist(None)))
+    assert held["mpjpe_m"] < 0.02 and not held["fell"]
+    free = summarize_jointed(run_jointed(body, ref, StablePDController(root=False), assist=Assist(0.0)))
+    assert free["fell"] and free["first_fall_s"] > 0 and free["assist_ratio"] == 0.0 and free["assist_impulse_ns"] == 0.0
+
+
+def test_a_limited_assist_is_clipped_to_its_force():
+    body, ref = reference_of("squat", seconds=2.0)
+    traj = run_jointed(body, ref, InverseDynamicsController(), assist=Assist(0.3))
+    force = np.linalg.norm(traj.assist_wrench[:, :3], axis=1)
+    assert force.max() <= 0.3 * body.weight_n + 1e-6
+    assert summarize_jointed(traj)["assist_ratio"] <= 0.3 + 1e-9
+
+
+def test_latency_delays_what_the_controller_sees():
+    body, ref = reference_of("wave", seconds=2.0)
+    fresh = summarize_jointed(run_jointed(body, ref, StablePDController(root=True), assist=Assist(None)))
+    late = summarize_jointed(run_jointed(body, ref, StablePDController(root=True), assist=Assist(None), latency_steps=1))
+    assert late["latency_steps"] == 1 and late["mpjpe_m"] > fresh["mpjpe_m"]
+
+
+def test_assist_parsing():
+    assert Assist.parse("off").limit == 0 and Assist.parse("unlimited").limit is None and Assist.parse("0.5").limit == 0.5
+    for bad in ("-1", "nan", "inf", "lots"):
+        with pytest.raises(ValueError, match="assist"):
+            Assist.parse(bad)
+
+
+def test_simulate_jointed_json_and_errors():
+    proc = subprocess.run(ACTNET + ["simulate", "walk", "--body", "jointed", "--assist", "unlimited", "--seconds", "1", "--json"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    row = json.loads(proc.stdout)
+    assert row["body"] == "jointed" and row["mpjpe_m"] < 1e-3 and row["joint_gap"].startswith("zero by construction")
+    assert {"mpjpe_local_m", "fell", "first_fall_s", "assist_ratio", "assist_impulse_ns", "torque_saturation", "foot_skate_m_s", "penetration_max_m", "reference"} <= set(row)
+    for args, needle in ((["--assist", "lots"], "'--assist'"), (["--dome"], "--dome"), (["--controller", "analytic"], "'--controller'")):
+        bad = subprocess.run(ACTNET + ["simulate", "walk", "--body", "jointed", "--seconds", "1", *args], capture_output=True, text=True, timeout=120)
+        assert bad.returncode == 2 and needle in bad.stderr and "Traceback" not in bad.stderr, bad.stderr
+    free = subprocess.run(ACTNET + ["simulate", "walk", "--assist", "1"], capture_output=True, text=True, timeout=120)
+    assert free.returncode == 2 and "jointed" in free.stderr
