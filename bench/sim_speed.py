@@ -4,6 +4,12 @@
 Goals (issue: avatar physics core): >= 1000x real time at 50 Hz (50 000 steps/s) and
 >= 40 % of the bare stepping rate.
 
+The jointed body (issue: jointed avatar): its inverse-dynamics and stable-PD loops (4 physics
+steps of 5 ms per 50 Hz control step) next to bare ``mj_step`` of the same model at the same
+physics step on the states the run visits (each step starts from the reference's state, so
+the contacts are those of the tracked motion, not of a collapsed body). Goals: >= 0.4x bare
+and >= 100x real time.
+
     .venv/bin/python bench/sim_speed.py [--repeats 5] [--clip NAME ...]
 """
 
@@ -88,6 +94,52 @@ def main() -> None:
     table.add_row("simulate: control loop", f"{lo:,.0f}", f"{lo / rt:,.0f}", f"{lo / b:.2f}", ">= 1000x, >= 0.40", _met(lo / rt >= 1000 and lo / b >= 0.4))
     table.add_row("simulate: + scene build + metrics", f"{fu:,.0f}", f"{fu / rt:,.0f}", f"{fu / b:.2f}", ">= 1000x, >= 0.40", _met(fu / rt >= 1000 and fu / b >= 0.4))
     Console(width=160).print(table)
+    Console(width=160).print(jointed_table(names, args.repeats))
+
+
+def jointed_table(names: list[str], repeats: int) -> Table:
+    """The jointed body's reference loops next to bare stepping (see the module docstring)."""
+    from actnet.control.jointed import InverseDynamicsController, StablePDController
+    from actnet.motion import concatenate
+    from actnet.motion.library import load_clip
+    from actnet.sim.joint_space import joint_reference
+    from actnet.sim.jointed_body import build_jointed
+    from actnet.sim.jointed_loop import Assist, run_jointed
+
+    clip = concatenate([load_clip(n) for n in names], blend_seconds=0.2).first_seconds(30.0)
+    body = build_jointed(clip.rig)
+    ref = joint_reference(clip, body)
+    substeps = round(0.02 / body.model.opt.timestep)
+    cases = {"inverse-dynamics, unlimited assist": (InverseDynamicsController, Assist(None)), "pd, unlimited assist": (lambda: StablePDController(root=True), Assist(None))}
+    run_jointed(body, joint_reference(clip.first_seconds(1.0), body), InverseDynamicsController(), assist=Assist(None))  # warm up
+    bare, rates = [], {name: [] for name in cases}
+    for _ in range(repeats):
+        bare.append(_bare_jointed(body, ref))
+        for name, (make, assist) in cases.items():
+            traj = run_jointed(body, ref, make(), assist=assist)
+            rates[name].append(traj.steps_per_second * substeps)  # physics steps/s
+    b = float(np.median(bare))
+    table = Table(title=f"sim_speed, jointed body: {ref.num_frames - 1} physics steps of {body.model.opt.timestep * 1e3:.0f} ms ({ref.num_frames * ref.dt:.0f} s of motion), median of {repeats}")
+    for col in ("case", "physics steps/s", "x real time (50 Hz control)", "ratio to bare", "goal", "met"):
+        table.add_column(col, justify="right" if col != "case" else "left")
+    table.add_row("bare mj_step, same model and states", f"{b:,.0f}", f"{b / substeps / 50:,.0f}", "1.00", "", "")
+    for name, values in rates.items():
+        r = float(np.median(values))
+        table.add_row(name, f"{r:,.0f}", f"{r / substeps / 50:,.0f}", f"{r / b:.2f}", ">= 100x, >= 0.40", _met(r / substeps / 50 >= 100 and r / b >= 0.4))
+    return table
+
+
+def _bare_jointed(body, ref) -> float:
+    """Physics steps/s of ``mj_step`` alone, each from a state of the reference."""
+    m, d = body.model, body.data
+    mujoco.mj_resetData(m, d)
+    qpos, qvel = ref.qpos, ref.qvel
+    t0 = time.perf_counter()
+    for k in range(len(qpos) - 1):
+        d.qpos[:] = qpos[k]
+        d.qvel[:] = qvel[k]
+        mujoco.mj_step(m, d)
+    return (len(qpos) - 1) / (time.perf_counter() - t0)
 
 
 def _met(ok: bool) -> str:

@@ -16,6 +16,7 @@ from rich.table import Table
 
 def evaluate_command(
     args: Annotated[list[str], typer.Argument(metavar="[BUNDLE] CLIP...", help="A model bundle folder (or 'pretrained', the default when the first argument is not a bundle), then built-in clips, bundled clips, .bvh files or folders.")],
+    body: Annotated[str, typer.Option(help="free (the network against the analytic references) or jointed (no bundle: the jointed body's references side by side: inverse dynamics and stable PD, each with the root assist unlimited and off).")] = "free",
     latency_steps: Annotated[int, typer.Option(min=0, help="Observation latency in control steps, for every controller.")] = 0,
     dome: Annotated[bool, typer.Option("--dome", help="Throw boxes at the follower (same boxes for every controller).")] = False,
     mirror: Annotated[bool, typer.Option("--mirror/--no-mirror", help="Also evaluate the mirrored copy of every clip.")] = True,
@@ -39,6 +40,10 @@ def evaluate_command(
     from .sim.network import check_latency
     from .sim.scene import SceneOptions
 
+    if body == "jointed":
+        _evaluate_jointed(args, mirror, seconds, latency_steps, as_json)
+    if body != "free":
+        raise typer.BadParameter(f"use free or jointed, got {body!r}", param_hint="'--body'")
     bundle, clip_specs = _split_bundle(args)
     try:
         check_latency(load_bundle(bundle).spec.inflight_steps, latency_steps)
@@ -68,6 +73,18 @@ def evaluate_command(
     # The references may diverge (the analytic one does at 2 steps of latency): the table says
     # so. The command fails when the evaluated network's own run diverged.
     raise typer.Exit(report_divergence([ev.outcomes["network"].summary for ev in evaluations]))
+
+
+def _evaluate_jointed(clip_specs: list[str], mirror: bool, seconds: float | None, latency_steps: int, as_json: bool) -> None:
+    from .cli_jointed import evaluate_jointed
+    from .motion.library import load_clips
+
+    try:
+        clips = [c.first_seconds(seconds) if seconds else c for c in load_clips(clip_specs)]
+    except USER_ERRORS as exc:
+        fail(exc)
+    evaluate_jointed([r for c in clips for r in ((c, c.mirror()) if mirror else (c,))], latency_steps, as_json)
+    raise typer.Exit(0)
 
 
 def _sequence(runs: list, minutes: float):

@@ -15,14 +15,15 @@ from .cli_common import UNITS_HELP, USER_ERRORS, cell, fail, out, report_diverge
 JOINTED_CONTROLLERS = ("inverse-dynamics", "pd")
 
 
-def jointed_controller(spec: str, assist_on: bool):
-    """The reference controller ``spec`` names (see :mod:`actnet.control.jointed`)."""
+def jointed_controller(spec: str, assist):
+    """The reference controller ``spec`` names for the ``assist`` setting (see
+    :mod:`actnet.control.jointed`)."""
     from .control.jointed import InverseDynamicsController, StablePDController
 
     if spec == "inverse-dynamics":
-        return InverseDynamicsController()
+        return InverseDynamicsController(free_root=assist.limit is not None)
     if spec == "pd":
-        return StablePDController(root=assist_on)
+        return StablePDController(root=assist.limit != 0)
     raise typer.BadParameter(f"{spec!r} does not drive the jointed body: use {' or '.join(JOINTED_CONTROLLERS)}", param_hint="'--controller'")
 
 
@@ -33,36 +34,54 @@ def refuse_free_body_options(**given: bool) -> None:
         raise typer.BadParameter(f"{', '.join(wrong)} {'is' if len(wrong) == 1 else 'are'} for the free body; the jointed body does not take {'it' if len(wrong) == 1 else 'them'}", param_hint="'--body'")
 
 
+#: The reference runs ``actnet evaluate --body jointed`` puts side by side: (controller, assist).
+REFERENCE_RUNS = (("inverse-dynamics", "unlimited"), ("inverse-dynamics", "off"), ("pd", "unlimited"), ("pd", "off"))
+
+
 def simulate_jointed(clips: list, controller_spec: str, assist_text: str, latency_steps: int, dt: float, as_json: bool) -> None:
     """Run every clip (root motion kept, grounded) on the jointed body; print the summaries;
     exit 1 if a run diverged."""
+    summaries = _run_all(clips, [(controller_spec, assist_text)], latency_steps, dt, as_json)
+    if not as_json:
+        out.print(jointed_table(summaries))
+    raise typer.Exit(report_divergence(summaries))
+
+
+def evaluate_jointed(clips: list, latency_steps: int, as_json: bool) -> None:
+    """The jointed body's references side by side on every clip (:data:`REFERENCE_RUNS`): the
+    gap a learned controller must close. A reference that falls or diverges is a result, not
+    a failure of the command."""
+    summaries = _run_all(clips, REFERENCE_RUNS, latency_steps, 0.02, as_json)
+    if not as_json:
+        out.print(jointed_table(summaries, title="jointed body: the references side by side"))
+
+
+def _run_all(clips: list, runs, latency_steps: int, dt: float, as_json: bool) -> list[dict]:
+    """Each clip with each ``(controller, assist)``; one JSON line per run with ``as_json``."""
     from .sim import kernels
     from .sim.joint_space import joint_reference
     from .sim.jointed_body import build_jointed
     from .sim.jointed_loop import Assist, run_jointed
     from .sim.jointed_metrics import summarize_jointed
 
-    kernels.warm_up()
-
     try:
-        assist = Assist.parse(assist_text)
+        assists = [Assist.parse(a) for _, a in runs]
     except ValueError as exc:
         raise typer.BadParameter(str(exc), param_hint="'--assist'") from None
+    kernels.warm_up()
     summaries = []
     for clip in clips:
         try:
             body = build_jointed(clip.rig)
             reference = joint_reference(clip, body)
-            traj = run_jointed(body, reference, jointed_controller(controller_spec, assist.limit != 0), dt=dt, latency_steps=latency_steps, assist=assist)
+            for (spec, _), assist in zip(runs, assists):
+                traj = run_jointed(body, reference, jointed_controller(spec, assist), dt=dt, latency_steps=latency_steps, assist=assist)
+                summaries.append(summarize_jointed(traj) | {"reference": reference.report})
+                if as_json:
+                    print(json.dumps(summaries[-1]), flush=True)
         except USER_ERRORS as exc:
             fail(exc)
-        summary = summarize_jointed(traj) | {"reference": reference.report}
-        summaries.append(summary)
-        if as_json:
-            print(json.dumps(summary), flush=True)
-    if not as_json:
-        out.print(jointed_table(summaries))
-    raise typer.Exit(report_divergence(summaries))
+    return summaries
 
 
 def jointed_table(summaries: list[dict], title: str = "jointed body: tracking under gravity") -> Table:

@@ -11,7 +11,12 @@ Both act once per physics step ``h`` toward the reference's next frame ``q*`` (s
   smaller gain keeps a torque that hit its limit from ringing). ``mj_inverse``
   (discrete-time, contacts included) gives the generalised force for ``a``: its joint rows
   are the torques (the loop clips them to their limits), its root rows the assist the body
-  would need. With the assist unlimited
+  would need. With the assist unlimited the root's acceleration is the reference's too; with
+  a limited or no assist (``free_root``) nothing can impose it, so it is what the joints'
+  accelerations make of it (the floating-base inverse: the root rows of ``M a + c = f``
+  with no root force give ``M_rr a_r = -c_r - M_rj a_j``; contacts left out of that solve),
+  and the joint torques are those of that motion: a body without support falls, but its
+  joints still track. With the assist unlimited
   and nothing clipped the next state is ``q*_{k+1}`` to float precision: the jointed body's
   analytic controller.
 - :class:`StablePDController`: stable PD (Tan, Liu and Turk 2011, "Stable
@@ -41,14 +46,16 @@ class InverseDynamicsController:
 
     Args:
         gain: the fraction of a position error closed per physics step, in (0, 1].
+        free_root: the root's acceleration follows from the joints' (no assist imposes it).
     """
 
     name = "inverse-dynamics"
 
-    def __init__(self, gain: float = 0.25) -> None:
+    def __init__(self, gain: float = 0.25, free_root: bool = False) -> None:
         if not (math.isfinite(gain) and 0 < gain <= 1):
             raise ValueError(f"gain must be in (0, 1], got {gain}")
         self.gain = gain
+        self.free_root = free_root
 
     def reset(self, body: JointedBody, reference: JointReference) -> None:
         self.model = body.model
@@ -56,6 +63,9 @@ class InverseDynamicsController:
         self.h = float(body.model.opt.timestep)
         self._e = np.zeros(body.nv)
         self._last = len(reference.qpos) - 1
+        self._mass = np.zeros((body.nv, body.nv))
+        self._work = np.zeros((6, 6))
+        self._root_acc = np.zeros(6)
         # Views of both datas' arrays, taken once (each attribute access builds a new view).
         self._arrays = {id(d): (d.qacc, d.qfrc_inverse) for d in (body.data, self.scratch)}
 
@@ -64,16 +74,22 @@ class InverseDynamicsController:
         mujoco.mj_differentiatePos(self.model, self._e, 1.0, obs.qpos, obs.reference.qpos[k])  # q*_k ⊖ q
         d = state_data(obs, self.scratch)
         qacc, qfrc = self._arrays[id(d)]
-        self._e *= self.gain / self.h
-        self._e += obs.reference.qvel[k]
-        np.subtract(self._e, obs.qvel, out=qacc)
-        qacc /= self.h
-        if obs.live is not None:  # positions and velocities are computed: skip to the inverse
-            mujoco.mj_inverseSkip(self.model, d, mujoco.mjtStage.mjSTAGE_VEL, 0)
-        else:
-            mujoco.mj_inverse(self.model, d)
+        kernels.tracking_acceleration(self._e, self.gain, obs.reference.qvel[k], obs.qvel, self.h, qacc)
+        if obs.live is None:  # a late copy: compute its positions and velocities first
+            mujoco.mj_fwdPosition(self.model, d)
+            mujoco.mj_fwdVelocity(self.model, d)
+        if self.free_root:
+            self._root_follows_joints(d, qacc)
+        mujoco.mj_inverseSkip(self.model, d, mujoco.mjtStage.mjSTAGE_VEL, 0)
         torque[:] = qfrc[6:]
         assist[:] = qfrc[:6]
+
+    def _root_follows_joints(self, d: mujoco.MjData, qacc: np.ndarray) -> None:
+        """Replace the root's rows of ``qacc`` by what the joints' accelerations make of it."""
+        mass = full_mass_matrix(self.model, d, self._mass)
+        rhs = d.qfrc_passive[:6] - d.qfrc_bias[:6] - mass[:6, 6:] @ qacc[6:]
+        kernels.spd_solve(np.ascontiguousarray(mass[:6, :6]), np.zeros(6), rhs, self._work, self._root_acc)
+        qacc[:6] = self._root_acc
 
 
 class StablePDController:

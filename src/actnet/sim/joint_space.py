@@ -17,10 +17,11 @@ frame (the clip resampled to the physics step, root motion kept):
 3. Limits: a ball rotation beyond its cone is shortened to the cone, a hinge angle clamped
    to its range; the fraction of clamped frames is reported per joint.
 4. Smoothing: every joint's rotation and the root's position are smoothed over time with a
-   Gaussian of ``smoothing_s`` (10 ms; in the tangent space of each frame). Resampling to the
+   Gaussian of ``smoothing_s`` (20 ms by default; in the tangent space of each frame). Resampling to the
    physics step interpolates between source frames, which leaves a kink in the velocity at
    every source frame, and mocap has jitter: both ask for accelerations no torque limit
-   allows. The smoothing keeps motion below about 10 Hz (80 % of 10 Hz, 45 % of 20 Hz);
+   allows. The Gaussian passes 82 % of 5 Hz and 45 % of 10 Hz (-3 dB at 6.6 Hz, about the
+   6 Hz cut-off biomechanics filters gait data with, Winter 2009);
    how far it moved the joints is reported (mm).
 5. The pose is rebuilt by forward kinematics, and the clip grounded: the lowest point of the
    foot boxes over the whole clip goes on the floor (z = 0), so no reference foot is ever in

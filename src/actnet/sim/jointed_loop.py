@@ -23,6 +23,7 @@ from typing import Protocol
 import mujoco
 import numpy as np
 
+from . import kernels
 from .joint_space import JointReference
 from .jointed_body import JointedBody
 
@@ -125,6 +126,7 @@ class JointedTrajectory:
         penetration_max_m: the deepest floor penetration at a control step, m.
         wall_seconds: time in the loop, s.
         diverged_step: control step at which the physics went unstable, or None.
+        fell_step: the state at which the body fell and the run ended, or None.
     """
 
     name: str
@@ -151,6 +153,7 @@ class JointedTrajectory:
     penetration_max_m: float = 0.0
     wall_seconds: float = 0.0
     diverged_step: int | None = None
+    fell_step: int | None = None
 
     @property
     def num_steps(self) -> int:
@@ -170,9 +173,11 @@ def run_jointed(
     latency_steps: int = 0,
     assist: Assist = Assist(0.0),
     hooks=(),
+    stop_at_fall: bool = True,
 ) -> JointedTrajectory:
     """Play ``reference`` with ``controller`` on ``body``, starting at the reference's first
-    frame (at rest velocity of the reference)."""
+    frame with its velocity. The run ends when the body falls (as an episode does: what a
+    fallen body does next says nothing of the controller), unless ``stop_at_fall`` is off."""
     h = float(body.model.opt.timestep)
     substeps = round(dt / h)
     if substeps < 1 or abs(substeps * h - dt) > 1e-9:
@@ -192,10 +197,10 @@ def run_jointed(
         hook.reset(steps, body)
     traj = _allocate(body, reference, controller.name, dt, latency_steps, assist, steps, substeps)
     t0 = time.perf_counter()
-    _step_all(body, reference, controller, traj, substeps, latency_steps * substeps, assist, hooks)
+    _step_all(body, reference, controller, traj, substeps, latency_steps * substeps, assist, hooks, stop_at_fall)
     traj.wall_seconds = time.perf_counter() - t0
-    if traj.diverged_step is not None:
-        _truncate(traj, traj.diverged_step)
+    if traj.diverged_step is not None or traj.fell_step is not None:
+        _truncate(traj, traj.diverged_step if traj.diverged_step is not None else traj.fell_step)
     _bone_poses(body, traj)
     return traj
 
@@ -212,11 +217,20 @@ def _allocate(body, reference, name, dt, latency, assist, steps, substeps) -> Jo
     )  # fmt: skip
 
 
-def _step_all(body, reference, controller, traj, substeps, delay, assist, hooks) -> None:
+def _has_fallen(body: JointedBody, target_pos: np.ndarray) -> bool:
+    """The fall criterion of :mod:`~actnet.sim.jointed_metrics` on the current state."""
+    from .jointed_metrics import FALL_HEAD_FRACTION, FALL_ROOT_DISTANCE_M, HEAD
+
+    mujoco.mj_kinematics(body.model, body.data)
+    pos = body.data.xpos[body.body_ids[[0, HEAD]]]
+    return bool(pos[1, 2] < FALL_HEAD_FRACTION * target_pos[HEAD, 2] or np.linalg.norm(pos[0] - target_pos[0]) > FALL_ROOT_DISTANCE_M)
+
+
+def _step_all(body, reference, controller, traj, substeps, delay, assist, hooks, stop_at_fall) -> None:
     """The run's physics steps (the hot loop: views cached, no allocation per step)."""
     model, data = body.model, body.data
     nv = body.nv
-    limit, negative, near_limit = body.torque_limit, -body.torque_limit, body.torque_limit * (1 - 1e-9)
+    limit = body.torque_limit
     qfrc = data.qfrc_applied
     history = _History(model, delay)
     obs = JointObservation()
@@ -241,16 +255,11 @@ def _step_all(body, reference, controller, traj, substeps, delay, assist, hooks)
             mujoco.mj_step1(model, data)  # this state's kinematics, inertia, contacts, bias forces
             obs.live = data if delay == 0 else None
             controller.act(obs, torque, wrench)
-            np.minimum(torque, limit, out=torque)
-            np.maximum(torque, negative, out=torque)
             if not unlimited:
                 assist.clip(wrench, body)
-            saturated += int(np.count_nonzero(np.abs(torque) >= near_limit))
-            force_sum += math.hypot(wrench[0], wrench[1], wrench[2])
-            qfrc[6:] = torque
-            qfrc[:6] = wrench
-            torque_sum += torque
-            wrench_sum += wrench
+            at_limit, force = kernels.apply_torques(torque, wrench, limit, qfrc, torque_sum, wrench_sum)
+            saturated += at_limit
+            force_sum += force
             mujoco.mj_step2(model, data)
             if bodies_outside and data.ncon:
                 traj.external_contact[t] |= _external_contact(body)
@@ -262,7 +271,11 @@ def _step_all(body, reference, controller, traj, substeps, delay, assist, hooks)
         if data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number:  # MuJoCo reset the state
             traj.diverged_step = t
             break
-    physics_steps = (traj.num_steps if traj.diverged_step is None else traj.diverged_step + 1) * substeps
+        if stop_at_fall and _has_fallen(body, traj.target_pos[t + 1]):
+            traj.fell_step = t + 1
+            break
+    ended = traj.diverged_step if traj.diverged_step is not None else traj.fell_step
+    physics_steps = (traj.num_steps if ended is None else ended + (traj.diverged_step is not None)) * substeps
     traj.saturated_fraction = saturated / max(physics_steps * (nv - 6), 1)
     traj.assist_impulse_ns = force_sum * float(model.opt.timestep)
     traj.assist_force_mean_n = force_sum / max(physics_steps, 1)

@@ -4,7 +4,8 @@
   ``t = 1 .. T`` and the 16 joints of ``|p_t - g_t|`` (follower and reference at the same
   time; world frame). ``mpjpe_local_m``: the same with each pose's Hips subtracted.
 - ``fell``, ``first_fall_s``: the body has fallen at the first step where its head is below
-  half the reference head's height, or its Hips are more than 0.5 m from the reference's.
+  half the reference head's height, or its Hips are more than 0.5 m from the reference's; the
+  run ends there (``seconds`` is then the time to the fall).
 - ``assist_ratio``: the mean norm of the root-assist force over physics steps, divided by the
   body weight (0: physically plausible, nothing from outside held the body);
   ``assist_impulse_ns``: its integral, N·s.
@@ -50,6 +51,8 @@ def summarize_jointed(traj: JointedTrajectory) -> dict:
     err = np.linalg.norm(traj.pos[1:] - traj.target_pos[1:], axis=-1)
     local = (traj.pos[1:] - traj.pos[1:, :1]) - (traj.target_pos[1:] - traj.target_pos[1:, :1])
     fell = fallen(traj)
+    if traj.fell_step is not None:  # the loop ended the run there
+        fell[traj.fell_step :] = True
     summary = {
         "clip": traj.name,
         "body": "jointed",

@@ -102,6 +102,37 @@ def spd_solve(mass: np.ndarray, diagonal: np.ndarray, rhs: np.ndarray, work: np.
         out[i] = acc / work[i, i]
 
 
+@_jit
+def apply_torques(torque: np.ndarray, wrench: np.ndarray, limit: np.ndarray, qfrc: np.ndarray, torque_sum: np.ndarray, wrench_sum: np.ndarray) -> tuple[int, float]:
+    """One physics step's actuation of the jointed body, in place: clip ``torque (n,)`` to
+    ``+-limit``, write it and ``wrench (6,)`` into ``qfrc (6 + n,)`` (root first), add both to
+    the step's sums. Returns (DOFs at their limit, the wrench's force norm N)."""
+    at_limit = 0
+    for i in range(torque.shape[0]):
+        t = torque[i]
+        if t >= limit[i]:
+            t = limit[i]
+            at_limit += 1
+        elif t <= -limit[i]:
+            t = -limit[i]
+            at_limit += 1
+        torque[i] = t
+        qfrc[6 + i] = t
+        torque_sum[i] += t
+    for i in range(6):
+        qfrc[i] = wrench[i]
+        wrench_sum[i] += wrench[i]
+    return at_limit, np.sqrt(wrench[0] ** 2 + wrench[1] ** 2 + wrench[2] ** 2)
+
+
+@_jit
+def tracking_acceleration(error: np.ndarray, gain: float, reference_velocity: np.ndarray, velocity: np.ndarray, h: float, out: np.ndarray) -> None:
+    """``out = (reference_velocity + gain * error / h - velocity) / h``: the acceleration that
+    closes a ``gain`` fraction of the position ``error`` in one step of ``h`` s."""
+    for i in range(out.shape[0]):
+        out[i] = (reference_velocity[i] + gain * error[i] / h - velocity[i]) / h
+
+
 def warm_up() -> None:
     """Compile (or load from cache) every kernel once."""
     z3 = np.zeros((1, 3))
@@ -113,6 +144,8 @@ def warm_up() -> None:
     velocity_delta(qpos, np.zeros((1, 6)), z3, z3, np.zeros((1, 6)), np.zeros((1, 6)))
     generalized_force(np.zeros(6), np.zeros(6), np.zeros(6), np.zeros(6), 50.0, np.zeros(6))
     spd_solve(np.eye(2), np.ones(2), np.ones(2), np.zeros((2, 2)), np.zeros(2))
+    apply_torques(np.zeros(2), np.zeros(6), np.ones(2), np.zeros(8), np.zeros(2), np.zeros(6))
+    tracking_acceleration(np.zeros(2), 1.0, np.zeros(2), np.zeros(2), 0.01, np.zeros(2))
     parents = np.array([-1, 0])
     tracking_errors(np.zeros((2, 2, 7)), np.zeros((1, 2, 3)), np.zeros((1, 2, 4)), np.zeros((2, 3)), parents,
                     np.zeros((1, 2)), np.zeros((1, 2)), np.zeros((1, 2)), np.zeros((1, 1)))
