@@ -174,8 +174,24 @@ def test_simulate_jointed_json_and_errors():
     row = json.loads(proc.stdout)
     assert row["body"] == "jointed" and row["mpjpe_m"] < 1e-3 and row["joint_gap"].startswith("zero by construction")
     assert {"mpjpe_local_m", "fell", "first_fall_s", "assist_ratio", "assist_impulse_ns", "torque_saturation", "foot_skate_m_s", "penetration_max_m", "reference"} <= set(row)
-    for args, needle in ((["--assist", "lots"], "'--assist'"), (["--dome"], "--dome"), (["--controller", "analytic"], "'--controller'")):
+    for args, needle in ((["--assist", "lots"], "'--assist'"), (["--gravity"], "--gravity"), (["--controller", "analytic"], "'--controller'")):
         bad = subprocess.run(ACTNET + ["simulate", "walk", "--body", "jointed", "--seconds", "1", *args], capture_output=True, text=True, timeout=120)
         assert bad.returncode == 2 and needle in bad.stderr and "Traceback" not in bad.stderr, bad.stderr
     free = subprocess.run(ACTNET + ["simulate", "walk", "--assist", "1"], capture_output=True, text=True, timeout=120)
     assert free.returncode == 2 and "jointed" in free.stderr
+
+
+def test_the_dome_hits_the_jointed_body_and_it_reacts():
+    from actnet.sim.dome import ColliderDome, DomeOptions
+
+    clip = load_clip("idle").first_seconds(4.0)
+    dome = DomeOptions(seed=1)
+    body = build_jointed(clip.rig, extra_worldbody=dome.xml())
+    ref = joint_reference(clip, body)
+    hook = ColliderDome(dome)
+    traj = run_jointed(body, ref, InverseDynamicsController(), assist=Assist(None), hooks=[hook])
+    s = summarize_jointed(traj)
+    hits = np.flatnonzero(np.diff(np.r_[0, traj.external_contact.astype(int)]) == 1)
+    assert len(hook.launches) == 4 and len(hits) >= 3  # boxes fly a parabola under gravity and still arrive
+    assert s["contact_steps"] > 0 and s["mpjpe_max_m"] > 1e-3 and not s["fell"]  # pushed, and back
+    assert np.abs(traj.qpos[-1] - traj.target_qpos[-1]).max() < 1e-3

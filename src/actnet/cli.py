@@ -135,7 +135,7 @@ def simulate(
     if body == "jointed":
         from .cli_jointed import refuse_free_body_options, simulate_jointed
 
-        refuse_free_body_options(gain=gain != 1.0, dome=dome, gravity=gravity, self_collision=self_collision, keep_root_motion=keep_root_motion, out=out_path is not None,
+        refuse_free_body_options(gain=gain != 1.0, gravity=gravity, self_collision=self_collision, keep_root_motion=keep_root_motion, out=out_path is not None,
                                  save_commands=save_commands is not None, view=view, deadline_ms=deadline_ms is not None)  # fmt: skip
         try:
             loaded = load_clips(clip_specs, bvh)
@@ -143,7 +143,8 @@ def simulate(
             runs = [r for c in runs for r in ((c, c.mirror()) if mirror else (c,))]
         except USER_ERRORS as exc:
             fail(exc)
-        simulate_jointed(runs, controller or "inverse-dynamics", assist, latency_steps, dt, as_json)
+        dome_seed = warn_unused_seed(seed, dome)
+        simulate_jointed(runs, controller or "inverse-dynamics", assist, latency_steps, dt, as_json, dome_seed if dome else None)
     if body != "free":
         raise typer.BadParameter(f"use free or jointed, got {body!r}", param_hint="'--body'")
     if assist != "off":

@@ -41,7 +41,8 @@ def evaluate_command(
     from .sim.scene import SceneOptions
 
     if body == "jointed":
-        _evaluate_jointed(args, mirror, seconds, latency_steps, as_json)
+        dome_seed = warn_unused_seed(seed, dome)
+        _evaluate_jointed(args, mirror, seconds, latency_steps, as_json, dome_seed if dome else None)
     if body != "free":
         raise typer.BadParameter(f"use free or jointed, got {body!r}", param_hint="'--body'")
     bundle, clip_specs = _split_bundle(args)
@@ -75,7 +76,7 @@ def evaluate_command(
     raise typer.Exit(report_divergence([ev.outcomes["network"].summary for ev in evaluations]))
 
 
-def _evaluate_jointed(clip_specs: list[str], mirror: bool, seconds: float | None, latency_steps: int, as_json: bool) -> None:
+def _evaluate_jointed(clip_specs: list[str], mirror: bool, seconds: float | None, latency_steps: int, as_json: bool, dome_seed: int | None) -> None:
     from .cli_jointed import evaluate_jointed
     from .motion.library import load_clips
 
@@ -83,7 +84,7 @@ def _evaluate_jointed(clip_specs: list[str], mirror: bool, seconds: float | None
         clips = [c.first_seconds(seconds) if seconds else c for c in load_clips(clip_specs)]
     except USER_ERRORS as exc:
         fail(exc)
-    evaluate_jointed([r for c in clips for r in ((c, c.mirror()) if mirror else (c,))], latency_steps, as_json)
+    evaluate_jointed([r for c in clips for r in ((c, c.mirror()) if mirror else (c,))], latency_steps, as_json, dome_seed)
     raise typer.Exit(0)
 
 

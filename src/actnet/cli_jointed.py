@@ -38,29 +38,32 @@ def refuse_free_body_options(**given: bool) -> None:
 REFERENCE_RUNS = (("inverse-dynamics", "unlimited"), ("inverse-dynamics", "off"), ("pd", "unlimited"), ("pd", "off"))
 
 
-def simulate_jointed(clips: list, controller_spec: str, assist_text: str, latency_steps: int, dt: float, as_json: bool) -> None:
-    """Run every clip (root motion kept, grounded) on the jointed body; print the summaries;
-    exit 1 if a run diverged."""
-    summaries = _run_all(clips, [(controller_spec, assist_text)], latency_steps, dt, as_json)
+def simulate_jointed(clips: list, controller_spec: str, assist_text: str, latency_steps: int, dt: float, as_json: bool, dome_seed: int | None = None) -> None:
+    """Run every clip (root motion kept, grounded) on the jointed body, with the collider dome
+    when ``dome_seed`` is given; print the summaries; exit 1 if a run diverged."""
+    summaries = _run_all(clips, [(controller_spec, assist_text)], latency_steps, dt, as_json, dome_seed)
     if not as_json:
         out.print(jointed_table(summaries))
     raise typer.Exit(report_divergence(summaries))
 
 
-def evaluate_jointed(clips: list, latency_steps: int, as_json: bool) -> None:
+def evaluate_jointed(clips: list, latency_steps: int, as_json: bool, dome_seed: int | None = None) -> None:
     """The jointed body's references side by side on every clip (:data:`REFERENCE_RUNS`): the
     gap a learned controller must close. A reference that falls or diverges is a result, not
     a failure of the command."""
-    summaries = _run_all(clips, REFERENCE_RUNS, latency_steps, 0.02, as_json)
+    summaries = _run_all(clips, REFERENCE_RUNS, latency_steps, 0.02, as_json, dome_seed)
     if not as_json:
         out.print(jointed_table(summaries, title="jointed body: the references side by side"))
 
 
-def _run_all(clips: list, runs, latency_steps: int, dt: float, as_json: bool) -> list[dict]:
-    """Each clip with each ``(controller, assist)``; one JSON line per run with ``as_json``."""
+def _run_all(clips: list, runs, latency_steps: int, dt: float, as_json: bool, dome_seed: int | None = None) -> list[dict]:
+    """Each clip with each ``(controller, assist)``; one JSON line per run with ``as_json``.
+    With ``dome_seed`` the collider dome throws the same boxes at every run of a clip (seed
+    ``dome_seed + clip index``)."""
     from .sim import kernels
+    from .sim.dome import ColliderDome, DomeOptions
     from .sim.joint_space import joint_reference
-    from .sim.jointed_body import build_jointed
+    from .sim.jointed_body import JointedOptions, build_jointed
     from .sim.jointed_loop import Assist, run_jointed
     from .sim.jointed_metrics import summarize_jointed
 
@@ -70,12 +73,14 @@ def _run_all(clips: list, runs, latency_steps: int, dt: float, as_json: bool) ->
         raise typer.BadParameter(str(exc), param_hint="'--assist'") from None
     kernels.warm_up()
     summaries = []
-    for clip in clips:
+    for i, clip in enumerate(clips):
         try:
-            body = build_jointed(clip.rig)
+            dome = None if dome_seed is None else DomeOptions(seed=dome_seed + i)
+            body = build_jointed(clip.rig, JointedOptions(control_dt=dt), extra_worldbody=dome.xml() if dome else "")
             reference = joint_reference(clip, body)
             for (spec, _), assist in zip(runs, assists):
-                traj = run_jointed(body, reference, jointed_controller(spec, assist), dt=dt, latency_steps=latency_steps, assist=assist)
+                hooks = [ColliderDome(dome)] if dome else []
+                traj = run_jointed(body, reference, jointed_controller(spec, assist), dt=dt, latency_steps=latency_steps, assist=assist, hooks=hooks)
                 summaries.append(summarize_jointed(traj) | {"reference": reference.report})
                 if as_json:
                     print(json.dumps(summaries[-1]), flush=True)

@@ -61,9 +61,12 @@ class InverseDynamicsController:
         self.model = body.model
         self.scratch = mujoco.MjData(body.model)
         self.h = float(body.model.opt.timestep)
-        self._e = np.zeros(body.nv)
+        self.nq, self.nv = body.nq, body.nv
+        self._e = np.zeros(body.model.nv)
+        self._target = body.full_qpos(reference.qpos[0])
+        self._others = free_fall(body)
         self._last = len(reference.qpos) - 1
-        self._mass = np.zeros((body.nv, body.nv))
+        self._mass = np.zeros((body.model.nv, body.model.nv))
         self._work = np.zeros((6, 6))
         self._root_acc = np.zeros(6)
         # Views of both datas' arrays, taken once (each attribute access builds a new view).
@@ -71,23 +74,41 @@ class InverseDynamicsController:
 
     def act(self, obs: JointObservation, torque: np.ndarray, assist: np.ndarray) -> None:
         k = min(obs.observed_step, self._last)
-        mujoco.mj_differentiatePos(self.model, self._e, 1.0, obs.qpos, obs.reference.qpos[k])  # q*_k ⊖ q
-        d = state_data(obs, self.scratch)
+        nv = self.nv
+        self._target[: self.nq] = obs.reference.qpos[k]
+        mujoco.mj_differentiatePos(self.model, self._e, 1.0, obs.qpos, self._target)  # q*_k ⊖ q
+        d = self._data_for(obs)
         qacc, qfrc = self._arrays[id(d)]
-        kernels.tracking_acceleration(self._e, self.gain, obs.reference.qvel[k], obs.qvel, self.h, qacc)
-        if obs.live is None:  # a late copy: compute its positions and velocities first
-            mujoco.mj_fwdPosition(self.model, d)
-            mujoco.mj_fwdVelocity(self.model, d)
+        kernels.tracking_acceleration(self._e[:nv], self.gain, obs.reference.qvel[k], obs.qvel[:nv], self.h, qacc[:nv])
+        qacc[nv:] = self._others
         if self.free_root:
             self._root_follows_joints(d, qacc)
         mujoco.mj_inverseSkip(self.model, d, mujoco.mjtStage.mjSTAGE_VEL, 0)
-        torque[:] = qfrc[6:]
+        torque[:] = qfrc[6:nv]
         assist[:] = qfrc[:6]
+
+    def _data_for(self, obs: JointObservation) -> mujoco.MjData:
+        """The data to compute the inverse on, its positions and velocities computed: the
+        body's own after ``mj_step1``, or the scratch copy for a late observation or when the
+        model holds anything else (a thrown box). There the others are parked where the model
+        puts them, so the inverse plans for the body and the floor alone: a box's push is a
+        disturbance the next steps correct, not a force to predict (MuJoCo's soft-contact
+        inverse would ask for kilonewtons to stop a box that is not decelerating)."""
+        if obs.live is not None and len(self._others) == 0:
+            return obs.live
+        d = self.scratch
+        d.qpos[: self.nq] = obs.qpos[: self.nq]
+        d.qvel[: self.nv] = obs.qvel[: self.nv]
+        d.qpos[self.nq :] = self.model.qpos0[self.nq :]
+        d.qvel[self.nv :] = 0.0
+        mujoco.mj_fwdPosition(self.model, d)
+        mujoco.mj_fwdVelocity(self.model, d)
+        return d
 
     def _root_follows_joints(self, d: mujoco.MjData, qacc: np.ndarray) -> None:
         """Replace the root's rows of ``qacc`` by what the joints' accelerations make of it."""
         mass = full_mass_matrix(self.model, d, self._mass)
-        rhs = d.qfrc_passive[:6] - d.qfrc_bias[:6] - mass[:6, 6:] @ qacc[6:]
+        rhs = d.qfrc_passive[:6] - d.qfrc_bias[:6] - mass[:6, 6 : self.nv] @ qacc[6 : self.nv]
         kernels.spd_solve(np.ascontiguousarray(mass[:6, :6]), np.zeros(6), rhs, self._work, self._root_acc)
         qacc[:6] = self._root_acc
 
@@ -111,18 +132,21 @@ class StablePDController:
 
     def reset(self, body: JointedBody, reference: JointReference) -> None:
         m = body.model
+        nv = self.nv = body.nv
+        self.nq = body.nq
         self.model = m
         self.scratch = mujoco.MjData(m)
         self.h = float(m.opt.timestep)
         w = 2.0 * math.pi * self.frequency_hz
-        self.kp = m.dof_M0 * w * w
-        self.kd = 2.0 * self.damping_ratio * m.dof_M0 * w
+        self.kp = m.dof_M0[:nv] * w * w
+        self.kd = 2.0 * self.damping_ratio * m.dof_M0[:nv] * w
         if not self.root:
             self.kp[:6] = self.kd[:6] = 0.0
         self._mass = np.zeros((m.nv, m.nv))
-        self._work = np.zeros((m.nv, m.nv))
+        self._work = np.zeros((nv, nv))
         self._err = np.zeros(m.nv)
-        self._acc = np.zeros(m.nv)
+        self._acc = np.zeros(nv)
+        self._target = body.full_qpos(reference.qpos[0])
         self._h_kd = self.h * self.kd
         self._last = len(reference.qpos) - 1
 
@@ -133,15 +157,32 @@ class StablePDController:
             mujoco.mj_forward(m, d)
         ref = obs.reference
         k = min(obs.observed_step + 1, self._last)
-        mujoco.mj_differentiatePos(m, self._err, 1.0, ref.qpos[k], obs.qpos)  # q ⊖ q*
-        pos_err = self._err + h * obs.qvel
-        vel_err = obs.qvel - ref.qvel[k]
-        full_mass_matrix(m, d, self._mass)
+        nv = self.nv
+        self._target[: self.nq] = ref.qpos[k]
+        mujoco.mj_differentiatePos(m, self._err, 1.0, self._target, obs.qpos)  # q ⊖ q*
+        velocity = obs.qvel[:nv]
+        pos_err = self._err[:nv] + h * velocity
+        vel_err = velocity - ref.qvel[k]
+        mass = full_mass_matrix(m, d, self._mass)
+        if nv < m.nv:  # the body's block (a thrown box is a separate body: no inertial coupling)
+            mass = np.ascontiguousarray(mass[:nv, :nv])
         pd = -self.kp * pos_err - self.kd * vel_err
-        kernels.spd_solve(self._mass, self._h_kd, pd - d.qfrc_bias + d.qfrc_passive, self._work, self._acc)
+        kernels.spd_solve(mass, self._h_kd, pd - d.qfrc_bias[:nv] + d.qfrc_passive[:nv], self._work, self._acc)
         tau = pd - self._h_kd * self._acc
         torque[:] = tau[6:]
         assist[:] = tau[:6]
+
+
+def free_fall(body: JointedBody) -> np.ndarray:
+    """``(model.nv - body.nv,)`` the accelerations of whatever else the model holds (free
+    bodies: gravity) when nothing touches it."""
+    m = body.model
+    acc = np.zeros(m.nv - body.nv)
+    for j in range(m.njnt):
+        if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE and m.jnt_dofadr[j] >= body.nv:
+            start = m.jnt_dofadr[j] - body.nv
+            acc[start : start + 3] = m.opt.gravity
+    return acc
 
 
 def state_data(obs: JointObservation, scratch: mujoco.MjData) -> mujoco.MjData:

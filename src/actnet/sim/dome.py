@@ -4,7 +4,10 @@ As in the thesis, spawn points are Hammersley points on a hemisphere around the 
 box at a time is placed at a spawn point (chosen at random) and launched toward a randomly
 chosen follower bone; after its lifetime it is removed (parked far below the floor) and,
 after an optional pause, the next one is thrown. Gravity does not act on the box unless the
-scene has gravity. Boxes collide with the follower only. Everything is drawn from ``seed``.
+scene has gravity; then the box is launched on the parabola that reaches the target. Boxes
+collide with the follower only. Everything is drawn from ``seed``. The dome works on either
+body: it reads bones through ``bone_pose`` and ``bone_body_id`` (the free body's
+:class:`~actnet.sim.scene.Scene` and the :class:`~actnet.sim.jointed_body.JointedBody`).
 """
 
 from __future__ import annotations
@@ -87,9 +90,11 @@ def _radical_inverse_base2(k: int) -> float:
 
 
 class ColliderDome:
-    """A per-step hook for :func:`actnet.sim.loop.run`; the scene must be built with
-    ``SceneOptions(extra_worldbody=options.xml())``. Records the box pose of every step in
-    :attr:`box_qpos` ``(T, 7)`` and each launch in :attr:`launches` (step, target bone)."""
+    """A per-step hook for :func:`actnet.sim.loop.run` (``hook(step, scene)``) and
+    :func:`actnet.sim.jointed_loop.run_jointed` (``before_step``); the model must hold the box
+    (``SceneOptions(extra_worldbody=options.xml())``, or ``build_jointed(rig,
+    extra_worldbody=options.xml())``). Steps are control steps. Records the box pose of every
+    step in :attr:`box_qpos` ``(T, 7)`` and each launch in :attr:`launches` (step, target bone)."""
 
     def __init__(self, options: DomeOptions = DomeOptions()) -> None:
         self.options = options
@@ -101,7 +106,8 @@ class ColliderDome:
         body = m.body(BOX_BODY).id
         joint = m.body_jntadr[body]
         self._qadr, self._vadr = int(m.jnt_qposadr[joint]), int(m.jnt_dofadr[joint])
-        dt = m.opt.timestep
+        dt = getattr(scene, "control_dt", m.opt.timestep)  # the jointed body steps physics 4x per control step
+        self._gravity = np.array(m.opt.gravity)
         self._life = max(1, int(round(self.options.lifetime / dt)))
         self._pause = int(round(self.options.pause / dt))
         self._rng = np.random.default_rng(self.options.seed)
@@ -117,19 +123,28 @@ class ColliderDome:
         if step == self._next_launch:
             self._launch(step, scene)
             self._remove_at = step + self._life
+        elif self._remove_at < step:  # parked: keep it there (under gravity it would fall)
+            self._park(scene)
         self.box_qpos[step] = scene.data.qpos[self._qadr : self._qadr + 7]
+
+    before_step = __call__
 
     def _launch(self, step: int, scene: Scene) -> None:
         d, rng = scene.data, self._rng
         bone = int(rng.choice(self._targets))
-        hips = scene.follower_qpos[0, :3]
+        hips = scene.bone_pose(0)[0]
         start = np.array([hips[0], hips[1], 0.0]) + self.options.radius * self.directions[rng.integers(len(self.directions))]
-        q = scene.follower_qpos[bone]
-        aim = q[:3] + tf.quat_rotate(q[3:], scene.model.body_ipos[scene.follower_body_ids[bone]])  # centre of mass
-        direction = tf.normalize(aim - start)
+        pos, quat = scene.bone_pose(bone)
+        aim = pos + tf.quat_rotate(quat, scene.model.body_ipos[scene.bone_body_id(bone)])  # centre of mass
+        # The launch velocity that reaches the aim in the time the straight path takes at
+        # the set speed (with no gravity: that straight path).
+        velocity = self.options.speed * tf.normalize(aim - start)
+        if self._gravity.any():
+            flight = np.linalg.norm(aim - start) / self.options.speed
+            velocity = (aim - start) / flight - 0.5 * self._gravity * flight
         d.qpos[self._qadr : self._qadr + 3] = start
         d.qpos[self._qadr + 3 : self._qadr + 7] = tf.normalize(rng.normal(size=4))
-        d.qvel[self._vadr : self._vadr + 6] = np.r_[self.options.speed * direction, np.zeros(3)]
+        d.qvel[self._vadr : self._vadr + 6] = np.r_[velocity, np.zeros(3)]
         self.launches.append((step, BONES[bone]))
 
     def _park(self, scene: Scene) -> None:

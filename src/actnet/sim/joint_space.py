@@ -58,9 +58,9 @@ class JointReference:
     Attributes:
         name: clip label.
         dt: physics step, s.
-        qpos: ``(K, nq)`` joint positions (root: Hips position m and quaternion; joints in
-            tree order).
-        qvel: ``(K, nv)`` velocities (root: linear m/s world, angular rad/s body; joints: rad/s).
+        qpos: ``(K, nq)`` the body's joint positions (root: Hips position m and quaternion;
+            joints in tree order).
+        qvel: ``(K, nv)`` its velocities (root: linear m/s world, angular rad/s body; joints: rad/s).
         positions: ``(K, 16, 3)`` m, the bones' joints after projection, clamping and grounding.
         rotations: ``(K, 16, 4)`` world rotations of the bones, likewise.
         report: ``hinge_retwist_deg`` (per hinge: the parent's turn that aligned the axes),
@@ -112,7 +112,7 @@ def joint_reference(clip: MotionClip, body: JointedBody, smoothing_s: float = 0.
     report["ground_shift_m"] = round(shift, 6)
     report["stance_clearance_m"] = round(float(np.percentile(lowest, 10)) + shift, 6)
     qpos = _qpos(body, positions[:, 0], local)
-    return JointReference(clip.label, dt, qpos, _qvel(body.model, qpos, dt), positions, rotations, report)
+    return JointReference(clip.label, dt, qpos, _qvel(body, qpos, dt), positions, rotations, report)
 
 
 def _smooth(root: np.ndarray, local: np.ndarray, sigma_frames: float) -> tuple[np.ndarray, np.ndarray]:
@@ -202,7 +202,7 @@ def _lowest_foot_points(body: JointedBody, positions: np.ndarray, rotations: np.
 def _qpos(body: JointedBody, root: np.ndarray, local: np.ndarray) -> np.ndarray:
     """``(K, nq)`` from the Hips positions ``(K, 3)`` and joint rotations ``(K, 16, 4)``."""
     model = body.model
-    qpos = np.zeros((len(root), model.nq))
+    qpos = np.zeros((len(root), body.nq))
     qpos[:, :3] = root
     qpos[:, 3:7] = local[:, 0]
     for b, name in enumerate(BONES[1:], start=1):
@@ -215,11 +215,15 @@ def _qpos(body: JointedBody, root: np.ndarray, local: np.ndarray) -> np.ndarray:
     return qpos
 
 
-def _qvel(model: mujoco.MjModel, qpos: np.ndarray, dt: float) -> np.ndarray:
+def _qvel(body: JointedBody, qpos: np.ndarray, dt: float) -> np.ndarray:
     """``(K, nv)``: the velocity that takes frame k to frame k+1 in one step (the last repeats)."""
-    qvel = np.zeros((len(qpos), model.nv))
+    qvel = np.zeros((len(qpos), body.nv))
+    full = np.zeros(body.model.nv)
+    a, b = body.full_qpos(qpos[0]), body.full_qpos(qpos[0])
     for k in range(len(qpos) - 1):
-        mujoco.mj_differentiatePos(model, qvel[k], dt, qpos[k], qpos[k + 1])
+        a[: body.nq], b[: body.nq] = qpos[k], qpos[k + 1]
+        mujoco.mj_differentiatePos(body.model, full, dt, a, b)
+        qvel[k] = full[: body.nv]
     if len(qpos) > 1:
         qvel[-1] = qvel[-2]
     return qvel

@@ -87,6 +87,7 @@ class JointedOptions:
     Attributes:
         physics_dt: physics step, s (a body on a floor needs small steps: 2-5 ms; MuJoCo's
             humanoids and dm_control's walkers use 5 ms, 4 per 50 Hz control step).
+        control_dt: control step, s (a whole number of physics steps).
         armature: rotor inertia added to every joint DOF, kg·m^2 (numerical stiffness).
         damping: passive joint damping, N·m·s/rad.
         friction: floor (and foot) sliding friction coefficient.
@@ -94,6 +95,7 @@ class JointedOptions:
     """
 
     physics_dt: float = 0.005
+    control_dt: float = 0.02
     armature: float = 0.01
     damping: float = 0.5
     friction: float = 1.0
@@ -190,7 +192,8 @@ class JointedBody:
     """A compiled jointed body and its index maps (rig order).
 
     Attributes:
-        model, data: MuJoCo model and data (``data.ctrl``: normalised joint torques).
+        model, data: MuJoCo model and data (``data.ctrl``: normalised joint torques). The body
+            comes first in the model: ``qpos[:nq]``, ``qvel[:nv]``.
         rig: the body's geometry and masses.
         options: its physics settings.
         body_ids: ``(16,)`` MuJoCo body ids of the bones.
@@ -211,8 +214,38 @@ class JointedBody:
     weight_n: float
 
     @property
+    def control_dt(self) -> float:
+        """The control step, s."""
+        return self.options.control_dt
+
+    @property
+    def nq(self) -> int:
+        """The body's own position coordinates: ``qpos[:nq]`` (anything else in the model,
+        such as a thrown box, comes after)."""
+        last = self.model.joint(BONES[-1]).id
+        return int(self.model.jnt_qposadr[last]) + (4 if JOINTS[BONES[-1]].kind == "ball" else 1)
+
+    @property
     def nv(self) -> int:
-        return int(self.model.nv)
+        """The body's own degrees of freedom: ``qvel[:nv]`` (6 root, then the joints)."""
+        last = self.model.joint(BONES[-1]).id
+        return int(self.model.jnt_dofadr[last]) + (3 if JOINTS[BONES[-1]].kind == "ball" else 1)
+
+    def full_qpos(self, body_qpos: np.ndarray) -> np.ndarray:
+        """``(model.nq,)``: ``body_qpos (nq,)`` with anything else at its model default."""
+        q = self.model.qpos0.copy()
+        q[: self.nq] = body_qpos
+        return q
+
+    def bone_pose(self, bone: int) -> tuple[np.ndarray, np.ndarray]:
+        """Bone ``bone``'s joint position ``(3,)`` m and rotation ``(4,)``, world frame, from
+        the last kinematics (one physics step old between steps)."""
+        i = self.body_ids[bone]
+        return self.data.xpos[i], self.data.xquat[i]
+
+    def bone_body_id(self, bone: int) -> int:
+        """The MuJoCo body id of bone ``bone``."""
+        return int(self.body_ids[bone])
 
     def bone_poses(self) -> tuple[np.ndarray, np.ndarray]:
         """``(16, 3)`` m joint positions and ``(16, 4)`` rotations, world frame, from the last

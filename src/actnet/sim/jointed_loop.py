@@ -80,7 +80,8 @@ class JointObservation:
     Attributes:
         step: the physics step being actuated.
         observed_step: the physics step the state was taken at (``step`` minus the latency).
-        qpos, qvel: ``(nq,)``, ``(nv,)`` the observed state.
+        qpos, qvel: ``(model.nq,)``, ``(model.nv,)`` the observed state of the model (the
+            body's part first: ``[:body.nq]``, ``[:body.nv]``).
         reference: the run's joint-space reference (the controller reads
             ``reference.qpos[observed_step + 1]`` as its target).
         live: with no latency, the body's own ``MjData`` after ``mj_step1`` (positions and
@@ -169,7 +170,7 @@ def run_jointed(
     reference: JointReference,
     controller: TorqueController,
     *,
-    dt: float = 0.02,
+    dt: float | None = None,
     latency_steps: int = 0,
     assist: Assist = Assist(0.0),
     hooks=(),
@@ -178,6 +179,7 @@ def run_jointed(
     """Play ``reference`` with ``controller`` on ``body``, starting at the reference's first
     frame with its velocity. The run ends when the body falls (as an episode does: what a
     fallen body does next says nothing of the controller), unless ``stop_at_fall`` is off."""
+    dt = body.control_dt if dt is None else dt
     h = float(body.model.opt.timestep)
     substeps = round(dt / h)
     if substeps < 1 or abs(substeps * h - dt) > 1e-9:
@@ -189,8 +191,8 @@ def run_jointed(
         raise ValueError(f"a latency of {latency_steps} steps does not fit {reference.name} ({steps} steps)")
     model, data = body.model, body.data
     mujoco.mj_resetData(model, data)
-    data.qpos[:] = reference.qpos[0]
-    data.qvel[:] = reference.qvel[0]
+    data.qpos[: body.nq] = reference.qpos[0]
+    data.qvel[: body.nv] = reference.qvel[0]
     mujoco.mj_forward(model, data)
     controller.reset(body, reference)
     for hook in hooks:
@@ -211,7 +213,7 @@ def _allocate(body, reference, name, dt, latency, assist, steps, substeps) -> Jo
     return JointedTrajectory(
         name=reference.name, controller=name, dt=dt, physics_dt=float(body.model.opt.timestep), latency_steps=latency,
         assist=assist.label, weight_n=body.weight_n, target_qpos=reference.qpos[idx], target_pos=reference.positions[idx],
-        target_quat=reference.rotations[idx], qpos=np.empty((steps + 1, body.model.nq)), qvel=np.empty((steps + 1, nv)),
+        target_quat=reference.rotations[idx], qpos=np.empty((steps + 1, body.nq)), qvel=np.empty((steps + 1, nv)),
         torque=np.zeros((steps, nv - 6)), assist_wrench=np.zeros((steps, 6)), foot_contact=np.zeros((steps + 1, 2), bool),
         external_contact=np.zeros(steps, bool),
     )  # fmt: skip
@@ -241,7 +243,8 @@ def _step_all(body, reference, controller, traj, substeps, delay, assist, hooks,
     force_sum = deepest = 0.0
     bodies_outside = model.nbody > 17  # anything but the world and the 16 bones (a thrown box)
     unlimited = assist.limit is None
-    traj.qpos[0], traj.qvel[0] = data.qpos, data.qvel
+    nq = body.nq
+    traj.qpos[0], traj.qvel[0] = data.qpos[:nq], data.qvel[:nv]
     deepest, traj.foot_contact[0] = _floor_contacts(body)
     for t in range(traj.num_steps):
         for hook in hooks:
@@ -265,7 +268,7 @@ def _step_all(body, reference, controller, traj, substeps, delay, assist, hooks,
                 traj.external_contact[t] |= _external_contact(body)
         traj.torque[t] = torque_sum / substeps
         traj.assist_wrench[t] = wrench_sum / substeps
-        traj.qpos[t + 1], traj.qvel[t + 1] = data.qpos, data.qvel
+        traj.qpos[t + 1], traj.qvel[t + 1] = data.qpos[:nq], data.qvel[:nv]
         depth, traj.foot_contact[t + 1] = _floor_contacts(body)
         deepest = max(deepest, depth)
         if data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number:  # MuJoCo reset the state
@@ -338,7 +341,7 @@ def _bone_poses(body: JointedBody, traj: JointedTrajectory) -> None:
     traj.pos = np.empty((n, 16, 3))
     traj.quat = np.empty((n, 16, 4))
     for i in range(n):
-        scratch.qpos[:] = traj.qpos[i]
+        scratch.qpos[: body.nq] = traj.qpos[i]
         mujoco.mj_kinematics(body.model, scratch)
         traj.pos[i] = scratch.xpos[body.body_ids]
         traj.quat[i] = scratch.xquat[body.body_ids]

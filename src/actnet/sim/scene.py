@@ -113,6 +113,15 @@ class Scene:
         (rad/s, *body* frame — MuJoCo's free-joint convention)."""
         return self.data.qvel[: 16 * 6].reshape(16, 6)
 
+    def bone_pose(self, bone: int) -> tuple[np.ndarray, np.ndarray]:
+        """Bone ``bone``'s joint position ``(3,)`` m and rotation ``(4,)``, world frame."""
+        q = self.follower_qpos[bone]
+        return q[:3], q[3:]
+
+    def bone_body_id(self, bone: int) -> int:
+        """The MuJoCo body id of follower bone ``bone``."""
+        return int(self.follower_body_ids[bone])
+
     def reset(self, positions: np.ndarray, rotations: np.ndarray) -> None:
         """Put the follower at rest at ``positions (16,3)``, ``rotations (16,4)`` and the
         groundtruth at the same pose."""
