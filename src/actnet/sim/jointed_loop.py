@@ -219,8 +219,9 @@ def _allocate(body, reference, name, dt, latency, assist, steps, substeps) -> Jo
     )  # fmt: skip
 
 
-def _has_fallen(body: JointedBody, target_pos: np.ndarray) -> bool:
-    """The fall criterion of :mod:`~actnet.sim.jointed_metrics` on the current state."""
+def has_fallen(body: JointedBody, target_pos: np.ndarray) -> bool:
+    """The fall criterion of :mod:`~actnet.sim.jointed_metrics` on the current state against
+    the reference's bones ``target_pos (16, 3)`` m (runs the kinematics)."""
     from .jointed_metrics import FALL_HEAD_FRACTION, FALL_ROOT_DISTANCE_M, HEAD
 
     mujoco.mj_kinematics(body.model, body.data)
@@ -274,7 +275,7 @@ def _step_all(body, reference, controller, traj, substeps, delay, assist, hooks,
         if data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number:  # MuJoCo reset the state
             traj.diverged_step = t
             break
-        if stop_at_fall and _has_fallen(body, traj.target_pos[t + 1]):
+        if stop_at_fall and has_fallen(body, traj.target_pos[t + 1]):
             traj.fell_step = t + 1
             break
     ended = traj.diverged_step if traj.diverged_step is not None else traj.fell_step

@@ -1,0 +1,188 @@
+"""``actnet/JointedTrack-v0``: track a clip with the jointed body under gravity, by joint torques.
+
+One environment step is one 20 ms control step: the action is held over the physics steps
+in it (4 of 5 ms). An episode starts at a random frame of a random clip, on the reference's
+state there, and ends when the body falls (terminated) or the clip or ``episode_seconds`` ends
+(truncated).
+
+Action: ``(nv - 6,)`` normalised joint torques in [-1, 1] (times each DOF's limit, N·m), plus,
+with ``assist = K > 0``, 6 more for the root assist (force: times K x body weight; torque:
+times K x body weight x half the height).
+
+Observation ``(n,)`` float32, the body's proprioception and its next target, both in the
+heading frame (the root's yaw removed), in this order:
+
+- the joints' positions ``qpos[7:]`` (ball joints as quaternions, hinges as angles, rad);
+- the joints' velocities ``qvel[6:]`` (rad/s);
+- the root's height (m); its orientation without yaw (quaternion); its linear (m/s) and
+  angular (rad/s) velocity in the heading frame;
+- the reference's joint positions at the next control step; its root's position relative
+  to the body's (m, heading frame) and its orientation relative to the body's (quaternion).
+
+With ``latency_steps`` the observation is that many control steps old.
+
+Reward (DeepMimic's, Peng et al. 2018, with its weights), each term in [0, 1], at the state
+after the step against the reference at the same time:
+
+- pose, 0.65: ``exp(-2 sum_j |q_j ⊖ q*_j|^2)`` over the joints (rotation angles, rad);
+- velocity, 0.1: ``exp(-0.1 sum_j |v_j - v*_j|^2)`` over the joint DOFs (rad/s);
+- end effectors, 0.15: ``exp(-40 sum_e |p_e - p*_e|^2)``, head, hands and feet relative to
+  the Hips (m);
+- root, 0.1: ``exp(-10 |p_root - p*_root|^2)`` (m).
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+
+from .. import transforms as tf
+from ..motion.clip import MotionClip
+from ..motion.library import builtin_names, load_clip
+from ..rig import BONE_INDEX
+from ..sim import kernels
+from ..sim.dome import ColliderDome, DomeOptions
+from ..sim.joint_space import JointReference, joint_reference
+from ..sim.jointed_body import JointedBody, build_jointed
+from ..sim.jointed_loop import Assist, has_fallen
+
+END_EFFECTORS = tuple(BONE_INDEX[b] for b in ("Head", "LeftHand", "RightHand", "LeftFoot", "RightFoot"))
+REWARD_WEIGHTS = {"pose": 0.65, "velocity": 0.1, "end_effectors": 0.15, "root": 0.1}
+
+
+class JointedTrackEnv(gym.Env):
+    """The jointed tracking task (see the module docstring).
+
+    Args:
+        clips: clip names or paths, or :class:`MotionClip` objects (default: the built-in clips).
+        latency_steps: observation latency, control steps.
+        dome: throw the collider dome's boxes at the body.
+        assist: ``"off"`` or K (multiples of body weight); an unlimited assist has no scale
+            for a normalised action.
+        episode_seconds: longest episode, s.
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, clips=None, latency_steps: int = 0, dome: bool = False, assist: str | float = "off", episode_seconds: float = 10.0) -> None:
+        self.assist = Assist.parse(str(assist))
+        if self.assist.limit is None:
+            raise ValueError("JointedTrack-v0 takes assist 'off' or a number K: an unlimited assist has no scale for a normalised action")
+        if latency_steps < 0 or not episode_seconds > 0:
+            raise ValueError("latency_steps must be >= 0 and episode_seconds > 0")
+        self.latency_steps, self.episode_seconds = latency_steps, episode_seconds
+        self._dome = DomeOptions() if dome else None
+        loaded = [c if isinstance(c, MotionClip) else load_clip(c) for c in (clips or builtin_names())]
+        self._tasks = [self._prepare(c) for c in loaded]
+        body = self._tasks[0][0]
+        self._substeps = round(body.control_dt / body.model.opt.timestep)
+        n_act = body.nv - 6 + (6 if self.assist.limit else 0)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (n_act,), np.float32)
+        size = len(self._observe_now(body, self._tasks[0][1], 0))
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (size,), np.float32)
+
+    def _prepare(self, clip: MotionClip) -> tuple[JointedBody, JointReference]:
+        body = build_jointed(clip.rig, extra_worldbody=self._dome.xml() if self._dome else "")
+        return body, joint_reference(clip, body)
+
+    # ---------------------------------------------------------------- Gymnasium API
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self.body, self.reference = self._tasks[int(self.np_random.integers(len(self._tasks)))]
+        steps = (self.reference.num_frames - 1) // self._substeps
+        if steps < 2:
+            raise ValueError(f"{self.reference.name} is too short for an episode")
+        self.start = int(self.np_random.integers(0, max(steps - 1, 1))) if not (options or {}).get("from_start") else 0
+        self.t = 0
+        self.limit_steps = min(steps - self.start, round(self.episode_seconds / self.body.control_dt))
+        m, d = self.body.model, self.body.data
+        mujoco.mj_resetData(m, d)
+        k = self.start * self._substeps
+        d.qpos[: self.body.nq] = self.reference.qpos[k]
+        d.qvel[: self.body.nv] = self.reference.qvel[k]
+        mujoco.mj_forward(m, d)
+        self._hook = None
+        if self._dome:
+            self._hook = ColliderDome(DomeOptions(seed=int(self.np_random.integers(2**31))))
+            self._hook.reset(self.limit_steps, self.body)
+        self._torque = np.zeros(self.body.nv - 6)
+        self._wrench = np.zeros(6)
+        self._sums = (np.zeros(self.body.nv - 6), np.zeros(6))
+        first = self._observe_now(self.body, self.reference, self._frame())
+        self._history = [first] * (self.latency_steps + 1)
+        return self._history[0].copy(), {"clip": self.reference.name, "start_step": self.start}
+
+    def step(self, action):
+        action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        body, m, d = self.body, self.body.model, self.body.data
+        n = body.nv - 6
+        self._torque[:] = action[:n] * body.torque_limit
+        self._wrench[:] = 0.0
+        if self.assist.limit:
+            force = self.assist.limit * body.weight_n
+            self._wrench[:3] = action[n : n + 3] * force
+            self._wrench[3:] = action[n + 3 :] * force * 0.5 * body.rig.height
+        if self._hook is not None:
+            self._hook.before_step(self.t, body)
+        for _ in range(self._substeps):
+            mujoco.mj_step1(m, d)
+            kernels.apply_torques(self._torque, self._wrench, body.torque_limit, d.qfrc_applied, *self._sums)
+            mujoco.mj_step2(m, d)
+        self.t += 1
+        frame = self._frame()
+        diverged = bool(d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number)
+        fell = has_fallen(body, self.reference.positions[min(frame, self.reference.num_frames - 1)]) or diverged  # runs the kinematics
+        terms = tracking_reward(body, self.reference, frame)
+        self._history = self._history[1:] + [self._observe_now(body, self.reference, frame)]
+        reward = 0.0 if diverged else float(sum(REWARD_WEIGHTS[k] * v for k, v in terms.items()))
+        truncated = self.t >= self.limit_steps and not fell
+        return self._history[0].copy(), reward, fell, truncated, {"reward_terms": terms, "diverged": diverged}
+
+    # ---------------------------------------------------------------- parts
+    def _frame(self) -> int:
+        """The reference frame (physics step) of the current state."""
+        return (self.start + self.t) * self._substeps
+
+    def _observe_now(self, body: JointedBody, reference: JointReference, frame: int) -> np.ndarray:
+        """The observation of the current state (see the module docstring)."""
+        d = body.data
+        q, v = d.qpos[: body.nq], d.qvel[: body.nv]
+        target = reference.qpos[min(frame + self._substeps, reference.num_frames - 1)]
+        heading = _heading(q[3:7])
+        inv = tf.quat_conj(heading)
+        root_world_omega = tf.quat_rotate(q[3:7], v[3:6])
+        return np.concatenate([
+            q[7:], v[6:], q[2:3], tf.quat_mul(inv, q[3:7]), tf.quat_rotate(inv, v[:3]), tf.quat_rotate(inv, root_world_omega),
+            target[7:], tf.quat_rotate(inv, target[:3] - q[:3]), tf.quat_mul(tf.quat_conj(q[3:7]), target[3:7]),
+        ]).astype(np.float32)  # fmt: skip
+
+
+def tracking_reward(body: JointedBody, reference: JointReference, frame: int) -> dict[str, float]:
+    """The four reward terms of the current state (kinematics computed) against reference
+    frame ``frame`` (see the module docstring)."""
+    d, m = body.data, body.model
+    frame = min(frame, reference.num_frames - 1)
+    full = body.full_qpos(reference.qpos[frame])
+    diff = np.zeros(m.nv)
+    mujoco.mj_differentiatePos(m, diff, 1.0, d.qpos, full)
+    pose = float(np.sum(diff[6 : body.nv] ** 2))  # a ball joint's 3 entries: its rotation vector
+    vel = float(np.sum((d.qvel[6 : body.nv] - reference.qvel[frame][6:]) ** 2))
+    pos = d.xpos[body.body_ids]
+    ref_pos = reference.positions[frame]
+    ends = (pos[list(END_EFFECTORS)] - pos[0]) - (ref_pos[list(END_EFFECTORS)] - ref_pos[0])
+    root = float(np.sum((pos[0] - ref_pos[0]) ** 2))
+    return {
+        "pose": float(np.exp(-2.0 * pose)),
+        "velocity": float(np.exp(-0.1 * vel)),
+        "end_effectors": float(np.exp(-40.0 * np.sum(ends**2))),
+        "root": float(np.exp(-10.0 * root)),
+    }
+
+
+def _heading(quat: np.ndarray) -> np.ndarray:
+    """The rotation about z by the yaw of ``quat`` (where its forward axis, +x, points)."""
+    forward = tf.quat_rotate(quat, np.array([1.0, 0.0, 0.0]))
+    yaw = float(np.arctan2(forward[1], forward[0]))
+    return np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+
