@@ -195,3 +195,18 @@ def test_the_dome_hits_the_jointed_body_and_it_reacts():
     assert len(hook.launches) == 4 and len(hits) >= 3  # boxes fly a parabola under gravity and still arrive
     assert s["contact_steps"] > 0 and s["mpjpe_max_m"] > 1e-3 and not s["fell"]  # pushed, and back
     assert np.abs(traj.qpos[-1] - traj.target_qpos[-1]).max() < 1e-3
+
+
+def test_simulate_jointed_writes_rollouts(tmp_path):
+    from actnet.sim.rollout import read_rollout
+
+    out = tmp_path / "runs"
+    proc = subprocess.run(ACTNET + ["simulate", "walk", "squat", "--body", "jointed", "--controller", "pd", "--assist", "unlimited", "--seconds", "1", "--out", str(out)], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert sorted(p.name for p in out.iterdir()) == ["squat.rollout", "walk.rollout"]
+    r = read_rollout(out / "walk.rollout")
+    assert r.header["body"] == "jointed" and r.header["assist"] == "unlimited"
+    frames = r.frames
+    assert frames["torque"].shape == (len(frames), 37) and np.abs(frames["torque"][1:]).max() > 0
+    assert np.allclose(frames["pos_err"], np.linalg.norm(frames["follower_pos"] - frames["groundtruth_pos"], axis=-1), atol=1e-5)
+    assert not frames["gap"].any()

@@ -135,16 +135,18 @@ def simulate(
     if body == "jointed":
         from .cli_jointed import refuse_free_body_options, simulate_jointed
 
-        refuse_free_body_options(gain=gain != 1.0, gravity=gravity, self_collision=self_collision, keep_root_motion=keep_root_motion, out=out_path is not None,
+        refuse_free_body_options(gain=gain != 1.0, gravity=gravity, self_collision=self_collision, keep_root_motion=keep_root_motion,
                                  save_commands=save_commands is not None, view=view, deadline_ms=deadline_ms is not None)  # fmt: skip
         try:
             loaded = load_clips(clip_specs, bvh)
             runs = [c.first_seconds(seconds) if seconds else c for c in loaded]
             runs = [r for c in runs for r in ((c, c.mirror()) if mirror else (c,))]
+            _check_writable(out_path, len(runs))
         except USER_ERRORS as exc:
             fail(exc)
+        rollouts = _targets(out_path, runs, ".rollout")
         dome_seed = warn_unused_seed(seed, dome)
-        simulate_jointed(runs, controller or "inverse-dynamics", assist, latency_steps, dt, as_json, dome_seed if dome else None)
+        simulate_jointed(runs, controller or "inverse-dynamics", assist, latency_steps, dt, as_json, dome_seed if dome else None, rollouts)
     if body != "free":
         raise typer.BadParameter(f"use free or jointed, got {body!r}", param_hint="'--body'")
     if assist != "off":

@@ -38,10 +38,11 @@ def refuse_free_body_options(**given: bool) -> None:
 REFERENCE_RUNS = (("inverse-dynamics", "unlimited"), ("inverse-dynamics", "off"), ("pd", "unlimited"), ("pd", "off"))
 
 
-def simulate_jointed(clips: list, controller_spec: str, assist_text: str, latency_steps: int, dt: float, as_json: bool, dome_seed: int | None = None) -> None:
+def simulate_jointed(clips: list, controller_spec: str, assist_text: str, latency_steps: int, dt: float, as_json: bool, dome_seed: int | None = None, rollouts: list | None = None) -> None:
     """Run every clip (root motion kept, grounded) on the jointed body, with the collider dome
-    when ``dome_seed`` is given; print the summaries; exit 1 if a run diverged."""
-    summaries = _run_all(clips, [(controller_spec, assist_text)], latency_steps, dt, as_json, dome_seed)
+    when ``dome_seed`` is given, writing a rollout per run where ``rollouts`` names one;
+    print the summaries; exit 1 if a run diverged."""
+    summaries = _run_all(clips, [(controller_spec, assist_text)], latency_steps, dt, as_json, dome_seed, rollouts)
     if not as_json:
         out.print(jointed_table(summaries))
     raise typer.Exit(report_divergence(summaries))
@@ -56,11 +57,12 @@ def evaluate_jointed(clips: list, latency_steps: int, as_json: bool, dome_seed: 
         out.print(jointed_table(summaries, title="jointed body: the references side by side"))
 
 
-def _run_all(clips: list, runs, latency_steps: int, dt: float, as_json: bool, dome_seed: int | None = None) -> list[dict]:
+def _run_all(clips: list, runs, latency_steps: int, dt: float, as_json: bool, dome_seed: int | None = None, rollouts: list | None = None) -> list[dict]:
     """Each clip with each ``(controller, assist)``; one JSON line per run with ``as_json``.
     With ``dome_seed`` the collider dome throws the same boxes at every run of a clip (seed
-    ``dome_seed + clip index``)."""
+    ``dome_seed + clip index``); ``rollouts``: a rollout path (or None) per run, in order."""
     from .sim import kernels
+    from .sim.rollout import write_jointed_rollout
     from .sim.dome import ColliderDome, DomeOptions
     from .sim.joint_space import joint_reference
     from .sim.jointed_body import JointedOptions, build_jointed
@@ -82,6 +84,9 @@ def _run_all(clips: list, runs, latency_steps: int, dt: float, as_json: bool, do
                 hooks = [ColliderDome(dome)] if dome else []
                 traj = run_jointed(body, reference, jointed_controller(spec, assist), dt=dt, latency_steps=latency_steps, assist=assist, hooks=hooks)
                 summaries.append(summarize_jointed(traj) | {"reference": reference.report})
+                path = rollouts[len(summaries) - 1] if rollouts else None
+                if path is not None:
+                    write_jointed_rollout(path, traj, clip.rig, summaries[-1], dome=hooks[0] if hooks else None)
                 if as_json:
                     print(json.dumps(summaries[-1]), flush=True)
         except USER_ERRORS as exc:

@@ -122,6 +122,39 @@ def write_rollout(path: str | Path, traj: Trajectory, metrics: Metrics, rig: Rig
         "summary": summary or {},
         "fields": _fields(box),
     }
+    return _write(path, header, frames, dome)
+
+
+def write_jointed_rollout(path: str | Path, traj, rig: Rig, summary: dict | None = None, dome=None) -> Path:
+    """Write a jointed body's run (a :class:`~actnet.sim.jointed_loop.JointedTrajectory`) as a
+    rollout file: the same frame fields, with the errors of frame ``i`` against the reference
+    at the same time (a jointed run has no one-step lag), ``gap`` 0 (a tree cannot come
+    apart), and the applied joint ``torque (nv - 6,)`` N·m and root ``assist (6,)`` wrench of
+    the step that led to the frame (0 at frame 0). The header says ``body: "jointed"``."""
+    from .. import transforms as tf
+
+    n = traj.num_steps
+    box = None if dome is None else dome.box_qpos[:n]
+    fields = _fields(box) + [{"name": "torque", "shape": [traj.torque.shape[1]], "unit": "N m"}, {"name": "assist", "shape": [6], "unit": "N, N m"}]
+    frames = np.zeros(n + 1, dtype=frame_dtype(fields))
+    frames["time"] = np.arange(n + 1) * traj.dt
+    frames["groundtruth_pos"], frames["groundtruth_quat"] = traj.target_pos, traj.target_quat
+    frames["follower_pos"], frames["follower_quat"] = traj.pos, traj.quat
+    frames["pos_err"] = np.linalg.norm(traj.pos - traj.target_pos, axis=-1)
+    frames["rot_err"] = np.degrees(tf.quat_between(traj.target_quat, traj.quat))
+    frames["contact"][1:] = traj.external_contact
+    frames["torque"][1:], frames["assist"][1:] = traj.torque, traj.assist_wrench
+    if box is not None:
+        frames["box_qpos"] = box[np.minimum(np.arange(n + 1), len(box) - 1)]
+    header = {
+        "format": "actnet-rollout", "version": VERSION, "body": "jointed", "dt": traj.dt, "physics_dt": traj.physics_dt,
+        "num_frames": len(frames), "bones": list(BONES), "parents": list(PARENTS), "rig": rig.to_dict(), "clip": traj.name,
+        "controller": traj.controller, "assist": traj.assist, "latency_steps": traj.latency_steps, "summary": summary or {}, "fields": fields,
+    }  # fmt: skip
+    return _write(path, header, frames, dome)
+
+
+def _write(path: str | Path, header: dict, frames: np.ndarray, dome) -> Path:
     if dome is not None:
         o = dome.options
         header["dome"] = {"box_size": o.box_size, "box_mass": o.box_mass, "radius": o.radius, "points": o.points,
