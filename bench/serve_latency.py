@@ -9,11 +9,15 @@ arrival of its ACTION. Next to it, in-process ``OnnxRunner.predict`` (1 thread) 
 batch, and the ratio. First the host's own floor: a raw TCP echo at 50 Hz between the same
 cores (what any server on this machine pays before doing anything). Then the largest number of avatars served at 50 Hz with p99 < 20 ms and
 no lost reply, and a soak run (32 B2 avatars at 50 Hz): lost replies and the server's memory.
+Then, on the B2-shaped bundle, fairness: one avatar at 50 Hz (its round trip p50 / p99 / max)
+alone and while another connection (its own process) bursts 1 000 sessions x 2 steps again
+and again; and memory: the server's RSS before, during (peak) and after four connections
+burst 4 096 STATEs each and a client that never reads is dropped.
 
 Goals (issue 6): one avatar's p99 within 0.5 ms of in-process inference; >= 64 B2 avatars at
 50 Hz; AllForOne (16 bones in one call) far under the 20 ms step.
 
-    .venv/bin/python bench/serve_latency.py [--quick] [--soak SECONDS (600)] [--seconds 5]
+    .venv/bin/python bench/serve_latency.py [--quick] [--soak SECONDS (600)] [--seconds 5] [--no-load]
 """
 
 from __future__ import annotations
@@ -22,9 +26,11 @@ import argparse
 import asyncio
 import json
 import os
+import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 import urllib.request
 from pathlib import Path
@@ -40,6 +46,7 @@ from actnet.serve.client import AsyncClient  # noqa: E402
 
 DT = 0.02
 GOAL_P99_MS = 20.0
+BURST_SESSIONS = 1000  # a burst: 1 000 sessions x 2 steps in one message
 
 
 def shaped_bundle(name: str, tmp: Path) -> Path:
@@ -147,8 +154,126 @@ async def drive(url: str, avatars: int, seconds: float, width: int, connections:
     for r in readers:
         r.cancel()
     a = np.asarray(rtts) * 1e3
+    pct = (lambda q: float(np.percentile(a, q))) if len(a) else (lambda q: float("nan"))
     return {"avatars": avatars, "connections": nconn, "replies": len(a), "lost": lost, "errors": errors,
-            "p50": float(np.percentile(a, 50)) if len(a) else float("nan"), "p99": float(np.percentile(a, 99)) if len(a) else float("nan")}  # fmt: skip
+            "p50": pct(50), "p99": pct(99), "max": pct(100)}  # fmt: skip
+
+
+def burst_message(step0: int, width: int, sessions: range = range(BURST_SESSIONS), steps: int = 2) -> bytes:
+    """Sessions x ``steps`` steps from ``step0`` (zero features) in one message, built with
+    numpy (a few ms for 2 000 frames: the burster is limited by the server, not by itself)."""
+    frame = np.dtype([("head", "S8"), ("length", "<u4"), ("session", "<u4"), ("step", "<u4"), ("x", "<f4", (width,))])
+    a = np.zeros(len(sessions) * steps, frame)
+    a["head"] = P.header(P.FrameType.STATE, 8 + 4 * width)[:8]
+    a["length"] = 8 + 4 * width
+    a["session"] = np.repeat(np.asarray(sessions), steps)
+    a["step"] = step0 + np.tile(np.arange(steps), len(sessions))
+    return a.tobytes()
+
+
+def raw_client(url: str, sock=None):
+    """A blocking connection after HELLO / WELCOME."""
+    from websockets.sync.client import connect
+
+    ws = connect(url, sock=sock, open_timeout=10, close_timeout=1, compression=None, max_size=None, proxy=None, legacy=True)
+    ws.send(P.encode_hello({"protocol": P.VERSION}))
+    ws.recv(timeout=10)  # WELCOME
+    return ws
+
+
+def read_frames(ws, want: int, timeout: float = 120.0) -> None:
+    """Read messages until ``want`` frames came back."""
+    deadline, got = time.monotonic() + timeout, 0
+    while got < want:
+        got += len(P.split_frames(ws.recv(timeout=max(deadline - time.monotonic(), 0.01))))
+
+
+def _burster(url: str, width: int, stop, bursts) -> None:
+    """(Its own process, on the clients' core.) Send a burst, read all its replies, send the
+    next, until ``stop``."""
+    with raw_client(url) as ws:
+        k = 0
+        while not stop.is_set():
+            ws.send(burst_message(2 * k, width))
+            read_frames(ws, 2 * BURST_SESSIONS)
+            k += 1
+            bursts.value = k
+
+
+def fairness(url: str, width: int, seconds: float) -> dict:
+    """One avatar at 50 Hz alone, then while another connection bursts; bursts answered
+    meanwhile and their rows per second."""
+    import multiprocessing as mp
+
+    idle = asyncio.run(drive(url, 1, seconds, width))
+    ctx = mp.get_context("fork")
+    stop, bursts = ctx.Event(), ctx.Value("i", 0)
+    proc = ctx.Process(target=_burster, args=(url, width, stop, bursts), daemon=True)
+    proc.start()
+    deadline = time.monotonic() + 60
+    while bursts.value < 1 and time.monotonic() < deadline and proc.is_alive():
+        time.sleep(0.01)  # the burster is in its stride
+    start = bursts.value
+    during = asyncio.run(drive(url, 1, seconds, width))
+    answered = bursts.value - start
+    stop.set()
+    proc.join(120)
+    return {"idle": idle, "during": during, "bursts": answered, "rows_per_s": answered * 2 * BURST_SESSIONS / seconds}
+
+
+def never_reads(server: "ServerProcess", width: int, seconds: float = 30.0) -> tuple[int, bool]:
+    """A client (small receive buffer) sends bursts and never reads; returns (bursts sent,
+    dropped by the server within ``seconds``)."""
+    stalled = server.stats()["stalled_disconnects"]
+    sock = socket.create_connection(("127.0.0.1", server.port))
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    ws = raw_client(server.url, sock)
+    sent, dropped, deadline = 0, False, time.monotonic() + seconds
+    while not dropped and time.monotonic() < deadline:
+        try:
+            ws.send(burst_message(2 * sent, width))
+        except Exception:  # noqa: BLE001 - the server dropped it
+            break
+        sent += 1
+        if sent % 4 == 0:
+            dropped = server.stats()["stalled_disconnects"] > stalled
+    sock.close()
+    return sent, server.stats()["stalled_disconnects"] > stalled
+
+
+def memory(server: "ServerProcess", width: int, rounds: int) -> dict:
+    """The server's RSS (MB) before, during (peak, sampled every 10 ms) and after: four
+    connections burst 1 024 sessions x 4 steps each at once (messages of <= 2 000 STATEs,
+    replies read), ``rounds`` times, then a client that never reads until it is dropped."""
+    asyncio.run(drive(server.url, 64, 1.0, width))  # warm up
+    time.sleep(0.5)
+    before = server.rss_mb()
+    peak, sampling = [before], threading.Event()
+
+    def sample() -> None:
+        while not sampling.is_set():
+            peak[0] = max(peak[0], server.rss_mb())
+            time.sleep(0.01)
+
+    sampler = threading.Thread(target=sample, daemon=True)
+    sampler.start()
+    clients = [raw_client(server.url) for _ in range(4)]
+    for r in range(rounds):
+        msgs = [burst_message(10 * r, width, range(lo, min(lo + 500, 1024)), steps=4) for lo in range(0, 1024, 500)]
+        for ws in clients:
+            for m in msgs:
+                ws.send(m)
+        for ws in clients:
+            read_frames(ws, 4096)
+    for ws in clients:
+        ws.close()
+    sent, dropped = never_reads(server, width)
+    sampling.set()
+    sampler.join(5)
+    deadline = time.monotonic() + 5
+    while (after := server.rss_mb()) > before + 16 and time.monotonic() < deadline:
+        time.sleep(0.1)
+    return {"before_mb": before, "peak_mb": peak[0], "after_mb": after, "never_read_bursts": sent, "dropped": dropped}
 
 
 def inprocess(bundle: Path, avatars: int, seconds: float) -> dict:
@@ -213,12 +338,36 @@ def host_floor(server_core: int | None, seconds: float, size: int = 8 + 12 + 4 *
     return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99))}
 
 
+def load_runs(bundle: Path, server_core: int | None, seconds: float, rounds: int) -> dict:
+    """Fairness and memory on a fresh server; prints their tables."""
+    width = load_bundle(bundle).num_features
+    server = ServerProcess(bundle, server_core)
+    try:
+        f = fairness(server.url, width, seconds)
+        m = memory(server, width, rounds)
+        st = server.stats()
+    finally:
+        server.stop()
+    print(f"\nfairness (B2-shaped): one avatar at 50 Hz, alone and while another connection bursts {BURST_SESSIONS} sessions x 2 steps, ms")
+    print(f"{'':>18} {'rtt p50':>9} {'rtt p99':>9} {'rtt max':>9} {'lost':>5} {'bursts':>7} {'burst rows/s':>13}")
+    for label, r in (("alone", f["idle"]), ("during the bursts", f["during"])):
+        extra = f" {f['bursts']:>7} {f['rows_per_s']:>13.0f}" if r is f["during"] else ""
+        print(f"{label:>18} {r['p50']:>9.3f} {r['p99']:>9.3f} {r['max']:>9.3f} {r['lost']:>5}{extra}")
+    print(f"(server: row cap {st['row_cap']}, inference {st['inference_per_row_ms']:.3f} ms per row, largest batch {st['largest_batch']})")
+    print("\nmemory (B2-shaped): server RSS, MB: 4 connections burst 4 096 STATEs each at once "
+          f"({rounds}x), then a client that never reads (dropped: {m['dropped']}, after {m['never_read_bursts']} bursts)")  # fmt: skip
+    print(f"{'before':>9} {'during':>9} {'after':>9} {'during - before':>16} {'after - before':>15}")
+    print(f"{m['before_mb']:>9.1f} {m['peak_mb']:>9.1f} {m['after_mb']:>9.1f} {m['peak_mb'] - m['before_mb']:>+16.1f} {m['after_mb'] - m['before_mb']:>+15.1f}", flush=True)
+    return {"fairness": f, "memory": m}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="short runs (1.5 s per level, 20 s soak)")
     ap.add_argument("--seconds", type=float, default=5.0, help="seconds per avatar level")
     ap.add_argument("--soak", type=float, default=600.0, help="soak duration, s (0: skip)")
     ap.add_argument("--models", default="b2,c9", help="comma-separated model shapes (b2, c9); '' for the soak alone")
+    ap.add_argument("--no-load", action="store_true", help="skip the fairness and memory runs")
     args = ap.parse_args()
     seconds = 1.5 if args.quick else args.seconds
     soak = min(args.soak, 20.0) if args.quick else args.soak
@@ -282,6 +431,8 @@ def main() -> None:
             results["soak"] = {**r, "rss_start_mb": rss0, "rss_end_mb": rss1, "seconds": soak}
         finally:
             server.stop()
+    if not args.no_load:
+        results |= load_runs(shaped_bundle("b2", tmp), server_core, max(seconds, 3.0), rounds=1 if args.quick else 3)
     (tmp / "serve_latency.json").write_text(json.dumps(results, indent=1, default=float))
     print(f"\nresults: {tmp / 'serve_latency.json'}")
 

@@ -206,9 +206,20 @@ def test_protocol_violations_close_the_connection(server, data, code):
         (P.encode_hello({"bundle": "0123456789abcdef"}), P.ErrorCode.BUNDLE_MISMATCH),
         (P.encode_hello({"features": "rotvec"}), P.ErrorCode.FEATURES_MISMATCH),
         (P.encode_hello({"features": {"heading_frame": True}}), P.ErrorCode.FEATURES_MISMATCH),
+        (P.encode_hello({"features": 5}), P.ErrorCode.BAD_HELLO),
+        (P.encode_hello({"features": ["thesis"]}), P.ErrorCode.BAD_HELLO),
+        (P.encode_hello({"protocol": "1"}), P.ErrorCode.BAD_HELLO),
+        (P.encode_hello({"protocol": True}), P.ErrorCode.BAD_HELLO),
+        (P.encode_hello({"protocol": 1.5}), P.ErrorCode.BAD_HELLO),
+        (P.encode_hello({"frame": 5}), P.ErrorCode.BAD_HELLO),
+        (P.encode_hello({"bundle": ""}), P.ErrorCode.BAD_HELLO),
+        (P.encode_hello({"token": 5}), P.ErrorCode.BAD_HELLO),
+        (P.header(P.FrameType.HELLO, 400_006) + b'{"a":' + b"[" * 200_000 + b"]" * 200_000 + b"}", P.ErrorCode.BAD_HELLO),
+        (P.header(P.FrameType.HELLO, 19) + b'{"bundle":"\\ud800"}', P.ErrorCode.BUNDLE_MISMATCH),
         (None, P.ErrorCode.HELLO_TIMEOUT),
     ],
-    ids=["state-first", "json", "frame", "bundle-type", "version", "bundle", "features", "features-dict", "timeout"],
+    ids=["state-first", "json", "frame", "bundle-type", "version", "bundle", "features", "features-dict", "features-int",
+         "features-list", "protocol-string", "protocol-bool", "protocol-float", "frame-int", "bundle-empty", "token-int", "json-deep", "bundle-surrogate", "timeout"],
 )
 def test_bad_hellos(server, first, code):
     with raw(server) as ws:
@@ -217,15 +228,41 @@ def test_bad_hellos(server, first, code):
         expect_fatal(ws, code)
 
 
+def test_null_hello_fields_are_absent_ones(server):
+    with raw(server) as ws:
+        ws.send(P.encode_hello({"protocol": None, "bundle": None, "features": None, "frame": None, "token": None, "extra": [1]}))
+        welcome = P.decode_message(ws.recv(timeout=TIMEOUT))[0]
+        assert welcome.type == P.FrameType.WELCOME and welcome.data["frame"] == "world"
+
+
+def test_the_connection_level_session_id_is_reserved(server):
+    """Session 0xFFFFFFFF marks connection-level ERRORs, so a STATE or RESET for it is
+    rejected (BAD_SESSION, not fatal): its ERROR could not be told from a connection's."""
+    before = server.stats()["errors"].get("BAD_SESSION", 0)
+    with Client(server.url) as c:
+        c.send_raw(P.encode_state(P.NO_SESSION, 3, np.zeros(96)) + P.encode_reset(P.NO_SESSION) + P.encode_state(P.NO_SESSION - 1, 3, np.zeros(96)))
+        got = collect(c, 3)
+        errors = [x for x in got if isinstance(x, P.Error)]
+        assert [(e.code, e.step) for e in errors] == [(P.ErrorCode.BAD_SESSION, 3), (P.ErrorCode.BAD_SESSION, 0)]
+        assert not P.ErrorCode.BAD_SESSION.fatal
+        assert [(a.session, a.step) for a in got if isinstance(a, P.Action)] == [(P.NO_SESSION - 1, 3)]
+        assert isinstance(c.request(0, 0, np.zeros(96, np.float32)), P.Action)  # the connection goes on
+    stats = server.stats()
+    assert stats["errors"]["BAD_SESSION"] == before + 2
+
+
 def test_tokens(bundles):
     with ServerThread(bundles["thesis"], ServerOptions(port=0, token="s3cret")) as s:
         for token in (None, "wrong", ""):
             with pytest.raises(ServerError) as info:
                 Client(s.url, token=token)
             assert info.value.code == P.ErrorCode.UNAUTHORIZED
+        with raw(s) as ws:  # a lone surrogate (valid JSON, not encodable) is a wrong token, not an internal error
+            ws.send(P.header(P.FrameType.HELLO, 18) + b'{"token":"\\ud800"}')
+            expect_fatal(ws, P.ErrorCode.UNAUTHORIZED)
         with Client(s.url, token="s3cret") as c:
             assert isinstance(c.request(0, 0, np.zeros(96, np.float32)), P.Action)
-        assert s.stats()["errors"]["UNAUTHORIZED"] == 3
+        assert s.stats()["errors"]["UNAUTHORIZED"] == 4
 
 
 def test_session_limit_and_flood(bundles):
@@ -241,6 +278,39 @@ def test_session_limit_and_flood(bundles):
             codes = [x.code for x in got if isinstance(x, P.Error)]
             assert len(codes) == 12 and set(codes) == {P.ErrorCode.OVERLOADED}
             assert isinstance(c.request(1, 5, np.zeros(96, np.float32)), P.Action)  # still served
+
+
+def test_pending_bytes_bound_a_flood(bundles):
+    """``max_pending_bytes`` bounds the input windows waiting on a connection (3 rows x 96
+    float32 = 1 152 bytes each here), next to the count limit."""
+    with ServerThread(bundles["thesis"], ServerOptions(port=0, max_pending=1000, max_pending_bytes=5 * 1152)) as s:
+        with Client(s.url) as c:
+            c.send_states([(0, t, np.zeros(96)) for t in range(20)])
+            got = collect(c, 20)
+            codes = [x.code for x in got if isinstance(x, P.Error)]
+            assert len(codes) == 15 and set(codes) == {P.ErrorCode.OVERLOADED}
+            assert isinstance(c.request(0, 30, np.zeros(96, np.float32)), P.Action)
+
+
+def test_server_options_are_checked():
+    for bad in ({"min_batch": 0}, {"min_batch": 64, "max_batch": 32}, {"batch_budget_ms": 0.0}, {"max_outbox_bytes": 0}, {"max_queue": 0}):
+        with pytest.raises(ValueError):
+            ServerOptions(**bad)
+
+
+def test_batches_are_capped_by_the_latency_budget(bundles):
+    """With a budget far below one row's inference time the cap is ``min_batch``: bursts of 40
+    STATEs on two connections are served 4 rows at a time, every STATE answered."""
+    with ServerThread(bundles["thesis"], ServerOptions(port=0, batch_budget_ms=1e-6, min_batch=4)) as s:
+        with Client(s.url) as a, Client(s.url) as b:
+            a.send_states([(i, 0, np.zeros(96)) for i in range(40)])
+            b.send_states([(i, 0, np.zeros(96)) for i in range(40)])
+            for c in (a, b):
+                got = collect(c, 40)
+                assert sorted(x.session for x in got if isinstance(x, P.Action)) == list(range(40))
+            stats = s.stats()
+            assert stats["largest_batch"] == stats["row_cap"] == 4 and stats["batches"] >= 20
+            assert stats["pending"] == 0 and stats["pending_bytes"] == 0 and stats["inference_per_row_ms"] > 0
 
 
 def test_inference_failure_is_reported_not_fatal(bundles):
@@ -354,10 +424,12 @@ def test_health_and_stats_over_http(server):
     assert stats["latency_ms"]["p50"] is not None and stats["frames"] >= 1
 
 
-def test_a_client_that_stops_reading_is_disconnected_and_others_are_served(bundles):
-    """A client sends STATEs but never reads its ACTIONs: once its outbox is full the server
-    drops it (counted as a stalled disconnect), frees its sessions, and keeps serving others."""
-    with ServerThread(bundles["thesis"], ServerOptions(port=0, outbox=4, max_pending=100_000)) as s:
+@pytest.mark.parametrize("limit", [{"outbox": 4}, {"max_outbox_bytes": 64 << 10}], ids=["messages", "bytes"])
+def test_a_client_that_stops_reading_is_disconnected_and_others_are_served(bundles, limit):
+    """A client sends STATEs but never reads its ACTIONs: once its outbox is full (in messages
+    or in bytes) the server drops it (counted as a stalled disconnect, with the reply bytes
+    thrown away), frees its sessions, and keeps serving others."""
+    with ServerThread(bundles["thesis"], ServerOptions(port=0, max_pending=100_000, **({"outbox": 100_000} | limit))) as s:
         host, port = s.url.removeprefix("ws://").split(":")
         sock = socket.create_connection((host, int(port)))
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)  # fill up fast
@@ -380,4 +452,5 @@ def test_a_client_that_stops_reading_is_disconnected_and_others_are_served(bundl
             assert isinstance(healthy.request(7, 0, row), P.Action), "the other client is still served"
             stats = s.stats()
             assert stats["stalled_disconnects"] == 1 and stats["connections"] == 1 and stats["sessions"] == 1
+            assert stats["stalled_bytes"] > 0 and stats["outbox_bytes"] < (64 << 10)
         ws.close()

@@ -17,7 +17,7 @@ Payloads:
 - STATE (client → server): ``session u32, step u32, features f32[F]``.
 - ACTION (server → client): ``session u32, step u32, velocities f32[L]``.
 - ERROR (server → client): ``session u32, step u32, code u16, reserved u16, message utf-8``
-  (session ``0xFFFFFFFF`` for a connection-level error).
+  (session ``0xFFFFFFFF`` for a connection-level error; that id is reserved, never a session).
 - RESET (client → server): ``session u32``: forget the session's window and last step.
 
 This module only encodes and decodes; the server's semantics live in server.py.
@@ -38,7 +38,7 @@ HEADER = struct.Struct("<4sBBHI")
 HEADER_SIZE = HEADER.size  # 12
 IDS = struct.Struct("<II")
 ERROR_HEAD = struct.Struct("<IIHH")
-NO_SESSION = 0xFFFFFFFF
+NO_SESSION = 0xFFFFFFFF  # connection-level errors; a STATE or RESET with it is BAD_SESSION
 MAX_U32 = 0xFFFFFFFF
 
 #: Largest message the server reads (bytes); larger ones get ERROR TOO_LARGE and a close.
@@ -65,7 +65,7 @@ class ErrorCode(IntEnum):
     NON_FINITE = 6  # NaN or Inf in the features (frame rejected)
     TOO_LARGE = 7  # fatal: message larger than max_message_bytes
     NOT_READY = 8  # fatal: a STATE or RESET before HELLO
-    BAD_HELLO = 9  # fatal: HELLO not a JSON object, bad field, unsupported frame, or a second HELLO
+    BAD_HELLO = 9  # fatal: HELLO not a JSON object, a field of the wrong type, an unsupported frame, or a second HELLO
     UNAUTHORIZED = 10  # fatal: token missing or wrong
     BUNDLE_MISMATCH = 11  # fatal: the client expects another bundle
     FEATURES_MISMATCH = 12  # fatal: the client expects another feature set
@@ -74,6 +74,7 @@ class ErrorCode(IntEnum):
     TEXT_MESSAGE = 15  # fatal: a WebSocket text message (the protocol is binary)
     INTERNAL = 16  # inference failed (frame rejected)
     HELLO_TIMEOUT = 17  # fatal: no HELLO within the server's hello timeout
+    BAD_SESSION = 18  # a STATE or RESET for session 0xFFFFFFFF, the reserved id (frame rejected)
 
     @property
     def fatal(self) -> bool:
@@ -185,7 +186,9 @@ def encode_action(session: int, step: int, velocities) -> bytes:
 
 
 def encode_error(session: int, step: int, code: int, message: str = "") -> bytes:
-    text = message.encode("utf-8")[:1024]
+    """ERROR frame; the message is cut to 1 024 bytes (what cannot be UTF-8, a lone surrogate
+    echoed from a client's JSON, becomes ``?``)."""
+    text = message.encode("utf-8", "replace")[:1024]
     return header(FrameType.ERROR, ERROR_HEAD.size + len(text)) + ERROR_HEAD.pack(session, step, int(code), 0) + text
 
 
@@ -254,6 +257,8 @@ def decode_json(payload: bytes) -> dict:
         data = json.loads(payload.decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ProtocolError(ErrorCode.BAD_HELLO, f"not UTF-8 JSON ({exc})") from None
+    except RecursionError:
+        raise ProtocolError(ErrorCode.BAD_HELLO, "JSON nested too deeply") from None
     if not isinstance(data, dict):
         raise ProtocolError(ErrorCode.BAD_HELLO, "must be a JSON object")
     return data

@@ -1,32 +1,56 @@
 """The real-time inference server: many avatars (sessions) over many WebSocket connections,
-batched into one ONNX Runtime call per tick.
+batched into ONNX Runtime calls.
 
 - Each connection starts with HELLO → WELCOME; then messages of STATE frames (one or more
   per message). Every STATE goes into its session's window (the server keeps the last
   ``seq_length`` rows per session, edge-padded like training and the in-process controller)
-  and the window joins the pending batch.
-- A batcher task takes everything pending (all sessions, all connections: what arrived while
-  the previous inference ran, plus this loop turn), runs one ``predict`` in a thread pool
-  (the event loop never blocks on inference; AllForOne bundles fold the bones into the batch
-  inside the graph) and answers each STATE with an ACTION of the same session and step, one
-  message per connection per batch.
+  and the window joins its connection's queue of pending STATEs. A large message is read in
+  chunks of :data:`CHUNK_FRAMES` frames, giving the event loop back in between, so decoding
+  one client's burst does not hold up the others.
+- A batcher task assembles each batch round-robin over the connections with pending STATEs
+  (each gets an equal share; what one leaves unused goes to the others; the next batch starts
+  with the next connection) and caps it by a latency budget: ``batch_budget_ms`` divided by
+  the measured inference time per row (an exponential moving average), clamped to
+  [``min_batch``, ``max_batch``] rows. So one client's burst is served a share at a time and
+  cannot delay another client's step by more than about two budgets. Each batch is one
+  ``predict`` in a thread pool (the event loop never blocks on inference; AllForOne bundles
+  fold the bones into the batch inside the graph); each STATE is answered by an ACTION of the
+  same session and step, one message per connection per batch.
 - A STATE whose step is not newer than the last one accepted for its session is dropped
   (counted: ``dropped`` in /stats), as in the thesis.
 - Broken input gets an ERROR frame; fatal ones close the connection (see protocol.ErrorCode).
-  A client that does not read its replies (its outbox fills) is disconnected. Nothing a client
-  sends affects other sessions; sessions die with their connection.
+  Pending work is bounded per connection in STATEs and bytes (``max_pending``,
+  ``max_pending_bytes``: beyond them a STATE gets OVERLOADED). A client that does not read its
+  replies (its outbox passes ``outbox`` messages or ``max_outbox_bytes``) is disconnected
+  and counted (``stalled_disconnects``, ``stalled_bytes``). Nothing a client sends affects
+  other sessions; sessions die with their connection, and when a connection closes the
+  server hands freed heap memory back to the OS (glibc ``malloc_trim``; a no-op elsewhere).
 - ``GET /health`` and ``GET /stats`` are served on the same port (JSON).
+
+Options (:class:`ServerOptions`; defaults in brackets): ``host`` [127.0.0.1], ``port``
+[8770], ``token`` [none], ``threads`` ONNX Runtime intra-op threads [1], ``max_sessions``
+per connection [1024], ``max_pending`` unanswered STATEs per connection [4096],
+``max_pending_bytes`` their input windows per connection [16 MiB], ``max_message_bytes``
+[1 MiB], ``outbox`` reply messages queued per connection [1024], ``max_outbox_bytes`` reply
+bytes queued per connection [4 MiB], ``max_queue`` incoming messages buffered per connection
+by the WebSocket layer [4], ``hello_timeout`` s [10], ``ping_interval`` / ``ping_timeout`` s
+[20 / 20], ``batch_budget_ms`` inference time per batch, ms [5], ``min_batch`` / ``max_batch``
+rows per batch [16 / 8192].
 """
 
 from __future__ import annotations
 
 import asyncio
+import ctypes
+import ctypes.util
+import gc
 import hmac
 import json
 import logging
 import signal
 import time
 from collections import deque
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -48,18 +72,55 @@ log = logging.getLogger("actnet.serve")
 
 @dataclass
 class ServerOptions:
+    """Server settings (see the module docstring for what each bounds)."""
+
     host: str = "127.0.0.1"
     port: int = 8770
     token: str | None = None
     threads: int = 1  # ONNX Runtime intra-op threads
     max_sessions: int = 1024  # per connection
     max_pending: int = 4096  # unanswered STATEs per connection (more: OVERLOADED)
+    max_pending_bytes: int = 16 << 20  # bytes of their input windows per connection (more: OVERLOADED)
     max_message_bytes: int = P.MAX_MESSAGE_BYTES
     outbox: int = 1024  # reply messages queued per connection before it counts as stalled
-    hello_timeout: float = 10.0
-    ping_interval: float | None = 20.0
-    ping_timeout: float | None = 20.0
-    max_batch: int = 8192  # rows per ONNX call
+    max_outbox_bytes: int = 4 << 20  # reply bytes queued per connection before it counts as stalled
+    max_queue: int = 4  # incoming messages the WebSocket layer buffers per connection
+    hello_timeout: float = 10.0  # s
+    ping_interval: float | None = 20.0  # s
+    ping_timeout: float | None = 20.0  # s
+    batch_budget_ms: float = 5.0  # inference time per batch, ms (turned into a row cap)
+    min_batch: int = 16  # rows per batch, at least (when the budget allows fewer)
+    max_batch: int = 8192  # rows per ONNX call, at most
+
+    def __post_init__(self) -> None:
+        if not self.batch_budget_ms > 0:
+            raise ValueError(f"batch_budget_ms must be > 0, got {self.batch_budget_ms}")
+        if not 1 <= self.min_batch <= self.max_batch:
+            raise ValueError(f"need 1 <= min_batch <= max_batch, got {self.min_batch} and {self.max_batch}")
+        for name in ("max_pending", "max_pending_bytes", "outbox", "max_outbox_bytes", "max_queue"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+
+
+#: Frames of one message decoded before the connection gives the event loop back.
+CHUNK_FRAMES = 64
+#: Weight of the newest batch in the moving average of inference time per row.
+PER_ROW_EMA = 0.2
+#: Seconds after a connection closes before freed heap memory is handed back to the OS (its
+#: last batch and the WebSocket layer's buffers are released by then).
+TRIM_DELAY = 0.25
+
+
+def _malloc_trim() -> Callable[[], object]:
+    """glibc's ``malloc_trim(0)``, which gives freed heap memory back to the OS (glibc keeps
+    it otherwise); a no-op where the C library has none (musl, macOS, Windows)."""
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        trim = libc.malloc_trim
+    except (OSError, AttributeError, TypeError):
+        return lambda: None
+    trim.argtypes, trim.restype = [ctypes.c_size_t], ctypes.c_int
+    return lambda: trim(0)
 
 
 class _Session:
@@ -72,12 +133,20 @@ class _Session:
 
 
 class _Conn:
+    """One connection: its sessions, its queue of pending STATEs ``(session, step, window,
+    t_received)`` waiting for a batch, and its outbox of reply messages; ``pending`` and
+    ``pending_bytes`` count STATEs not yet answered (queued or in a running batch)."""
+
     def __init__(self, ws: ServerConnection, outbox: int) -> None:
         self.ws = ws
         self.sessions: dict[int, _Session] = {}
         self.converter: FrameConverter | None = None
+        self.queue: deque = deque()
+        self.scheduled = False  # in the server's round-robin of connections with queued STATEs
         self.pending = 0
+        self.pending_bytes = 0
         self.outbox: asyncio.Queue = asyncio.Queue(maxsize=outbox)
+        self.outbox_bytes = 0  # queued, or handed to the WebSocket layer and not yet written
         self.closed = False
 
 
@@ -92,6 +161,8 @@ class Stats:
         self.batches = 0
         self.batch_rows = 0
         self.stalled = 0
+        self.stalled_bytes = 0  # reply bytes thrown away with stalled clients
+        self.largest_batch = 0
         self.latency = deque(maxlen=20000)  # s, receive → reply queued
         self.inference = deque(maxlen=5000)  # s per ONNX call
 
@@ -116,16 +187,34 @@ class InferenceServer:
         self.spec = self.bundle.spec
         self.width = self.spec.num_features
         self.seq = self.bundle.seq_length
+        self.window_bytes = self.seq * self.width * 4  # one pending STATE's input window
         self.sha256 = self.bundle.meta["sha256"]["onnx"]
         self.stats = Stats()
         self.conns: set[_Conn] = set()
-        self._pending: list = []
+        self._ready: deque[_Conn] = deque()  # connections with queued STATEs, next to serve first
         self._wake: asyncio.Event | None = None
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="actnet-infer")
         self._server = None
         self._batcher: asyncio.Task | None = None
+        self._trim = _malloc_trim()
+        self._trim_at: asyncio.TimerHandle | None = None
         self.port: int | None = None
-        self.runner.predict(np.zeros((1, self.seq, self.width), np.float32))  # warm up
+        self._per_row = self._measure_per_row()  # s, moving average of inference time per row
+
+    def _measure_per_row(self) -> float:
+        """Inference time per row (s) of one ``min_batch``-row call after a warm-up call: the
+        first value of the moving average."""
+        x = np.zeros((self.options.min_batch, self.seq, self.width), np.float32)
+        self.runner.predict(x[:1])  # warm up
+        t0 = time.perf_counter()
+        self.runner.predict(x)
+        return max(time.perf_counter() - t0, 1e-9) / len(x)
+
+    def row_cap(self) -> int:
+        """Rows the next batch may take: ``batch_budget_ms`` over the measured inference time
+        per row, clamped to [``min_batch``, ``max_batch``]."""
+        o = self.options
+        return max(o.min_batch, min(o.max_batch, int(o.batch_budget_ms * 1e-3 / self._per_row)))
 
     # -- lifecycle ------------------------------------------------------------------------------
 
@@ -135,7 +224,7 @@ class InferenceServer:
         self._batcher = asyncio.create_task(self._batch_loop())
         self._server = await serve(
             self._handle, o.host, o.port, process_request=self._http, compression=None,
-            max_size=4 * o.max_message_bytes, max_queue=64, ping_interval=o.ping_interval,
+            max_size=4 * o.max_message_bytes, max_queue=o.max_queue, ping_interval=o.ping_interval,
             ping_timeout=o.ping_timeout, close_timeout=2, logger=log,
         )  # fmt: skip
         self.port = self._server.sockets[0].getsockname()[1]
@@ -151,6 +240,8 @@ class InferenceServer:
                 await self._batcher
             except asyncio.CancelledError:
                 pass
+        if self._trim_at is not None:
+            self._trim_at.cancel()
         self._pool.shutdown(wait=True)
 
     def welcome(self, frame: str) -> dict:
@@ -198,8 +289,15 @@ class InferenceServer:
             "errors": dict(s.errors),
             "errors_total": sum(s.errors.values()),
             "stalled_disconnects": s.stalled,
+            "stalled_bytes": s.stalled_bytes,
+            "pending": sum(c.pending for c in self.conns),
+            "pending_bytes": sum(c.pending_bytes for c in self.conns),
+            "outbox_bytes": sum(c.outbox_bytes for c in self.conns),
             "batches": s.batches,
             "mean_batch": round(s.batch_rows / s.batches, 3) if s.batches else None,
+            "largest_batch": s.largest_batch,
+            "row_cap": self.row_cap(),
+            "inference_per_row_ms": round(self._per_row * 1e3, 5),
             "latency_ms": _pct(list(s.latency)),
             "inference_ms": _pct(list(s.inference)),
         }
@@ -216,9 +314,9 @@ class InferenceServer:
                 first = await asyncio.wait_for(ws.recv(), self.options.hello_timeout)
             except asyncio.TimeoutError:
                 raise P.ProtocolError(P.ErrorCode.HELLO_TIMEOUT, f"no HELLO within {self.options.hello_timeout:g} s") from None
-            self._hello(conn, first)
+            await self._frames(conn, self._hello(conn, first), time.perf_counter())
             async for message in ws:
-                self._on_message(conn, message)
+                await self._on_message(conn, message)
         except P.ProtocolError as exc:
             await self._fatal(conn, exc)
         except ConnectionClosed:
@@ -227,43 +325,80 @@ class InferenceServer:
             log.exception("connection handler failed")
             await self._fatal(conn, P.ProtocolError(P.ErrorCode.INTERNAL, "internal error"))
         finally:
-            conn.closed = True
-            self.conns.discard(conn)
-            conn.sessions.clear()
+            self._release(conn)
             writer.cancel()
 
+    def _release(self, conn: _Conn) -> None:
+        """Forget a connection that closed or was dropped (idempotent): its sessions, queued
+        STATEs and queued replies; then schedule handing freed heap memory back to the OS."""
+        conn.closed = True
+        self.conns.discard(conn)
+        conn.sessions.clear()
+        if conn.scheduled:
+            self._ready.remove(conn)
+            conn.scheduled = False
+        conn.queue.clear()
+        while not conn.outbox.empty():
+            conn.outbox.get_nowait()
+        if self._trim_at is None:
+            self._trim_at = asyncio.get_running_loop().call_later(TRIM_DELAY, self._trim_now)
+
+    def _trim_now(self) -> None:
+        self._trim_at = None
+        self._trim()
+
     async def _fatal(self, conn: _Conn, exc: P.ProtocolError) -> None:
+        """Send the ERROR of a fatal error and close. Messages still arriving are read and
+        discarded meanwhile: the WebSocket layer stops reading once ``max_queue`` messages
+        wait, and would then miss the client's close frame (a close_timeout wait)."""
         self.stats.error(exc.code)
         close = {P.ErrorCode.TOO_LARGE: P.CLOSE_TOO_BIG, P.ErrorCode.UNAUTHORIZED: P.CLOSE_POLICY}.get(exc.code, P.CLOSE_PROTOCOL)
+        discard = asyncio.create_task(_discard_incoming(conn.ws))
         try:
             await asyncio.wait_for(conn.ws.send(P.encode_error(exc.session, exc.step, exc.code, exc.message)), 1.0)
             await asyncio.wait_for(conn.ws.close(close, exc.code.name), 3.0)
         except (ConnectionClosed, asyncio.TimeoutError, OSError):
             pass
+        finally:
+            discard.cancel()
 
     async def _writer(self, conn: _Conn) -> None:
         try:
             while True:
                 msg = await conn.outbox.get()
                 await conn.ws.send(msg)
+                conn.outbox_bytes -= len(msg)
         except (ConnectionClosed, OSError):
             pass
 
     def _send(self, conn: _Conn, message: bytes) -> None:
+        """Queue a reply message. A client whose outbox is full (``outbox`` messages, or
+        ``max_outbox_bytes`` with something already queued) does not read: drop it."""
         if conn.closed:
             return
-        try:
-            conn.outbox.put_nowait(message)
-        except asyncio.QueueFull:  # the client does not read: drop it, protect everyone else
-            conn.closed = True
-            self.stats.stalled += 1
-            conn.ws.transport.abort() if conn.ws.transport else None
+        over = conn.outbox_bytes > 0 and conn.outbox_bytes + len(message) > self.options.max_outbox_bytes
+        if over or conn.outbox.full():
+            self._drop_stalled(conn, len(message))
+            return
+        conn.outbox.put_nowait(message)
+        conn.outbox_bytes += len(message)
 
-    def _reject(self, conn: _Conn, exc: P.ProtocolError) -> None:
+    def _drop_stalled(self, conn: _Conn, unsent: int) -> None:
+        """Disconnect a client that does not read (protect everyone else); count it and the
+        ``unsent`` + queued reply bytes thrown away."""
+        self.stats.stalled += 1
+        self.stats.stalled_bytes += conn.outbox_bytes + unsent
+        if conn.ws.transport is not None:
+            conn.ws.transport.abort()
+        self._release(conn)
+
+    def _rejection(self, exc: P.ProtocolError) -> bytes:
+        """The ERROR frame of a rejected (non-fatal) frame, counted."""
         self.stats.error(exc.code)
-        self._send(conn, P.encode_error(exc.session, exc.step, exc.code, exc.message))
+        return P.encode_error(exc.session, exc.step, exc.code, exc.message)
 
-    def _hello(self, conn: _Conn, message) -> None:
+    def _hello(self, conn: _Conn, message) -> list[P.Frame]:
+        """Check the first message's HELLO and answer WELCOME; returns the frames after it."""
         if isinstance(message, str):
             raise P.ProtocolError(P.ErrorCode.TEXT_MESSAGE, "text messages are not part of the protocol; send binary")
         if len(message) > self.options.max_message_bytes:
@@ -273,88 +408,119 @@ class InferenceServer:
             if frames[0].type in (P.FrameType.STATE, P.FrameType.RESET):
                 raise P.ProtocolError(P.ErrorCode.NOT_READY, "send HELLO first")
             raise P.ProtocolError(P.ErrorCode.UNKNOWN_TYPE, f"frame type {frames[0].type} is not a client frame")
-        hello = P.decode_json(frames[0].payload)
-        version = hello.get("protocol", P.VERSION)
-        if version != P.VERSION or isinstance(version, bool):
-            raise P.ProtocolError(P.ErrorCode.BAD_VERSION, f"protocol {version!r} not supported (this server speaks {P.VERSION})")
-        token = self.options.token
-        if token is not None:
-            got = hello.get("token")
-            if not isinstance(got, str) or not hmac.compare_digest(got.encode(), token.encode()):
-                raise P.ProtocolError(P.ErrorCode.UNAUTHORIZED, "token missing" if got is None else "token wrong")
-        frame = hello.get("frame", "world")
-        if frame not in FRAMES:
-            raise P.ProtocolError(P.ErrorCode.BAD_HELLO, f"frame must be one of {list(FRAMES)}, got {frame!r}")
-        want = hello.get("bundle")
-        if want is not None:
-            if not isinstance(want, str) or not want:
-                raise P.ProtocolError(P.ErrorCode.BAD_HELLO, "bundle must be a string: a sha256 (or its first 8+ hex digits) or a bundle name")
-            ok = want == self.bundle.path.name or (len(want) >= 8 and self.sha256.startswith(want.lower()))
-            if not ok:
-                raise P.ProtocolError(P.ErrorCode.BUNDLE_MISMATCH, f"this server runs bundle {self.bundle.path.name} ({self.sha256[:12]}), not {want}")
-        feats = hello.get("features")
-        if feats is not None:
-            mine = self.spec.to_dict()
-            if isinstance(feats, str):
-                match = feats == self.spec.name
-            elif isinstance(feats, dict):
-                match = all(mine.get(k) == v for k, v in feats.items())
-            else:
-                match = False
-            if not match:
-                raise P.ProtocolError(P.ErrorCode.FEATURES_MISMATCH, f"this bundle reads {mine}, not {feats}")
+        frame = self._check_hello(P.decode_json(frames[0].payload))
         conn.converter = FrameConverter(self.spec, frame)
         self._send(conn, P.encode_welcome(self.welcome(frame)))
-        if len(frames) > 1:
-            self._frames(conn, frames[1:], time.perf_counter())
+        return frames[1:]
 
-    def _on_message(self, conn: _Conn, message) -> None:
+    def _check_hello(self, hello: dict) -> str:
+        """Check a HELLO's fields (a field of the wrong type: BAD_HELLO; a well-formed one that
+        this server cannot honour: its own code); returns the session frame."""
+        version = _hello_field(hello, "protocol", int, "an integer")
+        if version is not None and version != P.VERSION:
+            raise P.ProtocolError(P.ErrorCode.BAD_VERSION, f"protocol {version!r} not supported (this server speaks {P.VERSION})")
+        got = _hello_field(hello, "token", str, "a string")
+        token = self.options.token
+        if token is not None and (got is None or not hmac.compare_digest(got.encode("utf-8", "surrogatepass"), token.encode("utf-8", "surrogatepass"))):
+            raise P.ProtocolError(P.ErrorCode.UNAUTHORIZED, "token missing" if got is None else "token wrong")
+        frame = _hello_field(hello, "frame", str, f"one of {list(FRAMES)}")
+        if frame is not None and frame not in FRAMES:
+            raise P.ProtocolError(P.ErrorCode.BAD_HELLO, f"frame must be one of {list(FRAMES)}, got {frame!r:.80}")
+        want = _hello_field(hello, "bundle", str, "a string: a sha256 (or its first 8+ hex digits) or a bundle name")
+        if want == "":
+            raise P.ProtocolError(P.ErrorCode.BAD_HELLO, "bundle must be a sha256 (or its first 8+ hex digits) or a bundle name, got ''")
+        if want is not None and not (want == self.bundle.path.name or (len(want) >= 8 and self.sha256.startswith(want.lower()))):
+            raise P.ProtocolError(P.ErrorCode.BUNDLE_MISMATCH, f"this server runs bundle {self.bundle.path.name} ({self.sha256[:12]}), not {want!r:.80}")
+        feats = _hello_field(hello, "features", (str, dict), "a feature-set name (string) or a feature-spec object")
+        if feats is not None and not self._features_match(feats):
+            raise P.ProtocolError(P.ErrorCode.FEATURES_MISMATCH, f"this bundle reads {self.spec.to_dict()}, not {feats!r:.200}")
+        return frame or "world"
+
+    def _features_match(self, feats: str | dict) -> bool:
+        """A feature-set name, or a partial feature spec: every field given is the bundle's."""
+        if isinstance(feats, str):
+            return feats == self.spec.name
+        mine = self.spec.to_dict()
+        return all(mine.get(k) == v for k, v in feats.items())
+
+    async def _on_message(self, conn: _Conn, message) -> None:
         now = time.perf_counter()
         if isinstance(message, str):
             raise P.ProtocolError(P.ErrorCode.TEXT_MESSAGE, "text messages are not part of the protocol; send binary")
         if len(message) > self.options.max_message_bytes:
             raise P.ProtocolError(P.ErrorCode.TOO_LARGE, f"message of {len(message)} bytes, limit {self.options.max_message_bytes}")
-        self._frames(conn, P.split_frames(message), now)
+        await self._frames(conn, P.split_frames(message), now)
 
-    def _frames(self, conn: _Conn, frames: list[P.Frame], now: float) -> None:
+    async def _frames(self, conn: _Conn, frames: list[P.Frame], now: float) -> None:
+        """Handle a message's frames in order, :data:`CHUNK_FRAMES` at a time, giving the event
+        loop back between chunks (other connections and the batcher run meanwhile)."""
+        for start in range(0, len(frames), CHUNK_FRAMES):
+            if start:
+                await asyncio.sleep(0)
+            if conn.closed:  # dropped meanwhile
+                return
+            self._chunk(conn, frames[start : start + CHUNK_FRAMES], now)
+
+    def _chunk(self, conn: _Conn, frames: list[P.Frame], now: float) -> None:
+        """Handle frames; the ERRORs of rejected ones go out in one message."""
+        errors: list[bytes] = []
         queued = False
-        for f in frames:
-            if f.type == P.FrameType.STATE:
-                self.stats.frames += 1
-                try:
-                    queued |= self._state(conn, f.payload, now)
-                except P.ProtocolError as exc:
-                    self._reject(conn, exc)
-            elif f.type == P.FrameType.RESET:
-                try:
-                    conn.sessions.pop(P.decode_reset(f.payload), None)
-                except P.ProtocolError as exc:
-                    self._reject(conn, exc)
-            elif f.type == P.FrameType.HELLO:
-                raise P.ProtocolError(P.ErrorCode.BAD_HELLO, "HELLO sent twice")
-            else:
-                raise P.ProtocolError(P.ErrorCode.UNKNOWN_TYPE, f"frame type {f.type} is not a client frame")
-        if queued:
-            self._wake.set()
+        try:
+            for f in frames:
+                if f.type == P.FrameType.STATE:
+                    self.stats.frames += 1
+                    try:
+                        queued |= self._state(conn, f.payload, now)
+                    except P.ProtocolError as exc:
+                        errors.append(self._rejection(exc))
+                elif f.type == P.FrameType.RESET:
+                    try:
+                        self._reset(conn, f.payload)
+                    except P.ProtocolError as exc:
+                        errors.append(self._rejection(exc))
+                elif f.type == P.FrameType.HELLO:
+                    raise P.ProtocolError(P.ErrorCode.BAD_HELLO, "HELLO sent twice")
+                else:
+                    raise P.ProtocolError(P.ErrorCode.UNKNOWN_TYPE, f"frame type {f.type} is not a client frame")
+        finally:
+            if errors:
+                self._send(conn, b"".join(errors))
+            if queued:
+                self._wake.set()
+
+    def _reset(self, conn: _Conn, payload: bytes) -> None:
+        sid = P.decode_reset(payload)
+        if sid == P.NO_SESSION:
+            raise P.ProtocolError(P.ErrorCode.BAD_SESSION, f"session {P.NO_SESSION:#x} is reserved (connection-level errors)", sid)
+        conn.sessions.pop(sid, None)
 
     def _state(self, conn: _Conn, payload: bytes, now: float) -> bool:
+        """Take one STATE into its session's window and its connection's queue; False if it
+        was stale (dropped). Raises the ProtocolError of a rejected frame."""
+        o = self.options
         sid, step, row = P.decode_vector(payload, self.width)
+        if sid == P.NO_SESSION:
+            raise P.ProtocolError(P.ErrorCode.BAD_SESSION, f"session {P.NO_SESSION:#x} is reserved (connection-level errors)", sid, step)
         if not np.isfinite(row).all():
             raise P.ProtocolError(P.ErrorCode.NON_FINITE, "NaN or Inf in the features", sid, step)
         sess = conn.sessions.get(sid)
         if sess is None:
-            if len(conn.sessions) >= self.options.max_sessions:
-                raise P.ProtocolError(P.ErrorCode.SESSION_LIMIT, f"at most {self.options.max_sessions} sessions per connection", sid, step)
+            if len(conn.sessions) >= o.max_sessions:
+                raise P.ProtocolError(P.ErrorCode.SESSION_LIMIT, f"at most {o.max_sessions} sessions per connection", sid, step)
             sess = conn.sessions[sid] = _Session(sid, self.seq, self.width)
         if step <= sess.last_step:
             self.stats.dropped += 1
             return False
-        if conn.pending >= self.options.max_pending:
-            raise P.ProtocolError(P.ErrorCode.OVERLOADED, f"more than {self.options.max_pending} unanswered STATEs on this connection", sid, step)
+        if conn.pending >= o.max_pending or conn.pending_bytes + self.window_bytes > o.max_pending_bytes:
+            raise P.ProtocolError(P.ErrorCode.OVERLOADED, f"more than {o.max_pending} unanswered STATEs or {o.max_pending_bytes} bytes of their windows on this connection", sid, step)
         sess.last_step = step
-        window = sess.history.push(conn.converter.features_in(row))
+        window = sess.history.push(conn.converter.features_in(row)).copy()
+        conn.queue.append((sid, step, window, now))
         conn.pending += 1
-        self._pending.append((conn, sid, step, window.copy(), now))
+        conn.pending_bytes += self.window_bytes
+        if not conn.scheduled:
+            conn.scheduled = True
+            self._ready.append(conn)
         return True
 
     # -- batching --------------------------------------------------------------------------------
@@ -365,17 +531,36 @@ class InferenceServer:
             await self._wake.wait()
             self._wake.clear()
             await asyncio.sleep(0)  # let frames that arrived in this loop turn join the batch
-            while self._pending:
-                batch = self._pending[: self.options.max_batch]
-                del self._pending[: len(batch)]
-                live = [b for b in batch if not b[0].closed]  # a client that left costs no inference
-                for b in batch:
-                    if b[0].closed:
-                        b[0].pending -= 1
-                if live:
-                    await self._run_batch(loop, live)
+            while self._ready:
+                cap = self.row_cap()
+                batch = self._take_batch(cap)
+                await self._run_batch(loop, batch, full=len(batch) == cap)
 
-    async def _run_batch(self, loop, batch: list) -> None:
+    def _take_batch(self, cap: int) -> list:
+        """Up to ``cap`` queued STATEs ``(conn, session, step, window, t_received)``,
+        round-robin over the connections that have some: each gets an equal share of what is
+        left, what one cannot use goes to the others; a connection still holding STATEs goes to
+        the back, so the next batch starts with the next one."""
+        batch: list = []
+        while self._ready and len(batch) < cap:
+            share = max(1, (cap - len(batch)) // len(self._ready))
+            for _ in range(len(self._ready)):
+                conn = self._ready.popleft()
+                for _ in range(min(share, len(conn.queue), cap - len(batch))):
+                    batch.append((conn, *conn.queue.popleft()))
+                if conn.queue:
+                    self._ready.append(conn)
+                else:
+                    conn.scheduled = False
+                if len(batch) >= cap:
+                    break
+        return batch
+
+    async def _run_batch(self, loop, batch: list, full: bool) -> None:
+        """Infer a batch and answer it. Only a ``full`` batch (as many rows as the cap allowed)
+        updates the moving average of inference time per row, so the cap converges to the rows
+        that fit the budget, the fixed cost per call included; a lone client's small batches
+        carry more of that fixed cost per row and would shrink the cap for the next burst."""
         x = np.stack([b[3] for b in batch])
         t0 = time.perf_counter()
         try:
@@ -383,13 +568,18 @@ class InferenceServer:
             failed = None
         except Exception as exc:  # noqa: BLE001 - reported to the clients
             y, failed = None, str(exc)[:200]
-        self.stats.inference.append(time.perf_counter() - t0)
+        elapsed = time.perf_counter() - t0
+        if full and failed is None:
+            self._per_row += PER_ROW_EMA * (elapsed / len(batch) - self._per_row)
+        self.stats.inference.append(elapsed)
         self.stats.batches += 1
         self.stats.batch_rows += len(batch)
+        self.stats.largest_batch = max(self.stats.largest_batch, len(batch))
         out: dict[_Conn, list[bytes]] = {}
         done = time.perf_counter()
         for i, (conn, sid, step, _, t_recv) in enumerate(batch):
             conn.pending -= 1
+            conn.pending_bytes -= self.window_bytes
             if conn.closed:
                 continue
             if failed is not None:
@@ -404,9 +594,34 @@ class InferenceServer:
             self._send(conn, b"".join(frames))
 
 
+async def _discard_incoming(ws: ServerConnection) -> None:
+    """Read and drop messages until the connection closes."""
+    try:
+        async for _ in ws:
+            pass
+    except ConnectionClosed:
+        pass
+
+
+def _hello_field(hello: dict, name: str, types, what: str):
+    """HELLO field ``name``, or None when absent or null; BAD_HELLO when of another type
+    (a JSON ``true`` is not an integer)."""
+    value = hello.get(name)
+    if value is not None and (isinstance(value, bool) or not isinstance(value, types)):
+        raise P.ProtocolError(P.ErrorCode.BAD_HELLO, f"{name} must be {what}, got {value!r:.80}")
+    return value
+
+
 async def serve_forever(bundle: str | Path, options: ServerOptions, ready=None) -> None:
-    """Run until SIGINT or SIGTERM, then close every connection and return."""
+    """Run until SIGINT or SIGTERM, then close every connection and return.
+
+    The objects alive once the server has started (the bundle, ONNX Runtime, numpy, torch:
+    ~200 000) are frozen out of the cyclic garbage collector (``gc.freeze``): a full
+    collection would scan them all, ~170 ms with the event loop stopped, and the churn of a
+    burst triggers such collections."""
     server = await InferenceServer(bundle, options).start()
+    gc.collect()
+    gc.freeze()
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
