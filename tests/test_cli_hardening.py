@@ -100,7 +100,7 @@ def test_a_diverged_run_fails_in_table_and_exit_status(tmp_path):
     bad.write_text("\n".join(lines) + "\n")
     proc = actnet("simulate", bad, "--seconds", "2")
     assert proc.returncode == 1 and "DIVERGED at" in proc.stdout
-    assert "1 of 1 runs diverged" in proc.stderr and "Traceback" not in proc.stderr
+    one_error_line(proc, "1 of 1 runs diverged", code=1)  # MuJoCo's own warning stays quiet
     row = json.loads(actnet("simulate", bad, "--seconds", "2", "--json").stdout)
     assert row["diverged"] and row["diverged_at_s"] is not None
 
@@ -125,8 +125,7 @@ def test_damaged_empty_and_mismatched_datasets_name_the_file(dataset, tmp_path):
     raw = dataset.read_bytes()
     damaged = tmp_path / "damaged.parquet"
     damaged.write_bytes(raw[:64] + bytes(len(raw) // 2) + raw[64 + len(raw) // 2 :])  # footer intact, pages not
-    line = one_error_line(actnet("data", "stats", damaged), "damaged.parquet", "damaged")
-    assert "\n" not in line
+    one_error_line(actnet("data", "stats", damaged), "damaged.parquet", "damaged")
     empty = rewrite(dataset, tmp_path / "empty.parquet", lambda t: t.slice(0, 0))
     one_error_line(actnet("data", "stats", empty), "empty.parquet: the dataset has no rows")
     short = rewrite(dataset, tmp_path / "short.parquet", lambda t: t.slice(0, 10))
@@ -270,23 +269,23 @@ def test_units_help_and_evaluate_ratio_at_latency_zero():
 
 
 # ---------------------------------------------------------------- fuzz over numeric options
-FUZZED = ("simulate", "record", "train", "evaluate", "serve", "view", "dagger", "unroll", "demo", "ubii", "data import-csv")
 VALID_ARGS = {
     "simulate": ["walk"], "record": ["walk", "--out", "x.parquet"], "train": ["c.toml", "--data", "d.parquet", "--out", "o"],
     "evaluate": ["walk"], "serve": [], "view": ["x.rollout"], "dagger": ["c.toml", "walk", "--data", "d.parquet", "--out", "o"],
     "unroll": ["pretrained", "walk", "--out", "o"], "demo": [], "ubii": [], "data import-csv": ["x.csv", "y.csv", "--out", "o.parquet"],
+    "export-mjcf": ["out.xml"],
 }  # fmt: skip
 BAD = {float: ["abc", "nan", "inf", "-inf", "1e999", "-1e30"], int: ["abc", "1.5", "nan", "-10000000000"]}
 
 
-def _commands():
-    """(name, callback, click command) of every fuzzed sub-command."""
-    group = typer.main.get_command(app)
-    for name in FUZZED:
-        cmd = group
-        for part in name.split():
-            cmd = cmd.commands[part]
-        yield name, cmd
+def _commands(group=None, prefix: str = ""):
+    """(name, click command) of every sub-command, nested groups included."""
+    group = group or typer.main.get_command(app)
+    for name, cmd in group.commands.items():
+        if hasattr(cmd, "commands"):
+            yield from _commands(cmd, f"{prefix}{name} ")
+        else:
+            yield f"{prefix}{name}", cmd
 
 
 def _numeric_options():
@@ -305,8 +304,10 @@ def _numeric_options():
 NUMERIC = _numeric_options()
 
 
-def test_every_command_has_numeric_options_to_fuzz():
-    assert {c for c, _, _ in NUMERIC} == set(FUZZED)
+def test_every_command_with_numeric_options_is_fuzzed():
+    """A new command's numeric options are fuzzed as soon as it has valid arguments here."""
+    assert {c for c, _, _ in NUMERIC} <= set(VALID_ARGS), "give the new command valid arguments in VALID_ARGS"
+    assert {"simulate", "record", "train", "evaluate", "serve", "view"} <= {c for c, _, _ in NUMERIC}
     assert len(NUMERIC) > 40
 
 

@@ -146,6 +146,19 @@ def test_pd_tracks_with_assist_and_falls_without():
     assert free["fell"] and free["first_fall_s"] > 0 and free["assist_ratio"] == 0.0 and free["assist_impulse_ns"] == 0.0
 
 
+def test_a_limited_assist_helps_and_a_broken_clip_is_refused(tmp_path):
+    body, ref = reference_of("walk")
+    runs = {label: summarize_jointed(run_jointed(body, ref, InverseDynamicsController(free_root=label == "off"), assist=Assist.parse(label))) for label in ("off", "1")}
+    assert runs["off"]["fell"]
+    assert not runs["1"]["fell"] and runs["1"]["mpjpe_m"] < 0.01  # one body weight of help keeps it up
+    clip = load_clip("walk").first_seconds(1.0)
+    root = clip.root_positions.copy()
+    root[10] += [0.0, 0.0, 5.0]  # one frame of the Hips 5 m up: a broken file
+    broken = MotionClip("broken", clip.fps, root, clip.rotations, clip.rig)
+    with pytest.raises(ValueError, match="broken: the Hips move"):
+        joint_reference(broken, build_jointed(clip.rig))
+
+
 def test_a_limited_assist_is_clipped_to_its_force():
     body, ref = reference_of("squat", seconds=2.0)
     traj = run_jointed(body, ref, InverseDynamicsController(), assist=Assist(0.3))

@@ -136,7 +136,8 @@ def simulate(
         from .cli_jointed import refuse_free_body_options, simulate_jointed
 
         refuse_free_body_options(gain=gain != 1.0, gravity=gravity, self_collision=self_collision, keep_root_motion=keep_root_motion,
-                                 save_commands=save_commands is not None, view=view, deadline_ms=deadline_ms is not None)  # fmt: skip
+                                 save_commands=save_commands is not None, view=view, no_browser=no_browser, deadline_ms=deadline_ms is not None,
+                                 servo_stiffness=servo_stiffness != DEFAULT_SERVO_STIFFNESS, break_threshold=break_threshold != 0.05)  # fmt: skip
         try:
             loaded = load_clips(clip_specs, bvh)
             runs = [c.first_seconds(seconds) if seconds else c for c in loaded]

@@ -9,6 +9,7 @@ traceback: :class:`ActnetGroup` turns command-line errors into that line, and co
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 import sys
@@ -18,6 +19,11 @@ import typer
 from rich.console import Console
 from rich.text import Text
 from typer.core import TyperGroup
+
+# MuJoCo's own warnings (actnet.mujoco's log) stay quiet on the command line: a run that went
+# unstable is detected from MuJoCo's warning counters and reported as one line of ours.
+logging.getLogger("actnet.mujoco").addHandler(logging.NullHandler())
+logging.getLogger("actnet.mujoco").propagate = False
 
 _LITERAL = dict(markup=False, emoji=False, soft_wrap=True)
 #: Messages and progress go to stderr.
@@ -100,11 +106,13 @@ def cell(fmt: str, value: object) -> str:
 
 
 def run_status(summary: dict) -> str:
-    """A run's outcome for a table: ``no`` (held together), ``at T s`` (the first joint gap
-    above the threshold) or ``DIVERGED at T s`` (the physics went unstable: a failed run)."""
+    """A run's outcome for a table: ``no`` (held together, or stayed up), ``at T s`` (the free
+    body's first joint gap above the threshold, the jointed body's fall) or ``DIVERGED at T
+    s`` (the physics went unstable: a failed run)."""
     if summary.get("diverged"):
         return f"DIVERGED at {summary['diverged_at_s']:.2f} s"
-    return "no" if summary["first_break_s"] is None else f"at {summary['first_break_s']:.2f} s"
+    first = summary["first_fall_s"] if summary.get("body") == "jointed" else summary["first_break_s"]
+    return "no" if first is None else f"at {first:.2f} s"
 
 
 def report_divergence(summaries: list[dict]) -> int:

@@ -41,6 +41,9 @@ def evaluate_command(
     from .sim.scene import SceneOptions
 
     if body == "jointed":
+        from .cli_jointed import refuse_free_body_options
+
+        refuse_free_body_options(report=report is not None, sequence_minutes=sequence_minutes is not None, no_predict=not predict, servo_stiffness=servo_stiffness != DEFAULT_SERVO_STIFFNESS)
         dome_seed = warn_unused_seed(seed, dome)
         _evaluate_jointed(args, mirror, seconds, latency_steps, as_json, dome_seed if dome else None)
     if body != "free":

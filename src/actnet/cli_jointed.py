@@ -9,7 +9,7 @@ from typing import Annotated, Optional
 import typer
 from rich.table import Table
 
-from .cli_common import UNITS_HELP, USER_ERRORS, cell, fail, out, report_divergence
+from .cli_common import UNITS_HELP, USER_ERRORS, cell, fail, out, report_divergence, run_status
 
 #: Controllers of the jointed body (``--controller``).
 JOINTED_CONTROLLERS = ("inverse-dynamics", "pd")
@@ -21,7 +21,7 @@ def jointed_controller(spec: str, assist):
     from .control.jointed import InverseDynamicsController, StablePDController
 
     if spec == "inverse-dynamics":
-        return InverseDynamicsController(free_root=assist.limit is not None)
+        return InverseDynamicsController(free_root=assist.limit == 0)
     if spec == "pd":
         return StablePDController(root=assist.limit != 0)
     raise typer.BadParameter(f"{spec!r} does not drive the jointed body: use {' or '.join(JOINTED_CONTROLLERS)}", param_hint="'--controller'")
@@ -100,7 +100,7 @@ def jointed_table(summaries: list[dict], title: str = "jointed body: tracking un
     cols = [
         ("clip", lambda s: s["clip"]), ("controller", lambda s: s["controller"]), ("assist", lambda s: s["assist"]),
         ("s", lambda s: f"{s['seconds']:.1f}"), ("mpjpe mm", lambda s: cell("{:.3f}", _mm(s["mpjpe_m"]))),
-        ("local mm", lambda s: cell("{:.3f}", _mm(s["mpjpe_local_m"]))), ("fell", _fall),
+        ("local mm", lambda s: cell("{:.3f}", _mm(s["mpjpe_local_m"]))), ("fell", run_status),
         ("assist ratio", lambda s: cell("{:.3f}", s["assist_ratio"])), ("torque sat", lambda s: f"{s['torque_saturation']:.3f}"),
         ("foot skate m/s", lambda s: cell("{:.3f}", s["foot_skate_m_s"])), ("steps/s", lambda s: f"{s['steps_per_second']:,.0f}"),
     ]  # fmt: skip
@@ -113,12 +113,6 @@ def jointed_table(summaries: list[dict], title: str = "jointed body: tracking un
 
 def _mm(metres: float | None) -> float | None:
     return None if metres is None else metres * 1e3
-
-
-def _fall(summary: dict) -> str:
-    if summary.get("diverged"):
-        return f"DIVERGED at {summary['diverged_at_s']:.2f} s"
-    return "no" if not summary["fell"] else f"at {summary['first_fall_s']:.2f} s"
 
 
 def export_mjcf_command(

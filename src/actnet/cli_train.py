@@ -37,10 +37,14 @@ def train_command(
         cfg.threads = threads
     trials = cfg.trials()
     bar = _bar(trials) if progress and not ray else None
+    from .nn.train import TrainingFailed
+
     try:
         run = train(cfg, data, out_dir, ray=ray, device=device, progress=bar[1] if bar else None)
-    except USER_ERRORS as exc:
-        fail(exc)
+    except (TrainingFailed, *USER_ERRORS) as exc:
+        if bar:
+            bar[0].stop()
+        fail(exc, code=1 if isinstance(exc, TrainingFailed) else 2)
     finally:
         if bar:
             bar[0].stop()

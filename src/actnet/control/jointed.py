@@ -7,13 +7,14 @@ Both act once per physics step ``h`` toward the reference's next frame ``q*`` (s
   takes its frame ``k`` to ``k + 1`` in one step, so on the reference the acceleration
   ``a = (v_ref[k] - v) / h`` keeps the body on it; off it, the position error
   ``e = q*_k ⊖ q`` (MuJoCo's ``mj_differentiatePos``) is closed by a fraction ``gain`` per
-  step: ``a = (v_ref[k] + gain e / h - v) / h`` (``gain = 1``: deadbeat, all in one step; a
-  smaller gain keeps a torque that hit its limit from ringing). ``mj_inverse``
+  step: ``a = (v_ref[k] + clip(gain e / h) - v) / h`` (``gain = 1``: deadbeat, all in one
+  step; a smaller gain keeps a torque that hit its limit from ringing; the corrective
+  velocity is clipped to ``MAX_CORRECTION``). ``mj_inverse``
   (discrete-time, contacts included) gives the generalised force for ``a``: its joint rows
   are the torques (the loop clips them to their limits), its root rows the assist the body
-  would need. With the assist unlimited the root's acceleration is the reference's too; with
-  a limited or no assist (``free_root``) nothing can impose it, so it is what the joints'
-  accelerations make of it (the floating-base inverse: the root rows of ``M a + c = f``
+  would need. With an assist the root's acceleration is the reference's too (a limited
+  assist is clipped by the loop); with none (``free_root``) nothing can impose it, so it is
+  what the joints' accelerations make of it (the floating-base inverse: the root rows of ``M a + c = f``
   with no root force give ``M_rr a_r = -c_r - M_rj a_j``; contacts left out of that solve),
   and the joint torques are those of that motion: a body without support falls, but its
   joints still track. With the assist unlimited
@@ -39,6 +40,12 @@ from ..sim.joint_space import JointReference
 from ..sim.jointed_body import JointedBody
 from ..sim import kernels
 from ..sim.jointed_loop import JointObservation
+
+
+#: Largest corrective velocity of inverse dynamics, rad/s or m/s per DOF: a large error is
+#: closed at most this fast. It bounds what one bad step can ask for; while tracking it never
+#: binds (a lower bound, 2, slowed the return after clipped torques to 26 mm mean error).
+MAX_CORRECTION = 20.0
 
 
 class InverseDynamicsController:
@@ -79,7 +86,7 @@ class InverseDynamicsController:
         mujoco.mj_differentiatePos(self.model, self._e, 1.0, obs.qpos, self._target)  # q*_k ⊖ q
         d = self._data_for(obs)
         qacc, qfrc = self._arrays[id(d)]
-        kernels.tracking_acceleration(self._e[:nv], self.gain, obs.reference.qvel[k], obs.qvel[:nv], self.h, qacc[:nv])
+        kernels.tracking_acceleration(self._e[:nv], self.gain, MAX_CORRECTION, obs.reference.qvel[k], obs.qvel[:nv], self.h, qacc[:nv])
         qacc[nv:] = self._others
         if self.free_root:
             self._root_follows_joints(d, qacc)

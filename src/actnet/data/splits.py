@@ -190,7 +190,7 @@ def _split_by_clip(dataset: Dataset, fr: tuple[float, float, float], seed: int) 
             f"cannot split by clip: the dataset has {len(names)} clip group(s) {names} but "
             f"{len(active)} splits with a non-zero fraction {dict(zip(SPLIT_NAMES, fr))}; a clip and its "
             "mirrored copy always stay together, so each split needs its own clip. Record more clips, "
-            "set a fraction to 0, or use contiguous=True"
+            "set a fraction to 0, or split by rows ([data] split = \"contiguous\" in a training config, contiguous=True in Python)"
         )
     b = dataset.boundaries
     sizes = {n: int(sum(b[i + 1] - b[i] for i in groups[n])) for n in names}

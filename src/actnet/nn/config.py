@@ -27,6 +27,7 @@ sets PyTorch's CPU threads (0: its default) and ``tensorboard = true`` writes ev
 from __future__ import annotations
 
 import itertools
+import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -131,12 +132,17 @@ def _kind(value: object) -> type:
     return bool if isinstance(value, bool) else float if isinstance(value, (int, float)) and not isinstance(value, int) else type(value)
 
 
-_KIND_NAMES = {bool: "true or false", int: "an integer", float: "a number", str: "a string", list: "a list"}
+_KIND_NAMES = {bool: "true or false", int: "an integer", float: "a finite number", str: "a string", list: "a list of finite numbers"}
 
 
 def _same_kind(value: object, default: object) -> bool:
-    """Whether ``value`` has the type of ``default`` (an int passes for a float; a bool for neither)."""
+    """Whether ``value`` has the type of ``default`` (an int passes for a float; a bool for
+    neither; NaN and infinities for nothing), lists element by element."""
     want, got = _kind(default), _kind(value)
+    if isinstance(value, float) and not math.isfinite(value):
+        return False
+    if isinstance(value, list) and any(isinstance(v, float) and not math.isfinite(v) for v in value):
+        return False
     return got is want or (want is float and got is int)
 
 

@@ -229,11 +229,15 @@ def performance_metrics(model, params: dict, data: PreparedData, device: torch.d
     }
 
 
+class TrainingFailed(RuntimeError):
+    """Every trial of a training run failed (its losses never finite)."""
+
+
 def best_trial(results: list[TrialResult]) -> TrialResult:
     """The trial with the lowest whole-test loss (the first on ties)."""
     done = [r for r in results if r.best_state is not None]
     if not done:
-        raise RuntimeError("no trial produced weights (zero iterations?)")
+        raise TrainingFailed("no trial produced finite weights: every trial's loss went to NaN or infinity (a learning rate or regularisation too large?)")
     return min(done, key=lambda r: (r.best_loss, r.trial))
 
 

@@ -89,6 +89,7 @@ def joint_reference(clip: MotionClip, body: JointedBody, smoothing_s: float = 0.
     clip = clip.resample(dt) if abs(clip.fps * dt - 1.0) > 1e-9 else clip
     local = tf.quat_positive(local_rotations(clip.rotations))
     root = np.array(clip.root_positions, dtype=np.float64)
+    _check_root_speed(clip.label, root, dt)
     report: dict = {"hinge_lost_deg": {}, "clamped": {}, "hinge_retwist_deg": {}}
     for name in (n for n in BONES if JOINTS.get(n) and JOINTS[n].kind == "hinge"):
         report["hinge_retwist_deg"][name] = round(float(np.degrees(_align_hinge(local, BONES.index(name)))), 4)
@@ -113,6 +114,21 @@ def joint_reference(clip: MotionClip, body: JointedBody, smoothing_s: float = 0.
     report["stance_clearance_m"] = round(float(np.percentile(lowest, 10)) + shift, 6)
     qpos = _qpos(body, positions[:, 0], local)
     return JointReference(clip.label, dt, qpos, _qvel(body, qpos, dt), positions, rotations, report)
+
+
+#: Fastest the Hips of a clip may move, m/s (a sprinter peaks near 12): beyond it a frame is
+#: an error in the file, and a body on a floor would be flung.
+MAX_ROOT_SPEED_M_S = 30.0
+
+
+def _check_root_speed(label: str, root: np.ndarray, dt: float) -> None:
+    """Refuse a clip whose Hips jump faster than :data:`MAX_ROOT_SPEED_M_S` between frames."""
+    if len(root) < 2:
+        return
+    speed = np.linalg.norm(np.diff(root, axis=0), axis=-1) / dt
+    worst = int(np.argmax(speed))
+    if speed[worst] > MAX_ROOT_SPEED_M_S:
+        raise ValueError(f"{label}: the Hips move {speed[worst]:.3g} m/s at {worst * dt:.3f} s (more than {MAX_ROOT_SPEED_M_S:g} m/s): a broken frame, not motion a jointed body can follow")
 
 
 def _smooth(root: np.ndarray, local: np.ndarray, sigma_frames: float) -> tuple[np.ndarray, np.ndarray]:

@@ -34,7 +34,7 @@ import mujoco
 import numpy as np
 
 from ..rig import BONES, PARENTS, Rig
-from .scene import EXTERNAL_CONAFFINITY, EXTERNAL_CONTYPE, FOLLOWER_CONAFFINITY, FOLLOWER_CONTYPE, GROUNDTRUTH_RGBA, FOLLOWER_RGBA, _vec
+from .scene import EXTERNAL_CONAFFINITY, EXTERNAL_CONTYPE, FOLLOWER_CONAFFINITY, FOLLOWER_CONTYPE, FOLLOWER_RGBA, _vec
 
 GRAVITY = 9.81  # m/s^2
 
@@ -91,7 +91,6 @@ class JointedOptions:
         armature: rotor inertia added to every joint DOF, kg·m^2 (numerical stiffness).
         damping: passive joint damping, N·m·s/rad.
         friction: floor (and foot) sliding friction coefficient.
-        ghost: add the groundtruth as visual mocap bodies (for viewers; no physics).
     """
 
     physics_dt: float = 0.005
@@ -99,7 +98,6 @@ class JointedOptions:
     armature: float = 0.01
     damping: float = 0.5
     friction: float = 1.0
-    ghost: bool = False
 
     def __post_init__(self) -> None:
         if not 0 < self.physics_dt <= 0.02:
@@ -136,11 +134,6 @@ def jointed_xml(rig: Rig, options: JointedOptions = JointedOptions(), extra_worl
         joint = '<freejoint name="root"/>' if b == 0 else _joint_xml(name)
         return f'<body name="{name}" pos="{pos}">{joint}{_geom_xml(rig, b)}{"".join(body(c) for c in children[b])}</body>'
 
-    ghosts = "".join(
-        f'<body name="groundtruth/{n}" mocap="true"><geom type="capsule" fromto="0 0 0 {_vec(rig.segment_ends[b])}" size="{rig.radii[b]:.9g}" '
-        f'contype="0" conaffinity="0" group="1" rgba="{GROUNDTRUTH_RGBA}"/></body>'
-        for b, n in enumerate(BONES)
-    ) if options.ghost else ""  # fmt: skip
     floor = (
         f'<geom name="floor" type="plane" size="50 50 0.1" friction="{options.friction:.9g} 0.005 0.0001" '
         f'contype="{EXTERNAL_CONTYPE}" conaffinity="{EXTERNAL_CONAFFINITY}" rgba="0.8 0.8 0.8 1"/>'
@@ -152,7 +145,7 @@ def jointed_xml(rig: Rig, options: JointedOptions = JointedOptions(), extra_worl
         f'<default><joint armature="{options.armature:.9g}" damping="{options.damping:.9g}"/>'
         f'<geom friction="{options.friction:.9g} 0.005 0.0001" contype="{FOLLOWER_CONTYPE}" conaffinity="{FOLLOWER_CONAFFINITY}"/></default>'
         '<visual><headlight ambient="0.4 0.4 0.4"/></visual>'
-        f"<worldbody>{floor}{body(0)}{ghosts}{extra_worldbody}</worldbody>"
+        f"<worldbody>{floor}{body(0)}{extra_worldbody}</worldbody>"
         f"<actuator>{motors}</actuator></mujoco>"
     )
 
@@ -246,11 +239,6 @@ class JointedBody:
     def bone_body_id(self, bone: int) -> int:
         """The MuJoCo body id of bone ``bone``."""
         return int(self.body_ids[bone])
-
-    def bone_poses(self) -> tuple[np.ndarray, np.ndarray]:
-        """``(16, 3)`` m joint positions and ``(16, 4)`` rotations, world frame, from the last
-        kinematics (call ``mj_kinematics`` or a step first)."""
-        return self.data.xpos[self.body_ids].copy(), self.data.xquat[self.body_ids].copy()
 
 
 def build_jointed(rig: Rig, options: JointedOptions = JointedOptions(), extra_worldbody: str = "") -> JointedBody:

@@ -82,8 +82,9 @@ class JointObservation:
         observed_step: the physics step the state was taken at (``step`` minus the latency).
         qpos, qvel: ``(model.nq,)``, ``(model.nv,)`` the observed state of the model (the
             body's part first: ``[:body.nq]``, ``[:body.nv]``).
-        reference: the run's joint-space reference (the controller reads
-            ``reference.qpos[observed_step + 1]`` as its target).
+        reference: the run's joint-space reference (a controller tracks it from frame
+            ``observed_step`` on: inverse dynamics aims at ``observed_step + 1`` through the
+            velocity of frame ``observed_step``, stable PD at ``observed_step + 1``).
         live: with no latency, the body's own ``MjData`` after ``mj_step1`` (positions and
             velocities computed for this state: mass matrix, bias forces, contacts), so a
             controller need not recompute them; None when the state is a late copy.
@@ -222,11 +223,10 @@ def _allocate(body, reference, name, dt, latency, assist, steps, substeps) -> Jo
 def has_fallen(body: JointedBody, target_pos: np.ndarray) -> bool:
     """The fall criterion of :mod:`~actnet.sim.jointed_metrics` on the current state against
     the reference's bones ``target_pos (16, 3)`` m (runs the kinematics)."""
-    from .jointed_metrics import FALL_HEAD_FRACTION, FALL_ROOT_DISTANCE_M, HEAD
+    from .jointed_metrics import fall_mask
 
     mujoco.mj_kinematics(body.model, body.data)
-    pos = body.data.xpos[body.body_ids[[0, HEAD]]]
-    return bool(pos[1, 2] < FALL_HEAD_FRACTION * target_pos[HEAD, 2] or np.linalg.norm(pos[0] - target_pos[0]) > FALL_ROOT_DISTANCE_M)
+    return bool(fall_mask(body.data.xpos[body.body_ids], target_pos))
 
 
 def _step_all(body, reference, controller, traj, substeps, delay, assist, hooks, stop_at_fall) -> None:

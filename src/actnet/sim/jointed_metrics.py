@@ -28,11 +28,18 @@ FALL_ROOT_DISTANCE_M = 0.5
 HEAD, LEFT_FOOT, RIGHT_FOOT = 3, 12, 15
 
 
+def fall_mask(pos: np.ndarray, target_pos: np.ndarray) -> np.ndarray:
+    """``(...)`` whether bones at ``pos (..., 16, 3)`` m count as fallen against the
+    reference's ``target_pos (..., 16, 3)``: the head below half the reference head's height,
+    or the Hips more than 0.5 m from the reference's."""
+    head_low = pos[..., HEAD, 2] < FALL_HEAD_FRACTION * target_pos[..., HEAD, 2]
+    root_off = np.linalg.norm(pos[..., 0, :] - target_pos[..., 0, :], axis=-1) > FALL_ROOT_DISTANCE_M
+    return head_low | root_off
+
+
 def fallen(traj: JointedTrajectory) -> np.ndarray:
     """``(T+1,)`` whether the body counts as fallen at each state."""
-    head_low = traj.pos[:, HEAD, 2] < FALL_HEAD_FRACTION * traj.target_pos[:, HEAD, 2]
-    root_off = np.linalg.norm(traj.pos[:, 0] - traj.target_pos[:, 0], axis=-1) > FALL_ROOT_DISTANCE_M
-    return head_low | root_off
+    return fall_mask(traj.pos, traj.target_pos)
 
 
 def foot_skate(traj: JointedTrajectory) -> float:

@@ -126,11 +126,13 @@ def apply_torques(torque: np.ndarray, wrench: np.ndarray, limit: np.ndarray, qfr
 
 
 @_jit
-def tracking_acceleration(error: np.ndarray, gain: float, reference_velocity: np.ndarray, velocity: np.ndarray, h: float, out: np.ndarray) -> None:
-    """``out = (reference_velocity + gain * error / h - velocity) / h``: the acceleration that
-    closes a ``gain`` fraction of the position ``error`` in one step of ``h`` s."""
+def tracking_acceleration(error: np.ndarray, gain: float, max_correction: float, reference_velocity: np.ndarray, velocity: np.ndarray, h: float, out: np.ndarray) -> None:
+    """``out = (reference_velocity + c - velocity) / h`` with the correction
+    ``c = gain * error / h`` clipped to ``+-max_correction``: the acceleration that closes a
+    ``gain`` fraction of the position ``error`` in one step of ``h`` s, at most that fast."""
     for i in range(out.shape[0]):
-        out[i] = (reference_velocity[i] + gain * error[i] / h - velocity[i]) / h
+        c = min(max(gain * error[i] / h, -max_correction), max_correction)
+        out[i] = (reference_velocity[i] + c - velocity[i]) / h
 
 
 def warm_up() -> None:
@@ -145,7 +147,7 @@ def warm_up() -> None:
     generalized_force(np.zeros(6), np.zeros(6), np.zeros(6), np.zeros(6), 50.0, np.zeros(6))
     spd_solve(np.eye(2), np.ones(2), np.ones(2), np.zeros((2, 2)), np.zeros(2))
     apply_torques(np.zeros(2), np.zeros(6), np.ones(2), np.zeros(8), np.zeros(2), np.zeros(6))
-    tracking_acceleration(np.zeros(2), 1.0, np.zeros(2), np.zeros(2), 0.01, np.zeros(2))
+    tracking_acceleration(np.zeros(2), 1.0, 1.0, np.zeros(2), np.zeros(2), 0.01, np.zeros(2))
     parents = np.array([-1, 0])
     tracking_errors(np.zeros((2, 2, 7)), np.zeros((1, 2, 3)), np.zeros((1, 2, 4)), np.zeros((2, 3)), parents,
                     np.zeros((1, 2)), np.zeros((1, 2)), np.zeros((1, 2)), np.zeros((1, 1)))
