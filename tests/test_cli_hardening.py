@@ -135,7 +135,9 @@ def test_damaged_empty_and_mismatched_datasets_name_the_file(dataset, tmp_path):
 def test_config_values_of_the_wrong_type_name_the_key(tmp_path, dataset):
     cases = {
         'threads = "one"\n[fixed]\niterations = 2\n': "threads must be an integer",
-        "[fixed]\ndropout = \"x\"\n": "dropout must be a number",
+        "[fixed]\ndropout = \"x\"\n": "dropout must be a finite number",
+        "[fixed]\nlearning_rate = inf\n": "learning_rate must be a finite number",
+        "[fixed]\nreg_scale = nan\n": "reg_scale must be a finite number",
         "tensorboard = 1\n[fixed]\niterations = 2\n": "tensorboard must be true or false",
         "": "no training options",
         "[data]\nseed = 1\n": "no training options",
