@@ -387,7 +387,7 @@ def serve(
     port: Annotated[int, typer.Option(min=0, max=65535, help="Port (0: any free port, printed).")] = 8770,
     token: Annotated[Optional[str], typer.Option(help="Clients must send this token in HELLO (default: $ACTNET_TOKEN, else none).")] = None,
     threads: Annotated[int, typer.Option(min=0, help="ONNX Runtime intra-op threads.")] = 1,
-    batch_budget_ms: Annotated[float, typer.Option(callback=positive, help="Largest inference time one batch may take, ms: rows beyond it wait for the next batch, shared round-robin between connections, so one client's burst cannot delay another's step.")] = 5.0,
+    batch_budget_ms: Annotated[float, typer.Option(callback=positive, help="Largest inference time one batch may take, ms: rows beyond it wait for the next batch, shared round-robin between connections, so one client's burst cannot delay another's step.")] = 10.0,
 ) -> None:
     """Serve a bundle to many avatars over WebSocket (docs/PROTOCOL.md); GET /health, /stats.
     Stops cleanly on Ctrl-C or SIGTERM."""

@@ -88,7 +88,7 @@ class ServerOptions:
     hello_timeout: float = 10.0  # s
     ping_interval: float | None = 20.0  # s
     ping_timeout: float | None = 20.0  # s
-    batch_budget_ms: float = 5.0  # inference time per batch, ms (turned into a row cap)
+    batch_budget_ms: float = 10.0  # inference time per batch, ms (turned into a row cap)
     min_batch: int = 16  # rows per batch, at least (when the budget allows fewer)
     max_batch: int = 8192  # rows per ONNX call, at most
 
@@ -199,22 +199,31 @@ class InferenceServer:
         self._trim = _malloc_trim()
         self._trim_at: asyncio.TimerHandle | None = None
         self.port: int | None = None
-        self._per_row = self._measure_per_row()  # s, moving average of inference time per row
+        # s: a call's fixed cost, and the moving average of the cost of each further row
+        self._per_call, self._per_row = self._measure_call_cost()
 
-    def _measure_per_row(self) -> float:
-        """Inference time per row (s) of one ``min_batch``-row call after a warm-up call: the
-        first value of the moving average."""
-        x = np.zeros((self.options.min_batch, self.seq, self.width), np.float32)
+    def _measure_call_cost(self) -> tuple[float, float]:
+        """Inference cost as ``fixed + rows x per_row`` (s), from the fastest of a few calls of
+        1 and of 64 rows after a warm-up: ONNX Runtime's fixed cost per call is several
+        times a row's, so time / rows of a small batch would overstate a row's cost."""
+        x = np.zeros((64, self.seq, self.width), np.float32)
         self.runner.predict(x[:1])  # warm up
-        t0 = time.perf_counter()
-        self.runner.predict(x)
-        return max(time.perf_counter() - t0, 1e-9) / len(x)
+        times = {}
+        for n in (1, 64):
+            samples = []
+            for _ in range(3):
+                t0 = time.perf_counter()
+                self.runner.predict(x[:n])
+                samples.append(time.perf_counter() - t0)
+            times[n] = min(samples)
+        per_row = max((times[64] - times[1]) / 63, 1e-9)
+        return max(times[1] - per_row, 0.0), per_row
 
     def row_cap(self) -> int:
-        """Rows the next batch may take: ``batch_budget_ms`` over the measured inference time
-        per row, clamped to [``min_batch``, ``max_batch``]."""
+        """Rows the next batch may take: what fits in ``batch_budget_ms`` after the fixed cost
+        of a call, at the measured cost per row, clamped to [``min_batch``, ``max_batch``]."""
         o = self.options
-        return max(o.min_batch, min(o.max_batch, int(o.batch_budget_ms * 1e-3 / self._per_row)))
+        return max(o.min_batch, min(o.max_batch, int((o.batch_budget_ms * 1e-3 - self._per_call) / self._per_row)))
 
     # -- lifecycle ------------------------------------------------------------------------------
 
@@ -297,6 +306,7 @@ class InferenceServer:
             "mean_batch": round(s.batch_rows / s.batches, 3) if s.batches else None,
             "largest_batch": s.largest_batch,
             "row_cap": self.row_cap(),
+            "inference_per_call_ms": round(self._per_call * 1e3, 5),
             "inference_per_row_ms": round(self._per_row * 1e3, 5),
             "latency_ms": _pct(list(s.latency)),
             "inference_ms": _pct(list(s.inference)),
@@ -570,7 +580,7 @@ class InferenceServer:
             y, failed = None, str(exc)[:200]
         elapsed = time.perf_counter() - t0
         if full and failed is None:
-            self._per_row += PER_ROW_EMA * (elapsed / len(batch) - self._per_row)
+            self._per_row += PER_ROW_EMA * (max(elapsed - self._per_call, 1e-9) / len(batch) - self._per_row)
         self.stats.inference.append(elapsed)
         self.stats.batches += 1
         self.stats.batch_rows += len(batch)
