@@ -75,6 +75,8 @@ class InverseDynamicsController:
         self._last = len(reference.qpos) - 1
         self._mass = np.zeros((body.model.nv, body.model.nv))
         self._work = np.zeros((6, 6))
+        self._root_block = np.zeros((6, 6))  # buffers of the floating-base solve, reused every step
+        self._no_diagonal = np.zeros(6)
         self._root_acc = np.zeros(6)
         # Views of both datas' arrays, taken once (each attribute access builds a new view).
         self._arrays = {id(d): (d.qacc, d.qfrc_inverse) for d in (body.data, self.scratch)}
@@ -115,8 +117,9 @@ class InverseDynamicsController:
     def _root_follows_joints(self, d: mujoco.MjData, qacc: np.ndarray) -> None:
         """Replace the root's rows of ``qacc`` by what the joints' accelerations make of it."""
         mass = full_mass_matrix(self.model, d, self._mass)
+        self._root_block[:] = mass[:6, :6]
         rhs = d.qfrc_passive[:6] - d.qfrc_bias[:6] - mass[:6, 6 : self.nv] @ qacc[6 : self.nv]
-        kernels.spd_solve(np.ascontiguousarray(mass[:6, :6]), np.zeros(6), rhs, self._work, self._root_acc)
+        kernels.spd_solve(self._root_block, self._no_diagonal, rhs, self._work, self._root_acc)
         qacc[:6] = self._root_acc
 
 
