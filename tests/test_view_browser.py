@@ -257,7 +257,7 @@ def _no_errors(page: Page) -> None:
 
 
 # ---------------------------------------------------------------------------------- tests
-def test_page_shows_both_avatars_in_their_colours_and_plays(browser, pair):
+def test_page_shows_both_avatars_in_their_colours_and_plays(browser, pair, files):
     page = browser.open(pair.url + "?rollout=rollouts/0/walk.rollout")
     s = _ready(page)
     assert [p["name"] for p in s["panels"]] == ["walk.rollout"]
@@ -279,8 +279,16 @@ def test_page_shows_both_avatars_in_their_colours_and_plays(browser, pair):
     page.click("#play")  # pause
     s = page.state()
     assert not s["playing"] and s["frame"] >= 40
-    moved = np.abs(np.asarray(s["panels"][0]["follower"]) - np.asarray(first)).max()
-    assert moved > 0.02, f"the follower moved only {moved} m"
+    # The page shows the frame it says it is on. (The walk is cyclic: how far the follower is
+    # from its first pose depends on where in the step the pause lands, so compare with the file.)
+    recorded = np.asarray(read_rollout(files["a"]).frames["follower_pos"])
+    shown = np.asarray(s["panels"][0]["follower"]).reshape(-1, 3)
+    np.testing.assert_allclose(shown, recorded[s["frame"]], atol=1e-5)
+    np.testing.assert_allclose(np.asarray(first).reshape(-1, 3), recorded[0], atol=1e-5)
+    # Mid-step, half a step from the first pose, the orange pixels are elsewhere.
+    renders = s["renders"]
+    page.eval("window.actnetViewer.seek(0.24)")
+    page.wait(f"window.actnetViewer.state.frame === 12 && window.actnetViewer.state.renders > {renders}")
     shot1 = load_rgb(page.screenshot("single_played", "#view3d"))
     _, orange1 = colour_masks(shot1)
     assert (orange1 != orange).sum() > 200, "the orange pixels moved"
