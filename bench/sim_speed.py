@@ -6,9 +6,9 @@ Goals (issue: avatar physics core): >= 1000x real time at 50 Hz (50 000 steps/s)
 
 The jointed body (issue: jointed avatar): its inverse-dynamics and stable-PD loops (4 physics
 steps of 5 ms per 50 Hz control step) next to bare ``mj_step`` of the same model at the same
-physics step on the states the run visits (each step starts from the reference's state, so
-the contacts are those of the tracked motion, not of a collapsed body). Goals: >= 0.4x bare
-and >= 100x real time.
+physics step on the states that run visited (from each control step's recorded state, with
+its recorded torques and assist: the contacts and the constraint solver's work are that
+run's). Goals: >= 0.4x bare and >= 100x real time.
 
     .venv/bin/python bench/sim_speed.py [--repeats 5] [--clip NAME ...]
 """
@@ -112,34 +112,36 @@ def jointed_table(names: list[str], repeats: int) -> Table:
     substeps = round(0.02 / body.model.opt.timestep)
     cases = {"inverse-dynamics, unlimited assist": (InverseDynamicsController, Assist(None)), "pd, unlimited assist": (lambda: StablePDController(root=True), Assist(None))}
     run_jointed(body, joint_reference(clip.first_seconds(1.0), body), InverseDynamicsController(), assist=Assist(None))  # warm up
-    bare, rates = [], {name: [] for name in cases}
-    for _ in range(repeats):
-        bare.append(_bare_jointed(body, ref))
-        for name, (make, assist) in cases.items():
-            traj = run_jointed(body, ref, make(), assist=assist)
-            rates[name].append(traj.steps_per_second * substeps)  # physics steps/s
-    b = float(np.median(bare))
     table = Table(title=f"sim_speed, jointed body: {ref.num_frames - 1} physics steps of {body.model.opt.timestep * 1e3:.0f} ms ({ref.num_frames * ref.dt:.0f} s of motion), median of {repeats}")
     for col in ("case", "physics steps/s", "x real time (50 Hz control)", "ratio to bare", "goal", "met"):
         table.add_column(col, justify="right" if col != "case" else "left")
-    table.add_row("bare mj_step, same model and states", f"{b:,.0f}", f"{b / substeps / 50:,.0f}", "1.00", "", "")
-    for name, values in rates.items():
-        r = float(np.median(values))
+    for name, (make, assist) in cases.items():
+        loop, bare = [], []
+        for _ in range(repeats):
+            traj = run_jointed(body, ref, make(), assist=assist)
+            loop.append(traj.steps_per_second * substeps)  # physics steps/s
+            bare.append(_bare_jointed(body, traj, substeps))
+        r, b = float(np.median(loop)), float(np.median(bare))
+        table.add_row(f"  bare mj_step on its states and torques", f"{b:,.0f}", f"{b / substeps / 50:,.0f}", "1.00", "", "")
         table.add_row(name, f"{r:,.0f}", f"{r / substeps / 50:,.0f}", f"{r / b:.2f}", ">= 100x, >= 0.40", _met(r / substeps / 50 >= 100 and r / b >= 0.4))
     return table
 
 
-def _bare_jointed(body, ref) -> float:
-    """Physics steps/s of ``mj_step`` alone, each from a state of the reference."""
+def _bare_jointed(body, traj, substeps: int) -> float:
+    """Physics steps/s of ``mj_step`` alone on the states a run visited: from each control
+    step's recorded state, ``substeps`` steps with the step's recorded torques and assist (so
+    the contacts and constraint work are those of that run)."""
     m, d = body.model, body.data
     mujoco.mj_resetData(m, d)
-    qpos, qvel = ref.qpos, ref.qvel
+    forces = np.concatenate([traj.assist_wrench, traj.torque], axis=1)
     t0 = time.perf_counter()
-    for k in range(len(qpos) - 1):
-        d.qpos[:] = qpos[k]
-        d.qvel[:] = qvel[k]
-        mujoco.mj_step(m, d)
-    return (len(qpos) - 1) / (time.perf_counter() - t0)
+    for t in range(traj.num_steps):
+        d.qpos[: body.nq] = traj.qpos[t]
+        d.qvel[: body.nv] = traj.qvel[t]
+        d.qfrc_applied[: body.nv] = forces[t]
+        for _ in range(substeps):
+            mujoco.mj_step(m, d)
+    return traj.num_steps * substeps / (time.perf_counter() - t0)
 
 
 def _met(ok: bool) -> str:

@@ -138,6 +138,40 @@ def test_inverse_dynamics_reproduces_the_reference_accelerations():
     assert np.abs(traj.qpos - traj.target_qpos).max() < 1e-8
 
 
+def test_the_tree_solves_agree_with_dense_linear_algebra():
+    """The sparse tree factorisation of stable PD and the floating-base solve against numpy,
+    on the jointed body's own mass matrix at a state of the walk."""
+    from actnet.control.jointed import mass_matrix_function
+    from actnet.sim import kernels
+
+    body, ref = reference_of("walk", seconds=1.0)
+    m, d = body.model, body.data
+    d.qpos[:] = ref.qpos[20]
+    d.qvel[:] = ref.qvel[20]
+    mujoco.mj_forward(m, d)
+    mass = np.zeros((m.nv, m.nv))
+    mass_matrix_function()(m, d, mass)
+    rng = np.random.default_rng(0)
+    parent = m.dof_parentid.astype(np.int64)
+    diagonal, rhs, out = rng.uniform(0, 5, m.nv), rng.normal(size=m.nv), np.zeros(m.nv)
+    kernels.tree_spd_solve(mass, diagonal, parent, rhs, np.zeros_like(mass), out)
+    np.testing.assert_allclose(out, np.linalg.solve(mass + np.diag(diagonal), rhs), rtol=1e-10, atol=1e-12)
+    root = np.zeros(6)  # a prefix closed under parents: the root's 6 DOFs alone
+    kernels.tree_spd_solve(mass, np.zeros(6), parent[:6], rhs[:6], np.zeros((6, 6)), root)
+    np.testing.assert_allclose(root, np.linalg.solve(mass[:6, :6], rhs[:6]), rtol=1e-10, atol=1e-12)
+
+    err, vel, ref_vel = (rng.normal(size=m.nv) for _ in range(3))
+    kp, kd, h = rng.uniform(10, 100, m.nv), rng.uniform(1, 10, m.nv), 0.005
+    acc, tau = np.zeros(m.nv), np.zeros(m.nv)
+    kernels.stable_pd(err, vel, ref_vel, kp, kd, h, mass, parent, d.qfrc_bias, d.qfrc_passive, np.zeros_like(mass), np.zeros((2, m.nv)), acc, tau)
+    pd = -kp * (err + h * vel) - kd * (vel - ref_vel)
+    expected_acc = np.linalg.solve(mass + np.diag(h * kd), pd - d.qfrc_bias + d.qfrc_passive)
+    np.testing.assert_allclose(acc, expected_acc, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(tau, pd - h * kd * expected_acc, rtol=1e-9, atol=1e-9)
+    # tau is the force that gives acc: M a + c = tau + passive
+    np.testing.assert_allclose(mass @ acc + d.qfrc_bias, tau + d.qfrc_passive, rtol=1e-8, atol=1e-8)
+
+
 def test_pd_tracks_with_assist_and_falls_without():
     body, ref = reference_of("walk", seconds=4.0)
     held = summarize_jointed(run_jointed(body, ref, StablePDController(root=True), assist=Assist(None)))

@@ -328,10 +328,15 @@ def record(
     up: Annotated[str, typer.Option(help="BVH up axis: auto, y or z.")] = "auto",
     root_translation: Annotated[str, typer.Option(help="BVH root position: auto, absolute (channels) or offset (OFFSET + channels).")] = "auto",
     skip_first_frame: Annotated[str, typer.Option(help="Drop a BVH's first (T-pose) frame: auto, yes or no.")] = "auto",
+    body: Annotated[str, typer.Option(help="free (the thesis's: analytic controller, velocity labels) or jointed (a reference controller on the jointed body: proprioception features, torque and assist labels; root motion kept).")] = "free",
+    controller: Annotated[str, typer.Option(help="Jointed body: the reference controller that labels the rows, inverse-dynamics or pd.")] = "inverse-dynamics",
+    assist: Annotated[str, typer.Option(help="Jointed body: the root assist while recording: off, unlimited, or K (multiples of body weight).")] = "off",
 ) -> None:
-    """Record a dataset: every control step of the analytic controller becomes a row of
-    features X (the follower's error against the groundtruth) and labels y (the commanded
-    velocities, m/s and rad/s)."""
+    """Record a dataset. Free body: every control step of the analytic controller becomes a
+    row of features X (the follower's error against the groundtruth) and labels y (the
+    commanded velocities, m/s and rad/s). Jointed body (--body jointed): every control step
+    of a reference controller becomes a row of proprioception and next target (X) and the
+    applied joint torques and root assist (y); a run ends where the body falls."""
     from .data.features import FeatureSpec
     from .data.recorder import RecordOptions, record as record_runs
     from .data.store import save_dataset
@@ -342,17 +347,41 @@ def record(
     from .sim.perturb import PerturbOptions
     from .sim.scene import SceneOptions
 
+    if body == "jointed":
+        from .cli_jointed import refuse_free_body_options
+
+        refuse_free_body_options(
+            features=features != "rotvec", heading_frame=heading_frame, velocities=velocities, bones=bones is not None,
+            dome_radius=dome_radius != 1.5, dome_points=dome_points != 64, box_size=box_size != 0.15, box_mass=box_mass != 2.0,
+            box_speed=box_speed != 4.0, box_lifetime=box_lifetime != 1.0, box_targets=box_targets is not None, perturb=perturb,
+            servo_stiffness=servo_stiffness != DEFAULT_SERVO_STIFFNESS, keep_root_motion=keep_root_motion,
+        )  # fmt: skip
+    elif body != "free":
+        raise typer.BadParameter(f"use free or jointed, got {body!r}", param_hint="'--body'")
+    elif controller != "inverse-dynamics" or assist != "off":
+        raise typer.BadParameter("--controller and --assist choose the jointed body's labelling (--body jointed); the free body is labelled by the analytic controller", param_hint="'--body'")
     try:
-        spec = FeatureSpec(features, heading_frame, velocities, tuple(_names(bones)) if bones else BONES)
+        if body == "jointed":
+            from .data.jointed_recorder import JointedRecordOptions
+
+            options = JointedRecordOptions(controller=controller, assist=assist, mirror=mirror, dome=dome, seed=seed, dt=dt)
+            spec = options.spec
+        else:
+            spec = FeatureSpec(features, heading_frame, velocities, tuple(_names(bones)) if bones else BONES)
         dome_opts = DomeOptions(
             radius=dome_radius, points=dome_points, box_size=box_size, box_mass=box_mass, speed=box_speed,
             lifetime=box_lifetime, target_bones=tuple(_names(box_targets)) if box_targets else BONES,
         ) if dome else None  # fmt: skip
         perturb_opts = PerturbOptions(perturb_rate, perturb_linear, perturb_angular) if perturb else None
-        options = RecordOptions(spec=spec, mirror=mirror, dt=dt, dome=dome_opts, perturb=perturb_opts, seed=seed, scene=SceneOptions(servo_stiffness=servo_stiffness))
+        if body == "free":
+            options = RecordOptions(spec=spec, mirror=mirror, dt=dt, dome=dome_opts, perturb=perturb_opts, seed=seed, scene=SceneOptions(servo_stiffness=servo_stiffness))
         bvh = BvhOptions(mapping=mapping, units=units, up=up, root_translation=root_translation, skip_first_frame=_skip_option(skip_first_frame))
         _check_writable(out_path, 1)
-        clips = [prepare(c, dt, in_place=not keep_root_motion, seconds=seconds) for c in load_clips(clip_specs, bvh)]
+        loaded = load_clips(clip_specs, bvh)
+        if body == "jointed":  # root motion kept; the joint-space reference resamples to the physics step
+            clips = [c.first_seconds(seconds) if seconds else c for c in loaded]
+        else:
+            clips = [prepare(c, dt, in_place=not keep_root_motion, seconds=seconds) for c in loaded]
         kernels.warm_up()
         done = []
 

@@ -67,19 +67,31 @@ def stats_cmd(
         ds = load_dataset(dataset)
     except USER_ERRORS as exc:
         fail(exc)
-    out.print(f"{dataset}: {len(ds)} rows, {len(ds.runs)} runs, features {ds.spec.name} v{ds.spec.version}, dt {ds.dt} s, {int(ds.contact.sum())} contact rows")
-    out.print(_table("pooled over bones (the AllForOne view)", pooled_bone_stats(ds)))
+    out.print(f"{dataset}: {len(ds)} rows, {len(ds.runs)} runs, {ds.spec.body} body, features {ds.spec.name} v{ds.spec.version}, dt {ds.dt} s, {int(ds.contact.sum())} contact rows")
+    if ds.spec.body == "free":
+        out.print(_table("pooled over bones (the AllForOne view)", pooled_bone_stats(ds)))
     shown = [b.strip() for b in bones.split(",") if b.strip()]
     unknown = [b for b in shown if b not in ds.spec.bones]
     if unknown:
         fail(ValueError(f"bones {unknown} are not in this dataset (it has {list(ds.spec.bones)})"))
     rows = feature_stats(ds)
     if not all_columns:
-        rows = [r for r in rows if r["name"].split(".")[0] in shown]
+        rows = [r for r in rows if _shown(r["name"], shown, ds.spec)]
     out.print(_table("per column" if all_columns else f"per column, bones {bones}", rows))
     if plots:
         paths = plot_histograms(ds, plots, bones=tuple(b.strip() for b in bones.split(",")))
         out.print(f"wrote {len(paths)} histogram PNGs to {plots}")
+
+
+def _shown(column: str, bones: list[str], spec) -> bool:
+    """Whether ``column`` belongs to one of ``bones``: a free body's column starts with its
+    bone; a jointed body's names it among its parts, and its root and assist columns (no bone
+    named) are always shown."""
+    parts = column.split(".")
+    if spec.body == "free":
+        return parts[0] in bones
+    named = [p for p in parts if p in spec.bones]
+    return not named or named[0] in bones
 
 
 def _table(title: str, rows: list[dict]) -> Table:

@@ -11,20 +11,14 @@ from rich.table import Table
 
 from .cli_common import UNITS_HELP, USER_ERRORS, cell, fail, out, report_divergence, run_status
 
-#: Controllers of the jointed body (``--controller``).
-JOINTED_CONTROLLERS = ("inverse-dynamics", "pd")
-
-
 def jointed_controller(spec: str, assist):
-    """The reference controller ``spec`` names for the ``assist`` setting (see
-    :mod:`actnet.control.jointed`)."""
-    from .control.jointed import InverseDynamicsController, StablePDController
+    """The reference controller ``spec`` names (see :func:`actnet.control.jointed.reference_controller`)."""
+    from .control.jointed import reference_controller
 
-    if spec == "inverse-dynamics":
-        return InverseDynamicsController(free_root=assist.limit == 0)
-    if spec == "pd":
-        return StablePDController(root=assist.limit != 0)
-    raise typer.BadParameter(f"{spec!r} does not drive the jointed body: use {' or '.join(JOINTED_CONTROLLERS)}", param_hint="'--controller'")
+    try:
+        return reference_controller(spec, assist)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="'--controller'") from None
 
 
 def refuse_free_body_options(**given: bool) -> None:

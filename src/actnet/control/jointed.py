@@ -74,8 +74,9 @@ class InverseDynamicsController:
         self._others = free_fall(body)
         self._last = len(reference.qpos) - 1
         self._mass = np.zeros((body.model.nv, body.model.nv))
-        self._work = np.zeros((6, 6))
-        self._root_block = np.zeros((6, 6))  # buffers of the floating-base solve, reused every step
+        self._work = np.zeros((6, 6))  # buffers of the floating-base solve, reused every step
+        self._root_parent = np.ascontiguousarray(body.model.dof_parentid[:6], dtype=np.int64)
+        self._full_m = mass_matrix_function()
         self._no_diagonal = np.zeros(6)
         self._root_acc = np.zeros(6)
         # Views of both datas' arrays, taken once (each attribute access builds a new view).
@@ -116,10 +117,10 @@ class InverseDynamicsController:
 
     def _root_follows_joints(self, d: mujoco.MjData, qacc: np.ndarray) -> None:
         """Replace the root's rows of ``qacc`` by what the joints' accelerations make of it."""
-        mass = full_mass_matrix(self.model, d, self._mass)
-        self._root_block[:] = mass[:6, :6]
+        mass = self._mass
+        self._full_m(self.model, d, mass)
         rhs = d.qfrc_passive[:6] - d.qfrc_bias[:6] - mass[:6, 6 : self.nv] @ qacc[6 : self.nv]
-        kernels.spd_solve(self._root_block, self._no_diagonal, rhs, self._work, self._root_acc)
+        kernels.tree_spd_solve(mass, self._no_diagonal, self._root_parent, rhs, self._work, self._root_acc)
         qacc[:6] = self._root_acc
 
 
@@ -152,35 +153,48 @@ class StablePDController:
         self.kd = 2.0 * self.damping_ratio * m.dof_M0[:nv] * w
         if not self.root:
             self.kp[:6] = self.kd[:6] = 0.0
+        self._parent = np.ascontiguousarray(m.dof_parentid[:nv], dtype=np.int64)
         self._mass = np.zeros((m.nv, m.nv))
         self._work = np.zeros((nv, nv))
+        self._two = np.zeros((2, nv))
         self._err = np.zeros(m.nv)
         self._acc = np.zeros(nv)
+        self._tau = np.zeros(nv)
         self._target = body.full_qpos(reference.qpos[0])
-        self._h_kd = self.h * self.kd
         self._last = len(reference.qpos) - 1
+        self._full_m = mass_matrix_function()
+        # Views of both datas' arrays, taken once (each attribute access builds a new view).
+        self._arrays = {id(d): (d.qfrc_bias, d.qfrc_passive) for d in (body.data, self.scratch)}
 
     def act(self, obs: JointObservation, torque: np.ndarray, assist: np.ndarray) -> None:
-        m, h = self.model, self.h
+        m = self.model
         d = state_data(obs, self.scratch)
-        if obs.live is None:
-            mujoco.mj_forward(m, d)
-        ref = obs.reference
+        if obs.live is None:  # the mass matrix, bias and passive forces of the late state
+            mujoco.mj_fwdPosition(m, d)
+            mujoco.mj_fwdVelocity(m, d)
         k = min(obs.observed_step + 1, self._last)
-        nv = self.nv
-        self._target[: self.nq] = ref.qpos[k]
+        self._target[: self.nq] = obs.reference.qpos[k]
         mujoco.mj_differentiatePos(m, self._err, 1.0, self._target, obs.qpos)  # q ⊖ q*
-        velocity = obs.qvel[:nv]
-        pos_err = self._err[:nv] + h * velocity
-        vel_err = velocity - ref.qvel[k]
-        mass = full_mass_matrix(m, d, self._mass)
-        if nv < m.nv:  # the body's block (a thrown box is a separate body: no inertial coupling)
-            mass = np.ascontiguousarray(mass[:nv, :nv])
-        pd = -self.kp * pos_err - self.kd * vel_err
-        kernels.spd_solve(mass, self._h_kd, pd - d.qfrc_bias[:nv] + d.qfrc_passive[:nv], self._work, self._acc)
-        tau = pd - self._h_kd * self._acc
-        torque[:] = tau[6:]
-        assist[:] = tau[:6]
+        self._full_m(m, d, self._mass)
+        bias, passive = self._arrays[id(d)]
+        kernels.stable_pd(self._err, obs.qvel, obs.reference.qvel[k], self.kp, self.kd, self.h, self._mass, self._parent, bias, passive, self._work, self._two, self._acc, self._tau)
+        torque[:] = self._tau[6:]
+        assist[:] = self._tau[:6]
+
+
+#: The reference controllers of the jointed body, by name (``--controller``).
+REFERENCE_CONTROLLERS = ("inverse-dynamics", "pd")
+
+
+def reference_controller(name: str, assist) -> "InverseDynamicsController | StablePDController":
+    """The reference controller ``name`` for the ``assist`` setting
+    (:class:`~actnet.sim.jointed_loop.Assist`): with the assist off, inverse dynamics lets the
+    root follow the joints and PD leaves the root's rows free."""
+    if name == "inverse-dynamics":
+        return InverseDynamicsController(free_root=assist.limit == 0)
+    if name == "pd":
+        return StablePDController(root=assist.limit != 0)
+    raise ValueError(f"{name!r} does not drive the jointed body: use {' or '.join(REFERENCE_CONTROLLERS)}")
 
 
 def free_fall(body: JointedBody) -> np.ndarray:
@@ -206,10 +220,9 @@ def state_data(obs: JointObservation, scratch: mujoco.MjData) -> mujoco.MjData:
     return scratch
 
 
-def full_mass_matrix(model: mujoco.MjModel, data: mujoco.MjData, out: np.ndarray) -> np.ndarray:
-    """``(nv, nv)`` the dense mass matrix of ``data``'s state (MuJoCo 3's and 4's signatures)."""
-    try:
-        mujoco.mj_fullM(model, data, out)
-    except TypeError:
-        mujoco.mj_fullM(model, out, data.qM)
-    return out
+def mass_matrix_function():
+    """``f(model, data, out)`` writing the dense ``(nv, nv)`` mass matrix of ``data``'s state
+    into ``out`` (``mj_fullM`` takes the data in MuJoCo 4, the sparse matrix in MuJoCo 3)."""
+    if getattr(mujoco.MjData, "qM", None) is None and hasattr(mujoco.MjData, "M"):
+        return mujoco.mj_fullM
+    return lambda model, data, out: mujoco.mj_fullM(model, out, data.qM)

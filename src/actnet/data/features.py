@@ -75,6 +75,9 @@ class FeatureSpec:
             raise ValueError(f"inflight_steps must be an integer in 0..{MAX_INFLIGHT_STEPS}, got {n!r}")
         object.__setattr__(self, "inflight_steps", int(n))
 
+    #: The body the features describe (the jointed body's are in :mod:`actnet.data.proprio`).
+    body = "free"
+
     @property
     def version(self) -> int:
         return FEATURE_SETS[self.name]

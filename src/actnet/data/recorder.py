@@ -12,6 +12,7 @@ import concurrent.futures as cf
 import multiprocessing as mp
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -25,6 +26,9 @@ from ..sim.perturb import PerturbedController, PerturbOptions
 from ..sim.scene import SceneOptions
 from .features import FeatureSpec, compute_rows
 from .store import Dataset
+
+if TYPE_CHECKING:
+    from .jointed_recorder import JointedRecordOptions
 
 
 class RecordingError(ValueError):
@@ -86,6 +90,15 @@ class RecordOptions:
         )  # fmt: skip
         return cls(spec=spec, dt=dt, mirror=bool(d.get("mirror", True)), perturb=perturb, dome=dome, scene=scene)
 
+    def record_run(self, clip: MotionClip, index: int) -> "RunRows":
+        """Record one run of ``clip`` (prepared: resampled to ``dt``)."""
+        return record_run(clip, self, index)
+
+    @property
+    def meta(self) -> dict:
+        """The dataset metadata of a recording with these options."""
+        return {"dt": self.dt, "seed": self.seed, "recorder": self.to_dict(), "actnet_version": __version__}
+
 
 @dataclass
 class RunRows:
@@ -99,6 +112,7 @@ class RunRows:
     contact: np.ndarray
     duration_s: float
     source: str = ""
+    extra: dict = field(default_factory=dict)
 
     @property
     def rows(self) -> int:
@@ -191,17 +205,19 @@ def record_run(clip: MotionClip, options: RecordOptions, index: int) -> RunRows:
 
 def _record_job(args):
     clip, options, index = args
-    return record_run(clip, options, index)
+    return options.record_run(clip, index)
 
 
 def record(
     clips: list[MotionClip],
-    options: RecordOptions = RecordOptions(),
+    options: "RecordOptions | JointedRecordOptions" = RecordOptions(),
     workers: int = 1,
     progress: Callable[[RunRows], None] | None = None,
 ) -> Dataset:
     """Record ``clips`` (prepared; plain and, with ``options.mirror``, mirrored) into a
-    dataset. ``workers > 1`` records runs in parallel processes; the result is the same."""
+    dataset: the free body with :class:`RecordOptions`, the jointed body with
+    :class:`~actnet.data.jointed_recorder.JointedRecordOptions`. ``workers > 1`` records runs
+    in parallel processes; the result is the same."""
     names = _unique_names([c.name for c in clips])
     jobs = []
     for i, (clip, name) in enumerate(zip(clips, names)):
@@ -232,10 +248,10 @@ def _map(jobs, workers: int, progress) -> list[RunRows]:
         return out
 
 
-def _assemble(results: list[RunRows], options: RecordOptions) -> Dataset:
+def _assemble(results: list[RunRows], options) -> Dataset:
     runs = [
         {"clip": r.clip, "mirrored": r.mirrored, "rows": r.rows, "duration_s": round(r.duration_s, 6),
-         "contact_rows": int(r.contact.sum()), "source": r.source}
+         "contact_rows": int(r.contact.sum()), "source": r.source, **r.extra}
         for r in results
     ]  # fmt: skip
     steps = np.concatenate([np.arange(r.rows, dtype=np.int32) for r in results])
@@ -247,7 +263,7 @@ def _assemble(results: list[RunRows], options: RecordOptions) -> Dataset:
         step=steps,
         time=(steps * options.dt).astype(np.float32),
         contact=np.concatenate([r.contact for r in results]),
-        meta={"dt": options.dt, "seed": options.seed, "recorder": options.to_dict(), "actnet_version": __version__},
+        meta=options.meta,
     )
 
 

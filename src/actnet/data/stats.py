@@ -65,7 +65,10 @@ def _rows(names: list[str], kinds: list[str], units: list[str], m: dict[str, np.
 
 
 def _unit(spec: FeatureSpec, column: str) -> str:
-    """Unit of a column name ``<Bone>.<quantity>.<axis>`` or ``<quantity>.<axis>``."""
+    """Unit of a column name ``<Bone>.<quantity>.<axis>`` or ``<quantity>.<axis>`` (a jointed
+    dataset's columns: see :meth:`~actnet.data.proprio.JointedFeatureSpec.unit`)."""
+    if spec.body == "jointed":
+        return spec.unit(column)
     return spec.units()[column.split(".")[-2]]
 
 
@@ -122,6 +125,8 @@ def plot_histograms(
     """
     if len(dataset) == 0:
         raise ValueError("cannot plot histograms of an empty dataset (0 rows)")
+    if dataset.spec.body != "free":
+        raise ValueError("histograms are drawn of the free body's per-bone features; a jointed dataset has its statistics printed only")
     spec, out_dir = dataset.spec, Path(out_dir)
     present = [b for b in bones if b in spec.bones]
     missing = [b for b in bones if b not in spec.bones]

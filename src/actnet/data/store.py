@@ -6,6 +6,9 @@ Columns, one row per control step, runs (a clip, plain or mirrored) one after an
     <bone>.err_pos.x ...            features X, see actnet.data.features
     <bone>.vel.x ... <bone>.angvel.z   labels y (m/s, rad/s)
 
+or, for the jointed body, the columns of actnet.data.proprio (``q.Spine.w`` ... features,
+``tau.Spine.x`` ... ``assist.torque.z`` labels).
+
 The schema metadata key ``actnet`` holds JSON: format and version, the feature spec, bone
 order, dt, the runs (clip, mirrored, rows, duration), seed, recorder options, actnet version.
 """
@@ -23,6 +26,7 @@ import pyarrow.parquet as pq
 from .. import __version__
 from ..io import atomic_path
 from .features import FeatureSpec
+from .proprio import JointedFeatureSpec
 
 FORMAT = "actnet-dataset"
 VERSION = 1
@@ -34,9 +38,9 @@ class Dataset:
     """Rows of one or more runs.
 
     Attributes:
-        spec: the features' definition.
+        spec: the features' definition (``spec.body``: ``"free"`` or ``"jointed"``).
         X: ``(N, F)`` float32 features.
-        y: ``(N, 6·bones)`` float32 labels.
+        y: ``(N, L)`` float32 labels (free body: ``6·bones`` velocities; jointed: torques and assist).
         runs: per run ``{"clip", "mirrored", "rows", "duration_s", ...}``, in row order.
         step: ``(N,)`` int32 control step within the run.
         time: ``(N,)`` float32 seconds within the run.
@@ -44,7 +48,7 @@ class Dataset:
         meta: dt, seed, recorder options, ...
     """
 
-    spec: FeatureSpec
+    spec: FeatureSpec | JointedFeatureSpec
     X: np.ndarray
     y: np.ndarray
     runs: list[dict]
@@ -158,7 +162,7 @@ def read_metadata(path: str | Path) -> dict:
 def load_dataset(path: str | Path) -> Dataset:
     """Read a dataset: X, y as float32 matrices (one copy from the columnar file)."""
     meta = read_metadata(path)
-    spec = FeatureSpec.from_dict(meta["features"])
+    spec = spec_from_dict(meta["features"])
     try:
         table = pq.read_table(path)
     except (pa.ArrowException, OSError) as exc:  # a file damaged after its footer was written
@@ -182,6 +186,16 @@ def load_dataset(path: str | Path) -> Dataset:
         )  # fmt: skip
     except ValueError as exc:
         raise ValueError(f"{path}: {exc} (the metadata does not match the rows: file edited or truncated?)") from None
+
+
+def spec_from_dict(d: dict) -> FeatureSpec | JointedFeatureSpec:
+    """The feature spec a dataset's metadata describes (its ``body``: free if absent)."""
+    body = d.get("body", "free")
+    if body == "jointed":
+        return JointedFeatureSpec.from_dict(d)
+    if body != "free":
+        raise ValueError(f"features for an unknown body {body!r} (this actnet has free and jointed)")
+    return FeatureSpec.from_dict(d)
 
 
 def find_dataset(path: str | Path) -> Path:

@@ -9,15 +9,10 @@ Action: ``(nv - 6,)`` normalised joint torques in [-1, 1] (times each DOF's limi
 with ``assist = K > 0``, 6 more for the root assist (force: times K x body weight; torque:
 times K x body weight x half the height).
 
-Observation ``(n,)`` float32, the body's proprioception and its next target, both in the
-heading frame (the root's yaw removed), in this order:
-
-- the joints' positions ``qpos[7:]`` (ball joints as quaternions, hinges as angles, rad);
-- the joints' velocities ``qvel[6:]`` (rad/s);
-- the root's height (m); its orientation without yaw (quaternion); its linear (m/s) and
-  angular (rad/s) velocity in the heading frame;
-- the reference's joint positions at the next control step; its root's position relative
-  to the body's (m, heading frame) and its orientation relative to the body's (quaternion).
+Observation ``(151,)`` float32: the body's proprioception and its next target in the heading
+frame (the root's yaw removed), as :mod:`actnet.data.proprio` defines them (the columns of a
+jointed dataset): joint positions and velocities, the root's height, tilt and velocities,
+and the reference's joint positions, root position and rotation one control step later.
 
 With ``latency_steps`` the observation is that many control steps old.
 
@@ -37,7 +32,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from .. import transforms as tf
+from ..data import proprio
 from ..motion.clip import MotionClip
 from ..motion.library import builtin_names, load_clip
 from ..rig import BONE_INDEX
@@ -147,15 +142,8 @@ class JointedTrackEnv(gym.Env):
     def _observe_now(self, body: JointedBody, reference: JointReference, frame: int) -> np.ndarray:
         """The observation of the current state (see the module docstring)."""
         d = body.data
-        q, v = d.qpos[: body.nq], d.qvel[: body.nv]
         target = reference.qpos[min(frame + self._substeps, reference.num_frames - 1)]
-        heading = _heading(q[3:7])
-        inv = tf.quat_conj(heading)
-        root_world_omega = tf.quat_rotate(q[3:7], v[3:6])
-        return np.concatenate([
-            q[7:], v[6:], q[2:3], tf.quat_mul(inv, q[3:7]), tf.quat_rotate(inv, v[:3]), tf.quat_rotate(inv, root_world_omega),
-            target[7:], tf.quat_rotate(inv, target[:3] - q[:3]), tf.quat_mul(tf.quat_conj(q[3:7]), target[3:7]),
-        ]).astype(np.float32)  # fmt: skip
+        return proprio.observe(d.qpos[None, : body.nq], d.qvel[None, : body.nv], target[None])[0].astype(np.float32)
 
 
 def tracking_reward(body: JointedBody, reference: JointReference, frame: int) -> dict[str, float]:
@@ -178,11 +166,3 @@ def tracking_reward(body: JointedBody, reference: JointReference, frame: int) ->
         "end_effectors": float(np.exp(-40.0 * np.sum(ends**2))),
         "root": float(np.exp(-10.0 * root)),
     }
-
-
-def _heading(quat: np.ndarray) -> np.ndarray:
-    """The rotation about z by the yaw of ``quat`` (where its forward axis, +x, points)."""
-    forward = tf.quat_rotate(quat, np.array([1.0, 0.0, 0.0]))
-    yaw = float(np.arctan2(forward[1], forward[0]))
-    return np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
-

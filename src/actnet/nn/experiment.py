@@ -44,6 +44,8 @@ class RunOutput:
 def prepare_data(dataset_path: str | Path, config: TrainConfig) -> PreparedData:
     """Load the dataset and split it as the config says."""
     ds = load_dataset(dataset_path)
+    if ds.spec.body != "free":
+        raise ValueError(f"{dataset_path}: a {ds.spec.body}-body dataset; `actnet train` trains the free body's velocity networks from free-body datasets")
     d = config.data
     splits = split_dataset(ds, fractions=tuple(d["fractions"]), seed=int(d["seed"]), contiguous=d["split"] == "contiguous")
     return PreparedData(ds, splits)

@@ -79,27 +79,69 @@ def generalized_force(m_delta, bias, damping, qvel_des, inv_dt, out):  # pragma:
 
 
 @_jit
-def spd_solve(mass: np.ndarray, diagonal: np.ndarray, rhs: np.ndarray, work: np.ndarray, out: np.ndarray) -> None:
-    """Solve ``(mass + diag(diagonal)) out = rhs`` for a symmetric positive definite ``(n, n)``
-    ``mass`` (a mass matrix) by Cholesky in ``work (n, n)``; numpy's solver costs ten times
-    more at n = 43 (the jointed body)."""
-    n = mass.shape[0]
+def tree_spd_solve(mass: np.ndarray, diagonal: np.ndarray, parent: np.ndarray, rhs: np.ndarray, work: np.ndarray, out: np.ndarray) -> None:  # pragma: no cover - compiled
+    """Solve ``(mass + diag(diagonal)) out = rhs`` for the mass matrix of a kinematic tree.
+
+    ``n = rhs.shape[0]``; mass ``(>= n, >= n)`` dense (its first n DOFs are used), diagonal
+    ``(n,)``, parent ``(n,)`` each DOF's parent DOF (``model.dof_parentid``; -1 at a root:
+    the first n DOFs must be closed under parents), work ``(>= n, >= n)`` scratch, out
+    ``(n,)``. A tree's mass matrix fills in only along ancestor chains, so the ``L^T D L``
+    factorisation (Featherstone, "Rigid Body Dynamics Algorithms", 2008, section 6.5) touches
+    only DOF-ancestor pairs: O(n * depth^2), a few times cheaper than dense Cholesky at n = 43.
+    """
+    n = rhs.shape[0]
+    for k in range(n):
+        work[k, k] = mass[k, k] + diagonal[k]
+        j = parent[k]
+        while j >= 0:
+            work[k, j] = mass[k, j]
+            j = parent[j]
+    for k in range(n - 1, -1, -1):
+        i = parent[k]
+        while i >= 0:
+            a = work[k, i] / work[k, k]
+            j = i
+            while j >= 0:
+                work[i, j] -= a * work[k, j]
+                j = parent[j]
+            work[k, i] = a
+            i = parent[i]
+    for k in range(n):
+        out[k] = rhs[k]
+    for k in range(n - 1, -1, -1):  # L^T y = rhs
+        i = parent[k]
+        while i >= 0:
+            out[i] -= work[k, i] * out[k]
+            i = parent[i]
+    for k in range(n):  # D z = y
+        out[k] /= work[k, k]
+    for k in range(n):  # L x = z
+        i = parent[k]
+        while i >= 0:
+            out[k] -= work[k, i] * out[i]
+            i = parent[i]
+
+
+@_jit
+def stable_pd(position_error, velocity, reference_velocity, kp, kd, h, mass, parent, bias, passive, work, scratch, acc, tau):  # pragma: no cover - compiled
+    """Stable PD (Tan, Liu and Turk 2011) for ``n = tau.shape[0]`` DOFs, in place.
+
+    position_error ``(n,)`` ``q ⊖ q*`` (the observed state against the target); velocity,
+    reference_velocity ``(n,)``; kp, kd ``(n,)`` gains; h the physics step, s; mass the dense
+    mass matrix (``>= n`` square); parent ``(n,)`` DOF parents; bias, passive ``(n,)`` MuJoCo's
+    ``qfrc_bias`` and ``qfrc_passive``; work ``(>= n, >= n)`` and scratch ``(2, n)``. Writes
+    ``acc (n,)``, the acceleration solved together with the torque from
+    ``(M + h Kd) a = -c + p``, ``p = -Kp (e + h v) - Kd (v - v*)``, and ``tau (n,) = p - h Kd a``.
+    """
+    n = tau.shape[0]
+    h_kd, rhs = scratch[0], scratch[1]
     for i in range(n):
-        for j in range(i + 1):
-            acc = mass[i, j] + (diagonal[i] if i == j else 0.0)
-            for k in range(j):
-                acc -= work[i, k] * work[j, k]
-            work[i, j] = np.sqrt(acc) if i == j else acc / work[j, j]
-    for i in range(n):  # L y = rhs
-        acc = rhs[i]
-        for k in range(i):
-            acc -= work[i, k] * out[k]
-        out[i] = acc / work[i, i]
-    for i in range(n - 1, -1, -1):  # L^T x = y
-        acc = out[i]
-        for k in range(i + 1, n):
-            acc -= work[k, i] * out[k]
-        out[i] = acc / work[i, i]
+        tau[i] = -kp[i] * (position_error[i] + h * velocity[i]) - kd[i] * (velocity[i] - reference_velocity[i])
+        rhs[i] = tau[i] - bias[i] + passive[i]
+        h_kd[i] = h * kd[i]
+    tree_spd_solve(mass, h_kd, parent, rhs, work, acc)
+    for i in range(n):
+        tau[i] -= h_kd[i] * acc[i]
 
 
 @_jit
@@ -145,7 +187,10 @@ def warm_up() -> None:
     analytic_command(qpos, z3, q, 1.0, 50.0, np.zeros((1, 3)), np.zeros((1, 3)))
     velocity_delta(qpos, np.zeros((1, 6)), z3, z3, np.zeros((1, 6)), np.zeros((1, 6)))
     generalized_force(np.zeros(6), np.zeros(6), np.zeros(6), np.zeros(6), 50.0, np.zeros(6))
-    spd_solve(np.eye(2), np.ones(2), np.ones(2), np.zeros((2, 2)), np.zeros(2))
+    parent = np.array([-1, 0])
+    tree_spd_solve(np.eye(2), np.ones(2), parent, np.ones(2), np.zeros((2, 2)), np.zeros(2))
+    z2 = np.zeros(2)
+    stable_pd(z2, z2, z2, z2, z2, 0.01, np.eye(2), parent, z2, z2, np.zeros((2, 2)), np.zeros((2, 2)), np.zeros(2), np.zeros(2))
     apply_torques(np.zeros(2), np.zeros(6), np.ones(2), np.zeros(8), np.zeros(2), np.zeros(6))
     tracking_acceleration(np.zeros(2), 1.0, 1.0, np.zeros(2), np.zeros(2), 0.01, np.zeros(2))
     parents = np.array([-1, 0])

@@ -1,0 +1,151 @@
+"""Observations and labels of the jointed body: proprioception and the next target.
+
+One definition serves the recorder (``actnet record --body jointed``), the Gymnasium task
+``actnet/JointedTrack-v0`` and, later, policies. A row describes control step ``t``: the
+body's state ``s_t`` and the reference's state one control step later, both in the heading
+frame (the world turned about z by the yaw of the Hips: facing direction does not matter),
+in this order (``J`` = 15 joints: 11 ball, 4 hinge; 48 joint coordinates, 37 DOFs):
+
+- ``q.<bone>.w/x/y/z`` (ball: the joint's quaternion against its parent; every quaternion
+  here is on its ``w >= 0`` half) and
+  ``q.<bone>.angle`` (hinge, rad): the body's ``qpos[7:]``;
+- ``qd.<bone>.x/y/z`` (ball, rad/s, in the bone's frame) and ``qd.<bone>.angle`` (hinge,
+  rad/s): ``qvel[6:]``;
+- ``root.height`` (m), ``root.tilt.w/x/y/z`` (the Hips' rotation with the yaw removed),
+  ``root.vel.x/y/z`` (m/s) and ``root.angvel.x/y/z`` (rad/s), heading frame;
+- ``target.q.*``: the reference's joint coordinates; ``target.root.pos.x/y/z`` (m, the
+  reference's Hips relative to the body's, heading frame); ``target.root.rot.w/x/y/z``
+  (the reference's Hips rotation in the body's Hips frame).
+
+Labels (a reference controller's command over the step, the mean of its physics steps):
+``tau.<bone>.x/y/z`` / ``tau.<bone>.angle`` (N·m, joint torques) and the root assist
+``assist.force.x/y/z`` (N, heading frame) and ``assist.torque.x/y/z`` (N·m, Hips frame).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .. import transforms as tf
+from ..rig import BONES
+from .features import heading_quat
+
+NAME = "proprio"
+VERSION = 1
+
+
+def _joint_names(prefix: str, quaternion: bool) -> list[str]:
+    from ..sim.jointed_body import JOINTS
+
+    out = []
+    for bone in BONES[1:]:
+        if JOINTS[bone].kind == "hinge":
+            out.append(f"{prefix}{bone}.angle")
+        else:
+            out += [f"{prefix}{bone}.{a}" for a in ("wxyz" if quaternion else "xyz")]
+    return out
+
+
+@dataclass(frozen=True)
+class JointedFeatureSpec:
+    """The jointed body's observation and labels (see the module docstring)."""
+
+    name: str = NAME
+
+    def __post_init__(self) -> None:
+        if self.name != NAME:
+            raise ValueError(f"unknown jointed feature set {self.name!r}; this actnet has {NAME!r}")
+
+    body = "jointed"
+    version = VERSION
+    bones = BONES
+    inflight_steps = 0
+
+    def feature_columns(self) -> list[str]:
+        q, qd = _joint_names("q.", True), _joint_names("qd.", False)
+        root = ["root.height", *(f"root.tilt.{a}" for a in "wxyz"), *(f"root.vel.{a}" for a in "xyz"), *(f"root.angvel.{a}" for a in "xyz")]
+        target = ["target." + c for c in q] + [f"target.root.pos.{a}" for a in "xyz"] + [f"target.root.rot.{a}" for a in "wxyz"]
+        return q + qd + root + target
+
+    def label_columns(self) -> list[str]:
+        return _joint_names("tau.", False) + [f"assist.force.{a}" for a in "xyz"] + [f"assist.torque.{a}" for a in "xyz"]
+
+    @property
+    def num_features(self) -> int:
+        return len(self.feature_columns())
+
+    @property
+    def num_labels(self) -> int:
+        return len(self.label_columns())
+
+    def units(self) -> dict[str, str]:
+        return {
+            "q": "quaternion (ball) or rad (hinge)", "qd": "rad/s", "root.height": "m", "root.tilt": "quaternion",
+            "root.vel": "m/s, heading frame", "root.angvel": "rad/s, heading frame", "target.root.pos": "m, heading frame",
+            "target.root.rot": "quaternion, Hips frame", "tau": "N·m", "assist.force": "N, heading frame", "assist.torque": "N·m, Hips frame",
+        }  # fmt: skip
+
+    def unit(self, column: str) -> str:
+        """The unit of one of :meth:`feature_columns` or :meth:`label_columns`."""
+        units = self.units()
+        for key in sorted(units, key=len, reverse=True):
+            if column == key or column.startswith(key + "."):
+                return units[key]
+        return self.unit(column[len("target.") :]) if column.startswith("target.") else ""
+
+    def to_dict(self) -> dict:
+        return {"name": self.name, "body": self.body, "version": self.version}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "JointedFeatureSpec":
+        spec = cls(name=d["name"])
+        if int(d.get("version", VERSION)) != VERSION:
+            raise ValueError(f"jointed feature set {spec.name!r} version {d['version']} is not supported (this actnet has {VERSION})")
+        return spec
+
+
+def observe(qpos: np.ndarray, qvel: np.ndarray, target_qpos: np.ndarray) -> np.ndarray:
+    """Observations ``(T, F)`` float64 of body states ``qpos (T, nq)``, ``qvel (T, nv)``
+    (MuJoCo's: root position m, quaternion, joints; root linear velocity world, angular
+    body frame) against the reference's ``target_qpos (T, nq)`` one control step later."""
+    qpos, qvel, target = np.atleast_2d(qpos), np.atleast_2d(qvel), np.atleast_2d(target_qpos)
+    root_quat = qpos[:, 3:7]
+    inv = tf.quat_conj(heading_quat(root_quat))
+    omega_world = tf.quat_rotate(root_quat, qvel[:, 3:6])
+    return np.concatenate([
+        _joints_positive(qpos[:, 7:]), qvel[:, 6:], qpos[:, 2:3], tf.quat_positive(tf.quat_mul(inv, root_quat)),
+        tf.quat_rotate(inv, qvel[:, :3]), tf.quat_rotate(inv, omega_world),
+        _joints_positive(target[:, 7:]), tf.quat_rotate(inv, target[:, :3] - qpos[:, :3]),
+        tf.quat_positive(tf.quat_mul(tf.quat_conj(root_quat), target[:, 3:7])),
+    ], axis=1)  # fmt: skip
+
+
+def _joints_positive(joints: np.ndarray) -> np.ndarray:
+    """``joints (T, 48)`` (``qpos[7:]``) with every ball joint's quaternion on the ``w >= 0``
+    half (``q`` and ``-q`` are one rotation: the features see one of them)."""
+    out = joints.copy()
+    for start in _ball_starts():
+        out[:, start : start + 4] = tf.quat_positive(joints[:, start : start + 4])
+    return out
+
+
+def _ball_starts() -> list[int]:
+    """Where each ball joint's quaternion starts in ``qpos[7:]``."""
+    from ..sim.jointed_body import JOINTS
+
+    starts, at = [], 0
+    for bone in BONES[1:]:
+        if JOINTS[bone].kind == "ball":
+            starts.append(at)
+        at += 4 if JOINTS[bone].kind == "ball" else 1
+    return starts
+
+
+def labels(qpos: np.ndarray, torque: np.ndarray, assist_wrench: np.ndarray) -> np.ndarray:
+    """Labels ``(T, L)``: joint torques ``(T, nv - 6)`` N·m and the root wrench ``(T, 6)``
+    (force N world, torque N·m Hips frame) with the force turned into the heading frame of
+    the states ``qpos (T, nq)``."""
+    inv = tf.quat_conj(heading_quat(qpos[:, 3:7]))
+    return np.concatenate([torque, tf.quat_rotate(inv, assist_wrench[:, :3]), assist_wrench[:, 3:]], axis=1)
