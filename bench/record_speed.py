@@ -27,7 +27,7 @@ SHARED = Path(__file__).resolve().parents[2] / "shared" / "mocap"
 
 def simulate_rate(clips, options) -> float:
     """Rows (steps) per second of simulate's per-run work: scene, loop, metrics."""
-    from actnet.sim.controllers import AnalyticController
+    from actnet.control.analytic import AnalyticController
     from actnet.sim.loop import run
     from actnet.sim.metrics import compute_metrics, summarize
 

@@ -45,7 +45,7 @@ def bare_steps_per_second(scene, steps: int) -> float:
 
 def simulate_steps_per_second(clip, options) -> tuple[float, float]:
     """(loop-only rate, rate including scene build and metrics)."""
-    from actnet.sim.controllers import AnalyticController
+    from actnet.control.analytic import AnalyticController
     from actnet.sim.loop import run
     from actnet.sim.metrics import compute_metrics, summarize
     from actnet.sim.scene import build_scene

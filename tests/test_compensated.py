@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from actnet.motion.library import load_clip, prepare
-from actnet.sim.compensated import CompensatedController
-from actnet.sim.controllers import AnalyticController
+from actnet.control.compensated import CompensatedController
+from actnet.control.analytic import AnalyticController
 from actnet.sim.loop import run
 from actnet.sim.metrics import compute_metrics, summarize
 
@@ -47,7 +47,7 @@ def test_the_predicted_groundtruth_is_a_connected_body():
     """The target is extrapolated in joint space, so a deadbeat follower that reaches it holds
     together however fast the limbs swing (bone by bone, the kick's shin left the knee)."""
     from actnet import transforms as tf
-    from actnet.sim.compensated import extrapolate_pose
+    from actnet.control.compensated import extrapolate_pose
 
     from conftest import synthetic_clip
 

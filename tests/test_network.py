@@ -5,11 +5,11 @@ import pytest
 
 from actnet.data.features import FeatureSpec
 from actnet.motion.library import load_clip, prepare
-from actnet.sim.controllers import AnalyticController
+from actnet.control.analytic import AnalyticController
 from actnet.sim.loop import run
 from actnet.sim.metrics import compute_metrics, summarize
-from actnet.sim.compensated import CompensatedController
-from actnet.sim.network import History, NetworkController
+from actnet.control.compensated import CompensatedController
+from actnet.control.network import History, NetworkController
 
 from conftest import linear_bundle
 

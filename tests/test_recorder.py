@@ -125,7 +125,7 @@ def test_a_still_clip_records_zero_rows_without_error():
 
 
 def test_target_moves_detects_motion():
-    from actnet.sim.controllers import AnalyticController
+    from actnet.control.analytic import AnalyticController
     from actnet.sim.loop import run
 
     traj = run(synthetic_clip(1.0), AnalyticController())
@@ -144,7 +144,7 @@ def test_hammersley_points_cover_the_hemisphere():
 
 
 def test_dome_launches_from_the_hemisphere_toward_target_bones():
-    from actnet.sim.controllers import AnalyticController
+    from actnet.control.analytic import AnalyticController
     from actnet.sim.loop import run
     from actnet.sim.scene import SceneOptions
 

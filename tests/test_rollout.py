@@ -4,7 +4,7 @@ import struct
 import numpy as np
 import pytest
 
-from actnet.sim.controllers import AnalyticController
+from actnet.control.analytic import AnalyticController
 from actnet.sim.loop import run
 from actnet.sim.metrics import compute_metrics, summarize
 from actnet.sim.rollout import MAGIC, read_rollout, write_rollout

@@ -28,7 +28,7 @@ from actnet.serve.client import RemoteController
 from actnet.serve.server import ServerOptions, ServerThread
 from actnet.sim.loop import run
 from actnet.sim.metrics import compute_metrics, summarize
-from actnet.sim.network import NetworkController
+from actnet.control.network import NetworkController
 
 ROOT = Path(__file__).resolve().parents[1]
 SECONDS = 2.0

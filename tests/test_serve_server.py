@@ -22,7 +22,7 @@ from actnet.nn.models import ModelConfig, build_model
 from actnet.serve import protocol as P
 from actnet.serve.client import Client, ServerError
 from actnet.serve.server import ServerOptions, ServerThread
-from actnet.sim.network import History
+from actnet.control.network import History
 
 TIMEOUT = 5.0
 

@@ -10,7 +10,8 @@ from actnet import transforms as tf
 from actnet.rig import Rig
 from actnet.sim import kernels
 from actnet.sim.actuation import VelocityActuation
-from actnet.sim.controllers import AnalyticController, Observation, PlaybackController, read_commands, write_commands
+from actnet.control.analytic import AnalyticController, PlaybackController, read_commands, write_commands
+from actnet.sim.controllers import Observation
 from actnet.sim.dome import DomeOptions
 from actnet.sim.loop import run
 from actnet.sim.metrics import compute_metrics, summarize
@@ -266,7 +267,7 @@ def test_a_diverging_run_is_cut_and_reported():
 def test_servo_stiffness_makes_a_box_push_a_bone_less():
     """In contact a bone answers like one ``1 + k`` times as heavy: the same boxes open smaller
     joint gaps, and the deadbeat command still closes them after the contact."""
-    from actnet.sim.controllers import AnalyticController
+    from actnet.control.analytic import AnalyticController
     from actnet.sim.dome import ColliderDome, DomeOptions
     from actnet.sim.loop import run
     from actnet.sim.metrics import compute_metrics, summarize

@@ -8,11 +8,11 @@ import numpy as np
 from actnet.data.features import FeatureSpec
 from actnet.evaluate.harness import evaluate_run
 from actnet.motion.library import load_clip, prepare
-from actnet.sim.controllers import AnalyticController
+from actnet.control.analytic import AnalyticController
 from actnet.sim.dome import ColliderDome, DomeOptions
 from actnet.sim.loop import run
 from actnet.sim.scene import SceneOptions
-from actnet.sim.switching import SwitchingController
+from actnet.control.switching import SwitchingController
 
 from conftest import linear_bundle
 
@@ -49,7 +49,7 @@ def test_under_latency_the_free_controller_keeps_predicting(tmp_path):
     """With the compensated controller as the free one and the exact linear bundle (which,
     with its predictor, is the compensated controller too), switching back and forth gives the
     compensated run exactly: both predict from the commands really applied."""
-    from actnet.sim.compensated import CompensatedController
+    from actnet.control.compensated import CompensatedController
 
     bundle = linear_bundle(tmp_path / "b", FeatureSpec("rotvec"))
     clip = prepare(load_clip("walk"), seconds=4.0)
@@ -65,7 +65,7 @@ def test_under_latency_the_free_controller_keeps_predicting(tmp_path):
 def test_the_network_predicts_from_the_commands_applied_when_it_was_not_chosen(tmp_path):
     """With a free controller that commands otherwise (gain 0.5), the network's predictor holds
     the commands really applied, not its own."""
-    from actnet.sim.compensated import CompensatedController
+    from actnet.control.compensated import CompensatedController
 
     bundle = linear_bundle(tmp_path / "b", FeatureSpec("rotvec"))
     clip = prepare(load_clip("walk"), seconds=2.0)

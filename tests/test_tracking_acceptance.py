@@ -6,7 +6,7 @@ import pytest
 from actnet.motion.bvh import bundled_clip_paths
 from actnet.motion.retarget import load_bvh
 from actnet.motion.library import builtin_names, load_clip, prepare
-from actnet.sim.controllers import AnalyticController
+from actnet.control.analytic import AnalyticController
 from actnet.sim.loop import run
 from actnet.sim.metrics import compute_metrics, summarize
 

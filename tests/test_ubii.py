@@ -23,7 +23,7 @@ from actnet.cli import app
 from actnet.data.features import FeatureSpec
 from actnet.nn.bundle import OnnxRunner, load_bundle
 from actnet.serve.convert import FrameConverter
-from actnet.sim.network import History
+from actnet.control.network import History
 from actnet.ubii import messages as M
 from actnet.ubii.bridge import TopicRoute, UbiiBridge
 from actnet.ubii.client import Record, UbiiClient, parse_master

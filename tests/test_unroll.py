@@ -203,7 +203,7 @@ def test_a_latency_bundle_learns_and_drives_the_network_controller(tmp_path):
     bundle runs in the network controller on the late observation and its own commands."""
     from actnet.motion.library import prepare
     from actnet.sim.loop import run
-    from actnet.sim.network import NetworkController
+    from actnet.control.network import NetworkController
 
     spec = FeatureSpec("rotvec")
     base = linear_bundle(tmp_path / "exact", spec)

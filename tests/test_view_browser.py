@@ -507,7 +507,7 @@ def test_browser_client_against_a_live_server(browser, pair, tmp_path):
     from actnet.nn.bundle import OnnxRunner, load_bundle
     from actnet.serve.convert import FrameConverter
     from actnet.serve.server import ServerOptions, ServerThread
-    from actnet.sim.network import History
+    from actnet.control.network import History
 
     from conftest import linear_bundle
 
@@ -546,4 +546,47 @@ def test_browser_client_against_a_live_server(browser, pair, tmp_path):
     by = {(g["s"], g["k"]): np.asarray(g["v"]) for g in res["got"]}
     np.testing.assert_allclose(np.stack([by[(0, 0)], by[(0, 1)], by[(1, 0)]]), np.concatenate([want0, want1]), rtol=1e-5, atol=1e-6)
     _no_errors(page)
+    page.close()
+
+
+def test_a_jointed_run_stands_on_a_floor_with_its_effort_plotted(browser, tmp_path):
+    """`actnet simulate --body jointed --out` then `actnet view`: the floor, the foot boxes,
+    the torque/assist plot. With ACTNET_JOINTED_SCREENSHOT=PATH it writes the README's
+    screenshot of the jointed body there (docs/viewer_jointed.png)."""
+    out = tmp_path / "j"
+    proc = subprocess.run([ACTNET, "simulate", "walk", "--body", "jointed", "--controller", "pd", "--assist", "0.3", "--seconds", "3", "--out", str(out)], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    (path,) = out.iterdir()
+    with served("view", str(path), "--no-browser", "--port", "0") as s:
+        page = browser.open(s.url)
+        state = _ready(page)
+        page.wait("window.actnetViewer.state.effortDraws > 0")
+        state = page.state()
+        (panel,) = state["panels"]
+        assert panel["jointed"] and panel["footBoxes"] == 2 and state["floor"] and state["effortShown"]
+        page.eval("window.actnetViewer.pause(), window.actnetViewer.seek(1.0)")
+        page.wait("window.actnetViewer.state.frame === 50")
+        time.sleep(0.3)
+        effort = load_rgb(page.screenshot("jointed_effort", "#effort"))
+        r, g, b = effort[..., 0], effort[..., 1], effort[..., 2]
+        torque = (g > 150) & (g > r + 40) & (g > b + 40)  # the torque curve's green
+        assist = (r > 200) & (r > g + 80) & (b > g + 10)  # the assist curve's pink
+        assert torque.sum() > 200 and assist.sum() > 100, f"torque {torque.sum()}, assist {assist.sum()} pixels"
+        # The floor is lighter than the background under the body.
+        shot = load_rgb(page.screenshot("jointed_view", "#view3d"))
+        blue, orange = colour_masks(shot)
+        assert blue.sum() > 1500 and orange.sum() > 1500
+        target = os.environ.get("ACTNET_JOINTED_SCREENSHOT")
+        if target:
+            page.screenshot("viewer_jointed")
+            shutil.copyfile(ARTIFACTS / "viewer_jointed.png", REPO / target)
+        # The free body's viewer has neither.
+        _no_errors(page)
+        page.close()
+
+
+def test_a_free_run_has_no_floor_or_effort_plot(browser, pair):
+    page = browser.open(pair.url + "?rollout=rollouts/0/walk.rollout")
+    state = _ready(page)
+    assert not state["floor"] and not state["effortShown"] and state["panels"][0]["footBoxes"] == 0
     page.close()

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from actnet.sim.controllers import AnalyticController
+from actnet.control.analytic import AnalyticController
 from actnet.sim.loop import run
 from actnet.sim.metrics import compute_metrics, summarize
 from actnet.sim.rollout import frame_dtype, trajectory_frames

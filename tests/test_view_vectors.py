@@ -22,7 +22,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from actnet.sim.controllers import AnalyticController  # noqa: E402
+from actnet.control.analytic import AnalyticController
 from actnet.sim.loop import run  # noqa: E402
 from actnet.sim.metrics import compute_metrics, summarize  # noqa: E402
 from actnet.sim.rollout import MAGIC, frame_dtype, read_rollout, write_rollout  # noqa: E402

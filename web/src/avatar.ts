@@ -12,27 +12,41 @@ export const BOX_COLOR = 0x9aa0a8;
 
 const Y_AXIS = new THREE.Vector3(0, 1, 0);
 
-/** One avatar: a node per bone at its joint, holding a capsule from the joint to the segment end. */
+/** A foot box in its bone's frame (actnet frame, m): the jointed body stands on these. */
+export type FootBoxes = Record<string, { centre: number[]; half: number[] }>;
+
+/** One avatar: a node per bone at its joint, holding a capsule from the joint to the segment
+ * end (or, for a bone named in `feet`, its box). */
 export class Avatar {
   readonly group = new THREE.Group();
   readonly material: THREE.MeshStandardMaterial;
   private readonly nodes: THREE.Object3D[] = [];
 
-  constructor(rig: RigInfo, color: number, name: string) {
+  constructor(rig: RigInfo, color: number, name: string, feet: FootBoxes = {}) {
     this.group.name = name;
     this.material = new THREE.MeshStandardMaterial({ color, roughness: 0.55, metalness: 0.0 });
     rig.segment_ends.forEach((end, b) => {
       const node = new THREE.Object3D();
-      node.name = `${name}/${rig.bones?.[b] ?? b}`;
+      const bone = rig.bones?.[b] ?? String(b);
+      node.name = `${name}/${bone}`;
       const v = new THREE.Vector3(...toThree(end));
       const length = v.length();
       const radius = rig.radii[b];
-      const geometry = length > 1e-6 ? new THREE.CapsuleGeometry(radius, length, 6, 14) : new THREE.SphereGeometry(radius, 14, 10);
-      const mesh = new THREE.Mesh(geometry, this.material);
-      if (length > 1e-6) {
-        mesh.position.copy(v).multiplyScalar(0.5);
-        mesh.quaternion.setFromUnitVectors(Y_AXIS, v.clone().normalize());
+      const box = feet[bone];
+      let mesh: THREE.Mesh;
+      if (box && box.half.length === 3 && box.centre.length === 3) {
+        const [x, y, z] = toThree(box.half);
+        mesh = new THREE.Mesh(new THREE.BoxGeometry(2 * Math.abs(x), 2 * Math.abs(y), 2 * Math.abs(z)), this.material);
+        mesh.position.set(...toThree(box.centre));
+      } else {
+        const geometry = length > 1e-6 ? new THREE.CapsuleGeometry(radius, length, 6, 14) : new THREE.SphereGeometry(radius, 14, 10);
+        mesh = new THREE.Mesh(geometry, this.material);
+        if (length > 1e-6) {
+          mesh.position.copy(v).multiplyScalar(0.5);
+          mesh.quaternion.setFromUnitVectors(Y_AXIS, v.clone().normalize());
+        }
       }
+      mesh.name = box ? "foot box" : "segment";
       mesh.castShadow = false;
       node.add(mesh);
       this.nodes.push(node);
@@ -75,8 +89,9 @@ export class RolloutFigure {
   constructor(readonly rollout: Rollout) {
     const rig = rollout.header.rig;
     this.spacing = Math.max(1.0, rig.height);
-    this.groundtruth = new Avatar(rig, GROUNDTRUTH_COLOR, "groundtruth");
-    this.follower = new Avatar(rig, FOLLOWER_COLOR, "follower");
+    const feet = rollout.header.feet ?? {};
+    this.groundtruth = new Avatar(rig, GROUNDTRUTH_COLOR, "groundtruth", feet);
+    this.follower = new Avatar(rig, FOLLOWER_COLOR, "follower", feet);
     this.groundtruthRoot.add(this.groundtruth.group);
     this.followerRoot.add(this.follower.group);
     const L = rollout.layout;
@@ -101,6 +116,13 @@ export class RolloutFigure {
 
   get hasBox(): boolean {
     return this.box !== undefined;
+  }
+
+  /** How many foot boxes the follower has (2 for the jointed body). */
+  get footBoxes(): number {
+    let n = 0;
+    this.follower.group.traverse((o) => (n += o.name === "foot box" ? 1 : 0));
+    return n;
   }
 
   setOverlay(overlay: boolean): void {

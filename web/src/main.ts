@@ -5,7 +5,7 @@ import { OrbitControls } from "three/examples/jsm/controls/OrbitControls.js";
 import { VRButton } from "three/examples/jsm/webxr/VRButton.js";
 import { RolloutFigure } from "./avatar";
 import { followLive, sessionInfo, streamRollout } from "./loader";
-import { ErrorPlot, type PlotLine } from "./plot";
+import { EffortPlot, ErrorPlot, type PlotLine } from "./plot";
 import { ActnetClient } from "./protocol";
 import type { Rollout } from "./rollout";
 
@@ -43,6 +43,7 @@ const el = {
   follow: $<HTMLInputElement>("follow"),
   vr: $("vr"),
   plot: $<HTMLCanvasElement>("plot"),
+  effort: $<HTMLCanvasElement>("effort"),
   info: $("info"),
 };
 
@@ -84,10 +85,34 @@ let plotDirty = true;
 let cursorDirty = true;
 const messages: string[] = [];
 
-const plot = new ErrorPlot(el.plot, (t) => {
+const seekFromPlot = (t: number) => {
   pause();
   seek(t);
-});
+};
+const plot = new ErrorPlot(el.plot, seekFromPlot);
+/** The jointed body's torques and assist; shown while a jointed rollout is open. */
+const effort = new EffortPlot(el.effort, seekFromPlot);
+
+/** Give both plots the current lines (the effort plot: the jointed runs). */
+function setPlotLines(): void {
+  const lines = plotLines();
+  plot.setLines(lines, duration());
+  const jointed = lines.filter((l) => l.rollout.jointed);
+  effort.setLines(jointed, duration());
+  const hide = jointed.length === 0;
+  if (el.effort.hidden !== hide) {
+    el.effort.hidden = hide;
+    resize();
+  }
+}
+
+/** Scenery: a floor under the jointed body (it stands on one; the free body floats above the grid). */
+const floor = new THREE.Mesh(new THREE.PlaneGeometry(200, 200), new THREE.MeshStandardMaterial({ color: 0x2b2f36, roughness: 0.95 }));
+floor.name = "floor";
+floor.rotation.x = -Math.PI / 2;
+floor.position.y = -0.002; // just under the grid lines
+floor.visible = false;
+world.add(floor);
 
 function withRollouts(): Panel[] {
   return panels.filter((p) => p.rollout && p.figure);
@@ -191,11 +216,12 @@ function attach(panel: Panel, rollout: Rollout): void {
   panel.figure = new RolloutFigure(rollout);
   panel.figure.setOverlay(el.overlay.checked);
   world.add(panel.figure.root);
+  floor.visible = withRollouts().some((p) => (p.rollout as Rollout).jointed);
   const h = rollout.header;
   const latency = h.latency_steps ? `, latency ${h.latency_steps}` : "";
   panel.tag.textContent = `${panel.label}: ${h.clip ?? panel.name} · ${h.controller ?? "?"}${latency}`;
   panel.tag.title = panel.name;
-  plot.setLines(plotLines(), duration());
+  setPlotLines();
   updateInfo();
   dirty = true;
 }
@@ -205,6 +231,10 @@ function updateInfo(): void {
     const r = p.rollout as Rollout;
     const s = r.header.summary as Record<string, unknown> | undefined;
     const gap = `gap > ${+(r.breakThreshold * 100).toFixed(2)} cm`;
+    if (r.jointed) {
+      const fell = s && typeof s.fell === "boolean" ? (s.fell ? ` · fell at ${Number(s.first_fall_s).toFixed(2)} s` : " · stayed up") : "";
+      return `${p.label}: ${r.header.clip ?? p.name}, jointed, assist ${r.header.assist ?? "?"}${fell}`;
+    }
     const broken = s && typeof s.broken === "boolean" ? (s.broken ? ` · broke at ${Number(s.first_break_s).toFixed(2)} s (${gap})` : ` · intact (no ${gap})`) : "";
     return `${p.label}: ${r.header.clip ?? p.name}, dt ${r.dt} s${broken}`;
   });
@@ -231,7 +261,7 @@ async function loadFile(panel: Panel, url: string): Promise<void> {
       onFrames(r, bytes, total) {
         panel.bytes = bytes;
         panel.total = total;
-        if (r.complete) plot.setLines(plotLines(), duration());
+        if (r.complete) setPlotLines();
         plotDirty = true;
         dirty = true;
       },
@@ -271,14 +301,14 @@ function startLive(url: string): void {
       playing = false;
     },
     onFrames() {
-      plot.setLines(plotLines(), duration());
+      setPlotLines();
       dirty = true;
     },
     onEnd(r, summary) {
       panel.tag.textContent = `live: ${r.header.clip ?? "run"} · finished (${r.count} frames)`;
       r.header.summary = summary;
       updateInfo();
-      plot.setLines(plotLines(), duration());
+      setPlotLines();
       dirty = true;
     },
     onError(message) {
@@ -440,13 +470,14 @@ function tick(now: number): void {
     cursorDirty = true;
   }
   if (plotDirty && now - lastPlotLayer > 250) {
-    plot.setLines(plotLines(), duration());
+    setPlotLines();
     lastPlotLayer = now;
     plotDirty = false;
     cursorDirty = true;
   }
   if (cursorDirty) {
     plot.draw(currentFrame() * dt());
+    if (!el.effort.hidden) effort.draw(currentFrame() * dt());
     cursorDirty = false;
   }
 }
@@ -535,6 +566,9 @@ window.actnetViewer = {
       liveFollow,
       renders,
       plotDraws: plot.drawCount,
+      effortDraws: effort.drawCount,
+      effortShown: !el.effort.hidden,
+      floor: floor.visible,
       messages: messages.slice(),
       panels: panels.map((p) => ({
         label: p.label,
@@ -544,6 +578,8 @@ window.actnetViewer = {
         numFrames: p.rollout?.numFrames ?? 0,
         complete: p.rollout?.complete ?? false,
         hasBox: p.figure?.hasBox ?? false,
+        footBoxes: p.figure?.footBoxes ?? 0,
+        jointed: p.rollout?.jointed ?? false,
         follower: p.figure ? p.figure.followerPositions(Math.round((currentFrame() * dt()) / (p.rollout as Rollout).dt)) : null,
       })),
     };

@@ -49,6 +49,14 @@ export interface RolloutHeader {
   summary?: Record<string, unknown>;
   fields: FieldSpec[];
   dome?: { box_size?: number; [key: string]: unknown };
+  /** "jointed" for the articulated body on a floor (default: the free body). */
+  body?: string;
+  /** Jointed body: each joint DOF's torque limit, N m (as the `torque` field). */
+  torque_limit?: number[];
+  /** Jointed body: its weight, N. */
+  weight_n?: number;
+  /** Jointed body: the foot boxes in their bone frames, m. */
+  feet?: Record<string, { centre: number[]; half: number[] }>;
   [key: string]: unknown;
 }
 
@@ -178,6 +186,21 @@ export interface Series {
   maxPosErr: Float32Array;
   /** Largest joint gap of the frame (m), or NaN without a `gap` field. */
   maxGap: Float32Array;
+  /** Jointed body: the largest |torque| / limit over the joint DOFs (0..1), else NaN. */
+  torqueUse: Float32Array;
+  /** Jointed body: |assist force| / body weight, else NaN. */
+  assistRatio: Float32Array;
+}
+
+const SERIES = ["maxPosErr", "maxGap", "torqueUse", "assistRatio"] as const;
+
+function newSeries(capacity: number, old?: Series): Series {
+  const out = {} as Series;
+  for (const k of SERIES) {
+    out[k] = new Float32Array(capacity);
+    if (old) out[k].set(old[k]);
+  }
+  return out;
 }
 
 /**
@@ -199,6 +222,8 @@ export class Rollout {
   private readonly growable: boolean;
   private readonly posErr?: FieldLayout;
   private readonly gap?: FieldLayout;
+  private readonly torque?: { field: FieldLayout; limits: number[] };
+  private readonly assist?: { field: FieldLayout; weight: number };
 
   constructor(header: RolloutHeader, source: string, options: { growable?: boolean; capacity?: number } = {}) {
     this.header = header;
@@ -208,9 +233,14 @@ export class Rollout {
     const capacity = Math.max(options.capacity ?? header.num_frames, this.growable ? 64 : 0);
     this.data = new Float32Array(capacity * this.layout.floatsPerFrame);
     this.bytes = new Uint8Array(this.data.buffer);
-    this.series = { maxPosErr: new Float32Array(capacity), maxGap: new Float32Array(capacity) };
+    this.series = newSeries(capacity);
     this.posErr = this.layout.fields.get("pos_err");
     this.gap = this.layout.fields.get("gap");
+    const limits = header.torque_limit;
+    const torque = this.layout.fields.get("torque");
+    if (torque && Array.isArray(limits) && limits.length === torque.size) this.torque = { field: torque, limits };
+    const assist = this.layout.fields.get("assist");
+    if (assist && assist.size === 6 && typeof header.weight_n === "number" && header.weight_n > 0) this.assist = { field: assist, weight: header.weight_n };
     if (!this.growable && header.num_frames === 0) this.complete = true;
   }
 
@@ -289,11 +319,7 @@ export class Rollout {
     data.set(this.data);
     this.data = data;
     this.bytes = new Uint8Array(data.buffer);
-    const pe = new Float32Array(capacity);
-    pe.set(this.series.maxPosErr);
-    const g = new Float32Array(capacity);
-    g.set(this.series.maxGap);
-    this.series = { maxPosErr: pe, maxGap: g };
+    this.series = newSeries(capacity, this.series);
   }
 
   private swapFrames(from: number, to: number): void {
@@ -320,6 +346,26 @@ export class Rollout {
     };
     maxOf(this.posErr, this.series.maxPosErr);
     maxOf(this.gap, this.series.maxGap);
+    const { torqueUse, assistRatio } = this.series;
+    for (let i = from; i < to; i++) {
+      torqueUse[i] = NaN;
+      assistRatio[i] = NaN;
+      if (this.torque) {
+        const s = i * fpf + this.torque.field.offset;
+        let m = 0;
+        this.torque.limits.forEach((limit, k) => (m = Math.max(m, Math.abs(d[s + k]) / limit)));
+        torqueUse[i] = m;
+      }
+      if (this.assist) {
+        const s = i * fpf + this.assist.field.offset;
+        assistRatio[i] = Math.hypot(d[s], d[s + 1], d[s + 2]) / this.assist.weight;
+      }
+    }
+  }
+
+  /** Whether this is a run of the jointed body (a floor, torques and an assist). */
+  get jointed(): boolean {
+    return this.header.body === "jointed";
   }
 }
 

@@ -19,7 +19,8 @@ import numpy as np
 from .. import __version__
 from .. import transforms as tf
 from ..motion.clip import MotionClip
-from ..sim.controllers import AnalyticController, Controller
+from ..control.analytic import AnalyticController
+from ..sim.controllers import Controller
 from ..sim.dome import ColliderDome, DomeOptions
 from ..sim.loop import Trajectory, run
 from ..sim.perturb import PerturbedController, PerturbOptions
@@ -142,8 +143,8 @@ def simulate_for_recording(clip: MotionClip, options: RecordOptions, index: int)
 
 
 def _driver(options: RecordOptions, seed: int) -> Controller:
-    from ..sim.network import NetworkController
-    from ..sim.switching import MixedController
+    from ..control.network import NetworkController
+    from ..control.switching import MixedController
 
     return MixedController(NetworkController(options.driver), AnalyticController(), options.expert_fraction, seed)
 

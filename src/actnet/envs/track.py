@@ -30,7 +30,7 @@ from ..sim import kernels
 from ..sim.actuation import VelocityActuation
 from ..sim.dome import ColliderDome, DomeOptions
 from ..sim.metrics import DEFAULT_BREAK_THRESHOLD_M
-from ..sim.network import compute_rows
+from ..control.network import compute_rows
 from ..sim.scene import SceneOptions, build_scene
 
 MAX_LINEAR_M_S = 10.0

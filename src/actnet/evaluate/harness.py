@@ -15,14 +15,15 @@ from pathlib import Path
 import numpy as np
 
 from ..motion.clip import MotionClip
-from ..sim.compensated import CompensatedController
-from ..sim.controllers import AnalyticController, Controller
+from ..control.compensated import CompensatedController
+from ..control.analytic import AnalyticController
+from ..sim.controllers import Controller
 from ..sim.dome import ColliderDome, DomeOptions
 from ..sim.loop import Trajectory, run
 from ..sim.metrics import Metrics, compute_metrics, summarize
-from ..sim.network import NetworkController
+from ..control.network import NetworkController
 from ..sim.scene import SceneOptions
-from ..sim.switching import SwitchingController
+from ..control.switching import SwitchingController
 
 RATIO_KEYS = ("pos_err_mean_m", "rot_err_mean_deg", "gap_max_m", "track_err_mean_m")
 
@@ -71,9 +72,9 @@ def evaluate_run(
     clip: MotionClip, bundle: str | Path, latency_steps: int = 0, dome: DomeOptions | None = None, predict: bool = True, scene: SceneOptions = SceneOptions()
 ) -> RunEvaluation:
     """Every controller on ``clip`` (prepared), under identical conditions (``predict``: the
-    network controller's latency predictor, see :mod:`actnet.sim.network`; ``scene``: the
+    network controller's latency predictor, see :mod:`actnet.control.network`; ``scene``: the
     physics settings, the dome's box added). With the dome the switching controller
-    (:mod:`actnet.sim.switching`) is evaluated too."""
+    (:mod:`actnet.control.switching`) is evaluated too."""
     result = RunEvaluation(clip.label)
     for name, ctrl in controllers(bundle, latency_steps, predict, switching=dome is not None).items():
         hooks = [ColliderDome(dome)] if dome else []

@@ -179,8 +179,8 @@ class RemoteController(Controller):
 
     def __init__(self, url: str, token: str | None = None, pace: bool = True, deadline: float | None = None, session: int = 0, timeout: float = 5.0) -> None:
         from ..data.features import FeatureSpec
-        from ..sim.controllers import AnalyticController
-        from ..sim.network import SentCommands
+        from ..control.analytic import AnalyticController
+        from ..control.network import SentCommands
 
         self.url = url
         self.client = Client(url, token=token, timeout=timeout)
@@ -201,7 +201,7 @@ class RemoteController(Controller):
         return None
 
     def check_latency(self, latency_steps: int) -> None:
-        from ..sim.network import check_latency
+        from ..control.network import check_latency
 
         check_latency(self.spec.inflight_steps, latency_steps)
 
@@ -220,7 +220,7 @@ class RemoteController(Controller):
 
     def command(self, obs, v_out: np.ndarray, w_out: np.ndarray) -> None:
         from ..data.features import labels_to_world
-        from ..sim.network import feature_row
+        from ..control.network import feature_row
 
         dt = obs.dt
         if self.pace:

@@ -130,8 +130,11 @@ def write_jointed_rollout(path: str | Path, traj, rig: Rig, summary: dict | None
     rollout file: the same frame fields, with the errors of frame ``i`` against the reference
     at the same time (a jointed run has no one-step lag), ``gap`` 0 (a tree cannot come
     apart), and the applied joint ``torque (nv - 6,)`` N·m and root ``assist (6,)`` wrench of
-    the step that led to the frame (0 at frame 0). The header says ``body: "jointed"``."""
+    the step that led to the frame (0 at frame 0). The header says ``body: "jointed"`` and
+    holds the joint DOFs' ``torque_limit`` (N·m), the body's ``weight_n`` (N) and its ``feet``
+    boxes."""
     from .. import transforms as tf
+    from .jointed_body import torque_limits
 
     n = traj.num_steps
     box = None if dome is None else dome.box_qpos[:n]
@@ -150,8 +153,21 @@ def write_jointed_rollout(path: str | Path, traj, rig: Rig, summary: dict | None
         "format": "actnet-rollout", "version": VERSION, "body": "jointed", "dt": traj.dt, "physics_dt": traj.physics_dt,
         "num_frames": len(frames), "bones": list(BONES), "parents": list(PARENTS), "rig": rig.to_dict(), "clip": traj.name,
         "controller": traj.controller, "assist": traj.assist, "latency_steps": traj.latency_steps, "summary": summary or {}, "fields": fields,
+        "torque_limit": [round(float(v), 6) for v in torque_limits(rig)], "weight_n": round(float(traj.weight_n), 6), "feet": _feet(rig),
     }  # fmt: skip
     return _write(path, header, frames, dome)
+
+
+def _feet(rig: Rig) -> dict:
+    """The jointed body's foot boxes in their bone frames (a viewer draws them instead of
+    capsules): ``{bone: {"centre": (3,) m, "half": (3,) m}}``."""
+    from .jointed_body import FOOT_BONES, foot_box
+
+    out = {}
+    for name in FOOT_BONES:
+        centre, half = foot_box(rig, BONES.index(name))
+        out[name] = {"centre": [round(float(v), 6) for v in centre], "half": [round(float(v), 6) for v in half]}
+    return out
 
 
 def _write(path: str | Path, header: dict, frames: np.ndarray, dome) -> Path:

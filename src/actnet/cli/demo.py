@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from .cli_common import out
+from .common import out
 
 
 def demo_command(
@@ -21,22 +21,22 @@ def demo_command(
     its bundle, fine-tune it on closed-loop unrolls of its training clips, and evaluate both in
     closed loop on the clips they never saw (plain and mirrored) against the analytic
     references; ends with a summary table and OUT/report/report.html."""
-    from .cli import _simulate_one, summary_table
-    from .cli_evaluate import _table as _evaluation_table
-    from .evaluate.harness import evaluate_run
-    from .evaluate.report import write_report
-    from .data.recorder import RecordOptions, record
-    from .data.store import save_dataset
-    from .motion.library import builtin_names, load_clip, prepare
-    from .nn.bundle import check_bundle
-    from .nn.config import load_config
-    from .nn.experiment import train
-    from .nn.unroll import UnrollOptions, finetune
-    from .sim import kernels
-    from .sim.controllers import AnalyticController
-    from .sim.network import NetworkController
-    from .sim.perturb import PerturbOptions
-    from .sim.scene import SceneOptions
+    from .simulate import _simulate_one, summary_table
+    from .evaluate import _table as _evaluation_table
+    from ..evaluate.harness import evaluate_run
+    from ..evaluate.report import write_report
+    from ..data.recorder import RecordOptions, record
+    from ..data.store import save_dataset
+    from ..motion.library import builtin_names, load_clip, prepare
+    from ..nn.bundle import check_bundle
+    from ..nn.config import load_config
+    from ..nn.experiment import train
+    from ..nn.unroll import UnrollOptions, finetune
+    from ..sim import kernels
+    from ..control.analytic import AnalyticController
+    from ..control.network import NetworkController
+    from ..sim.perturb import PerturbOptions
+    from ..sim.scene import SceneOptions
 
     t0 = time.perf_counter()
     try:

@@ -9,11 +9,11 @@ from typing import Annotated, Optional
 import typer
 from rich.table import Table
 
-from .cli_common import UNITS_HELP, USER_ERRORS, cell, fail, out, report_divergence, run_status
+from .common import UNITS_HELP, USER_ERRORS, cell, fail, out, report_divergence, run_status
 
 def jointed_controller(spec: str, assist):
     """The reference controller ``spec`` names (see :func:`actnet.control.jointed.reference_controller`)."""
-    from .control.jointed import reference_controller
+    from ..control.jointed import reference_controller
 
     try:
         return reference_controller(spec, assist)
@@ -55,13 +55,13 @@ def _run_all(clips: list, runs, latency_steps: int, dt: float, as_json: bool, do
     """Each clip with each ``(controller, assist)``; one JSON line per run with ``as_json``.
     With ``dome_seed`` the collider dome throws the same boxes at every run of a clip (seed
     ``dome_seed + clip index``); ``rollouts``: a rollout path (or None) per run, in order."""
-    from .sim import kernels
-    from .sim.rollout import write_jointed_rollout
-    from .sim.dome import ColliderDome, DomeOptions
-    from .sim.joint_space import joint_reference
-    from .sim.jointed_body import JointedOptions, build_jointed
-    from .sim.jointed_loop import Assist, run_jointed
-    from .sim.jointed_metrics import summarize_jointed
+    from ..sim import kernels
+    from ..sim.rollout import write_jointed_rollout
+    from ..sim.dome import ColliderDome, DomeOptions
+    from ..sim.joint_space import joint_reference
+    from ..sim.jointed_body import JointedOptions, build_jointed
+    from ..sim.jointed_loop import Assist, run_jointed
+    from ..sim.jointed_metrics import summarize_jointed
 
     try:
         assists = [Assist.parse(a) for _, a in runs]
@@ -119,11 +119,11 @@ def export_mjcf_command(
     """Write the avatar's MuJoCo model. The jointed one loads in MuJoCo's own viewer
     (`python -m mujoco.viewer --mjcf OUT.xml`), with a motor on every joint DOF (ctrl in
     [-1, 1] times the joint's torque limit)."""
-    from .io import atomic_path
-    from .motion.library import BvhOptions, load_clip
-    from .rig import Rig
-    from .sim.jointed_body import JointedOptions, build_jointed, jointed_xml
-    from .sim.scene import SceneOptions, build_scene, scene_xml
+    from ..io import atomic_path
+    from ..motion.library import BvhOptions, load_clip
+    from ..rig import Rig
+    from ..sim.jointed_body import JointedOptions, build_jointed, jointed_xml
+    from ..sim.scene import SceneOptions, build_scene, scene_xml
 
     if body not in ("free", "jointed"):
         raise typer.BadParameter(f"use free or jointed, got {body!r}", param_hint="'--body'")

@@ -8,8 +8,8 @@ from typing import Annotated, Optional
 
 import typer
 
-from .cli_common import SEED_MAX, USER_ERRORS, ServoStiffness, cell, console, fail, out, check_latency_fits, positive, report_divergence, run_status, warn_unused_seed
-from .sim import DEFAULT_SERVO_STIFFNESS
+from .common import SEED_MAX, USER_ERRORS, ServoStiffness, cell, console, fail, out, check_latency_fits, positive, report_divergence, run_status, warn_unused_seed
+from ..sim import DEFAULT_SERVO_STIFFNESS
 from rich.table import Table
 
 
@@ -31,17 +31,17 @@ def evaluate_command(
     """Run each clip whole with the bundle's (default: the pretrained bundle's) network controller and, under identical conditions,
     the analytic and the latency-compensated analytic controller; report the metrics of
     `simulate --json` for each and the ratios network / compensated."""
-    from .evaluate.harness import evaluate_run
-    from .evaluate.report import write_report
-    from .motion.library import load_clips, prepare
-    from .nn.bundle import load_bundle
-    from .sim import kernels
-    from .sim.dome import DomeOptions
-    from .sim.network import check_latency
-    from .sim.scene import SceneOptions
+    from ..evaluate.harness import evaluate_run
+    from ..evaluate.report import write_report
+    from ..motion.library import load_clips, prepare
+    from ..nn.bundle import load_bundle
+    from ..sim import kernels
+    from ..sim.dome import DomeOptions
+    from ..control.network import check_latency
+    from ..sim.scene import SceneOptions
 
     if body == "jointed":
-        from .cli_jointed import refuse_free_body_options
+        from .jointed import refuse_free_body_options
 
         refuse_free_body_options(report=report is not None, sequence_minutes=sequence_minutes is not None, no_predict=not predict, servo_stiffness=servo_stiffness != DEFAULT_SERVO_STIFFNESS)
         dome_seed = warn_unused_seed(seed, dome)
@@ -80,8 +80,8 @@ def evaluate_command(
 
 
 def _evaluate_jointed(clip_specs: list[str], mirror: bool, seconds: float | None, latency_steps: int, as_json: bool, dome_seed: int | None) -> None:
-    from .cli_jointed import evaluate_jointed
-    from .motion.library import load_clips
+    from .jointed import evaluate_jointed
+    from ..motion.library import load_clips
 
     try:
         clips = [c.first_seconds(seconds) if seconds else c for c in load_clips(clip_specs)]
@@ -93,7 +93,7 @@ def _evaluate_jointed(clip_specs: list[str], mirror: bool, seconds: float | None
 
 def _sequence(runs: list, minutes: float):
     """One clip: ``runs`` one after another (0.5 s blends), repeated to ``minutes``."""
-    from .motion.clip import concatenate
+    from ..motion.clip import concatenate
 
     once = sum(r.duration for r in runs)
     repeats = max(1, int(-(-minutes * 60 // once)))
@@ -103,7 +103,7 @@ def _sequence(runs: list, minutes: float):
 def _split_bundle(args: list[str]) -> tuple[Path, list[str]]:
     """``[BUNDLE] CLIP...``: when the first argument names clips, every argument is a clip and
     the pretrained bundle is evaluated; otherwise the first is the bundle."""
-    from .nn.bundle import resolve_bundle
+    from ..nn.bundle import resolve_bundle
 
     first = args[0]
     if _names_clips(first):
@@ -117,8 +117,8 @@ def _split_bundle(args: list[str]) -> tuple[Path, list[str]]:
 
 def _names_clips(arg: str) -> bool:
     """Whether ``arg`` is a clip (a built-in or bundled name, a .bvh file, a folder of them)."""
-    from .motion.library import builtin_names, bundled_clips
-    from .nn.bundle import META_FILE
+    from ..motion.library import builtin_names, bundled_clips
+    from ..nn.bundle import META_FILE
 
     path = Path(arg)
     if arg == "pretrained" or (path / META_FILE).is_file():

@@ -18,7 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .controllers import AnalyticController, Controller, Observation
+from .analytic import AnalyticController
+
+from ..sim.controllers import Controller, Observation
 from .network import NetworkController
 
 

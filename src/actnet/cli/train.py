@@ -6,7 +6,7 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
-from .cli_common import SEED_MAX, USER_ERRORS, console, error, fail, out, positive, warn
+from .common import SEED_MAX, USER_ERRORS, console, error, fail, out, positive, warn
 from rich.table import Table
 
 bundle_app = typer.Typer(no_args_is_help=True, help="Model bundles: bundle.json + weights.safetensors + model.onnx.")
@@ -23,9 +23,9 @@ def train_command(
 ) -> None:
     """Train networks on a dataset: every combination of the config's search space is one
     trial; the weights with the lowest test loss across all trials become the model bundle."""
-    from .data.store import find_dataset, read_metadata
-    from .nn.config import load_config
-    from .nn.experiment import train
+    from ..data.store import find_dataset, read_metadata
+    from ..nn.config import load_config
+    from ..nn.experiment import train
 
     try:
         cfg = load_config(config)
@@ -37,7 +37,7 @@ def train_command(
         cfg.threads = threads
     trials = cfg.trials()
     bar = _bar(trials) if progress and not ray else None
-    from .nn.train import TrainingFailed
+    from ..nn.train import TrainingFailed
 
     try:
         run = train(cfg, data, out_dir, ray=ray, device=device, progress=bar[1] if bar else None)
@@ -72,7 +72,7 @@ def _bar(trials: list[dict]):
 @bundle_app.command("check")
 def bundle_check(bundle: Annotated[Path, typer.Argument(help="Bundle folder.")]) -> None:
     """Validate a bundle: files, checksums, schema, and that ONNX Runtime reproduces PyTorch."""
-    from .nn.bundle import BundleError, check_bundle
+    from ..nn.bundle import BundleError, check_bundle
 
     try:
         report = check_bundle(bundle)
@@ -99,10 +99,10 @@ def dagger_command(
 ) -> None:
     """DAgger: train, roll out the bundle on the training clips (its network drives, the
     analytic controller labels every visited state), add those rows, train again; repeat."""
-    from .motion.library import load_clips, prepare
-    from .data.store import find_dataset, read_metadata
-    from .nn.config import load_config
-    from .nn.dagger import dagger
+    from ..motion.library import load_clips, prepare
+    from ..data.store import find_dataset, read_metadata
+    from ..nn.config import load_config
+    from ..nn.dagger import dagger
 
     try:
         cfg = load_config(config)
@@ -138,9 +138,9 @@ def unroll_command(
 ) -> None:
     """Fine-tune a bundle on short closed-loop unrolls through a differentiable free-body model
     of the follower, scored on position and rotation error and joint gaps; writes a new bundle."""
-    from .motion.library import load_clips, prepare
-    from .nn.bundle import load_bundle, resolve_bundle
-    from .nn.unroll import UnrollOptions, finetune
+    from ..motion.library import load_clips, prepare
+    from ..nn.bundle import load_bundle, resolve_bundle
+    from ..nn.unroll import UnrollOptions, finetune
 
     bundle = resolve_bundle(bundle)
     try:

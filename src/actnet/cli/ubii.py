@@ -11,7 +11,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from .cli_common import USER_ERRORS, console, error, fail
+from .common import USER_ERRORS, console, error, fail
 
 
 def ubii_command(
@@ -31,9 +31,9 @@ def ubii_command(
     \\[time step, features] newer than the last answered on its topic with \\[time step,
     velocities] on the output topic. Re-registers when the master restarts; deregisters on
     Ctrl-C or SIGTERM and prints its counts."""
-    from .nn.bundle import resolve_bundle
-    from .ubii.bridge import TopicRoute, UbiiBridge
-    from .ubii.client import UbiiClient, UbiiError
+    from ..nn.bundle import resolve_bundle
+    from ..ubii.bridge import TopicRoute, UbiiBridge
+    from ..ubii.client import UbiiClient, UbiiError
 
     logging.basicConfig(level=logging.INFO if verbose else logging.WARNING, format="actnet ubii: %(message)s")
     try:

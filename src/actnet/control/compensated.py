@@ -26,7 +26,7 @@ import numpy as np
 from .. import transforms as tf
 from .. import fastkin
 from ..rig import PARENTS, local_rotations, world_rotations
-from .controllers import Controller, Observation
+from ..sim.controllers import Controller, Observation
 
 _PARENTS = np.asarray(PARENTS)
 
@@ -120,7 +120,7 @@ class CompensatedController(Controller):
 
     def applied(self, v: np.ndarray, w: np.ndarray) -> None:
         """Another command than this controller's was applied this step (see
-        :class:`~actnet.sim.switching.SwitchingController`): predict with that one."""
+        :class:`~actnet.control.switching.SwitchingController`): predict with that one."""
         self.predictor.replace_last(v, w)
 
     def command(self, obs: Observation, v_out: np.ndarray, w_out: np.ndarray) -> None:

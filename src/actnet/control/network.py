@@ -28,7 +28,8 @@ import numpy as np
 from ..data.features import FeatureSpec, compute_rows, labels_to_world
 from .. import transforms as tf
 from .compensated import StatePredictor
-from .controllers import AnalyticController, Controller, Observation
+from .analytic import AnalyticController
+from ..sim.controllers import Controller, Observation
 
 class History:
     """The last ``seq_length`` feature rows ``(seq, F)`` float32, oldest first. Until it is
@@ -144,7 +145,7 @@ class NetworkController(Controller):
 
     def applied(self, v: np.ndarray, w: np.ndarray) -> None:
         """Tell the predictor that another command than this controller's was applied this
-        step (a :class:`~actnet.sim.switching.SwitchingController` chose another)."""
+        step (a :class:`~actnet.control.switching.SwitchingController` chose another)."""
         if self.predictor is not None:
             self.predictor.replace_last(v, w)
         self.sent.replace_last(v, w)

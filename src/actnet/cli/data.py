@@ -6,7 +6,7 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
-from .cli_common import USER_ERRORS, fail, out, positive
+from .common import USER_ERRORS, fail, out, positive
 from rich.table import Table
 
 data_app = typer.Typer(no_args_is_help=True, help="Inspect and convert datasets (Parquet <-> the thesis's CSV layout).")
@@ -19,8 +19,8 @@ def export_csv_cmd(
 ) -> None:
     """Write the thesis layout: X.csv and y.csv (header row, first column the time step),
     plus runs.json with the run boundaries and feature spec."""
-    from .data.csv_io import export_csv
-    from .data.store import load_dataset
+    from ..data.csv_io import export_csv
+    from ..data.store import load_dataset
 
     try:
         x_path, y_path = export_csv(load_dataset(dataset), out_dir)
@@ -39,8 +39,8 @@ def import_csv_cmd(
 ) -> None:
     """Read X/y CSV files in the thesis layout (run boundaries from runs.json, or where the
     step column restarts) into a dataset."""
-    from .data.csv_io import import_csv
-    from .data.store import save_dataset
+    from ..data.csv_io import import_csv
+    from ..data.store import save_dataset
 
     try:
         ds = import_csv(x_csv, y_csv, features=features, dt=dt)
@@ -58,8 +58,8 @@ def stats_cmd(
     all_columns: Annotated[bool, typer.Option("--all", help="Print every column, not only the pooled per-bone view.")] = False,
 ) -> None:
     """Per-feature mean, std, min and max (and histograms with --plots)."""
-    from .data.stats import feature_stats, plot_histograms, pooled_bone_stats
-    from .data.store import load_dataset
+    from ..data.stats import feature_stats, plot_histograms, pooled_bone_stats
+    from ..data.store import load_dataset
 
     if plots is not None and plots.exists() and not plots.is_dir():
         fail(f"--plots {plots}: a file of that name exists; name a folder for the histogram PNGs")

@@ -1,0 +1,5 @@
+"""``python -m actnet.cli``."""
+
+from .main import app
+
+app()

@@ -1,0 +1,152 @@
+"""The ``actnet`` command: the top-level app, ``clips``, ``serve`` and ``view``, and where
+every other sub-command is registered (each lives in its own module of this package)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from .common import USER_ERRORS, ActnetGroup, console, fail, out, positive, warn
+from rich.table import Table
+
+from .. import __version__
+
+app = typer.Typer(
+    cls=ActnetGroup,
+    add_completion=False,
+    no_args_is_help=True,
+    help=(
+        "actnet: physically simulated humanoid avatars that follow motion.\n\n"
+        "Units everywhere: metres, seconds, radians (degrees only where a name says _deg); "
+        "world frame right-handed, z up; quaternions (w, x, y, z)."
+    ),
+)
+
+
+def _version(value: bool) -> None:
+    if value:
+        print(f"actnet {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def main(
+    version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True, help="Print the version.")] = False,
+) -> None:
+    """actnet command line."""
+
+
+def clips() -> None:
+    """List the built-in procedural clips and the bundled motion-capture clips."""
+    from ..motion.library import bundled_clips
+    from ..motion.procedural import BUILTIN_CLIPS, builtin_clip
+
+    table = Table(title="built-in clips (use the name as CLIP)")
+    for col in ("name", "seconds", "description"):
+        table.add_column(col)
+    for name, text in BUILTIN_CLIPS.items():
+        table.add_row(name, f"{builtin_clip(name).duration:.1f}", text)
+    for stem, path in bundled_clips().items():
+        table.add_row(stem, "", f"bundled motion capture ({path.name}; see CREDITS.md)")
+    out.print(table)
+
+
+def serve(
+    bundle: Annotated[Optional[Path], typer.Argument(help="Model bundle directory (actnet train); default: the pretrained bundle.", show_default=False)] = None,
+    host: Annotated[str, typer.Option(help="Address to bind (127.0.0.1: this machine only).")] = "127.0.0.1",
+    port: Annotated[int, typer.Option(min=0, max=65535, help="Port (0: any free port, printed).")] = 8770,
+    token: Annotated[Optional[str], typer.Option(help="Clients must send this token in HELLO (default: $ACTNET_TOKEN, else none).")] = None,
+    threads: Annotated[int, typer.Option(min=0, help="ONNX Runtime intra-op threads.")] = 1,
+    batch_budget_ms: Annotated[float, typer.Option(callback=positive, help="Largest inference time one batch may take, ms: rows beyond it wait for the next batch, shared round-robin between connections, so one client's burst cannot delay another's step.")] = 10.0,
+) -> None:
+    """Serve a bundle to many avatars over WebSocket (docs/PROTOCOL.md); GET /health, /stats.
+    Stops cleanly on Ctrl-C or SIGTERM."""
+    import asyncio
+
+    from ..nn.bundle import resolve_bundle
+    from ..serve.server import ServerOptions, serve_forever
+
+    bundle = resolve_bundle(bundle)
+
+    token = token if token is not None else os.environ.get("ACTNET_TOKEN")
+    if host not in ("127.0.0.1", "localhost", "::1") and not token:
+        warn(f"binding {host} without a token: anyone who can reach it can use it")
+
+    def ready(server) -> None:
+        print(f"actnet serve: {server.bundle.path} on ws://{host}:{server.port} (GET /health, /stats)", flush=True)
+
+    try:
+        asyncio.run(serve_forever(bundle, ServerOptions(host=host, port=port, token=token, threads=threads, batch_budget_ms=batch_budget_ms), ready))
+    except USER_ERRORS as exc:
+        fail(exc)
+    print("actnet serve: stopped", flush=True)
+
+
+#: How many rollouts the viewer shows side by side.
+MAX_SIDE_BY_SIDE = 4
+
+
+def view(
+    rollouts: Annotated[list[Path], typer.Argument(metavar="ROLLOUT...", help=f"Rollout files (actnet simulate --out) or folders of them; up to {MAX_SIDE_BY_SIDE}, shown side by side on one timeline.", show_default=False)],
+    port: Annotated[int, typer.Option(min=0, max=65535, help="Port to serve on (0: any free port; the default falls back to a free one when taken).")] = 8765,
+    host: Annotated[str, typer.Option(help="Address to bind (127.0.0.1: this machine only).")] = "127.0.0.1",
+    no_browser: Annotated[bool, typer.Option("--no-browser", help="Print the address instead of opening a browser.")] = False,
+) -> None:
+    """Show rollouts in the browser viewer (three.js): both avatars, a timeline and the error
+    plot. A folder (simulate --out DIR) stands for the rollouts in it. Serves the page locally
+    until Ctrl-C."""
+    from ..view import view as serve_view
+
+    try:
+        files = _rollout_files(rollouts)
+    except USER_ERRORS as exc:
+        fail(exc)
+    raise typer.Exit(serve_view(files, host=host, port=port, open_browser=not no_browser, log=console.print))
+
+
+def _rollout_files(paths: list[Path]) -> list[Path]:
+    """The rollout files named, a folder standing for the ``*.rollout`` files in it (sorted)."""
+    files: list[Path] = []
+    for p in paths:
+        if p.is_dir():
+            found = sorted(p.glob("*.rollout"))
+            if not found:
+                raise FileNotFoundError(f"{p} is a folder without .rollout files (actnet simulate --out {p} writes them)")
+            files += found
+        else:
+            files.append(p)
+    if len(files) > MAX_SIDE_BY_SIDE:
+        names = ", ".join(f.name for f in files[:6]) + (" ..." if len(files) > 6 else "")
+        raise ValueError(f"{len(files)} rollouts ({names}): the viewer shows at most {MAX_SIDE_BY_SIDE} side by side; name the files to compare")
+    return files
+
+
+
+from .simulate import simulate  # noqa: E402
+from .record import record  # noqa: E402
+from .data import data_app  # noqa: E402
+from .demo import demo_command  # noqa: E402
+from .evaluate import evaluate_command  # noqa: E402
+from .train import bundle_app, dagger_command, train_command, unroll_command  # noqa: E402
+from .ubii import ubii_command  # noqa: E402
+from .jointed import export_mjcf_command  # noqa: E402
+
+app.command()(clips)
+app.command()(simulate)
+app.command()(record)
+app.command()(serve)
+app.command()(view)
+app.add_typer(data_app, name="data")
+app.command("train")(train_command)
+app.command("dagger")(dagger_command)
+app.command("unroll")(unroll_command)
+app.command("demo")(demo_command)
+app.command("evaluate")(evaluate_command)
+app.add_typer(bundle_app, name="bundle")
+app.command("ubii")(ubii_command)
+app.command("export-mjcf")(export_mjcf_command)
+
+if __name__ == "__main__":  # pragma: no cover
+    app()
