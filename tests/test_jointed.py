@@ -257,3 +257,17 @@ def test_simulate_jointed_writes_rollouts(tmp_path):
     assert frames["torque"].shape == (len(frames), 37) and np.abs(frames["torque"][1:]).max() > 0
     assert np.allclose(frames["pos_err"], np.linalg.norm(frames["follower_pos"] - frames["groundtruth_pos"], axis=-1), atol=1e-5)
     assert not frames["gap"].any()
+
+
+def test_both_bodies_offer_the_body_interface():
+    from actnet.sim.body import Body
+    from actnet.sim.scene import build_scene
+
+    rig = load_clip("walk").rig
+    free, jointed = build_scene(rig), build_jointed(rig)
+    for body in (free, jointed):
+        assert isinstance(body, Body)
+        mujoco.mj_forward(body.model, body.data)
+        pos, quat = body.bone_pose(0)
+        assert pos.shape == (3,) and abs(np.linalg.norm(quat) - 1) < 1e-9
+        assert body.model.body(body.bone_body_id(0)).name.endswith("Hips")

@@ -18,7 +18,8 @@ import numpy as np
 
 from .. import transforms as tf
 from ..rig import BONES, bone_indices
-from .scene import EXTERNAL_CONAFFINITY, EXTERNAL_CONTYPE, Scene
+from .body import Body
+from .scene import EXTERNAL_CONAFFINITY, EXTERNAL_CONTYPE
 
 BOX_BODY = "dome/box"
 _PARKED = np.array([0.0, 0.0, -100.0])
@@ -101,7 +102,7 @@ class ColliderDome:
         self.directions = hammersley_hemisphere(options.points)
         self._targets = bone_indices(list(options.target_bones))
 
-    def reset(self, num_steps: int, scene: Scene) -> None:
+    def reset(self, num_steps: int, scene: Body) -> None:
         m = scene.model
         body = m.body(BOX_BODY).id
         joint = m.body_jntadr[body]
@@ -116,7 +117,7 @@ class ColliderDome:
         self.launches: list[tuple[int, str]] = []
         self._park(scene)
 
-    def __call__(self, step: int, scene: Scene) -> None:
+    def __call__(self, step: int, scene: Body) -> None:
         if step == self._remove_at:
             self._park(scene)
             self._next_launch = step + self._pause
@@ -129,7 +130,7 @@ class ColliderDome:
 
     before_step = __call__
 
-    def _launch(self, step: int, scene: Scene) -> None:
+    def _launch(self, step: int, scene: Body) -> None:
         d, rng = scene.data, self._rng
         bone = int(rng.choice(self._targets))
         hips = scene.bone_pose(0)[0]
@@ -147,7 +148,7 @@ class ColliderDome:
         d.qvel[self._vadr : self._vadr + 6] = np.r_[velocity, np.zeros(3)]
         self.launches.append((step, BONES[bone]))
 
-    def _park(self, scene: Scene) -> None:
+    def _park(self, scene: Body) -> None:
         d = scene.data
         d.qpos[self._qadr : self._qadr + 7] = np.r_[_PARKED, 1.0, 0.0, 0.0, 0.0]
         d.qvel[self._vadr : self._vadr + 6] = 0.0
