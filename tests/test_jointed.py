@@ -271,3 +271,34 @@ def test_both_bodies_offer_the_body_interface():
         pos, quat = body.bone_pose(0)
         assert pos.shape == (3,) and abs(np.linalg.norm(quat) - 1) < 1e-9
         assert body.model.body(body.bone_body_id(0)).name.endswith("Hips")
+
+
+def test_the_compiled_qpos_difference_is_mujocos():
+    """kernels.qpos_difference against mj_differentiatePos on states of a falling run (free
+    root, ball joints and hinges far from the reference), both directions."""
+    from actnet.control.jointed import body_joints
+    from actnet.sim import kernels
+
+    body, ref = reference_of("run", seconds=2.0)
+    traj = run_jointed(body, ref, StablePDController(root=False), assist=Assist(0.0), stop_at_fall=False)
+    m = body.model
+    joints = body_joints(body)
+    expected, got = np.zeros(m.nv), np.zeros(m.nv)
+    for a, b in zip(traj.qpos[::5], traj.target_qpos[::5]):
+        for q_from, q_to in ((a, b), (b, a)):
+            mujoco.mj_differentiatePos(m, expected, 1.0, q_from, q_to)
+            kernels.qpos_difference(*joints, q_from, q_to, got)
+            np.testing.assert_allclose(got, expected, atol=1e-9)
+
+
+def test_the_loops_fall_check_is_the_metrics_one():
+    from actnet.sim.jointed_loop import has_fallen
+    from actnet.sim.jointed_metrics import fall_mask
+
+    body, ref = reference_of("walk", seconds=3.0)
+    traj = run_jointed(body, ref, StablePDController(root=False), assist=Assist(0.0), stop_at_fall=False)
+    expected = fall_mask(traj.pos, traj.target_pos)
+    assert expected.any() and not expected.all()
+    for i, q in enumerate(traj.qpos):
+        body.data.qpos[: body.nq] = q
+        assert has_fallen(body, traj.target_pos[i]) == expected[i], i

@@ -36,6 +36,7 @@ import math
 import mujoco
 import numpy as np
 
+from ..rig import BONES
 from ..sim.joint_space import JointReference
 from ..sim.jointed_body import JointedBody
 from ..sim import kernels
@@ -70,7 +71,7 @@ class InverseDynamicsController:
         self.h = float(body.model.opt.timestep)
         self.nq, self.nv = body.nq, body.nv
         self._e = np.zeros(body.model.nv)
-        self._target = body.full_qpos(reference.qpos[0])
+        self._joints = body_joints(body)
         self._others = free_fall(body)
         self._last = len(reference.qpos) - 1
         self._mass = np.zeros((body.model.nv, body.model.nv))
@@ -80,17 +81,19 @@ class InverseDynamicsController:
         self._no_diagonal = np.zeros(6)
         self._root_acc = np.zeros(6)
         # Views of both datas' arrays, taken once (each attribute access builds a new view).
-        self._arrays = {id(d): (d.qacc, d.qfrc_inverse) for d in (body.data, self.scratch)}
+        nv = self.nv
+        self._arrays = {id(d): (d.qacc, d.qacc[:nv], d.qfrc_inverse) for d in (body.data, self.scratch)}
 
     def act(self, obs: JointObservation, torque: np.ndarray, assist: np.ndarray) -> None:
         k = min(obs.observed_step, self._last)
         nv = self.nv
-        self._target[: self.nq] = obs.reference.qpos[k]
-        mujoco.mj_differentiatePos(self.model, self._e, 1.0, obs.qpos, self._target)  # q*_k ⊖ q
         d = self._data_for(obs)
-        qacc, qfrc = self._arrays[id(d)]
-        kernels.tracking_acceleration(self._e[:nv], self.gain, MAX_CORRECTION, obs.reference.qvel[k], obs.qvel[:nv], self.h, qacc[:nv])
-        qacc[nv:] = self._others
+        qacc, body_qacc, qfrc = self._arrays[id(d)]
+        ref = obs.reference
+        # q*_k ⊖ q (as mj_differentiatePos), then the acceleration that closes it, in one call
+        kernels.tracking_acceleration_toward(*self._joints, ref.qpos[k], obs.qpos, self.gain, MAX_CORRECTION, ref.qvel[k], obs.qvel, self.h, self._e, body_qacc)
+        if len(self._others):
+            qacc[nv:] = self._others
         if self.free_root:
             self._root_follows_joints(d, qacc)
         mujoco.mj_inverseSkip(self.model, d, mujoco.mjtStage.mjSTAGE_VEL, 0)
@@ -160,7 +163,7 @@ class StablePDController:
         self._err = np.zeros(m.nv)
         self._acc = np.zeros(nv)
         self._tau = np.zeros(nv)
-        self._target = body.full_qpos(reference.qpos[0])
+        self._joints = body_joints(body)
         self._last = len(reference.qpos) - 1
         self._full_m = mass_matrix_function()
         # Views of both datas' arrays, taken once (each attribute access builds a new view).
@@ -173,8 +176,7 @@ class StablePDController:
             mujoco.mj_fwdPosition(m, d)
             mujoco.mj_fwdVelocity(m, d)
         k = min(obs.observed_step + 1, self._last)
-        self._target[: self.nq] = obs.reference.qpos[k]
-        mujoco.mj_differentiatePos(m, self._err, 1.0, self._target, obs.qpos)  # q ⊖ q*
+        kernels.qpos_difference(*self._joints, obs.reference.qpos[k], obs.qpos, self._err)  # q ⊖ q*
         self._full_m(m, d, self._mass)
         bias, passive = self._arrays[id(d)]
         kernels.stable_pd(self._err, obs.qvel, obs.reference.qvel[k], self.kp, self.kd, self.h, self._mass, self._parent, bias, passive, self._work, self._two, self._acc, self._tau)
@@ -218,6 +220,14 @@ def state_data(obs: JointObservation, scratch: mujoco.MjData) -> mujoco.MjData:
     scratch.qpos[:] = obs.qpos
     scratch.qvel[:] = obs.qvel
     return scratch
+
+
+def body_joints(body: JointedBody) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(type, qpos address, dof address)`` of the body's own joints (root first; not those
+    of anything else in the model), int32, for :func:`actnet.sim.kernels.qpos_difference`."""
+    m = body.model
+    joints = list(range(m.joint(BONES[-1]).id + 1))
+    return tuple(np.ascontiguousarray(a[joints], dtype=np.int32) for a in (m.jnt_type, m.jnt_qposadr, m.jnt_dofadr))
 
 
 def mass_matrix_function():

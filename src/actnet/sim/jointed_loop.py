@@ -221,12 +221,18 @@ def _allocate(body, reference, name, dt, latency, assist, steps, substeps) -> Jo
 
 
 def has_fallen(body: JointedBody, target_pos: np.ndarray) -> bool:
-    """The fall criterion of :mod:`~actnet.sim.jointed_metrics` on the current state against
-    the reference's bones ``target_pos (16, 3)`` m (runs the kinematics)."""
-    from .jointed_metrics import fall_mask
+    """The fall criterion of :func:`~actnet.sim.jointed_metrics.fall_mask` on the current
+    state against the reference's bones ``target_pos (16, 3)`` m (runs the kinematics; scalar
+    arithmetic, as the loop asks once per control step)."""
+    from .jointed_metrics import FALL_HEAD_FRACTION, FALL_ROOT_DISTANCE_M, HEAD
 
     mujoco.mj_kinematics(body.model, body.data)
-    return bool(fall_mask(body.data.xpos[body.body_ids], target_pos))
+    xpos = body.data.xpos
+    head, hips = xpos[body.body_ids[HEAD]], xpos[body.body_ids[0]]
+    if head[2] < FALL_HEAD_FRACTION * target_pos[HEAD, 2]:
+        return True
+    ref = target_pos[0]
+    return math.dist((hips[0], hips[1], hips[2]), (ref[0], ref[1], ref[2])) > FALL_ROOT_DISTANCE_M
 
 
 def _step_all(body, reference, controller, traj, substeps, delay, assist, hooks, stop_at_fall) -> None:
@@ -245,7 +251,8 @@ def _step_all(body, reference, controller, traj, substeps, delay, assist, hooks,
     bodies_outside = model.nbody > 17  # anything but the world and the 16 bones (a thrown box)
     unlimited = assist.limit is None
     nq = body.nq
-    traj.qpos[0], traj.qvel[0] = data.qpos[:nq], data.qvel[:nv]
+    qpos_now, qvel_now = data.qpos[:nq], data.qvel[:nv]  # views: they follow the state
+    traj.qpos[0], traj.qvel[0] = qpos_now, qvel_now
     deepest, traj.foot_contact[0] = _floor_contacts(body)
     for t in range(traj.num_steps):
         for hook in hooks:
@@ -269,7 +276,7 @@ def _step_all(body, reference, controller, traj, substeps, delay, assist, hooks,
                 traj.external_contact[t] |= _external_contact(body)
         traj.torque[t] = torque_sum / substeps
         traj.assist_wrench[t] = wrench_sum / substeps
-        traj.qpos[t + 1], traj.qvel[t + 1] = data.qpos[:nq], data.qvel[:nv]
+        traj.qpos[t + 1], traj.qvel[t + 1] = qpos_now, qvel_now
         depth, traj.foot_contact[t + 1] = _floor_contacts(body)
         deepest = max(deepest, depth)
         if data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number:  # MuJoCo reset the state

@@ -177,6 +177,53 @@ def tracking_acceleration(error: np.ndarray, gain: float, max_correction: float,
         out[i] = (reference_velocity[i] + c - velocity[i]) / h
 
 
+@_jit
+def _quat_difference(qa, ia, qb, ib, out, io):  # pragma: no cover - compiled
+    """``out[io:io+3]``: the rotation vector ``r`` with ``qa * quat(r) = qb`` (local frame,
+    shortest arc): MuJoCo's ``mju_subQuat(out, qb, qa)``."""
+    aw, ax, ay, az = qa[ia], -qa[ia + 1], -qa[ia + 2], -qa[ia + 3]  # conj(qa)
+    bw, bx, by, bz = qb[ib], qb[ib + 1], qb[ib + 2], qb[ib + 3]
+    w = aw * bw - ax * bx - ay * by - az * bz
+    x = aw * bx + ax * bw + ay * bz - az * by
+    y = aw * by - ax * bz + ay * bw + az * bx
+    z = aw * bz + ax * by - ay * bx + az * bw
+    s = math.sqrt(x * x + y * y + z * z)
+    if s < 1e-12:
+        out[io] = out[io + 1] = out[io + 2] = 0.0
+        return
+    angle = 2.0 * math.atan2(s, w)
+    if angle > math.pi:
+        angle -= 2.0 * math.pi
+    k = angle / s
+    out[io], out[io + 1], out[io + 2] = k * x, k * y, k * z
+
+
+@_jit
+def qpos_difference(joint_type, qpos_adr, dof_adr, q_from, q_to, out):  # pragma: no cover - compiled
+    """``out (nv,) = q_to ⊖ q_from``, the velocity that takes ``q_from`` to ``q_to`` in unit
+    time, for the joints listed (MuJoCo's ``mj_differentiatePos`` with ``dt = 1``): free and
+    ball joints' rotations as local-frame rotation vectors, positions and angles as
+    differences. joint_type, qpos_adr, dof_adr ``(njnt,)`` (``model.jnt_type`` etc.)."""
+    for j in range(joint_type.shape[0]):
+        t, qa, da = joint_type[j], qpos_adr[j], dof_adr[j]
+        if t == 0:  # free
+            for i in range(3):
+                out[da + i] = q_to[qa + i] - q_from[qa + i]
+            _quat_difference(q_from, qa + 3, q_to, qa + 3, out, da + 3)
+        elif t == 1:  # ball
+            _quat_difference(q_from, qa, q_to, qa, out, da)
+        else:  # slide, hinge
+            out[da] = q_to[qa] - q_from[qa]
+
+
+@_jit
+def tracking_acceleration_toward(joint_type, qpos_adr, dof_adr, target_qpos, qpos, gain, max_correction, reference_velocity, velocity, h, error, out):  # pragma: no cover - compiled
+    """:func:`tracking_acceleration` with the position error ``target_qpos ⊖ qpos`` computed
+    here (:func:`qpos_difference` into ``error``): one call per physics step."""
+    qpos_difference(joint_type, qpos_adr, dof_adr, qpos, target_qpos, error)
+    tracking_acceleration(error, gain, max_correction, reference_velocity, velocity, h, out)
+
+
 def warm_up() -> None:
     """Compile (or load from cache) every kernel once."""
     z3 = np.zeros((1, 3))
@@ -193,6 +240,9 @@ def warm_up() -> None:
     stable_pd(z2, z2, z2, z2, z2, 0.01, np.eye(2), parent, z2, z2, np.zeros((2, 2)), np.zeros((2, 2)), np.zeros(2), np.zeros(2))
     apply_torques(np.zeros(2), np.zeros(6), np.ones(2), np.zeros(8), np.zeros(2), np.zeros(6))
     tracking_acceleration(np.zeros(2), 1.0, 1.0, np.zeros(2), np.zeros(2), 0.01, np.zeros(2))
+    types, adr = np.array([3, 1], np.int32), np.array([0, 1], np.int32)
+    qpos1 = np.array([0.0, 1.0, 0.0, 0.0, 0.0])
+    tracking_acceleration_toward(types, adr, adr, qpos1, qpos1, 1.0, 1.0, np.zeros(4), np.zeros(4), 0.01, np.zeros(4), np.zeros(4))
     parents = np.array([-1, 0])
     tracking_errors(np.zeros((2, 2, 7)), np.zeros((1, 2, 3)), np.zeros((1, 2, 4)), np.zeros((2, 3)), parents,
                     np.zeros((1, 2)), np.zeros((1, 2)), np.zeros((1, 2)), np.zeros((1, 1)))
