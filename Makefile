@@ -34,6 +34,7 @@ bench: $(STAMP) $(UBII_DEPS)
 	$(PY) bench/train_speed.py
 	$(PY) bench/serve_latency.py
 	$(PY) bench/ubii_latency.py
+	$(PY) bench/serve_start.py
 
 clean:
 	rm -rf $(VENV) build src/*.egg-info .pytest_cache

@@ -59,7 +59,7 @@ def shaped_bundle(name: str, tmp: Path) -> Path:
 
     from actnet.data.features import FeatureSpec
     from actnet.data.scaling import fit_scaler
-    from actnet.nn.bundle import save_bundle
+    from actnet.nn.export import save_bundle
     from actnet.nn.models import ModelConfig, build_model
 
     cfg = (ModelConfig(seq_length=5, rnn_units=(512,), dnn_units=(2048,)) if name == "b2"

@@ -60,7 +60,7 @@ def linear_bundle(path, spec, kind: str = "actnet", dt: float = 0.02):
     import torch
 
     from actnet.data.scaling import fit_scaler
-    from actnet.nn.bundle import save_bundle
+    from actnet.nn.export import save_bundle
     from actnet.nn.models import ModelConfig, build_model
 
     nb = len(spec.bones)

@@ -16,17 +16,9 @@ from actnet.data.features import FeatureSpec
 from actnet.data.scaling import fit_scaler
 from actnet.data.store import Dataset
 from actnet.nn import bundle as bundle_mod
-from actnet.nn.bundle import (
-    RTOL,
-    BundleError,
-    OnnxRunner,
-    check_bundle,
-    fingerprint,
-    load_bundle,
-    relative_difference,
-    save_bundle,
-    torch_predict,
-)
+from actnet.nn import export as export_mod
+from actnet.nn.bundle import RTOL, BundleError, OnnxRunner, load_bundle, relative_difference
+from actnet.nn.export import check_bundle, fingerprint, save_bundle, torch_predict
 from actnet.nn.models import ModelConfig, build_model, count_parameters
 
 SUBSET = FeatureSpec("thesis", bones=("Hips", "LeftUpLeg"))
@@ -297,7 +289,7 @@ def test_failed_save_leaves_nothing(tmp_path, monkeypatch):
 
 
 def test_failed_verification_leaves_nothing(tmp_path, monkeypatch):
-    monkeypatch.setattr(bundle_mod, "RTOL", -1.0)  # nothing can pass
+    monkeypatch.setattr(export_mod, "RTOL", -1.0)  # nothing can pass
     with pytest.raises(BundleError, match="ONNX Runtime and PyTorch differ"):
         write(tmp_path)
     assert list(tmp_path.iterdir()) == []
@@ -311,7 +303,7 @@ def test_replace_existing_bundle(tmp_path, monkeypatch):
     assert new.meta["sha256"]["weights"] != old_sha
     assert [p.name for p in tmp_path.iterdir()] == ["bundle"]  # no temporary leftovers
     # A failing save keeps the previous bundle intact.
-    monkeypatch.setattr(bundle_mod, "RTOL", -1.0)
+    monkeypatch.setattr(export_mod, "RTOL", -1.0)
     with pytest.raises(BundleError):
         write(tmp_path, seed=2)
     assert load_bundle(path).meta["sha256"] == new.meta["sha256"]

@@ -19,7 +19,7 @@ from actnet.motion import MotionClip
 from actnet.motion.library import builtin_names, load_clip
 from actnet.rig import BONES, PARENTS, REST_DIRECTIONS, Rig, world_rotations
 from actnet.sim.joint_space import joint_reference
-from actnet.sim.jointed_body import JOINTS, build_jointed, jointed_xml
+from actnet.sim.jointed_body import JOINTS, build_jointed
 from actnet.sim.jointed_loop import Assist, run_jointed
 from actnet.sim.jointed_metrics import summarize_jointed
 

@@ -9,7 +9,8 @@ from actnet.control.analytic import AnalyticController
 from actnet.sim.loop import run
 from actnet.sim.metrics import compute_metrics, summarize
 from actnet.control.compensated import CompensatedController
-from actnet.control.network import History, NetworkController
+from actnet.nn.windows import History
+from actnet.control.network import NetworkController
 
 from conftest import linear_bundle
 

@@ -8,7 +8,8 @@ import json
 from typer.testing import CliRunner
 
 from actnet.cli import app
-from actnet.nn.bundle import PRETRAINED_BUNDLE, check_bundle, load_bundle, resolve_bundle
+from actnet.nn.bundle import PRETRAINED_BUNDLE, load_bundle, resolve_bundle
+from actnet.nn.export import check_bundle
 from actnet.serve.client import Client
 from actnet.serve.server import ServerOptions, ServerThread
 

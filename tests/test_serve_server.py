@@ -17,12 +17,13 @@ from websockets.sync.client import connect
 from actnet import unity
 from actnet.data.features import FeatureSpec
 from actnet.data.scaling import fit_scaler
-from actnet.nn.bundle import OnnxRunner, save_bundle
+from actnet.nn.bundle import OnnxRunner
+from actnet.nn.export import save_bundle
 from actnet.nn.models import ModelConfig, build_model
 from actnet.serve import protocol as P
 from actnet.serve.client import Client, ServerError
 from actnet.serve.server import ServerOptions, ServerThread
-from actnet.control.network import History
+from actnet.nn.windows import History
 
 TIMEOUT = 5.0
 

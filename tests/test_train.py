@@ -97,7 +97,8 @@ def test_train_writes_the_run_folder(dataset_path, tmp_path):
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert len(summary["performance"]["mae_features"]) == 6 and summary["performance"]["mae"] > 0
     assert set(summary["performance"]["mae_per_bone"]) >= {"Hips", "RightFoot"}
-    from actnet.nn.bundle import check_bundle, load_bundle
+    from actnet.nn.export import check_bundle
+    from actnet.nn.bundle import load_bundle
 
     assert check_bundle(run.bundle)["ok"]
     b = load_bundle(run.bundle)

@@ -23,7 +23,7 @@ from actnet.cli import app
 from actnet.data.features import FeatureSpec
 from actnet.nn.bundle import OnnxRunner, load_bundle
 from actnet.serve.convert import FrameConverter
-from actnet.control.network import History
+from actnet.nn.windows import History
 from actnet.ubii import messages as M
 from actnet.ubii.bridge import TopicRoute, UbiiBridge
 from actnet.ubii.client import Record, UbiiClient, parse_master
@@ -40,7 +40,7 @@ def bundle(tmp_path_factory):
     a mixed-up window per avatar would show."""
     import torch
 
-    from actnet.nn.bundle import save_bundle
+    from actnet.nn.export import save_bundle
 
     path = linear_bundle(tmp_path_factory.mktemp("ubii") / "b", SPEC)
     b = load_bundle(path)

@@ -12,7 +12,8 @@ import torch
 
 from actnet import transforms as tf
 from actnet.data.features import FeatureSpec, compute_rows
-from actnet.nn.bundle import ExportModule, OnnxRunner, check_bundle, load_bundle, save_bundle
+from actnet.nn.export import ExportModule, check_bundle, save_bundle
+from actnet.nn.bundle import OnnxRunner, load_bundle
 from actnet.nn.unroll import (
     FreeBodyModel,
     UnrollOptions,

@@ -507,7 +507,7 @@ def test_browser_client_against_a_live_server(browser, pair, tmp_path):
     from actnet.nn.bundle import OnnxRunner, load_bundle
     from actnet.serve.convert import FrameConverter
     from actnet.serve.server import ServerOptions, ServerThread
-    from actnet.control.network import History
+    from actnet.nn.windows import History
 
     from conftest import linear_bundle
 

@@ -23,7 +23,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import fastkin
 from . import transforms as tf
 
 BONES: tuple[str, ...] = (
@@ -231,6 +230,8 @@ class Rig:
     def forward_kinematics(self, root_positions: np.ndarray, rotations: np.ndarray) -> np.ndarray:
         """Joint positions ``(T, 16, 3)`` m from Hips positions ``(T, 3)`` and world rotations
         ``(T, 16, 4)``: each child's joint is where its parent's frame carries its offset."""
+        from . import fastkin  # numba: imported where kinematics run, not by every reader of the rig
+
         return fastkin.fk(root_positions, rotations, self.offsets, PARENTS)
 
     def joint_gaps(self, positions: np.ndarray, rotations: np.ndarray) -> np.ndarray:

@@ -175,12 +175,30 @@ class ActnetGroup(TyperGroup):
         except typer.Abort:
             error("aborted")
             sys.exit(130)
+        except ModuleNotFoundError as exc:  # an install without the extra this command needs
+            extra = EXTRAS.get((exc.name or "").split(".")[0])
+            if extra is None or os.environ.get("ACTNET_DEBUG"):
+                raise
+            words = [a for a in (sys.argv[1:] if args is None else list(args)) if not a.startswith("-")]
+            command = f"actnet {words[0]}" if words else "actnet"
+            error(f"{command} needs {exc.name.split('.')[0]}, from the {extra!r} extra: pip install 'actnet[{extra}]' (or 'actnet[all]')")
+            sys.exit(1)
         except USER_ERRORS as exc:  # a last line of defence: no traceback for bad input
             if os.environ.get("ACTNET_DEBUG"):
                 raise
             error(f"{exc} (ACTNET_DEBUG=1 shows where)")
             sys.exit(2)
         sys.exit(rv if isinstance(rv, int) else 0)
+
+
+#: The optional dependency groups of pyproject.toml, by the module a command imports: the
+#: base install is the command line alone; ``serve`` runs bundles (ONNX Runtime, WebSocket,
+#: Ubi Interact); ``sim`` the physics, datasets and environments; ``train`` the networks.
+EXTRAS = {
+    "onnxruntime": "serve", "websockets": "serve", "zmq": "serve", "google": "serve",
+    "mujoco": "sim", "numba": "sim", "pyarrow": "sim", "matplotlib": "sim", "gymnasium": "sim",
+    "torch": "train", "onnx": "train", "safetensors": "train", "ray": "train", "tensorboard": "train",
+}  # fmt: skip
 
 
 def one_line(exc: Any) -> str:

@@ -28,7 +28,7 @@ def demo_command(
     from ..data.recorder import RecordOptions, record
     from ..data.store import save_dataset
     from ..motion.library import builtin_names, load_clip, prepare
-    from ..nn.bundle import check_bundle
+    from ..nn.export import check_bundle
     from ..nn.config import load_config
     from ..nn.experiment import train
     from ..nn.unroll import UnrollOptions, finetune

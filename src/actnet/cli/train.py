@@ -72,7 +72,8 @@ def _bar(trials: list[dict]):
 @bundle_app.command("check")
 def bundle_check(bundle: Annotated[Path, typer.Argument(help="Bundle folder.")]) -> None:
     """Validate a bundle: files, checksums, schema, and that ONNX Runtime reproduces PyTorch."""
-    from ..nn.bundle import BundleError, check_bundle
+    from ..nn.bundle import BundleError
+    from ..nn.export import check_bundle
 
     try:
         report = check_bundle(bundle)

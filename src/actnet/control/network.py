@@ -29,29 +29,8 @@ from ..data.features import FeatureSpec, compute_rows, labels_to_world
 from .. import transforms as tf
 from .compensated import StatePredictor
 from .analytic import AnalyticController
+from ..nn.windows import History
 from ..sim.controllers import Controller, Observation
-
-class History:
-    """The last ``seq_length`` feature rows ``(seq, F)`` float32, oldest first. Until it is
-    full, the first row pushed fills the older slots (edge padding, as in training)."""
-
-    def __init__(self, seq_length: int, num_features: int) -> None:
-        self.window = np.zeros((seq_length, num_features), dtype=np.float32)
-        self.count = 0
-
-    def push(self, row: np.ndarray) -> np.ndarray:
-        """Add the newest row; returns the window ``(seq, F)`` (a view, valid until the next push)."""
-        if self.count == 0:
-            self.window[:] = row
-        else:
-            self.window[:-1] = self.window[1:]
-            self.window[-1] = row
-        self.count += 1
-        return self.window
-
-    def reset(self) -> None:
-        self.count = 0
-
 
 class SentCommands:
     """The last ``steps`` commands ``(steps, 16, 6)`` (world frame, ``[v, ω]``, oldest first),

@@ -60,7 +60,7 @@ def train(
     progress: Callable[[int, int, float, float], None] | None = None,
 ) -> RunOutput:
     """Run every trial of ``config`` on the dataset and write the run folder."""
-    from .bundle import fingerprint, save_bundle
+    from .export import fingerprint, save_bundle
 
     config.validate()
     dev = pick_device(device)  # fail before any work on a bad device name

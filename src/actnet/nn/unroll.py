@@ -35,7 +35,8 @@ from ..data.features import MAX_INFLIGHT_STEPS, FeatureSpec
 from ..data.scaling import Scaler
 from ..motion.clip import MotionClip
 from ..rig import PARENTS
-from .bundle import PRETRAINED_BUNDLE, Bundle, ExportModule, load_bundle, save_bundle
+from .bundle import PRETRAINED_BUNDLE, Bundle, load_bundle
+from .export import ExportModule, save_bundle
 from .models import ModelConfig, build_model
 
 _PARENTS = torch.tensor(PARENTS[1:])

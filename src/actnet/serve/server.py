@@ -63,7 +63,7 @@ from websockets.http11 import Response
 
 from .. import __version__
 from ..nn.bundle import Bundle, OnnxRunner, load_bundle
-from ..control.network import History
+from ..nn.windows import History
 from . import protocol as P
 from .convert import FRAMES, FrameConverter
 

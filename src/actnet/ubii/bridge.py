@@ -32,7 +32,7 @@ import numpy as np
 
 from ..nn.bundle import Bundle, OnnxRunner, load_bundle
 from ..serve.convert import FrameConverter
-from ..control.network import History
+from ..nn.windows import History
 from .client import Record, UbiiClient
 
 log = logging.getLogger("actnet.ubii")

@@ -1,0 +1,69 @@
+"""`actnet serve` from the lean install: the serving path (the command line, bundle reading,
+ONNX Runtime inference, the WebSocket server) imports none of PyTorch, numba, MuJoCo, Ray,
+pyarrow, matplotlib, Gymnasium, safetensors or onnx. The server runs in a process where those
+imports fail, and answers a real client over a real socket."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import threading
+import urllib.request
+
+import numpy as np
+
+from actnet.nn.bundle import PRETRAINED_BUNDLE, OnnxRunner, load_bundle
+from actnet.serve.client import Client
+
+#: What the `serve` extra leaves out (pip install 'actnet[serve]').
+HEAVY = ("torch", "numba", "mujoco", "ray", "pyarrow", "matplotlib", "gymnasium", "safetensors", "onnx", "tensorboard")
+
+BLOCKED_SERVE = f"""
+import sys, importlib.abc
+BLOCKED = {HEAVY!r}
+class Block(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name.split(".")[0] in BLOCKED:
+            raise ModuleNotFoundError(f"{{name}} is blocked: not in the lean install", name=name)
+        return None
+sys.meta_path.insert(0, Block())
+sys.argv = ["actnet", "serve", {str(PRETRAINED_BUNDLE)!r}, "--port", "0"]
+import runpy
+runpy.run_module("actnet.cli", run_name="__main__")
+"""
+
+
+def test_serve_runs_without_the_heavy_dependencies():
+    proc = subprocess.Popen([sys.executable, "-c", BLOCKED_SERVE], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    guard = threading.Timer(90, proc.kill)  # never hang the suite
+    guard.start()
+    try:
+        line = proc.stdout.readline()
+        assert "ws://127.0.0.1:" in line, line + proc.stderr.read()
+        port = int(line.split("ws://127.0.0.1:")[1].split()[0])
+        health = json.loads(urllib.request.urlopen(f"http://127.0.0.1:{port}/health", timeout=5).read())
+        assert health["status"] == "ok"
+        bundle = load_bundle(PRETRAINED_BUNDLE)
+        rng = np.random.default_rng(0)
+        rows = rng.normal(0, 0.01, (3, bundle.num_features)).astype(np.float32)
+        with Client(f"ws://127.0.0.1:{port}") as c:
+            replies = [c.request(0, step, row) for step, row in enumerate(rows)]
+        runner = OnnxRunner(bundle)
+        window = np.repeat(rows[:1], bundle.seq_length, axis=0)  # edge padding, as the server's history
+        expected = runner.predict(window[None])[0]
+        np.testing.assert_allclose(np.asarray(replies[0].velocities).ravel(), expected, rtol=1e-5, atol=1e-6)
+        proc.terminate()
+        assert proc.wait(timeout=15) == 0, proc.stderr.read()
+    finally:
+        guard.cancel()
+        if proc.poll() is None:
+            proc.kill()
+
+
+def test_a_command_without_its_extra_says_which_to_install():
+    code = BLOCKED_SERVE.replace(f'sys.argv = ["actnet", "serve", {str(PRETRAINED_BUNDLE)!r}, "--port", "0"]', 'sys.argv = ["actnet", "simulate", "walk", "--seconds", "0.1"]')
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 1, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "actnet simulate needs" in lines[0] and "actnet[sim]" in lines[0], proc.stderr
