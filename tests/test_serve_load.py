@@ -1,9 +1,10 @@
 """The server under load, over real sockets on 127.0.0.1, as users run it: ``actnet serve``
-in its own process (default options) with an LSTM bundle whose 2 000-row batch takes about
-400 ms on one core (some 40 rows fit the default 5 ms batch budget). One connection's burst
-must not stall another connection's 50 Hz steps; the server's memory must stay bounded
-under bursts and a client that never reads, and come back near its baseline once they
-leave. Figures are printed (``pytest -s``)."""
+in its own process with an LSTM bundle whose 2 000-row batch takes about 400 ms on one core
+(some 40 rows fit the default batch budget). One connection's burst must not stall another
+connection's 50 Hz steps; the server's memory must stay bounded under bursts and a client
+that never reads, and come back near its baseline once they leave; under a load it cannot
+carry, it sheds what it cannot answer in time (EXPIRED), loses nothing, and serves a 50 Hz
+client normally again once the load is gone. Figures are printed (``pytest -s``)."""
 
 from __future__ import annotations
 
@@ -40,8 +41,8 @@ ROW = np.zeros(96, np.float32)
 class ServeProcess:
     """``actnet serve BUNDLE --port 0`` in its own process: its URL, /stats and RSS."""
 
-    def __init__(self, bundle: Path) -> None:
-        cmd = [sys.executable, "-m", "actnet.cli", "serve", str(bundle), "--port", "0"]
+    def __init__(self, bundle: Path, *options: str) -> None:
+        cmd = [sys.executable, "-m", "actnet.cli", "serve", str(bundle), "--port", "0", *options]
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=dict(os.environ, PYTHONUNBUFFERED="1"))
         line = first_line(self.proc)  # never hang the suite on a server that does not start
         assert "ws://127.0.0.1:" in line, f"the server did not start: {line!r}"
@@ -68,9 +69,16 @@ class ServeProcess:
 
 
 @pytest.fixture(scope="module")
-def served(tmp_path_factory):
+def lstm_bundle(tmp_path_factory) -> Path:
     cfg = ModelConfig(seq_length=5, rnn_units=(384,), dnn_units=(1024,))
-    server = ServeProcess(make_bundle(tmp_path_factory.mktemp("load") / "lstm384", FeatureSpec("thesis"), cfg))
+    return make_bundle(tmp_path_factory.mktemp("load") / "lstm384", FeatureSpec("thesis"), cfg)
+
+
+@pytest.fixture(scope="module")
+def served(lstm_bundle):
+    """The server with shedding off (``--deadline-ms 0``): every STATE is inferred, however
+    late, so the fairness and memory tests see the batching and the bounds alone."""
+    server = ServeProcess(lstm_bundle, "--deadline-ms", "0")
     try:
         yield server
     finally:
@@ -273,3 +281,44 @@ def settle(served, base: float, seconds: float = 5.0) -> float:
         if rss <= base + 16 or time.monotonic() > deadline:
             return rss
         time.sleep(0.1)
+
+
+def test_overload_is_shed_in_time_and_the_server_recovers(lstm_bundle):
+    """Default options (deadline: two control steps). One connection sends 6 000 STATEs at once,
+    about 1.2 s of inference: far more than can be answered within 40 ms. Every STATE gets
+    exactly one reply: an ACTION for what could be answered in time, EXPIRED for the rest (no
+    other error, nothing lost). Right after, a client at 50 Hz is served as usual: from its
+    second second on, its steps are answered (ACTIONs), not shed."""
+    server = ServeProcess(lstm_bundle)
+    try:
+        ws = raw_client(server.url)
+        for b in range(3):
+            ws.send(burst(2 * b))
+        actions = expired = other = 0
+        deadline = time.monotonic() + 60
+        while actions + expired + other < 3 * 2 * SESSIONS:
+            for item in P.decode_message(ws.recv(timeout=max(deadline - time.monotonic(), 0.01))):
+                if isinstance(item, P.Action):
+                    actions += 1
+                elif isinstance(item, P.Error) and item.code == P.ErrorCode.EXPIRED:
+                    expired += 1
+                else:
+                    other += 1
+        ws.close()
+        stats = server.stats()
+        with Client(server.url, timeout=10) as c:
+            replies, rtts = [], []
+            t0 = time.perf_counter()
+            for t in range(100):
+                time.sleep(max(t0 + t * DT - time.perf_counter(), 0.0))
+                sent = time.perf_counter()
+                replies.append(c.request(0, t, ROW, timeout=10))
+                rtts.append((time.perf_counter() - sent) * 1e3)
+        print(f"\noverload: {actions} ACTIONs, {expired} EXPIRED of {3 * 2 * SESSIONS} STATEs (deadline {stats['deadline_ms']} ms); "
+              f"then 50 Hz: p50 {np.median(rtts):.2f} ms, p99 {np.percentile(rtts, 99):.2f} ms")  # fmt: skip
+        assert other == 0 and expired > 0 and actions > 0
+        assert stats["expired"] == expired and stats["deadline_ms"] == 40.0
+        late = [r for r in replies[50:] if not isinstance(r, P.Action)]
+        assert len(late) <= 2, f"{len(late)} of the 50 Hz client's steps in its second second were not answered: {late[:3]}"
+    finally:
+        server.stop()

@@ -60,6 +60,7 @@ def serve(
     token: Annotated[Optional[str], typer.Option(help="Clients must send this token in HELLO (default: $ACTNET_TOKEN, else none).")] = None,
     threads: Annotated[int, typer.Option(min=0, help="ONNX Runtime intra-op threads.")] = 1,
     batch_budget_ms: Annotated[float, typer.Option(callback=positive, help="Largest inference time one batch may take, ms: rows beyond it wait for the next batch, shared round-robin between connections, so one client's burst cannot delay another's step.")] = 10.0,
+    deadline_ms: Annotated[Optional[float], typer.Option(min=0.0, help="A STATE whose answer would come back later than this after it arrived is shed with an EXPIRED error instead of inferred (overload), ms; default: two of the bundle's control steps (40 ms at 50 Hz); 0: never shed.", show_default=False)] = None,
 ) -> None:
     """Serve a bundle to many avatars over WebSocket (docs/PROTOCOL.md); GET /health, /stats.
     Stops cleanly on Ctrl-C or SIGTERM."""
@@ -78,7 +79,7 @@ def serve(
         print(f"actnet serve: {server.bundle.path} on ws://{host}:{server.port} (GET /health, /stats)", flush=True)
 
     try:
-        asyncio.run(serve_forever(bundle, ServerOptions(host=host, port=port, token=token, threads=threads, batch_budget_ms=batch_budget_ms), ready))
+        asyncio.run(serve_forever(bundle, ServerOptions(host=host, port=port, token=token, threads=threads, batch_budget_ms=batch_budget_ms, deadline_ms=deadline_ms), ready))
     except USER_ERRORS as exc:
         fail(exc)
     print("actnet serve: stopped", flush=True)

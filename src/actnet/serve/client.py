@@ -157,13 +157,14 @@ class RemoteStats:
     round_trips: list[float] = field(default_factory=list)  # s, per answered step
     missed: int = 0  # steps whose ACTION was not back within dt (the previous command was held)
     late: int = 0  # ACTIONs that came back after their deadline (discarded)
+    expired: int = 0  # STATEs the server shed as not answerable in time (EXPIRED; the command was held)
     steps: int = 0
 
     def summary(self) -> dict:
         rt = np.asarray(self.round_trips) * 1e3
         pct = (lambda q: round(float(np.percentile(rt, q)), 4)) if len(rt) else (lambda q: None)
         return {"steps": self.steps, "rtt_p50_ms": pct(50), "rtt_p99_ms": pct(99), "rtt_max_ms": round(float(rt.max()), 4) if len(rt) else None,
-                "missed_deadlines": self.missed, "late_replies": self.late}  # fmt: skip
+                "missed_deadlines": self.missed, "late_replies": self.late, "expired": self.expired}  # fmt: skip
 
 
 class RemoteController(Controller):
@@ -241,6 +242,11 @@ class RemoteController(Controller):
             if not items and time.perf_counter() >= deadline:
                 break
             for item in items:
+                if isinstance(item, P.Error) and item.code == P.ErrorCode.EXPIRED and item.session == self.session:
+                    self.stats.expired += 1  # the server shed it (overload): hold the command
+                    if item.step == obs.step:
+                        deadline = time.perf_counter()
+                    continue
                 if isinstance(item, P.Error):
                     raise RuntimeError(f"server error at step {item.step}: {item.name} {item.message}")
                 if isinstance(item, P.Action) and item.session == self.session:

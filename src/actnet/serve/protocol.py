@@ -75,6 +75,7 @@ class ErrorCode(IntEnum):
     INTERNAL = 16  # inference failed (frame rejected)
     HELLO_TIMEOUT = 17  # fatal: no HELLO within the server's hello timeout
     BAD_SESSION = 18  # a STATE or RESET for session 0xFFFFFFFF, the reserved id (frame rejected)
+    EXPIRED = 19  # the STATE could not be answered before its deadline (overload; shed unanswered)
 
     @property
     def fatal(self) -> bool:

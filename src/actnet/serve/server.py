@@ -34,8 +34,14 @@ per connection [1024], ``max_pending`` unanswered STATEs per connection [4096],
 [1 MiB], ``outbox`` reply messages queued per connection [1024], ``max_outbox_bytes`` reply
 bytes queued per connection [4 MiB], ``max_queue`` incoming messages buffered per connection
 by the WebSocket layer [4], ``hello_timeout`` s [10], ``ping_interval`` / ``ping_timeout`` s
-[20 / 20], ``batch_budget_ms`` inference time per batch, ms [5], ``min_batch`` / ``max_batch``
-rows per batch [16 / 8192].
+[20 / 20], ``batch_budget_ms`` inference time per batch, ms [10], ``min_batch`` / ``max_batch``
+rows per batch [16 / 8192], ``deadline_ms`` how long after its arrival a STATE's answer is
+still useful [two of the bundle's control steps, 40 ms at 50 Hz; 0: never shed].
+
+Overload: when a batch is taken, a STATE whose answer would come back after its deadline (it
+waited, and this batch's inference takes the measured time) is not inferred: it gets an
+EXPIRED ERROR (non-fatal), so the server spends its time on the STATEs it can still answer in
+time, and the queues empty as soon as the load drops.
 """
 
 from __future__ import annotations
@@ -91,10 +97,13 @@ class ServerOptions:
     batch_budget_ms: float = 10.0  # inference time per batch, ms (turned into a row cap)
     min_batch: int = 16  # rows per batch, at least (when the budget allows fewer)
     max_batch: int = 8192  # rows per ONNX call, at most
+    deadline_ms: float | None = None  # a STATE's answer is due this long after it arrived (None: DEADLINE_STEPS control steps; 0: never shed)
 
     def __post_init__(self) -> None:
         if not self.batch_budget_ms > 0:
             raise ValueError(f"batch_budget_ms must be > 0, got {self.batch_budget_ms}")
+        if self.deadline_ms is not None and not self.deadline_ms >= 0:
+            raise ValueError(f"deadline_ms must be >= 0, got {self.deadline_ms}")
         if not 1 <= self.min_batch <= self.max_batch:
             raise ValueError(f"need 1 <= min_batch <= max_batch, got {self.min_batch} and {self.max_batch}")
         for name in ("max_pending", "max_pending_bytes", "outbox", "max_outbox_bytes", "max_queue"):
@@ -102,6 +111,9 @@ class ServerOptions:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
 
 
+#: A STATE's answer is useful for this many control steps after the STATE arrived (the
+#: default ``deadline_ms``): a client one step late can still use it, one later cannot.
+DEADLINE_STEPS = 2
 #: Frames of one message decoded before the connection gives the event loop back.
 CHUNK_FRAMES = 64
 #: Weight of the newest batch in the moving average of inference time per row.
@@ -201,6 +213,8 @@ class InferenceServer:
         self.port: int | None = None
         # s: a call's fixed cost, and the moving average of the cost of each further row
         self._per_call, self._per_row = self._measure_call_cost()
+        deadline_ms = DEADLINE_STEPS * self.bundle.dt * 1e3 if options.deadline_ms is None else options.deadline_ms
+        self.deadline = deadline_ms * 1e-3 if deadline_ms > 0 else None  # s, or never shed
 
     def _measure_call_cost(self) -> tuple[float, float]:
         """Inference cost as ``fixed + rows x per_row`` (s), from the fastest of a few calls of
@@ -306,6 +320,8 @@ class InferenceServer:
             "mean_batch": round(s.batch_rows / s.batches, 3) if s.batches else None,
             "largest_batch": s.largest_batch,
             "row_cap": self.row_cap(),
+            "deadline_ms": None if self.deadline is None else round(self.deadline * 1e3, 3),
+            "expired": s.errors.get(P.ErrorCode.EXPIRED.name, 0),
             "inference_per_call_ms": round(self._per_call * 1e3, 5),
             "inference_per_row_ms": round(self._per_row * 1e3, 5),
             "latency_ms": _pct(list(s.latency)),
@@ -544,7 +560,9 @@ class InferenceServer:
             while self._ready:
                 cap = self.row_cap()
                 batch = self._take_batch(cap)
-                await self._run_batch(loop, batch, full=len(batch) == cap)
+                batch = self._shed_expired(batch)
+                if batch:
+                    await self._run_batch(loop, batch, full=len(batch) == cap)
 
     def _take_batch(self, cap: int) -> list:
         """Up to ``cap`` queued STATEs ``(conn, session, step, window, t_received)``,
@@ -565,6 +583,30 @@ class InferenceServer:
                 if len(batch) >= cap:
                     break
         return batch
+
+    def _shed_expired(self, batch: list) -> list:
+        """The STATEs of ``batch`` whose answer can still arrive before their deadline (the
+        inference of this batch, at the measured cost, ends before it); the others get an
+        EXPIRED ERROR now, one message per connection, so an overloaded server answers what it
+        can in time instead of everything too late, and its queues drain at once when the load
+        drops (/stats ``expired``)."""
+        if self.deadline is None or not batch:
+            return batch
+        done = time.perf_counter() + self._per_call + self._per_row * len(batch)
+        keep, out = [], {}
+        for item in batch:
+            conn, sid, step, _, t_recv = item
+            if done - t_recv <= self.deadline:
+                keep.append(item)
+                continue
+            conn.pending -= 1
+            conn.pending_bytes -= self.window_bytes
+            self.stats.error(P.ErrorCode.EXPIRED)
+            if not conn.closed:
+                out.setdefault(conn, []).append(P.encode_error(sid, step, P.ErrorCode.EXPIRED, f"not answerable within {self.deadline * 1e3:g} ms"))
+        for conn, frames in out.items():
+            self._send(conn, b"".join(frames))
+        return keep
 
     async def _run_batch(self, loop, batch: list, full: bool) -> None:
         """Infer a batch and answer it. Only a ``full`` batch (as many rows as the cap allowed)
