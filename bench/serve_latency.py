@@ -8,7 +8,9 @@ with a STATE per avatar; the round trip of each avatar is the time from that sen
 arrival of its ACTION. Next to it, in-process ``OnnxRunner.predict`` (1 thread) on the same
 batch, and the ratio. First the host's own floor: a raw TCP echo at 50 Hz between the same
 cores (what any server on this machine pays before doing anything). Then the largest number of avatars served at 50 Hz with p99 < 20 ms and
-no lost reply, and a soak run (32 B2 avatars at 50 Hz): lost replies and the server's memory.
+no lost or shed reply; then overload and recovery: four times that many avatars (at least
+64) for a few seconds (ACTIONs in time, EXPIRED shed, lost) and right after one avatar (its
+p99: the server is back to normal); and a soak run (32 B2 avatars at 50 Hz): lost replies and the server's memory.
 Then, on the B2-shaped bundle, fairness: one avatar at 50 Hz (its round trip p50 / p99 / max)
 alone and while another connection (its own process) bursts 1 000 sessions x 2 steps again
 and again; and memory: the server's RSS before, during (peak) and after four connections
@@ -112,10 +114,10 @@ async def drive(url: str, avatars: int, seconds: float, width: int, connections:
     row = rng.normal(0, 0.01, width).astype(np.float32)
     sent: dict[tuple[int, int], float] = {}
     rtts: list[float] = []
-    errors = 0
+    errors = expired = 0
 
     async def reader(c: AsyncClient) -> None:
-        nonlocal errors
+        nonlocal errors, expired
         try:
             while True:
                 msg = await c.ws.recv()
@@ -126,6 +128,9 @@ async def drive(url: str, avatars: int, seconds: float, width: int, connections:
                         t = sent.pop((sid, step), None)
                         if t is not None:
                             rtts.append(now - t)
+                    elif f.type == P.FrameType.ERROR and (e := P.decode_error(f.payload)).code == P.ErrorCode.EXPIRED:
+                        sent.pop((e.session, e.step), None)  # shed: answered, with no command
+                        expired += 1
                     else:
                         errors += 1
         except Exception:  # noqa: BLE001 - closed at the end
@@ -155,8 +160,15 @@ async def drive(url: str, avatars: int, seconds: float, width: int, connections:
         r.cancel()
     a = np.asarray(rtts) * 1e3
     pct = (lambda q: float(np.percentile(a, q))) if len(a) else (lambda q: float("nan"))
-    return {"avatars": avatars, "connections": nconn, "replies": len(a), "lost": lost, "errors": errors,
+    return {"avatars": avatars, "connections": nconn, "replies": len(a), "lost": lost, "errors": errors, "expired": expired,
             "p50": pct(50), "p99": pct(99), "max": pct(100)}  # fmt: skip
+
+
+def overload_then_recovery(url: str, width: int, avatars: int, seconds: float) -> tuple[dict, dict]:
+    """``avatars`` at 50 Hz (more than the server can answer in time) for ``seconds``, then one
+    avatar for ``seconds``: (the overload run, the one-avatar run)."""
+    over = asyncio.run(drive(url, avatars, seconds, width))
+    return over, asyncio.run(drive(url, 1, seconds, width))
 
 
 def burst_message(step0: int, width: int, sessions: range = range(BURST_SESSIONS), steps: int = 2) -> bytes:
@@ -406,13 +418,17 @@ def main() -> None:
             best = 0
             for n in (1, 2, 4, 8, 16, 32, 48, 64, 96, 128, 192, 256, 384, 512):
                 r = asyncio.run(drive(server.url, n, seconds, width))
-                ok = r["p99"] < GOAL_P99_MS and r["lost"] == 0 and r["errors"] == 0
-                print(f"  {n} avatars: p99 {r['p99']:.2f} ms, lost {r['lost']} -> {'ok' if ok else 'over'}", flush=True)
+                ok = r["p99"] < GOAL_P99_MS and r["lost"] == 0 and r["errors"] == 0 and r["expired"] == 0
+                print(f"  {n} avatars: p99 {r['p99']:.2f} ms, lost {r['lost']}, expired {r['expired']} -> {'ok' if ok else 'over'}", flush=True)
                 if not ok:
                     break
                 best = n
             print(f"largest number of {name.upper()} avatars at 50 Hz with p99 < {GOAL_P99_MS:g} ms: {best}", flush=True)
-            results[name] = {"levels": rows, "max_avatars": best, "server_stats": server.stats()}
+            over, after = overload_then_recovery(server.url, width, max(4 * best, 64), max(seconds, 3.0))
+            print(f"overload: {over['avatars']} avatars at 50 Hz: {over['replies']:,} ACTIONs (p99 {over['p99']:.2f} ms), "
+                  f"{over['expired']:,} EXPIRED, lost {over['lost']}, errors {over['errors']}; then 1 avatar: p99 {after['p99']:.2f} ms, "
+                  f"expired {after['expired']}, lost {after['lost']}", flush=True)  # fmt: skip
+            results[name] = {"levels": rows, "max_avatars": best, "overload": over, "after_overload": after, "server_stats": server.stats()}
         finally:
             server.stop()
     if soak > 0:

@@ -235,9 +235,14 @@ class InferenceServer:
 
     def row_cap(self) -> int:
         """Rows the next batch may take: what fits in ``batch_budget_ms`` after the fixed cost
-        of a call, at the measured cost per row, clamped to [``min_batch``, ``max_batch``]."""
+        of a call, at the measured cost per row, clamped to [``min_batch``, ``max_batch``];
+        and never more than a batch that ends within the deadline (at least one row), so a
+        slow model's batches stay small enough to answer in time."""
         o = self.options
-        return max(o.min_batch, min(o.max_batch, int((o.batch_budget_ms * 1e-3 - self._per_call) / self._per_row)))
+        cap = max(o.min_batch, min(o.max_batch, int((o.batch_budget_ms * 1e-3 - self._per_call) / self._per_row)))
+        if self.deadline is not None:
+            cap = max(1, min(cap, int((self.deadline - self._per_call) / self._per_row)))
+        return cap
 
     # -- lifecycle ------------------------------------------------------------------------------
 
