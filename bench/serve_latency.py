@@ -10,7 +10,8 @@ batch, and the ratio. First the host's own floor: a raw TCP echo at 50 Hz betwee
 cores (what any server on this machine pays before doing anything). Then the largest number of avatars served at 50 Hz with p99 < 20 ms and
 no lost or shed reply; then overload and recovery: four times that many avatars (at least
 64) for a few seconds (ACTIONs in time, EXPIRED shed, lost) and right after one avatar (its
-p99: the server is back to normal); and a soak run (32 B2 avatars at 50 Hz): lost replies and the server's memory.
+p99: the server is back to normal); with 1 and 2 worker processes (``--workers``), the
+largest number of B2-shaped avatars; and a soak run (32 B2 avatars at 50 Hz): lost replies and the server's memory.
 Then, on the B2-shaped bundle, fairness: one avatar at 50 Hz (its round trip p50 / p99 / max)
 alone and while another connection (its own process) bursts 1 000 sessions x 2 steps again
 and again; and memory: the server's RSS before, during (peak) and after four connections
@@ -73,8 +74,8 @@ def shaped_bundle(name: str, tmp: Path) -> Path:
 
 
 class ServerProcess:
-    def __init__(self, bundle: Path, core: int | None) -> None:
-        cmd = [sys.executable, "-m", "actnet.cli", "serve", str(bundle), "--port", "0"]
+    def __init__(self, bundle: Path, core: int | None, workers: int = 1) -> None:
+        cmd = [sys.executable, "-m", "actnet.cli", "serve", str(bundle), "--port", "0", "--workers", str(workers)]
         if core is not None:
             cmd = ["taskset", "-c", str(core)] + cmd
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=dict(os.environ, PYTHONUNBUFFERED="1"))
@@ -162,6 +163,38 @@ async def drive(url: str, avatars: int, seconds: float, width: int, connections:
     pct = (lambda q: float(np.percentile(a, q))) if len(a) else (lambda q: float("nan"))
     return {"avatars": avatars, "connections": nconn, "replies": len(a), "lost": lost, "errors": errors, "expired": expired,
             "p50": pct(50), "p99": pct(99), "max": pct(100)}  # fmt: skip
+
+
+def max_avatars(url: str, width: int, seconds: float, levels=(1, 2, 4, 8, 16, 32, 48, 64, 96, 128, 192, 256, 384, 512), spread: bool = False) -> int:
+    """The largest avatar count of ``levels`` served at 50 Hz with p99 < the goal and nothing
+    lost, shed or in error (each level printed). ``spread``: up to 8 connections (so that
+    several workers get some), else the default (one per 16 avatars, at most 4)."""
+    best = 0
+    for n in levels:
+        r = asyncio.run(drive(url, n, seconds, width, connections=min(n, 8) if spread else None))
+        ok = r["p99"] < GOAL_P99_MS and r["lost"] == 0 and r["errors"] == 0 and r["expired"] == 0
+        print(f"  {n} avatars: p99 {r['p99']:.2f} ms, lost {r['lost']}, expired {r['expired']} -> {'ok' if ok else 'over'}", flush=True)
+        if not ok:
+            break
+        best = n
+    return best
+
+
+def workers_runs(bundle: Path, seconds: float) -> dict:
+    """The largest number of avatars with one and with two worker processes (unpinned: the
+    workers and the clients share the machine's cores; the avatars over up to 8 connections)."""
+    width = load_bundle(bundle).num_features
+    out = {}
+    for workers in (1, 2):
+        print(f"\nworkers: actnet serve --workers {workers} (unpinned)", flush=True)
+        server = ServerProcess(bundle, None, workers)
+        try:
+            out[workers] = max_avatars(server.url, width, seconds, spread=True)
+        finally:
+            server.stop()
+    print(f"largest number of B2-shaped avatars at 50 Hz with p99 < {GOAL_P99_MS:g} ms: 1 worker {out[1]}, 2 workers {out[2]} "
+          f"(ratio {out[2] / max(out[1], 1):.2f})", flush=True)
+    return out
 
 
 def overload_then_recovery(url: str, width: int, avatars: int, seconds: float) -> tuple[dict, dict]:
@@ -380,6 +413,7 @@ def main() -> None:
     ap.add_argument("--soak", type=float, default=600.0, help="soak duration, s (0: skip)")
     ap.add_argument("--models", default="b2,c9", help="comma-separated model shapes (b2, c9); '' for the soak alone")
     ap.add_argument("--no-load", action="store_true", help="skip the fairness and memory runs")
+    ap.add_argument("--workers", action=argparse.BooleanOptionalAction, default=True, help="the B2-shaped bundle with 1 and 2 worker processes")
     args = ap.parse_args()
     seconds = 1.5 if args.quick else args.seconds
     soak = min(args.soak, 20.0) if args.quick else args.soak
@@ -415,14 +449,7 @@ def main() -> None:
                 pc = ip["paced"]
                 print(f"{n:>8} {r['connections']:>5} {r['p50']:>9.3f} {r['p99']:>9.3f} {pc['p50']:>11.3f} {pc['p99']:>11.3f} {ip['hot']['p50']:>8.3f} "
                       f"{r['p50'] / pc['p50']:>10.2f} {r['p99'] - pc['p99']:>13.3f} {r['lost']:>5}", flush=True)  # fmt: skip
-            best = 0
-            for n in (1, 2, 4, 8, 16, 32, 48, 64, 96, 128, 192, 256, 384, 512):
-                r = asyncio.run(drive(server.url, n, seconds, width))
-                ok = r["p99"] < GOAL_P99_MS and r["lost"] == 0 and r["errors"] == 0 and r["expired"] == 0
-                print(f"  {n} avatars: p99 {r['p99']:.2f} ms, lost {r['lost']}, expired {r['expired']} -> {'ok' if ok else 'over'}", flush=True)
-                if not ok:
-                    break
-                best = n
+            best = max_avatars(server.url, width, seconds)
             print(f"largest number of {name.upper()} avatars at 50 Hz with p99 < {GOAL_P99_MS:g} ms: {best}", flush=True)
             over, after = overload_then_recovery(server.url, width, max(4 * best, 64), max(seconds, 3.0))
             print(f"overload: {over['avatars']} avatars at 50 Hz: {over['replies']:,} ACTIONs (p99 {over['p99']:.2f} ms), "
@@ -447,6 +474,8 @@ def main() -> None:
             results["soak"] = {**r, "rss_start_mb": rss0, "rss_end_mb": rss1, "seconds": soak}
         finally:
             server.stop()
+    if args.workers:
+        results["workers"] = workers_runs(shaped_bundle("b2", tmp), seconds)
     if not args.no_load:
         results |= load_runs(shaped_bundle("b2", tmp), server_core, max(seconds, 3.0), rounds=1 if args.quick else 3)
     (tmp / "serve_latency.json").write_text(json.dumps(results, indent=1, default=float))

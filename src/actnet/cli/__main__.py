@@ -2,4 +2,5 @@
 
 from .main import app
 
-app()
+if __name__ == "__main__":  # a worker process started by multiprocessing imports this module too
+    app()

@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
-from .common import USER_ERRORS, ActnetGroup, console, fail, out, positive, warn
+from .common import error, USER_ERRORS, ActnetGroup, console, fail, out, positive, warn
 from rich.table import Table
 
 from .. import __version__
@@ -61,6 +61,7 @@ def serve(
     threads: Annotated[int, typer.Option(min=0, help="ONNX Runtime intra-op threads.")] = 1,
     batch_budget_ms: Annotated[float, typer.Option(callback=positive, help="Largest inference time one batch may take, ms: rows beyond it wait for the next batch, shared round-robin between connections, so one client's burst cannot delay another's step.")] = 10.0,
     deadline_ms: Annotated[Optional[float], typer.Option(min=0.0, help="A STATE whose answer would come back later than this after it arrived is shed with an EXPIRED error instead of inferred (overload), ms; default: two of the bundle's control steps (40 ms at 50 Hz); 0: never shed.", show_default=False)] = None,
+    workers: Annotated[int, typer.Option(min=1, max=256, help="Server processes sharing the port (SO_REUSEPORT), one core each; a connection and its sessions stay on one.")] = 1,
 ) -> None:
     """Serve a bundle to many avatars over WebSocket (docs/PROTOCOL.md); GET /health, /stats.
     Stops cleanly on Ctrl-C or SIGTERM."""
@@ -78,10 +79,26 @@ def serve(
     def ready(server) -> None:
         print(f"actnet serve: {server.bundle.path} on ws://{host}:{server.port} (GET /health, /stats)", flush=True)
 
+    status = 0
     try:
-        asyncio.run(serve_forever(bundle, ServerOptions(host=host, port=port, token=token, threads=threads, batch_budget_ms=batch_budget_ms, deadline_ms=deadline_ms), ready))
+        options = ServerOptions(host=host, port=port, token=token, threads=threads, batch_budget_ms=batch_budget_ms, deadline_ms=deadline_ms)
+        if workers == 1:
+            asyncio.run(serve_forever(bundle, options, ready))
+        else:
+            from ..nn.bundle import load_bundle
+            from ..serve.workers import serve_workers
+
+            path = load_bundle(bundle).path  # a bad bundle is one error here, not one per worker
+
+            def workers_ready(bound: int, pids: list[int]) -> None:
+                print(f"actnet serve: {path} on ws://{host}:{bound} (GET /health, /stats), {len(pids)} workers (pids {' '.join(map(str, pids))})", flush=True)
+
+            status = serve_workers(path, options, workers, workers_ready)
     except USER_ERRORS as exc:
         fail(exc)
+    if status:
+        error("actnet serve: a worker died; the others were stopped")
+        raise typer.Exit(1)
     print("actnet serve: stopped", flush=True)
 
 

@@ -53,6 +53,7 @@ import gc
 import hmac
 import json
 import logging
+import os
 import signal
 import time
 from collections import deque
@@ -98,6 +99,7 @@ class ServerOptions:
     min_batch: int = 16  # rows per batch, at least (when the budget allows fewer)
     max_batch: int = 8192  # rows per ONNX call, at most
     deadline_ms: float | None = None  # a STATE's answer is due this long after it arrived (None: DEADLINE_STEPS control steps; 0: never shed)
+    reuse_port: bool = False  # bind with SO_REUSEPORT: several worker processes share the port (serve/workers.py)
 
     def __post_init__(self) -> None:
         if not self.batch_budget_ms > 0:
@@ -253,7 +255,7 @@ class InferenceServer:
         self._server = await serve(
             self._handle, o.host, o.port, process_request=self._http, compression=None,
             max_size=4 * o.max_message_bytes, max_queue=o.max_queue, ping_interval=o.ping_interval,
-            ping_timeout=o.ping_timeout, close_timeout=2, logger=log,
+            ping_timeout=o.ping_timeout, close_timeout=2, logger=log, reuse_port=o.reuse_port,
         )  # fmt: skip
         self.port = self._server.sockets[0].getsockname()[1]
         return self
@@ -288,6 +290,7 @@ class InferenceServer:
             "max_sessions": self.options.max_sessions,
             "max_pending": self.options.max_pending,
             "max_message_bytes": self.options.max_message_bytes,
+            "worker": os.getpid(),
         }
 
     # -- HTTP ------------------------------------------------------------------------------------
@@ -295,7 +298,7 @@ class InferenceServer:
     def _http(self, connection, request):
         path = request.path.split("?", 1)[0]
         if path == "/health":
-            body = {"status": "ok", "bundle": self.bundle.path.name, "sha256": self.sha256, "uptime_s": round(time.time() - self.stats.started, 3)}
+            body = {"status": "ok", "bundle": self.bundle.path.name, "sha256": self.sha256, "uptime_s": round(time.time() - self.stats.started, 3), "worker": os.getpid()}
         elif path == "/stats":
             body = self.stats_dict()
         else:
@@ -689,6 +692,12 @@ async def serve_forever(bundle: str | Path, options: ServerOptions, ready=None) 
     if ready is not None:
         ready(server)
     await stop.wait()
+    for sig in (signal.SIGINT, signal.SIGTERM):  # shutting down: a second signal changes nothing
+        try:
+            loop.remove_signal_handler(sig)
+            signal.signal(sig, signal.SIG_IGN)
+        except (NotImplementedError, RuntimeError, ValueError):  # pragma: no cover - not on the main thread
+            pass
     await server.stop()
 
 
