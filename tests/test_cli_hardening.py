@@ -328,3 +328,5 @@ def test_bad_numeric_values_are_one_line_exit_2(command, option, kind, capsys, m
         assert exit_info.value.code == 2, (option, value, err)
         assert len(lines) == 1 and lines[0].startswith("error: actnet ") and "Traceback" not in err, (option, value, err)
         assert re.search(re.escape(f"'{option}'"), lines[0]), (option, value, lines[0])
+        if value.lstrip("-") in ("nan", "inf"):  # said as what it is, not as out of range
+            assert "not a finite number" in lines[0], (option, value, lines[0])

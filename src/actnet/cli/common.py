@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import math
+import typing
 import os
 import sys
 from typing import Annotated, Any, NoReturn
@@ -144,8 +145,22 @@ def _finite_params(command: Any) -> None:
         _finite_params(sub)
 
 
+def _is_numeric(param: Any) -> bool:
+    """Whether a parameter takes numbers (typer's type descriptor, or click's type)."""
+    descriptor = getattr(param, "type_descriptor", None)
+    if descriptor is not None:
+        annotation = descriptor.annotation
+        return annotation in (float, int) or any(a in (float, int) for a in typing.get_args(annotation))
+    return type(getattr(param, "type", None)).__name__ in ("FloatParamType", "FloatRange", "IntParamType", "IntRange")
+
+
 def _refusing_non_finite(param: Any, process_value):
+    numeric = _is_numeric(param)
+
     def checked(ctx: Any, value: Any) -> Any:
+        for raw in value if numeric and isinstance(value, (list, tuple)) else (value,) if numeric else ():  # before any range check
+            if isinstance(raw, str) and raw.strip().lower().lstrip("+-") in ("nan", "inf", "infinity"):
+                raise typer.BadParameter(f"{raw!r} is not a finite number", ctx=ctx, param=param)
         value = process_value(ctx, value)
         for v in value if isinstance(value, (list, tuple)) else (value,):
             if isinstance(v, float) and not math.isfinite(v):
