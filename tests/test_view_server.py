@@ -195,6 +195,14 @@ def test_live_events_over_http_backlog_and_stop():
     conn.close()
 
 
+def test_view_refuses_when_no_file_is_a_rollout(tmp_path):
+    garbage = tmp_path / "garbage.rollout"
+    garbage.write_bytes(b"not a rollout at all, nothing to show")
+    proc = subprocess.run([ACTNET, "view", str(garbage), "--no-browser", "--port", "0"], capture_output=True, text=True, timeout=60)
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(lines) == 1 and "garbage.rollout" in lines[0] and "not a rollout file" in lines[0], proc.stderr
+
+
 def test_view_command_missing_file_and_clean_stop(tmp_path):
     proc = subprocess.run([ACTNET, "view", str(tmp_path / "nope.rollout"), "--no-browser"], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and "not found" in proc.stderr

@@ -407,9 +407,10 @@ def view(
     open_browser: bool = True,
     log: Callable[[str], None] | None = None,
 ) -> int:
-    """``actnet view``: serve the page for one or two rollout files until Ctrl-C or SIGTERM.
-    Returns the exit status (2 when a file is missing). A corrupt file is served anyway (with
-    a warning): the page shows what is wrong with it."""
+    """``actnet view``: serve the page for the rollout files until Ctrl-C or SIGTERM.
+    Returns the exit status (2 when a file is missing, or when no file can be read). A corrupt
+    file beside readable ones is served anyway (with a warning): the page shows what is wrong
+    with it next to the others."""
     log = log or (lambda text: print(text, file=sys.stderr, flush=True))
     paths = [Path(p) for p in rollouts]
     for p in paths:
@@ -418,11 +419,17 @@ def view(
             return 2
     from ..sim.rollout import read_rollout
 
+    problems = []
     for p in paths:
         try:
             read_rollout(p)
         except (ValueError, KeyError, TypeError) as exc:
-            log(f"warning: {exc} (the page will say so)")
+            problems.append(str(exc))
+    if len(problems) == len(paths):
+        log(f"error: {'; '.join(problems)}")
+        return 2
+    for problem in problems:
+        log(f"warning: {problem} (the page will say so)")
     try:
         server = ViewerServer(paths, host=host, port=port)
     except OSError as exc:
