@@ -148,6 +148,29 @@ def test_config_values_of_the_wrong_type_name_the_key(tmp_path, dataset):
         one_error_line(actnet("train", config, "--data", dataset, "--out", tmp_path / "o"), f"c{i}.toml", needle)
 
 
+def test_data_section_values_are_checked(tmp_path):
+    """[data]: fractions, seed and split checked when the config is read (the message names the
+    file and the key; `actnet train` prints it as one line, as above)."""
+    from actnet.nn.config import load_config
+
+    cases = {
+        "fractions = [0.5, 0.5]": "fractions must be three numbers",
+        "fractions = [0.7, 0.2, 0.2]": "adding up to 1",
+        "fractions = [0.0, 0.5, 0.5]": "train > 0",
+        'fractions = [0.8, "x", 0.1]': "fractions must be three numbers",
+        "fractions = [0.8, nan, 0.1]": "fractions must be three numbers",
+        "seed = -1": "seed must be an integer >= 0",
+        "seed = 1.5": "seed must be an integer >= 0",
+        "split = 3": "split must be 'clip' or 'contiguous'",
+    }
+    for i, (line, needle) in enumerate(cases.items()):
+        config = tmp_path / f"d{i}.toml"
+        config.write_text(f"[data]\n{line}\n[fixed]\niterations = 2\n")
+        with pytest.raises(ValueError, match=re.escape(needle)) as info:
+            load_config(config)
+        assert f"d{i}.toml: [data]" in str(info.value)
+
+
 # ---------------------------------------------------------------- 5. one line, not a traceback
 def test_a_bundle_onnx_runtime_cannot_load_is_one_line(tmp_path):
     import hashlib

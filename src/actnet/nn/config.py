@@ -94,8 +94,20 @@ class TrainConfig:
         if unknown_data:
             raise ValueError(f"{self.source}: unknown [data] options {sorted(unknown_data)}")
         self.data = {**DATA_DEFAULTS, **self.data}
-        if self.data["split"] not in ("clip", "contiguous"):
-            raise ValueError(f"{self.source}: [data] split must be 'clip' or 'contiguous'")
+        self._check_data()
+
+    def _check_data(self) -> None:
+        """``[data]``: split a known name, fractions three finite numbers >= 0 adding up to 1
+        with some rows to train on, seed an integer >= 0."""
+        d, where = self.data, f"{self.source}: [data]"
+        if d["split"] not in ("clip", "contiguous"):
+            raise ValueError(f"{where} split must be 'clip' or 'contiguous', got {d['split']!r}")
+        f = d["fractions"]
+        numbers = isinstance(f, list) and len(f) == 3 and all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and x >= 0 for x in f)
+        if not numbers or abs(sum(f) - 1.0) > 1e-6 or not f[0] > 0:
+            raise ValueError(f"{where} fractions must be three numbers >= 0 (train, validation, test) adding up to 1, train > 0; got {f!r}")
+        if not isinstance(d["seed"], int) or isinstance(d["seed"], bool) or d["seed"] < 0:
+            raise ValueError(f"{where} seed must be an integer >= 0, got {d['seed']!r}")
 
     def validate(self) -> None:
         """Check every trial's options (types and ranges) before anything runs."""
