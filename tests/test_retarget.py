@@ -216,6 +216,8 @@ def test_overrides():
     assert load_bvh(path, units="0.056444").meta["metres_per_unit"] == CMU_UNIT_M
     with pytest.raises(ValueError, match="units"):
         load_bvh(path, units="furlong")
+    with pytest.raises(ValueError, match=r"units 1e\+300 m per unit make the ankle-to-head path"):
+        load_bvh(path, units="1e300")  # a mistyped scale: one clear error, no overflow
     with pytest.raises(ValueError, match="up"):
         load_bvh(path, up="x")
     with pytest.raises(ValueError, match="skip_first_frame"):

@@ -315,14 +315,18 @@ def detect_units(bvh: BvhFile, joints: dict[str, int], units: str | float = "aut
         scale = float(units)
         if not (math.isfinite(scale) and scale > 0):
             raise ValueError(f"units must be positive metres per unit, got {units}")
+        metres = _stature_path(bvh, joints) * scale
+        if not 1e-3 < metres < 1e3:  # far outside any body: a mistyped scale, not a giant
+            raise ValueError(f"{bvh.source}: units {units:g} m per unit make the ankle-to-head path {metres:g} m; pass the file's metres per unit")
         return f"{scale:g} m", scale
     if units != "auto":
         if units in UNIT_SCALES:
             return units, UNIT_SCALES[units]
         try:
-            return detect_units(bvh, joints, float(units))
+            scale = float(units)
         except ValueError:
             raise ValueError(f"units must be 'auto', one of {list(UNIT_SCALES)} or metres per unit, got {units!r}") from None
+        return detect_units(bvh, joints, scale)
     path = _stature_path(bvh, joints)
     label = min(_AUTO_UNITS, key=lambda u: abs(np.log(max(path, 1e-12) * UNIT_SCALES[u] / _TYPICAL_STATURE_PATH)))
     metres = path * UNIT_SCALES[label]
