@@ -353,3 +353,8 @@ def test_bad_numeric_values_are_one_line_exit_2(command, option, kind, capsys, m
         assert re.search(re.escape(f"'{option}'"), lines[0]), (option, value, lines[0])
         if value.lstrip("-") in ("nan", "inf"):  # said as what it is, not as out of range
             assert "not a finite number" in lines[0], (option, value, lines[0])
+
+
+def test_a_playback_folder_and_a_malformed_server_address_name_what_is_wrong(tmp_path):
+    one_error_line(actnet("simulate", "walk", "--seconds", "0.2", "--controller", f"playback:{tmp_path}"), "is a folder", str(tmp_path))
+    one_error_line(actnet("simulate", "walk", "--seconds", "0.2", "--controller", "remote:ws://[x]:8770"), "ws://[x]:8770")

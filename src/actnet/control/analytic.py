@@ -83,6 +83,8 @@ def read_commands(path: str | Path) -> np.ndarray:
     """Read commands ``(T, 16, 6)`` from CSV (header row; first column the step, then 96
     values) or ``.npy`` (``(T, 16, 6)`` or ``(T, 96)``, no pickles)."""
     path = Path(path)
+    if path.is_dir():
+        raise IsADirectoryError(f"{path} is a folder: name a commands file (CSV or .npy) in it, e.g. one `simulate --save-commands` wrote")
     if not path.is_file():
         raise FileNotFoundError(f"commands file not found: {path}")
     if path.suffix == ".npy":

@@ -36,6 +36,12 @@ def check_url(url: str) -> None:
     """Refuse an address that is not a WebSocket URL (``ws://HOST:PORT`` or ``wss://...``)."""
     if not url.startswith(("ws://", "wss://")) or len(url.split("://", 1)[1]) == 0:
         raise ValueError(f"server address {url!r} is not a WebSocket URL: use ws://HOST:PORT (or wss://), e.g. ws://127.0.0.1:8770")
+    from urllib.parse import urlsplit
+
+    try:
+        urlsplit(url).port  # parses the host and port: a bracketed host must be an IPv6 address
+    except ValueError as exc:
+        raise ValueError(f"server address {url!r}: {exc}") from None
 
 
 def hello_dict(frame: str = "world", bundle: str | None = None, features=None, token: str | None = None) -> dict:
