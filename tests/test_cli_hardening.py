@@ -358,3 +358,10 @@ def test_bad_numeric_values_are_one_line_exit_2(command, option, kind, capsys, m
 def test_a_playback_folder_and_a_malformed_server_address_name_what_is_wrong(tmp_path):
     one_error_line(actnet("simulate", "walk", "--seconds", "0.2", "--controller", f"playback:{tmp_path}"), "is a folder", str(tmp_path))
     one_error_line(actnet("simulate", "walk", "--seconds", "0.2", "--controller", "remote:ws://[x]:8770"), "ws://[x]:8770")
+
+
+def test_bvh_options_for_built_in_clips_alone_are_said_to_change_nothing():
+    proc = actnet("simulate", "walk", "--seconds", "0.2", "--mapping", "cmu", "--up", "y", "--json")
+    assert proc.returncode == 0, proc.stderr
+    assert "--mapping, --up read BVH files; walk is a built-in clip, so they change nothing" in proc.stderr
+    assert "change nothing" not in actnet("simulate", "walk", "--seconds", "0.2", "--json").stderr

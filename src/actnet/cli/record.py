@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
-from .common import SEED_MAX, UNITS_HELP, USER_ERRORS, ServoStiffness, console, fail, out, positive
+from .common import SEED_MAX, UNITS_HELP, USER_ERRORS, ServoStiffness, console, fail, out, positive, warn
 from ..sim import DEFAULT_SERVO_STIFFNESS
 
 from .simulate import _check_writable, _skip_option
@@ -92,7 +92,7 @@ def record(
             options = RecordOptions(spec=spec, mirror=mirror, dt=dt, dome=dome_opts, perturb=perturb_opts, seed=seed, scene=SceneOptions(servo_stiffness=servo_stiffness))
         bvh = BvhOptions(mapping=mapping, units=units, up=up, root_translation=root_translation, skip_first_frame=_skip_option(skip_first_frame))
         _check_writable(out_path, 1)
-        loaded = load_clips(clip_specs, bvh)
+        loaded = load_clips(clip_specs, bvh, warn=warn)
         if body == "jointed":  # root motion kept; the joint-space reference resamples to the physics step
             clips = [c.first_seconds(seconds) if seconds else c for c in loaded]
         else:

@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
-from .common import SEED_MAX, UNITS_HELP, USER_ERRORS, ServoStiffness, console, fail, note, out, cell, check_latency_fits, positive, report_divergence, run_status, warn_unused_seed
+from .common import SEED_MAX, UNITS_HELP, USER_ERRORS, ServoStiffness, console, fail, note, out, cell, check_latency_fits, positive, report_divergence, run_status, warn, warn_unused_seed
 from ..sim import DEFAULT_SERVO_STIFFNESS
 from rich.table import Table
 
@@ -95,7 +95,7 @@ def simulate(
                                  save_commands=save_commands is not None, view=view, no_browser=no_browser, deadline_ms=deadline_ms is not None,
                                  servo_stiffness=servo_stiffness != DEFAULT_SERVO_STIFFNESS, break_threshold=break_threshold != 0.05)  # fmt: skip
         try:
-            loaded = load_clips(clip_specs, bvh)
+            loaded = load_clips(clip_specs, bvh, warn=warn)
             runs = [c.first_seconds(seconds) if seconds else c for c in loaded]
             runs = [r for c in runs for r in ((c, c.mirror()) if mirror else (c,))]
             _check_writable(out_path, len(runs))
@@ -112,7 +112,7 @@ def simulate(
     try:
         ctrl = _controller(controller, gain, deadline_ms)
         ctrl.check_latency(latency_steps)
-        loaded = load_clips(clip_specs, bvh)
+        loaded = load_clips(clip_specs, bvh, warn=warn)
         runs = [prepare(c, dt, in_place=not keep_root_motion, seconds=seconds) for c in loaded]
         check_latency_fits(latency_steps, runs)
         for path in (out_path, save_commands):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -20,6 +21,12 @@ class BvhOptions:
     skip_first_frame: str | bool = "auto"
     body_mass: float = 75.0
     extra: dict = field(default_factory=dict)
+
+    def given(self) -> list[str]:
+        """The reading options set to something else than their default (``body_mass`` is not
+        one: it sizes built-in clips too)."""
+        default = BvhOptions()
+        return [name for name in ("mapping", "units", "up", "root_translation", "skip_first_frame") if getattr(self, name) != getattr(default, name)]
 
     def kwargs(self) -> dict:
         return dict(
@@ -81,9 +88,14 @@ def load_clip(spec: str | Path, bvh: BvhOptions = BvhOptions()) -> MotionClip:
     return load_bvh(Path(spec), **bvh.kwargs())
 
 
-def load_clips(specs: list[str], bvh: BvhOptions = BvhOptions()) -> list[MotionClip]:
-    """Load every clip that ``specs`` name (folders expand to their BVH files)."""
-    return [load_clip(p, bvh) for spec in specs for p in resolve_clip_paths(spec)]
+def load_clips(specs: list[str], bvh: BvhOptions = BvhOptions(), warn: Callable[[str], None] | None = None) -> list[MotionClip]:
+    """Load every clip that ``specs`` name (folders expand to their BVH files). ``warn`` is told
+    when BVH reading options were given but no clip is a BVH file (they change nothing)."""
+    paths = [p for spec in specs for p in resolve_clip_paths(spec)]
+    if warn is not None and bvh.given() and all(isinstance(p, str) for p in paths):
+        options = ", ".join("--" + name.replace("_", "-") for name in bvh.given())
+        warn(f"{options} read BVH files; {', '.join(map(str, paths))} {'is a built-in clip' if len(paths) == 1 else 'are built-in clips'}, so {'it changes' if len(bvh.given()) == 1 else 'they change'} nothing")
+    return [load_clip(p, bvh) for p in paths]
 
 
 def prepare(clip: MotionClip, dt: float = 0.02, in_place: bool = True, seconds: float | None = None) -> MotionClip:
