@@ -11,9 +11,9 @@ from __future__ import annotations
 
 import logging
 import math
-import typing
 import os
 import sys
+import typing
 from typing import Annotated, Any, NoReturn
 
 import typer
