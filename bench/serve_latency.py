@@ -1,9 +1,9 @@
 """Inference server latency: round trips over a real socket next to in-process ONNX Runtime.
 
 The server (`actnet serve`, ONNX Runtime with 1 thread) runs in its own process pinned to one
-core; the clients (asyncio, this process) on the other. Per model (B2-shaped ActNet and
-C9-shaped AllForOne, trained bundles from out/results when present, else untrained ones of
-the same shape) and per avatar count: every 20 ms (50 Hz) each connection sends one message
+core; the clients (asyncio, this process) on the other. Per model (the shipped pretrained
+bundle, B2-shaped ActNet and C9-shaped AllForOne, trained bundles from out/results when
+present, else untrained ones of the same shape) and per avatar count: every 20 ms (50 Hz) each connection sends one message
 with a STATE per avatar; the round trip of each avatar is the time from that send to the
 arrival of its ACTION. Next to it, in-process ``OnnxRunner.predict`` (1 thread) on the same
 batch, and the ratio. First the host's own floor: a raw TCP echo at 50 Hz between the same
@@ -11,7 +11,7 @@ cores (what any server on this machine pays before doing anything). Then the lar
 no lost or shed reply; then overload and recovery: four times that many avatars (at least
 64) for a few seconds (ACTIONs in time, EXPIRED shed, lost) and right after one avatar (its
 p99: the server is back to normal); with 1 and 2 worker processes (``--workers``), the
-largest number of B2-shaped avatars; and a soak run (32 B2 avatars at 50 Hz): lost replies and the server's memory.
+largest number of avatars of the shipped bundle; and a soak run (32 B2 avatars at 50 Hz): lost replies and the server's memory.
 Then, on the B2-shaped bundle, fairness: one avatar at 50 Hz (its round trip p50 / p99 / max)
 alone and while another connection (its own process) bursts 1 000 sessions x 2 steps again
 and again; and memory: the server's RSS before, during (peak) and after four connections
@@ -53,8 +53,12 @@ BURST_SESSIONS = 1000  # a burst: 1 000 sessions x 2 steps in one message
 
 
 def shaped_bundle(name: str, tmp: Path) -> Path:
-    """A trained bundle of that shape from out/results, else an untrained one (same shape:
-    latency does not depend on the weights)."""
+    """``pretrained``: the shipped default bundle. Else a trained bundle of that shape from
+    out/results, or an untrained one (same shape: latency does not depend on the weights)."""
+    if name == "pretrained":
+        from actnet.nn.bundle import PRETRAINED_BUNDLE
+
+        return PRETRAINED_BUNDLE
     for cand in (ROOT / "out/results" / f"{name}_rotvec/bundle", ROOT / "out/results" / f"{name}_thesis/bundle"):
         if (cand / "bundle.json").is_file():
             return cand
@@ -192,7 +196,7 @@ def workers_runs(bundle: Path, seconds: float) -> dict:
             out[workers] = max_avatars(server.url, width, seconds, spread=True)
         finally:
             server.stop()
-    print(f"largest number of B2-shaped avatars at 50 Hz with p99 < {GOAL_P99_MS:g} ms: 1 worker {out[1]}, 2 workers {out[2]} "
+    print(f"largest number of avatars of {bundle.name} at 50 Hz with p99 < {GOAL_P99_MS:g} ms: 1 worker {out[1]}, 2 workers {out[2]} "
           f"(ratio {out[2] / max(out[1], 1):.2f})", flush=True)
     return out
 
@@ -411,9 +415,9 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="short runs (1.5 s per level, 20 s soak)")
     ap.add_argument("--seconds", type=float, default=5.0, help="seconds per avatar level")
     ap.add_argument("--soak", type=float, default=600.0, help="soak duration, s (0: skip)")
-    ap.add_argument("--models", default="b2,c9", help="comma-separated model shapes (b2, c9); '' for the soak alone")
+    ap.add_argument("--models", default="pretrained,b2,c9", help="comma-separated models (pretrained: the shipped bundle; b2, c9: shapes); '' for the soak alone")
     ap.add_argument("--no-load", action="store_true", help="skip the fairness and memory runs")
-    ap.add_argument("--workers", action=argparse.BooleanOptionalAction, default=True, help="the B2-shaped bundle with 1 and 2 worker processes")
+    ap.add_argument("--workers", action=argparse.BooleanOptionalAction, default=True, help="the shipped bundle with 1 and 2 worker processes")
     args = ap.parse_args()
     seconds = 1.5 if args.quick else args.seconds
     soak = min(args.soak, 20.0) if args.quick else args.soak
@@ -475,7 +479,7 @@ def main() -> None:
         finally:
             server.stop()
     if args.workers:
-        results["workers"] = workers_runs(shaped_bundle("b2", tmp), seconds)
+        results["workers"] = workers_runs(shaped_bundle("pretrained", tmp), seconds)
     if not args.no_load:
         results |= load_runs(shaped_bundle("b2", tmp), server_core, max(seconds, 3.0), rounds=1 if args.quick else 3)
     (tmp / "serve_latency.json").write_text(json.dumps(results, indent=1, default=float))
