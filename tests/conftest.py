@@ -79,3 +79,21 @@ def linear_bundle(path, spec, kind: str = "actnet", dt: float = 0.02):
     none_x = fit_scaler("none", np.zeros((2, spec.num_features)))
     none_y = fit_scaler("none", np.zeros((2, spec.num_labels)))
     return save_bundle(path, model, cfg, spec, none_x, none_y, dt)
+
+
+def start_serving(cmd: list[str], timeout: float = 120.0):
+    """Start ``actnet serve`` (``cmd``, its own process) and wait for its address line:
+    ``(process, port, line)``. The process is killed if no line comes within ``timeout``
+    (never hang the suite); the caller stops it."""
+    import subprocess
+    import threading
+
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    guard = threading.Timer(timeout, proc.kill)
+    guard.start()
+    try:
+        line = proc.stdout.readline()
+    finally:
+        guard.cancel()
+    assert "ws://127.0.0.1:" in line, line + proc.stderr.read()
+    return proc, int(line.split("ws://127.0.0.1:")[1].split()[0]), line

@@ -47,23 +47,17 @@ def test_server_serves_it():
 
 def test_serve_command_without_a_bundle():
     import signal
-    import subprocess
     import sys
     import urllib.request
 
-    import threading
+    from conftest import start_serving
 
-    proc = subprocess.Popen([sys.executable, "-m", "actnet.cli", "serve", "--port", "0"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    guard = threading.Timer(60, proc.kill)  # never hang the suite
-    guard.start()
+    proc, port, line = start_serving([sys.executable, "-m", "actnet.cli", "serve", "--port", "0"], timeout=60)
     try:
-        line = proc.stdout.readline()
-        assert "pretrained on ws://127.0.0.1:" in line, line + proc.stderr.read()
-        port = int(line.split("ws://127.0.0.1:")[1].split()[0])
+        assert "pretrained on ws://127.0.0.1:" in line, line
         assert json.loads(urllib.request.urlopen(f"http://127.0.0.1:{port}/health", timeout=5).read())["status"] == "ok"
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=15) == 0
     finally:
-        guard.cancel()
         if proc.poll() is None:
             proc.kill()

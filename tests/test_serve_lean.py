@@ -8,13 +8,14 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-import threading
 import urllib.request
 
 import numpy as np
 
 from actnet.nn.bundle import PRETRAINED_BUNDLE, OnnxRunner, load_bundle
 from actnet.serve.client import Client
+
+from conftest import start_serving
 
 #: What the `serve` extra leaves out (pip install 'actnet[serve]').
 HEAVY = ("torch", "numba", "mujoco", "ray", "pyarrow", "matplotlib", "gymnasium", "safetensors", "onnx", "tensorboard")
@@ -35,13 +36,8 @@ runpy.run_module("actnet.cli", run_name="__main__")
 
 
 def test_serve_runs_without_the_heavy_dependencies():
-    proc = subprocess.Popen([sys.executable, "-c", BLOCKED_SERVE], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    guard = threading.Timer(90, proc.kill)  # never hang the suite
-    guard.start()
+    proc, port, _ = start_serving([sys.executable, "-c", BLOCKED_SERVE], timeout=90)
     try:
-        line = proc.stdout.readline()
-        assert "ws://127.0.0.1:" in line, line + proc.stderr.read()
-        port = int(line.split("ws://127.0.0.1:")[1].split()[0])
         health = json.loads(urllib.request.urlopen(f"http://127.0.0.1:{port}/health", timeout=5).read())
         assert health["status"] == "ok"
         bundle = load_bundle(PRETRAINED_BUNDLE)
@@ -56,7 +52,6 @@ def test_serve_runs_without_the_heavy_dependencies():
         proc.terminate()
         assert proc.wait(timeout=15) == 0, proc.stderr.read()
     finally:
-        guard.cancel()
         if proc.poll() is None:
             proc.kill()
 

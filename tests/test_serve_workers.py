@@ -5,9 +5,7 @@ worker and are answered as by one server, and the whole group stops on SIGTERM."
 from __future__ import annotations
 
 import signal
-import subprocess
 import sys
-import threading
 
 import numpy as np
 import pytest
@@ -16,16 +14,13 @@ from actnet.nn.bundle import PRETRAINED_BUNDLE, OnnxRunner, load_bundle
 from actnet.serve import protocol as P
 from actnet.serve.client import Client
 
+from conftest import start_serving
+
 
 @pytest.fixture(scope="module")
 def two_workers():
-    proc = subprocess.Popen([sys.executable, "-m", "actnet.cli", "serve", "--workers", "2", "--port", "0"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    guard = threading.Timer(120, proc.kill)  # never hang the suite
-    guard.start()
-    line = proc.stdout.readline()
-    guard.cancel()
-    assert "2 workers" in line, line + proc.stderr.read()
-    port = int(line.split("ws://127.0.0.1:")[1].split()[0])
+    proc, port, line = start_serving([sys.executable, "-m", "actnet.cli", "serve", "--workers", "2", "--port", "0"])
+    assert "2 workers" in line, line
     pids = [int(p) for p in line.split("(pids ")[1].rstrip(")\n").split()]
     yield proc, port, pids
     if proc.poll() is None:

@@ -24,6 +24,7 @@ Labels (a reference controller's command over the step, the mean of its physics 
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -74,11 +75,11 @@ class JointedFeatureSpec:
 
     @property
     def num_features(self) -> int:
-        return len(self.feature_columns())
+        return _column_count(self, "feature_columns")
 
     @property
     def num_labels(self) -> int:
-        return len(self.label_columns())
+        return _column_count(self, "label_columns")
 
     def units(self) -> dict[str, str]:
         return {
@@ -106,6 +107,11 @@ class JointedFeatureSpec:
         return spec
 
 
+@functools.cache
+def _column_count(spec: JointedFeatureSpec, which: str) -> int:
+    return len(getattr(spec, which)())
+
+
 def observe(qpos: np.ndarray, qvel: np.ndarray, target_qpos: np.ndarray) -> np.ndarray:
     """Observations ``(T, F)`` float64 of body states ``qpos (T, nq)``, ``qvel (T, nv)``
     (MuJoCo's: root position m, quaternion, joints; root linear velocity world, angular
@@ -131,8 +137,9 @@ def _joints_positive(joints: np.ndarray) -> np.ndarray:
     return out
 
 
-def _ball_starts() -> list[int]:
-    """Where each ball joint's quaternion starts in ``qpos[7:]``."""
+@functools.cache
+def _ball_starts() -> tuple[int, ...]:
+    """Where each ball joint's quaternion starts in ``qpos[7:]`` (the joint table's, once)."""
     from ..sim.jointed_body import JOINTS
 
     starts, at = [], 0
@@ -140,7 +147,7 @@ def _ball_starts() -> list[int]:
         if JOINTS[bone].kind == "ball":
             starts.append(at)
         at += 4 if JOINTS[bone].kind == "ball" else 1
-    return starts
+    return tuple(starts)
 
 
 def labels(qpos: np.ndarray, torque: np.ndarray, assist_wrench: np.ndarray) -> np.ndarray:
