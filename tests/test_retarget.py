@@ -129,14 +129,17 @@ def test_bundled_clip_imports(stem):
 def test_t_pose_frame_is_near_identity():
     """CMU-MB frame 0 is cgspeed's T-pose: all channels zero except the legs (straightened from
     the rest pose's 20-degree splay), the arms (8 degrees down) and the neck (16 degrees of
-    pitch). Canonical rotations there are identity up to heading and those known deltas."""
+    pitch). Canonical rotations there are identity up to heading and those known deltas; the
+    Spine and Chest may bend a few degrees more, as the position fit places the head and
+    shoulders of a frame whose neck and clavicles differ from the clip's average."""
     clip = _load(_bundled("02_01"), skip_first_frame=False)
     assert clip.num_frames == 344 and not clip.meta["skipped_first_frame"]
     q = _without_heading(clip.rotations[0])
     ang = np.degrees(tf.quat_angle(q))
     rv = np.degrees(tf.quat_to_rotvec(q))
-    for b in [0, 1, *LEGS, *FEET]:
+    for b in [0, *LEGS, *FEET]:
         assert ang[b] < 3.0, (BONES[b], ang[b])
+    assert ang[BONE_INDEX["Spine"]] < 8.0
     assert ang[BONE_INDEX["Chest"]] < 6.0  # the neck's pose swings the Chest -> Head segment
     for b in (4, 5, 6):
         assert rv[b, 0] == pytest.approx(-8.0, abs=1.0) and ang[b] == pytest.approx(8.0, abs=1.5)
@@ -322,7 +325,9 @@ def test_user_mapping_errors(tmp_path):
 def test_mirror_of_bvh_clip_is_valid():
     clip = _load(_bundled("131_01"))
     m = clip.mirror()
-    assert m.mirrored and m.rig == clip.rig
+    # The rig keeps the capture's own left/right lengths, so the mirror plays on the mirrored rig.
+    assert m.mirrored and m.rig == clip.rig.mirrored() and m.rig != clip.rig
+    assert m.mirror().rig == clip.rig
     assert m.rig.joint_gaps(m.positions, m.rotations).max() < 1e-9
     np.testing.assert_allclose(m.positions, clip.positions[:, list(MIRROR)] * np.array([1.0, -1.0, 1.0]), atol=1e-9)
     back = m.mirror()

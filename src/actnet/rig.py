@@ -189,12 +189,15 @@ class Rig:
         foot_ends: np.ndarray | None = None,
         body_mass: float = 75.0,
         height: float | None = None,
+        symmetric: bool = True,
     ) -> "Rig":
         """A rig from rest-pose joint positions ``(16, 3)`` metres in canonical rest frames.
 
         ``foot_ends`` ``(2, 3)`` (left, right) are ankle -> toe vectors; by default they point
-        forward. The rig is made left/right symmetric (lengths averaged, central bones on the
-        mid-plane), so mirroring a clip never changes its rig.
+        forward. With ``symmetric`` the rig is made left/right symmetric (lengths averaged,
+        central bones on the mid-plane), so mirroring a clip never changes its rig; without it
+        the rig keeps the joints as given (a captured skeleton's own, uneven proportions) and a
+        mirrored clip plays on :meth:`mirrored`.
         """
         joints = np.asarray(joints, dtype=np.float64)
         if joints.shape != (16, 3):
@@ -208,14 +211,15 @@ class Rig:
         offsets[0] = joints[0]
         for b in range(1, 16):
             offsets[b] = joints[b] - joints[PARENTS[b]]
-        offsets = _symmetrize(offsets)
+        if symmetric:
+            offsets = _symmetrize(offsets)
         offsets[0, :2] = 0.0  # only the rest height of the Hips matters
         if foot_ends is None:
             foot_ends = np.stack([_DEFAULT_FOOT_END, _DEFAULT_FOOT_END]) * height
         ends = _segment_ends(offsets, height, np.asarray(foot_ends, dtype=np.float64))
         return cls(
             offsets=offsets,
-            segment_ends=_symmetrize(ends),
+            segment_ends=_symmetrize(ends) if symmetric else ends,
             radii=np.asarray(RADIUS_FRACTIONS) * height,
             masses=np.asarray(MASS_FRACTIONS) * body_mass,
             height=height,
@@ -243,7 +247,7 @@ class Rig:
         return np.linalg.norm(positions[..., 1:, :] - expected, axis=-1)
 
     def mirrored(self) -> "Rig":
-        """The left/right mirror image (equal to ``self`` for rigs built here)."""
+        """The left/right mirror image (equal to ``self`` for a symmetric rig)."""
         idx = list(MIRROR)
         return Rig(
             offsets=mirror_bones(self.offsets, MIRROR_POLAR),

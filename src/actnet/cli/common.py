@@ -212,6 +212,7 @@ class ActnetGroup(TyperGroup):
 EXTRAS = {
     "onnxruntime": "serve", "websockets": "serve", "zmq": "serve", "google": "serve",
     "mujoco": "sim", "numba": "sim", "pyarrow": "sim", "matplotlib": "sim", "gymnasium": "sim",
+    "ufbx": "sim", "pygltflib": "sim",
     "torch": "train", "onnx": "train", "safetensors": "train", "ray": "train", "tensorboard": "train",
 }  # fmt: skip
 

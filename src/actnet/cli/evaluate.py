@@ -15,7 +15,7 @@ from rich.table import Table
 
 
 def evaluate_command(
-    args: Annotated[list[str], typer.Argument(metavar="[BUNDLE] CLIP...", help="A model bundle folder (or 'pretrained', the default when the first argument is not a bundle), then built-in clips, bundled clips, .bvh files or folders.")],
+    args: Annotated[list[str], typer.Argument(metavar="[BUNDLE] CLIP...", help="A model bundle folder (or 'pretrained', the default when the first argument is not a bundle), then built-in clips, bundled clips, motion files (.bvh, .fbx, .glb, .gltf) or folders.")],
     body: Annotated[str, typer.Option(help="free (the network against the analytic references) or jointed (no bundle: the jointed body's references side by side: inverse dynamics and stable PD, each with the root assist unlimited and off).")] = "free",
     latency_steps: Annotated[int, typer.Option(min=0, help="Observation latency in control steps, for every controller.")] = 0,
     dome: Annotated[bool, typer.Option("--dome", help="Throw boxes at the follower (same boxes for every controller).")] = False,
@@ -109,21 +109,22 @@ def _split_bundle(args: list[str]) -> tuple[Path, list[str]]:
     if _names_clips(first):
         return resolve_bundle(None), args
     if first != "pretrained" and not Path(first).exists():
-        fail(ValueError(f"{first!r} is neither a clip (built-in, bundled, .bvh file or folder) nor a bundle folder"))
+        fail(ValueError(f"{first!r} is neither a clip (built-in, bundled, motion file or folder) nor a bundle folder"))
     if len(args) < 2:
         fail(ValueError(f"name at least one clip after the bundle {first}"))
     return resolve_bundle(first), args[1:]
 
 
 def _names_clips(arg: str) -> bool:
-    """Whether ``arg`` is a clip (a built-in or bundled name, a .bvh file, a folder of them)."""
+    """Whether ``arg`` is a clip (a built-in or bundled name, a motion file, a folder of them)."""
+    from ..motion.formats import is_motion_file, motion_files
     from ..motion.library import builtin_names, bundled_clips
     from ..nn.bundle import META_FILE
 
     path = Path(arg)
     if arg == "pretrained" or (path / META_FILE).is_file():
         return False
-    return arg in builtin_names() or arg in bundled_clips() or path.suffix.lower() == ".bvh" or (path.is_dir() and any(path.glob("*.bvh")))
+    return arg in builtin_names() or arg in bundled_clips() or is_motion_file(path) or (path.is_dir() and bool(motion_files(path)))
 
 
 def _table(evaluations) -> Table:

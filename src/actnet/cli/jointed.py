@@ -57,6 +57,7 @@ def _run_all(clips: list, runs, latency_steps: int, dt: float, as_json: bool, do
     ``dome_seed + clip index``); ``rollouts``: a rollout path (or None) per run, in order."""
     from ..sim import kernels
     from ..sim.rollout import write_jointed_rollout
+    from ..motion.fidelity import clip_fidelity
     from ..sim.dome import ColliderDome, DomeOptions
     from ..sim.joint_space import joint_reference
     from ..sim.jointed_body import JointedOptions, build_jointed
@@ -77,7 +78,7 @@ def _run_all(clips: list, runs, latency_steps: int, dt: float, as_json: bool, do
             for (spec, _), assist in zip(runs, assists):
                 hooks = [ColliderDome(dome)] if dome else []
                 traj = run_jointed(body, reference, jointed_controller(spec, assist), dt=dt, latency_steps=latency_steps, assist=assist, hooks=hooks)
-                summaries.append(summarize_jointed(traj) | {"reference": reference.report})
+                summaries.append(summarize_jointed(traj) | {"reference": reference.report, "retarget": clip_fidelity(clip)})
                 path = rollouts[len(summaries) - 1] if rollouts else None
                 if path is not None:
                     write_jointed_rollout(path, traj, clip.rig, summaries[-1], dome=hooks[0] if hooks else None)
@@ -112,7 +113,7 @@ def _mm(metres: float | None) -> float | None:
 def export_mjcf_command(
     out_path: Annotated[Path, typer.Argument(metavar="OUT.xml", help="The MJCF file to write.")],
     body: Annotated[str, typer.Option(help="free (16 free rigid bodies, the thesis's) or jointed (one tree on a floor, under gravity).")] = "jointed",
-    clip: Annotated[Optional[str], typer.Option(help="Size the body from this clip's skeleton (a .bvh file or a clip name); default: the default rig.")] = None,
+    clip: Annotated[Optional[str], typer.Option(help="Size the body from this clip's skeleton (a motion file or a clip name); default: the default rig.")] = None,
     body_mass: Annotated[float, typer.Option(min=1.0, max=1000.0, help="Body mass in kg (de Leva 1996 segment masses).")] = 75.0,
     units: Annotated[str, typer.Option(help=UNITS_HELP)] = "auto",
 ) -> None:

@@ -38,11 +38,21 @@ def main(
     """actnet command line."""
 
 
-def clips() -> None:
-    """List the built-in procedural clips and the bundled motion-capture clips."""
+def clips(
+    specs: Annotated[Optional[list[str]], typer.Argument(metavar="[CLIP...]", help="With --fidelity: motion files, bundled clips or folders to measure.", show_default=False)] = None,
+    fidelity: Annotated[bool, typer.Option("--fidelity", help="Measure how closely each clip's rig keeps its source's joints: residual per joint and pairwise distance errors, mm.")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="With --fidelity: one JSON object per clip (every joint's mean and max residual).")] = False,
+) -> None:
+    """List the built-in procedural clips and the bundled motion-capture clips; with
+    --fidelity, measure the retargeting of the clips named."""
     from ..motion.library import bundled_clips
     from ..motion.procedural import BUILTIN_CLIPS, builtin_clip
 
+    if fidelity or specs:
+        if not (fidelity and specs):
+            fail(ValueError("name clips together with --fidelity (actnet clips --fidelity CLIP...)"))
+        _fidelity_table(specs, as_json)
+        return
     table = Table(title="built-in clips (use the name as CLIP)")
     for col in ("name", "seconds", "description"):
         table.add_column(col)
@@ -51,6 +61,39 @@ def clips() -> None:
     for stem, path in bundled_clips().items():
         table.add_row(stem, "", f"bundled motion capture ({path.name}; see CREDITS.md)")
     out.print(table)
+
+
+def _fidelity_table(specs: list[str], as_json: bool) -> None:
+    """Print the retargeting fidelity of every file ``specs`` name (built-in clips have none)."""
+    import json
+
+    from ..motion.fidelity import MEASURED_JOINTS
+    from ..motion.library import load_clip, resolve_clip_paths
+
+    try:
+        paths = [p for spec in specs for p in resolve_clip_paths(spec)]
+        if any(isinstance(p, str) for p in paths):
+            raise ValueError(f"built-in clips are made on the rig, nothing is retargeted: {', '.join(p for p in paths if isinstance(p, str))}")
+        loaded = [(p, load_clip(p)) for p in paths]
+    except USER_ERRORS as exc:
+        fail(exc)
+    table = Table(title="retargeting fidelity (mm): rig joints against the source's, pairwise distances among 14 joints")
+    for col in ("clip", "format", "preset", "frames", "residual mean", "residual max (joint)", "distance median", "p99", "max"):
+        table.add_column(col)
+    for path, clip in loaded:
+        f = clip.meta["fidelity"]
+        if as_json:
+            print(json.dumps({"clip": str(path), "format": clip.meta.get("format"), "preset": clip.meta["preset"], "frames": clip.num_frames, **f}), flush=True)
+            continue
+        mean = sum(f["residual_mm"]["mean"][b] for b in MEASURED_JOINTS) / len(MEASURED_JOINTS)
+        worst = max(MEASURED_JOINTS, key=lambda b: f["residual_mm"]["max"][b])
+        d = f["distance_error_mm"]
+        table.add_row(
+            str(path), clip.meta.get("format", ""), clip.meta["preset"], str(clip.num_frames), f"{mean:.2f}",
+            f"{f['residual_mm']['max'][worst]:.1f} ({worst})", f"{d['median']:.2f}", f"{d['p99']:.1f}", f"{d['max']:.1f}",
+        )  # fmt: skip
+    if not as_json:
+        out.print(table)
 
 
 def serve(

@@ -12,7 +12,7 @@ from ..sim import DEFAULT_SERVO_STIFFNESS
 
 from .simulate import _check_writable, _skip_option
 def record(
-    clip_specs: Annotated[list[str], typer.Argument(metavar="CLIP...", help="Built-in clip names, bundled clips, .bvh files or folders of .bvh files.")],
+    clip_specs: Annotated[list[str], typer.Argument(metavar="CLIP...", help="Built-in clip names, bundled clips, motion files (.bvh, .fbx, .glb, .gltf) or folders of them.")],
     out_path: Annotated[Path, typer.Option("--out", help="Dataset file to write (Parquet).")],
     features: Annotated[str, typer.Option(help="Feature set: 'thesis' (position error m, Unity Euler deltas deg) or 'rotvec' (m, rad).")] = "rotvec",
     heading_frame: Annotated[bool, typer.Option("--heading-frame", help="Express errors, velocities and labels in the follower's heading frame.")] = False,
@@ -37,9 +37,9 @@ def record(
     dt: Annotated[float, typer.Option(min=1e-5, max=1.0, help="Control step, seconds.")] = 0.02,
     keep_root_motion: Annotated[bool, typer.Option("--keep-root-motion", help="Keep horizontal root motion.")] = False,
     workers: Annotated[int, typer.Option(min=1, help="Record runs in this many parallel processes.")] = 1,
-    mapping: Annotated[str, typer.Option(help="BVH joint mapping: auto, a preset (mixamo, cmu, cmu131, cc3, humanik) or a JSON file.")] = "auto",
+    mapping: Annotated[str, typer.Option(help="Joint mapping of motion files: auto, a preset (mixamo, cmu, cmu131, cc3, humanik) or a JSON file.")] = "auto",
     units: Annotated[str, typer.Option(help=UNITS_HELP)] = "auto",
-    up: Annotated[str, typer.Option(help="BVH up axis: auto, y or z.")] = "auto",
+    up: Annotated[str, typer.Option(help="Up axis of motion files: auto, y or z.")] = "auto",
     root_translation: Annotated[str, typer.Option(help="BVH root position: auto, absolute (channels) or offset (OFFSET + channels).")] = "auto",
     skip_first_frame: Annotated[str, typer.Option(help="Drop a BVH's first (T-pose) frame: auto, yes or no.")] = "auto",
     body: Annotated[str, typer.Option(help="free (the thesis's: analytic controller, velocity labels) or jointed (a reference controller on the jointed body: proprioception features, torque and assist labels; root motion kept).")] = "free",

@@ -48,7 +48,7 @@ def _skip_option(value: str) -> str | bool:
 
 
 def simulate(
-    clip_specs: Annotated[list[str], typer.Argument(metavar="CLIP...", help="Built-in clip name, bundled clip, .bvh file or folder of .bvh files.")],
+    clip_specs: Annotated[list[str], typer.Argument(metavar="CLIP...", help="Built-in clip name, bundled clip, motion file (.bvh, .fbx, .glb, .gltf) or folder of them.")],
     body: Annotated[str, typer.Option(help="free: 16 free rigid bodies, gravity off (the thesis's setting); jointed: one articulated tree on a floor under gravity, root motion kept (controllers inverse-dynamics and pd).")] = "free",
     assist: Annotated[str, typer.Option(help="Jointed body: the root assist wrench on the Hips: off, unlimited, or K (force limit in multiples of body weight).")] = "off",
     mirror: Annotated[bool, typer.Option("--mirror", help="Also run the left/right mirrored copy of every clip.")] = False,
@@ -68,9 +68,9 @@ def simulate(
     out_path: Annotated[Optional[Path], typer.Option("--out", help="Write a rollout file (a folder when several runs).")] = None,
     save_commands: Annotated[Optional[Path], typer.Option(help="Write the commanded velocities as CSV (a folder when several runs).")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object per run instead of a table.")] = False,
-    mapping: Annotated[str, typer.Option(help="BVH joint mapping: auto, a preset (mixamo, cmu, cmu131, cc3, humanik) or a JSON file.")] = "auto",
+    mapping: Annotated[str, typer.Option(help="Joint mapping of motion files: auto, a preset (mixamo, cmu, cmu131, cc3, humanik) or a JSON file.")] = "auto",
     units: Annotated[str, typer.Option(help=UNITS_HELP)] = "auto",
-    up: Annotated[str, typer.Option(help="BVH up axis: auto, y or z.")] = "auto",
+    up: Annotated[str, typer.Option(help="Up axis of motion files: auto, y or z.")] = "auto",
     root_translation: Annotated[str, typer.Option(help="BVH root position: auto, absolute (channels) or offset (OFFSET + channels).")] = "auto",
     skip_first_frame: Annotated[str, typer.Option(help="Drop a BVH's first (T-pose) frame: auto, yes or no.")] = "auto",
     body_mass: Annotated[float, typer.Option(min=1.0, max=1000.0, help="Body mass in kg; segment masses follow de Leva (1996).")] = 75.0,
@@ -199,6 +199,7 @@ def _dome(seed: int):
 
 def _simulate_one(clip, ctrl, options, latency_steps, break_threshold, rollout_path, commands_path, live=None, dome=None) -> dict:
     from ..control.analytic import write_commands
+    from ..motion.fidelity import clip_fidelity
     from ..sim.loop import run
     from ..sim.metrics import compute_metrics, summarize
     from ..sim.rollout import write_rollout
@@ -217,6 +218,7 @@ def _simulate_one(clip, ctrl, options, latency_steps, break_threshold, rollout_p
             progress[0].stop()
     metrics = compute_metrics(traj, clip.rig, break_threshold)
     summary = summarize(traj, metrics)
+    summary["retarget"] = clip_fidelity(clip)
     if live:
         hooks[-1].finish(traj, metrics, summary)
     if rollout_path:

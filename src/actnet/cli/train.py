@@ -123,7 +123,7 @@ def dagger_command(
 
 def unroll_command(
     bundle: Annotated[str, typer.Argument(help="The bundle to fine-tune (rotvec features, no velocities), or 'pretrained'.")],
-    clip_specs: Annotated[list[str], typer.Argument(metavar="CLIP...", help="Clips the unrolls start in: built-in names, bundled clips, .bvh files or folders.")],
+    clip_specs: Annotated[list[str], typer.Argument(metavar="CLIP...", help="Clips the unrolls start in: built-in names, bundled clips, motion files (.bvh, .fbx, .glb, .gltf) or folders.")],
     out_dir: Annotated[Path, typer.Option("--out", help="The fine-tuned bundle folder to write.")],
     mirror: Annotated[bool, typer.Option("--mirror/--no-mirror", help="Also start unrolls in the mirrored copy of every clip.")] = True,
     iterations: Annotated[int, typer.Option(min=1, help="Optimiser steps.")] = 300,

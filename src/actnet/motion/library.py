@@ -52,9 +52,12 @@ def bundled_clips() -> dict[str, Path]:
 def resolve_clip_paths(spec: str) -> list[str | Path]:
     """Expand one clip spec into built-in names and BVH paths.
 
-    ``spec`` is a built-in clip name, a bundled clip stem (e.g. ``02_01``), a ``.bvh`` file, or
-    a folder (its ``.bvh`` files, sorted). Raises ``ValueError`` listing what is available.
+    ``spec`` is a built-in clip name, a bundled clip stem (e.g. ``02_01``), a motion file
+    (``.bvh``, ``.fbx``, ``.glb``, ``.gltf``), or a folder (its motion files, sorted). Raises
+    ``ValueError`` listing what is available.
     """
+    from .formats import MOTION_SUFFIXES, is_motion_file, motion_files
+
     if spec in builtin_names():
         return [spec]
     bundled = bundled_clips()
@@ -62,35 +65,35 @@ def resolve_clip_paths(spec: str) -> list[str | Path]:
         return [bundled[spec]]
     path = Path(spec)
     if path.is_dir():
-        files = sorted(path.glob("*.bvh"))
+        files = motion_files(path)
         if not files:
-            raise ValueError(f"folder {path} holds no .bvh files")
+            raise ValueError(f"folder {path} holds no motion files ({', '.join(MOTION_SUFFIXES)})")
         return files
     if path.is_file():
-        if path.suffix.lower() != ".bvh":
-            raise ValueError(f"{path}: not a .bvh file")
+        if not is_motion_file(path):
+            raise ValueError(f"{path}: not a motion file ({', '.join(MOTION_SUFFIXES)})")
         return [path]
     raise ValueError(
         f"unknown clip {spec!r}: not a built-in clip ({', '.join(builtin_names())}), "
-        f"a bundled clip ({', '.join(bundled)}), a .bvh file or a folder"
+        f"a bundled clip ({', '.join(bundled)}), a motion file ({', '.join(MOTION_SUFFIXES)}) or a folder"
     )
 
 
 def load_clip(spec: str | Path, bvh: BvhOptions = BvhOptions()) -> MotionClip:
-    """Load one clip: a built-in name or a BVH path (native frame rate, root motion kept)."""
+    """Load one clip: a built-in name or a motion file's path (native frame rate, root motion kept)."""
     if isinstance(spec, str) and spec in builtin_names():
         from ..rig import Rig
         from .procedural import builtin_clip
 
         return builtin_clip(spec, rig=Rig.default(body_mass=bvh.body_mass))
-    from .retarget import load_bvh
+    from .retarget import load_motion
 
-    return load_bvh(Path(spec), **bvh.kwargs())
+    return load_motion(Path(spec), **bvh.kwargs())
 
 
 def load_clips(specs: list[str], bvh: BvhOptions = BvhOptions(), warn: Callable[[str], None] | None = None) -> list[MotionClip]:
-    """Load every clip that ``specs`` name (folders expand to their BVH files). ``warn`` is told
-    when BVH reading options were given but no clip is a BVH file (they change nothing)."""
+    """Load every clip that ``specs`` name (folders expand to their motion files). ``warn`` is
+    told when reading options were given but no clip is a file (they change nothing)."""
     paths = [p for spec in specs for p in resolve_clip_paths(spec)]
     if warn is not None and bvh.given() and all(isinstance(p, str) for p in paths):
         options = ", ".join("--" + name.replace("_", "-") for name in bvh.given())

@@ -1,4 +1,4 @@
-"""Retargeting a BVH skeleton onto actnet's 16-bone rig, in canonical bone frames.
+"""Retargeting a BVH skeleton (or an FBX / glTF one read as BVH) onto actnet's 16-bone rig.
 
 Steps (all vectorised over frames):
 
@@ -15,15 +15,20 @@ Steps (all vectorised over frames):
    segment keeping the body's forward axis (this handles CMU-131's arms-down rest and CC3's
    rest with every limb pointing up). Feet take their shank's frame, pitched back to a neutral
    ankle where the rest foot points along the shank (:func:`foot_alignments`).
-4. *Rig*: rest joint positions in canonical frames are the clip's mean joint offsets seen in
-   each parent's canonical frame, so the rig has the source's proportions whatever its rest
-   pose looks like.
-5. *Swing correction*: every bone but the Hips is turned by the shortest arc that points its
-   canonical segment direction (``normalize(rig.segment_ends[b])``) exactly at its child joint
-   (or tip) at every frame, so segments spanning several BVH joints (Chest -> Head through
-   the neck) follow the motion and the rig's forward kinematics tracks the source joints. The
-   Hips keep the source pelvis orientation (it carries the hip joints; swinging it towards
-   the lumbar joint would make it follow the lower back instead).
+4. *Swing*: every bone but the Hips is turned by the shortest arc that points its canonical
+   segment direction at its child joint (or tip) at every frame, so segments spanning several
+   source joints (Chest -> Head through the neck) follow the motion. The Hips keep the source
+   pelvis orientation. These rotations are the *prior* of the fit.
+5. *Rig*: rest joint offsets in canonical frames are the clip's mean joint offsets seen in each
+   parent's canonical frame, so the rig has the source's proportions whatever its rest pose
+   looks like, left and right as captured (a mirrored clip plays on the mirrored rig).
+6. *Position fit* (:mod:`actnet.motion.fit`): the Hips position and the rotations of every bone
+   that carries a joint are fitted, frame by frame, to put the rig's joints at the source
+   joints' positions (weighted least squares, :data:`FIT_WEIGHTS`), with a weak pull towards
+   the prior that settles what positions leave free (twist); the offsets and the pose are
+   refined in turn. Leaf bones (Head, Hands, Feet) keep their prior rotations. What a 16-bone
+   rig cannot follow (a shrug of a clavicle it does not have) stays as a residual, recorded in
+   ``meta["fidelity"]`` (:mod:`actnet.motion.fidelity`).
 
 Measured on CMU trial 02_01 in two conversions (CMU-MB ``02_01.bvh``, CC3 ``002_01.bvh``):
 whole bone rotations agree within 1.5-3 degrees on average for Hips, Spine, Head and the
@@ -43,7 +48,10 @@ import numpy as np
 from .. import transforms as tf
 from ..rig import BONE_INDEX, BONES, CHAIN_CHILD, NUM_BONES, PARENTS, REST_DIRECTIONS, Rig
 from .bvh import BvhFile, read_bvh
+from .formats import MOTION_SUFFIXES, read_motion_file
 from .clip import MotionClip
+from .fidelity import fidelity
+from .fit import fit_pose, forward, refit_offsets
 
 __all__ = [
     "PRESETS",
@@ -51,6 +59,7 @@ __all__ = [
     "Retargeted",
     "detect_preset",
     "load_bvh",
+    "load_motion",
     "resolve_mapping",
     "retarget",
     "source_positions",
@@ -73,6 +82,16 @@ _LIMBS = tuple(BONE_INDEX[s + b] for s in ("Left", "Right") for b in ("Arm", "Fo
 NEUTRAL_FOOT_PITCH_DEG = 15.0
 #: Bones whose rotation is not swung towards their segment target (see canonical_motion).
 NO_SWING: tuple[int, ...] = (BONE_INDEX["Hips"],)
+#: Weight of each rig joint's squared error in the position fit: the joints a user sees count
+#: fully; the Spine and Chest joints, which stand for different source joints in different
+#: skeletons (a lower back, two chest joints), a tenth, so they only keep the torso plausible.
+FIT_WEIGHTS: np.ndarray = np.where(np.isin(np.arange(NUM_BONES), [BONE_INDEX["Spine"], BONE_INDEX["Chest"]]), 0.1, 1.0)
+#: m^2 per rad^2: the fit's pull towards the swung source rotations (one degree away costs as
+#: much as a 0.55 mm joint error): it settles what positions leave open, such as twist, and
+#: keeps the spine from bending far to make up for a shrug the rig cannot make.
+FIT_PRIOR_WEIGHT = 1e-3
+#: Gauss-Newton steps of the first fit and of each refit after the offsets move.
+FIT_ITERATIONS = (4, 2)
 
 
 class MappingError(ValueError):
@@ -539,9 +558,11 @@ def canonical_offsets(pos: np.ndarray, rot: np.ndarray) -> np.ndarray:
     return out
 
 
-def build_rig(pos: np.ndarray, rot: np.ndarray, tips: dict[int, np.ndarray], body_mass: float) -> Rig:
-    """The rig whose rest pose has the clip's mean canonical offsets, feet on z = 0."""
-    offsets = canonical_offsets(pos, rot)
+def build_rig(
+    offsets: np.ndarray, rot: np.ndarray, pos: np.ndarray, tips: dict[int, np.ndarray], body_mass: float, symmetric: bool
+) -> Rig:
+    """The rig with joint ``offsets (16, 3)`` (parent frames), feet on z = 0; its feet point
+    where the tips lie on average in the feet's frames ``rot (F, 16, 4)`` from ``pos``."""
     joints = np.zeros((NUM_BONES, 3))
     for b in range(1, NUM_BONES):
         joints[b] = joints[PARENTS[b]] + offsets[b]
@@ -551,22 +572,37 @@ def build_rig(pos: np.ndarray, rot: np.ndarray, tips: dict[int, np.ndarray], bod
     foot_ends = None
     if all(f in tips for f in _FEET):
         foot_ends = np.stack([np.mean(tf.quat_rotate(tf.quat_conj(rot[:, f]), tips[f] - pos[:, f]), axis=0) for f in _FEET])
-    return Rig.from_rest_joints(joints, foot_ends=foot_ends, body_mass=body_mass)
+    return Rig.from_rest_joints(joints, foot_ends=foot_ends, body_mass=body_mass, symmetric=symmetric)
 
 
-def canonical_motion(data: Retargeted, body_mass: float = 75.0, passes: int = 2) -> tuple[np.ndarray, Rig]:
-    """Canonical rotations ``(F, 16, 4)`` and the rig for mapped-joint data (steps 3-5)."""
+def swung_rotations(data: Retargeted, body_mass: float = 75.0, passes: int = 2) -> np.ndarray:
+    """``(F, 16, 4)`` canonical rotations of the source bones, each but the Hips swung to point
+    its segment at its child joint or tip (steps 3 and 4)."""
     align = foot_alignments(data, rest_alignments(data))
     raw = raw_rotations(data, align)
     targets = {b: t for b, t in _segment_targets(data.positions, data.tips).items() if b not in NO_SWING}
     rot = raw
     for _ in range(passes):
-        rig = build_rig(data.positions, rot, data.tips, body_mass)
+        rig = build_rig(canonical_offsets(data.positions, rot), rot, data.positions, data.tips, body_mass, symmetric=True)
         rot = raw.copy()
         for b, target in targets.items():
             direction = tf.normalize(rig.segment_ends[b])
             rot[:, b] = swing_to(raw[:, b], direction, target - data.positions[:, b])
-    return tf.quat_positive(rot), rig
+    return tf.quat_positive(rot)
+
+
+def canonical_motion(data: Retargeted, body_mass: float = 75.0, passes: int = 2) -> tuple[np.ndarray, np.ndarray, Rig]:
+    """Hips positions ``(F, 3)``, canonical rotations ``(F, 16, 4)`` and the rig whose joints
+    follow the mapped source joints (steps 3-6): the swung source rotations are the prior of a
+    position fit; the rig's offsets and the fitted pose are refined in turn ``passes`` times."""
+    prior = swung_rotations(data, body_mass)
+    offsets = canonical_offsets(data.positions, prior)
+    first, later = FIT_ITERATIONS
+    root, rot = fit_pose(data.positions, offsets, prior, FIT_WEIGHTS, FIT_PRIOR_WEIGHT, iterations=first)
+    for _ in range(passes):
+        offsets = refit_offsets(data.positions, root, rot, offsets, FIT_WEIGHTS)
+        root, rot = fit_pose(data.positions, offsets, prior, FIT_WEIGHTS, FIT_PRIOR_WEIGHT, iterations=later, start=(root, rot))
+    return root, rot, build_rig(offsets, rot, data.positions, data.tips, body_mass, symmetric=False)
 
 
 # ---------------------------------------------------------------------- entry point
@@ -605,14 +641,15 @@ def retarget(
         skip = bool(skip_first_frame)
     if skip:
         data = _drop_first(data)
-    rotations, rig = canonical_motion(data, body_mass)
+    root, rotations, rig = canonical_motion(data, body_mass)
     meta = {
         "source": bvh.source, "preset": preset, "mapping": bone_joints, "tips": tips,
         "units": unit_label, "metres_per_unit": scale, "up": up, "root_translation": root_translation,
         "skipped_first_frame": skip, "frame_time": bvh.frame_time, "source_frames": bvh.num_frames,
+        "fidelity": fidelity(forward(root, rotations, rig.offsets), data.positions),
     }  # fmt: skip
     return MotionClip(
-        name=name or Path(bvh.source).stem, fps=1.0 / bvh.frame_time, root_positions=data.positions[:, 0],
+        name=name or Path(bvh.source).stem, fps=1.0 / bvh.frame_time, root_positions=root,
         rotations=rotations, rig=rig, meta=meta,
     )  # fmt: skip
 
@@ -633,7 +670,7 @@ def _drop_first(data: Retargeted) -> Retargeted:
     )  # fmt: skip
 
 
-def load_bvh(
+def load_motion(
     path: str | Path,
     *,
     mapping: str | Path | dict = "auto",
@@ -643,7 +680,7 @@ def load_bvh(
     skip_first_frame: bool | str = "auto",
     body_mass: float = 75.0,
 ) -> MotionClip:
-    """Read the BVH file at ``path`` and retarget it onto actnet's rig.
+    """Read the motion file at ``path`` (BVH, FBX, GLB or glTF) and retarget it onto actnet's rig.
 
     Args:
         mapping: ``"auto"`` (detect the naming convention), a preset name
@@ -662,8 +699,16 @@ def load_bvh(
         The clip at the file's frame rate with its root motion and world heading kept;
         ``meta`` records the decisions taken.
     """
-    bvh = read_bvh(path)
-    return retarget(
+    bvh = read_motion_file(path)
+    clip = retarget(
         bvh, mapping=mapping, units=units, up=up, root_translation=root_translation,
         skip_first_frame=skip_first_frame, body_mass=body_mass, name=Path(path).stem,
     )  # fmt: skip
+    clip.meta["format"] = MOTION_SUFFIXES[Path(path).suffix.lower()]
+    return clip
+
+
+def load_bvh(path: str | Path, **options) -> MotionClip:
+    """:func:`load_motion` for a BVH file whatever its suffix (options as there)."""
+    bvh = read_bvh(path)
+    return retarget(bvh, name=Path(path).stem, **options)
