@@ -124,3 +124,16 @@ def test_clips_fidelity_table_and_bad_file(tmp_path):
     res = _actnet("simulate", str(bad))
     assert res.returncode == 2 and "broken.fbx: not a readable FBX file" in res.stderr
     assert "Traceback" not in res.stderr
+
+
+def test_record_and_evaluate_take_scene_files(tmp_path):
+    data = tmp_path / "formats.parquet"
+    res = _actnet("record", str(FORMATS / "walk.glb"), str(FORMATS / "02_01.fbx"), "--out", str(data))
+    assert res.returncode == 0, res.stderr
+    import pyarrow.parquet as pq
+
+    clips = set(pq.read_table(data, columns=["clip"]).column("clip").to_pylist())
+    assert {"walk", "02_01"} <= {c.split(" ")[0] for c in clips}
+    res = _actnet("evaluate", str(FORMATS / "walk.fbx"), "--json")
+    assert res.returncode == 0, res.stderr
+    assert json.loads(res.stdout.splitlines()[-1])["clip"].startswith("walk")
