@@ -190,6 +190,7 @@ from .record import record  # noqa: E402
 from .data import data_app  # noqa: E402
 from .demo import demo_command  # noqa: E402
 from .evaluate import evaluate_command  # noqa: E402
+from .crossval import crossval_command  # noqa: E402
 from .train import bundle_app, dagger_command, train_command, unroll_command  # noqa: E402
 from .ubii import ubii_command  # noqa: E402
 from .jointed import export_mjcf_command  # noqa: E402
@@ -205,6 +206,7 @@ app.command("dagger")(dagger_command)
 app.command("unroll")(unroll_command)
 app.command("demo")(demo_command)
 app.command("evaluate")(evaluate_command)
+app.command("crossval")(crossval_command)
 app.add_typer(bundle_app, name="bundle")
 app.command("ubii")(ubii_command)
 app.command("export-mjcf")(export_mjcf_command)

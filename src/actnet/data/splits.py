@@ -259,3 +259,35 @@ def _parse_segments(name: str, raw) -> list[Segment]:
             raise ValueError(f"splits[{name!r}][{i}] = {list(s)} is not a non-empty half-open row range")
         segs.append((int(s[0]), int(s[1])))
     return segs
+
+
+def clip_folds(dataset: Dataset, folds: int, seed: int = 0) -> list[list[str]]:
+    """The dataset's clip groups (a clip with its mirror and repeats) dealt into ``folds``
+    folds of about equal rows: groups shuffled with ``seed``, each given to the fold with the
+    fewest rows so far. Raises ValueError when there are fewer groups than folds."""
+    groups = _groups(dataset)
+    if folds < 2 or len(groups) < folds:
+        raise ValueError(f"cross-validation needs at least 2 folds and a clip group per fold: {folds} folds of {len(groups)} clip group(s) {list(groups)}")
+    b = dataset.boundaries
+    sizes = {n: int(sum(b[i + 1] - b[i] for i in runs)) for n, runs in groups.items()}
+    names = list(groups)
+    order = [names[k] for k in np.random.default_rng(seed).permutation(len(names))]
+    out: list[list[str]] = [[] for _ in range(folds)]
+    rows = [0] * folds
+    for pos, name in enumerate(order):
+        empty = [k for k in range(folds) if not out[k]]
+        k = empty[0] if len(order) - pos <= len(empty) else min(range(folds), key=lambda k: (rows[k], k))
+        out[k].append(name)
+        rows[k] += sizes[name]
+    return [sorted(f) for f in out]
+
+
+def held_out_split(dataset: Dataset, held_out: Sequence[str], seed: int = 0) -> Splits:
+    """Train on every clip group but ``held_out``, which becomes the performance split (no
+    test split: checkpoints are chosen by the training loss)."""
+    groups = set(_groups(dataset))
+    unknown = sorted(set(held_out) - groups)
+    if unknown:
+        raise ValueError(f"clip group(s) {unknown} are not in the dataset (it has {sorted(groups)})")
+    pinned = {"train": sorted(groups - set(held_out)), "performance": sorted(held_out)}
+    return _split_pinned(dataset, pinned, (1.0, 0.0, 0.0), seed)

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..data.splits import split_dataset
+from ..data.splits import Splits, split_dataset
 from ..data.store import load_dataset
 from ..io import atomic_path
 from .config import TrainConfig, trial_summary
@@ -41,11 +41,15 @@ class RunOutput:
     results: list[TrialResult]
 
 
-def prepare_data(dataset_path: str | Path, config: TrainConfig) -> PreparedData:
-    """Load the dataset and split it as the config says."""
+def prepare_data(dataset_path: str | Path, config: TrainConfig, splits: Splits | None = None) -> PreparedData:
+    """Load the dataset and split it as the config says (or as ``splits`` says, checked
+    against the dataset)."""
     ds = load_dataset(dataset_path)
     if ds.spec.body != "free":
         raise ValueError(f"{dataset_path}: a {ds.spec.body}-body dataset; `actnet train` trains the free body's velocity networks from free-body datasets")
+    if splits is not None:
+        splits.check(ds)
+        return PreparedData(ds, splits)
     d = config.data
     splits = split_dataset(ds, fractions=tuple(d["fractions"]), seed=int(d["seed"]), contiguous=d["split"] == "contiguous")
     return PreparedData(ds, splits)
@@ -58,13 +62,15 @@ def train(
     ray: str | None = None,
     device: str = "auto",
     progress: Callable[[int, int, float, float], None] | None = None,
+    splits: Splits | None = None,
 ) -> RunOutput:
-    """Run every trial of ``config`` on the dataset and write the run folder."""
+    """Run every trial of ``config`` on the dataset and write the run folder (``splits``:
+    instead of the config's ``[data]`` split, e.g. one fold of a cross-validation)."""
     from .export import fingerprint, save_bundle
 
     config.validate()
     dev = pick_device(device)  # fail before any work on a bad device name
-    data = prepare_data(dataset_path, config)  # a bad dataset fails before the run folder exists
+    data = prepare_data(dataset_path, config, splits)  # a bad dataset fails before the run folder exists
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     if config.threads > 0:

@@ -1,0 +1,173 @@
+"""Cross-validation by clip of a training recipe, in closed loop.
+
+The dataset's clip groups (a clip with its mirrored copy) are dealt into ``K`` folds. For each
+fold the recipe (``actnet train`` with the config, then optionally ``actnet unroll`` on the
+training clips) makes a bundle that never saw the fold's clips, and each of those clips, plain
+and mirrored, is played by :func:`~actnet.evaluate.harness.evaluate_run` at every latency
+asked for and under the collider dome: the network next to the analytic and the
+latency-compensated analytic controllers on the same run. A run is *broken* when a joint gap
+passes the break threshold (:mod:`actnet.sim.metrics`); the ratio is the network's mean
+position error over the compensated reference's (undefined at latency 0 without the dome,
+where the reference is exact).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from ..io import atomic_path
+
+
+@dataclass(frozen=True)
+class CrossvalOptions:
+    """Settings of one cross-validation.
+
+    Attributes:
+        folds: number of folds ``K`` (at least 2).
+        seed: shuffles the clip groups before they are dealt into folds; also the dome's seed.
+        latencies: observation latencies to evaluate, control steps.
+        dome: also evaluate under the collider dome (at latency 0).
+        seconds: play at most this many seconds of each held-out clip (``None``: whole).
+        unroll: fine-tune each fold's bundle on unrolls of its training clips (``None``: no).
+        threads: PyTorch CPU threads for training.
+    """
+
+    folds: int = 4
+    seed: int = 0
+    latencies: tuple[int, ...] = (0, 1, 2, 3)
+    dome: bool = True
+    seconds: float | None = None
+    unroll: object | None = None  # actnet.nn.unroll.UnrollOptions (imported lazily: torch)
+    threads: int = 1
+
+
+@dataclass
+class FoldResult:
+    """One fold: its held-out clip groups, its bundle and one row per evaluated run."""
+
+    fold: int
+    held_out: list[str]
+    bundle: str
+    rows: list[dict] = field(default_factory=list)
+
+
+def conditions(options: CrossvalOptions) -> list[tuple[str, int, bool]]:
+    """``(name, latency steps, dome)`` of every evaluated condition."""
+    out = [(f"latency {n}", n, False) for n in options.latencies]
+    return out + ([("dome", 0, True)] if options.dome else [])
+
+
+def clip_sources(dataset) -> dict[str, str]:
+    """Clip group -> what loads it again: the file a run was recorded from, else its name (a
+    built-in clip)."""
+    from ..data.splits import group_key
+
+    out: dict[str, str] = {}
+    for run in dataset.runs:
+        out.setdefault(group_key(run["clip"]), run.get("source") or group_key(run["clip"]))
+    return out
+
+
+def run_fold(config, dataset_path: Path, out_dir: Path, fold: int, held_out: list[str], options: CrossvalOptions, log: Callable[[str], None]) -> FoldResult:
+    """Train (and fine-tune) the fold's bundle without ``held_out`` and evaluate it on them."""
+    from ..data.splits import held_out_split
+    from ..data.store import load_dataset
+    from ..motion.library import load_clip, prepare
+    from ..nn.bundle import load_bundle
+    from ..nn.experiment import train
+
+    dataset = load_dataset(dataset_path)
+    sources = clip_sources(dataset)
+    folder = out_dir / f"fold{fold}"
+    config.threads = options.threads
+    log(f"fold {fold}: training without {', '.join(held_out)}")
+    bundle = train(config, dataset_path, folder / "train", splits=held_out_split(dataset, held_out, options.seed)).bundle
+    dt = load_bundle(bundle).dt
+    if options.unroll is not None:
+        from ..nn.unroll import finetune
+
+        kept = [g for g in sources if g not in held_out]
+        clips = [prepare(load_clip(sources[g]), dt=dt) for g in kept]
+        bundle, _ = finetune(bundle, [r for c in clips for r in (c, c.mirror())], folder / "unroll", options.unroll)
+    result = FoldResult(fold, list(held_out), str(bundle))
+    for group in held_out:
+        clip = prepare(load_clip(sources[group]), dt=dt, seconds=options.seconds)
+        for run in (clip, clip.mirror()):
+            result.rows += evaluate_conditions(run, bundle, options, fold)
+        log(f"fold {fold}: evaluated {group}")
+    return result
+
+
+def evaluate_conditions(clip, bundle: str | Path, options: CrossvalOptions, fold: int) -> list[dict]:
+    """One row per condition for one run (a prepared clip, plain or mirrored)."""
+    from ..sim.dome import DomeOptions
+    from .harness import evaluate_run
+
+    rows = []
+    for name, latency, dome in conditions(options):
+        if latency >= clip.num_frames:
+            continue
+        ev = evaluate_run(clip, bundle, latency, DomeOptions(seed=options.seed) if dome else None)
+        net, ref, plain = (ev.outcomes[k].summary for k in ("network", "compensated", "analytic"))
+        rows.append({
+            "fold": fold, "clip": clip.label, "condition": name, "latency_steps": latency, "dome": dome,
+            "network_broken": net["broken"], "network_first_break_s": net["first_break_s"], "network_diverged": net["diverged"],
+            "compensated_broken": ref["broken"], "analytic_broken": plain["broken"],
+            "network_pos_err_mm": _mm(net["pos_err_mean_m"]), "compensated_pos_err_mm": _mm(ref["pos_err_mean_m"]),
+            "network_gap_max_mm": _mm(net["gap_max_m"]), "compensated_gap_max_mm": _mm(ref["gap_max_m"]),
+            "ratio": ev.ratios["pos_err_mean_m"],
+        })  # fmt: skip
+    return rows
+
+
+def _mm(metres: float | None) -> float | None:
+    return None if metres is None else round(1000.0 * metres, 4)
+
+
+def summarize(rows: list[dict], by_fold: bool = True) -> list[dict]:
+    """Per condition (and per fold, then ``"all"``): runs, broken runs of the network and of
+    the compensated reference, the median and largest position-error ratio."""
+    names = list(dict.fromkeys(r["condition"] for r in rows))  # in evaluation order
+    keys = [(f, c) for f in dict.fromkeys(r["fold"] for r in rows) for c in names] if by_fold else []
+    keys += [("all", c) for c in names]
+    out = []
+    for fold, condition in keys:
+        sel = [r for r in rows if r["condition"] == condition and (fold == "all" or r["fold"] == fold)]
+        ratios = [r["ratio"] for r in sel if r["ratio"] is not None]
+        out.append({
+            "fold": fold, "condition": condition, "runs": len(sel),
+            "network_broken": sum(r["network_broken"] for r in sel), "compensated_broken": sum(r["compensated_broken"] for r in sel),
+            "analytic_broken": sum(r["analytic_broken"] for r in sel),
+            "median_ratio": float(np.median(ratios)) if ratios else None, "max_ratio": float(np.max(ratios)) if ratios else None,
+            "network_pos_err_mm_median": float(np.median([r["network_pos_err_mm"] for r in sel])),
+            "broken_runs": [f"{r['clip']} at {r['network_first_break_s']} s" for r in sel if r["network_broken"]],
+        })  # fmt: skip
+    return out
+
+
+def run_crossval(
+    config, dataset_path: str | Path, out_dir: str | Path, options: CrossvalOptions = CrossvalOptions(), log: Callable[[str], None] = lambda m: None
+) -> dict:
+    """Every fold of the cross-validation; writes ``crossval.json`` (options, folds, rows,
+    summary) into ``out_dir`` and returns its contents."""
+    from ..data.splits import clip_folds
+    from ..data.store import load_dataset
+
+    dataset_path, out_dir = Path(dataset_path), Path(out_dir)
+    folds = clip_folds(load_dataset(dataset_path), options.folds, options.seed)
+    results = [run_fold(config, dataset_path, out_dir, k, held, options, log) for k, held in enumerate(folds)]
+    rows = [r for f in results for r in f.rows]
+    report = {
+        "format": "actnet-crossval", "version": 1, "dataset": str(dataset_path), "config": config.to_dict(),
+        "options": {**asdict(options), "unroll": None if options.unroll is None else asdict(options.unroll)},
+        "folds": [{"fold": f.fold, "held_out": f.held_out, "bundle": f.bundle} for f in results],
+        "rows": rows, "summary": summarize(rows),
+    }  # fmt: skip
+    with atomic_path(out_dir / "crossval.json") as tmp:
+        tmp.write_text(json.dumps(report, indent=1))
+    return report

@@ -1,0 +1,69 @@
+"""``actnet crossval``: folds by clip, one bundle per fold, held-out runs in closed loop."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from actnet.data.splits import clip_folds, held_out_split
+from actnet.data.store import load_dataset
+
+CONFIG = Path(__file__).resolve().parents[1] / "configs" / "tiny.toml"
+
+
+def _actnet(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "actnet.cli", *args], capture_output=True, text=True, timeout=600, cwd=cwd)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory) -> Path:
+    folder = tmp_path_factory.mktemp("crossval")
+    res = _actnet("record", "walk", "idle", "squat", "wave", "--seconds", "1.5", "--out", "cv.parquet", cwd=folder)
+    assert res.returncode == 0, res.stderr
+    return folder / "cv.parquet"
+
+
+def test_folds_keep_mirrors_with_their_clips_and_cover_every_clip(dataset):
+    ds = load_dataset(dataset)
+    folds = clip_folds(ds, 3, seed=1)
+    assert sorted(g for f in folds for g in f) == ["idle", "squat", "walk", "wave"] and all(folds)
+    split = held_out_split(ds, folds[0])
+    split.check(ds)
+    held = {ds.runs[i]["clip"] for i in ds.run_index[split.rows("performance")]}
+    trained = {ds.runs[i]["clip"] for i in ds.run_index[split.rows("train")]}
+    assert held == set(folds[0]) and not held & trained and split.sizes()["test"] == 0
+    with pytest.raises(ValueError, match="a clip group per fold"):
+        clip_folds(ds, 5)
+    with pytest.raises(ValueError, match="not in the dataset"):
+        held_out_split(ds, ["run"])
+
+
+def test_crossval_trains_a_bundle_per_fold_and_evaluates_its_unseen_clips(dataset, tmp_path):
+    res = _actnet("crossval", str(CONFIG), "--data", str(dataset), "--out", "cv", "--folds", "2", "--latencies", "0,2",
+                  "--seconds", "0.5", "--unroll-iterations", "2", cwd=tmp_path)  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    assert "cross-validation by clip" in res.stdout
+    report = json.loads((tmp_path / "cv" / "crossval.json").read_text())
+    folds = report["folds"]
+    assert len(folds) == 2 and sorted(sum((f["held_out"] for f in folds), [])) == ["idle", "squat", "walk", "wave"]
+    for f in folds:  # each bundle trained without its fold's clips, fine-tuned on the others
+        assert Path(f["bundle"]).parent.name == f"fold{f['fold']}" and Path(f["bundle"]).name == "unroll"
+        run_summary = json.loads((tmp_path / "cv" / f"fold{f['fold']}" / "train" / "summary.json").read_text())
+        assert sorted(run_summary["splits"]["clips"]["performance"]) == sorted(f["held_out"])
+        assert not set(run_summary["splits"]["clips"]["train"]) & set(f["held_out"])
+    rows = report["rows"]
+    assert {r["condition"] for r in rows} == {"latency 0", "latency 2", "dome"}
+    assert len(rows) == 4 * 2 * 3  # 4 clips, plain and mirrored, 3 conditions
+    assert {r["clip"] for r in rows if r["fold"] == 0} == {c for g in folds[0]["held_out"] for c in (g, f"{g} (mirrored)")}
+    total = {s["condition"]: s for s in report["summary"] if s["fold"] == "all"}
+    assert total["latency 2"]["runs"] == 8 and total["latency 0"]["median_ratio"] is None
+    assert total["latency 2"]["compensated_broken"] == 0
+
+
+def test_crossval_refuses_bad_latencies(dataset, tmp_path):
+    res = _actnet("crossval", str(CONFIG), "--data", str(dataset), "--out", "cv", "--latencies", "0,x", cwd=tmp_path)
+    assert res.returncode == 2 and "latencies" in res.stderr and "Traceback" not in res.stderr
