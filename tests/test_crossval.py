@@ -57,11 +57,15 @@ def test_crossval_trains_a_bundle_per_fold_and_evaluates_its_unseen_clips(datase
         assert not set(run_summary["splits"]["clips"]["train"]) & set(f["held_out"])
     rows = report["rows"]
     assert {r["condition"] for r in rows} == {"latency 0", "latency 2", "dome"}
-    assert len(rows) == 4 * 2 * 3  # 4 clips, plain and mirrored, 3 conditions
+    assert len(rows) == 4 * 2 * 3 * 2  # 4 clips, plain and mirrored, 3 conditions, gap correction 0 and 1
     assert {r["clip"] for r in rows if r["fold"] == 0} == {c for g in folds[0]["held_out"] for c in (g, f"{g} (mirrored)")}
-    total = {s["condition"]: s for s in report["summary"] if s["fold"] == "all"}
-    assert total["latency 2"]["runs"] == 8 and total["latency 0"]["median_ratio"] is None
-    assert total["latency 2"]["compensated_broken"] == 0
+    total = {(s["condition"], s["gap_correction"]): s for s in report["summary"] if s["fold"] == "all"}
+    assert total[("latency 2", 0.0)]["runs"] == 8 and total[("latency 0", 0.0)]["median_ratio"] is None
+    assert total[("latency 2", 0.0)]["compensated_broken"] == 0
+    # The gap correction keeps every joint closed, whatever the (tiny, poor) network predicts.
+    corrected = [r for r in rows if r["gap_correction"] == 1.0 and not r["dome"]]
+    assert max(r["network_gap_max_mm"] for r in corrected) < 1.0
+    assert not any(r["network_broken"] for r in corrected)
 
 
 def test_crossval_refuses_bad_latencies(dataset, tmp_path):

@@ -14,6 +14,8 @@ in flight and the groundtruth extrapolated by as many steps (:class:`StatePredic
 same prediction as the latency-compensated analytic controller's), and the network acts on
 that predicted observation. With no latency the prediction is the observation itself.
 ``predict=False`` feeds the late observation to the network as it is (the thesis's setting).
+``gap_correction`` (0..1) replaces the predicted linear velocities of every bone but the Hips
+by the ones that keep each joint on its parent's segment (:mod:`actnet.control.chain`).
 A bundle whose features include the commands in flight (``inflight_steps``, trained by
 ``actnet unroll --latency-steps N``) learned the compensation itself: it gets the late
 observation and its own last ``N`` commands, and no predictor.
@@ -27,6 +29,7 @@ import numpy as np
 
 from ..data.features import FeatureSpec, compute_rows, labels_to_world
 from .. import transforms as tf
+from .chain import chain_velocities
 from .compensated import StatePredictor
 from .analytic import AnalyticController
 from ..nn.windows import History
@@ -75,7 +78,7 @@ def feature_row(spec: FeatureSpec, obs: Observation, inflight: np.ndarray | None
 class NetworkController(Controller):
     """Commands from a model bundle (see the module docstring)."""
 
-    def __init__(self, bundle: str | Path, threads: int = 1, predict: bool = True) -> None:
+    def __init__(self, bundle: str | Path, threads: int = 1, predict: bool = True, gap_correction: float = 0.0) -> None:
         from ..nn.bundle import OnnxRunner, load_bundle
 
         self.bundle = load_bundle(bundle)
@@ -84,7 +87,10 @@ class NetworkController(Controller):
         self.history = History(self.bundle.seq_length, self.spec.num_features)
         self.bones = self.spec.bone_indices
         self.fallback = AnalyticController() if len(self.bones) < 16 else None
-        self.name = f"network:{Path(bundle).name}" + ("" if predict else " (no prediction)")
+        if not 0.0 <= gap_correction <= 1.0:
+            raise ValueError(f"gap_correction must be in [0, 1], got {gap_correction}")
+        self.gap_correction = float(gap_correction)
+        self.name = f"network:{Path(bundle).name}" + ("" if predict else " (no prediction)") + (f" (gap correction {gap_correction:g})" if gap_correction else "")
         self.predictor = StatePredictor() if predict and not self.spec.inflight_steps else None
         self._predicted: Observation | None = None
         self.sent = SentCommands(self.spec.inflight_steps)
@@ -137,3 +143,5 @@ class NetworkController(Controller):
             self.fallback.command(obs, v_out, w_out)
         v_out[self.bones] = vel[:, :3]
         w_out[self.bones] = vel[:, 3:]
+        if self.gap_correction:
+            v_out[:] = chain_velocities(obs.pos, obs.quat, obs.target_pos, obs.target_quat, v_out, w_out, obs.dt, self.gap_correction)

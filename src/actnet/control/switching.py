@@ -35,8 +35,8 @@ class SwitchingController(Controller):
             the compensated one).
     """
 
-    def __init__(self, bundle: str | Path, hold_s: float = 0.5, predict: bool = True, free: Controller | None = None) -> None:
-        self.network = NetworkController(bundle, predict=predict)
+    def __init__(self, bundle: str | Path, hold_s: float = 0.5, predict: bool = True, free: Controller | None = None, gap_correction: float = 0.0) -> None:
+        self.network = NetworkController(bundle, predict=predict, gap_correction=gap_correction)
         self.free = free if free is not None else AnalyticController()
         self.hold_s = float(hold_s)
         self.name = f"switching:{Path(bundle).name}"

@@ -35,6 +35,8 @@ class CrossvalOptions:
         seconds: play at most this many seconds of each held-out clip (``None``: whole).
         unroll: fine-tune each fold's bundle on unrolls of its training clips (``None``: no).
         threads: PyTorch CPU threads for training.
+        gap_corrections: the network controller is evaluated with each of these joint-gap
+            corrections (:mod:`actnet.control.chain`; 0: none), side by side on every run.
     """
 
     folds: int = 4
@@ -44,6 +46,7 @@ class CrossvalOptions:
     seconds: float | None = None
     unroll: object | None = None  # actnet.nn.unroll.UnrollOptions (imported lazily: torch)
     threads: int = 1
+    gap_corrections: tuple[float, ...] = (0.0,)
 
 
 @dataclass
@@ -106,23 +109,31 @@ def run_fold(config, dataset_path: Path, out_dir: Path, fold: int, held_out: lis
 def evaluate_conditions(clip, bundle: str | Path, options: CrossvalOptions, fold: int) -> list[dict]:
     """One row per condition for one run (a prepared clip, plain or mirrored)."""
     from ..sim.dome import DomeOptions
-    from .harness import evaluate_run
+    from .harness import evaluate_run, variant_name
 
     rows = []
+    first, *more = options.gap_corrections
     for name, latency, dome in conditions(options):
         if latency >= clip.num_frames:
             continue
-        ev = evaluate_run(clip, bundle, latency, DomeOptions(seed=options.seed) if dome else None)
-        net, ref, plain = (ev.outcomes[k].summary for k in ("network", "compensated", "analytic"))
-        rows.append({
-            "fold": fold, "clip": clip.label, "condition": name, "latency_steps": latency, "dome": dome,
-            "network_broken": net["broken"], "network_first_break_s": net["first_break_s"], "network_diverged": net["diverged"],
-            "compensated_broken": ref["broken"], "analytic_broken": plain["broken"],
-            "network_pos_err_mm": _mm(net["pos_err_mean_m"]), "compensated_pos_err_mm": _mm(ref["pos_err_mean_m"]),
-            "network_gap_max_mm": _mm(net["gap_max_m"]), "compensated_gap_max_mm": _mm(ref["gap_max_m"]),
-            "ratio": ev.ratios["pos_err_mean_m"],
-        })  # fmt: skip
+        ev = evaluate_run(clip, bundle, latency, DomeOptions(seed=options.seed) if dome else None, gap_correction=first, variants=tuple(more))
+        ref, plain = ev.outcomes["compensated"].summary, ev.outcomes["analytic"].summary
+        for g in options.gap_corrections:
+            net = ev.outcomes["network" if g == first else variant_name(g)].summary
+            rows.append({
+                "fold": fold, "clip": clip.label, "condition": name, "latency_steps": latency, "dome": dome, "gap_correction": g,
+                "network_broken": net["broken"], "network_first_break_s": net["first_break_s"], "network_diverged": net["diverged"],
+                "compensated_broken": ref["broken"], "analytic_broken": plain["broken"],
+                "network_pos_err_mm": _mm(net["pos_err_mean_m"]), "compensated_pos_err_mm": _mm(ref["pos_err_mean_m"]),
+                "network_gap_max_mm": _mm(net["gap_max_m"]), "compensated_gap_max_mm": _mm(ref["gap_max_m"]),
+                "ratio": _ratio(net["pos_err_mean_m"], ref["pos_err_mean_m"]),
+            })  # fmt: skip
     return rows
+
+
+def _ratio(net: float | None, ref: float | None) -> float | None:
+    """Network over reference error; ``None`` where the reference is exact (float precision)."""
+    return net / ref if net is not None and ref and ref > 1e-9 else None
 
 
 def _mm(metres: float | None) -> float | None:
@@ -130,21 +141,22 @@ def _mm(metres: float | None) -> float | None:
 
 
 def summarize(rows: list[dict], by_fold: bool = True) -> list[dict]:
-    """Per condition (and per fold, then ``"all"``): runs, broken runs of the network and of
-    the compensated reference, the median and largest position-error ratio."""
-    names = list(dict.fromkeys(r["condition"] for r in rows))  # in evaluation order
-    keys = [(f, c) for f in dict.fromkeys(r["fold"] for r in rows) for c in names] if by_fold else []
-    keys += [("all", c) for c in names]
+    """Per condition and gap correction (and per fold, then ``"all"``): runs, broken runs of
+    the network and of the references, the median and largest position-error ratio."""
+    names = list(dict.fromkeys((r["condition"], r["gap_correction"]) for r in rows))  # in evaluation order
+    keys = [(f, *c) for f in dict.fromkeys(r["fold"] for r in rows) for c in names] if by_fold else []
+    keys += [("all", *c) for c in names]
     out = []
-    for fold, condition in keys:
-        sel = [r for r in rows if r["condition"] == condition and (fold == "all" or r["fold"] == fold)]
+    for fold, condition, gap in keys:
+        sel = [r for r in rows if (r["condition"], r["gap_correction"]) == (condition, gap) and (fold == "all" or r["fold"] == fold)]
         ratios = [r["ratio"] for r in sel if r["ratio"] is not None]
         out.append({
-            "fold": fold, "condition": condition, "runs": len(sel),
+            "fold": fold, "condition": condition, "gap_correction": gap, "runs": len(sel),
             "network_broken": sum(r["network_broken"] for r in sel), "compensated_broken": sum(r["compensated_broken"] for r in sel),
             "analytic_broken": sum(r["analytic_broken"] for r in sel),
             "median_ratio": float(np.median(ratios)) if ratios else None, "max_ratio": float(np.max(ratios)) if ratios else None,
             "network_pos_err_mm_median": float(np.median([r["network_pos_err_mm"] for r in sel])),
+            "network_gap_max_mm": max((r["network_gap_max_mm"] for r in sel if r["network_gap_max_mm"] is not None), default=None),
             "broken_runs": [f"{r['clip']} at {r['network_first_break_s']} s" for r in sel if r["network_broken"]],
         })  # fmt: skip
     return out

@@ -55,34 +55,48 @@ class RunEvaluation:
         return {"clip": self.clip, **{name: o.summary for name, o in self.outcomes.items()}, "ratio_network_to_compensated": self.ratios}
 
 
-def controllers(bundle: str | Path, latency_steps: int, predict: bool = True, switching: bool = False) -> dict[str, Controller]:
+def controllers(
+    bundle: str | Path, latency_steps: int, predict: bool = True, switching: bool = False, gap_correction: float = 0.0, variants: tuple[float, ...] = ()
+) -> dict[str, Controller]:
     """The network controller and the references; with ``switching`` also the switching
-    controller (the compensated controller while free, the network in contact)."""
+    controller (the compensated controller while free, the network in contact); per value of
+    ``variants`` another network controller with that gap correction (``network@gapG``)."""
     out: dict[str, Controller] = {
-        "network": NetworkController(bundle, predict=predict),
+        "network": NetworkController(bundle, predict=predict, gap_correction=gap_correction),
         "analytic": AnalyticController(),
         "compensated": CompensatedController(latency_steps),
     }
+    for g in variants:
+        out[variant_name(g)] = NetworkController(bundle, predict=predict, gap_correction=g)
     if switching:
-        out["switching"] = SwitchingController(bundle, predict=predict, free=CompensatedController(latency_steps))
+        out["switching"] = SwitchingController(bundle, predict=predict, free=CompensatedController(latency_steps), gap_correction=gap_correction)
     return out
 
 
 def evaluate_run(
-    clip: MotionClip, bundle: str | Path, latency_steps: int = 0, dome: DomeOptions | None = None, predict: bool = True, scene: SceneOptions = SceneOptions()
+    clip: MotionClip, bundle: str | Path, latency_steps: int = 0, dome: DomeOptions | None = None, predict: bool = True,
+    scene: SceneOptions = SceneOptions(), gap_correction: float = 0.0, variants: tuple[float, ...] = (),
 ) -> RunEvaluation:
     """Every controller on ``clip`` (prepared), under identical conditions (``predict``: the
     network controller's latency predictor, see :mod:`actnet.control.network`; ``scene``: the
-    physics settings, the dome's box added). With the dome the switching controller
-    (:mod:`actnet.control.switching`) is evaluated too."""
+    physics settings, the dome's box added; ``gap_correction``: the network controller's, see
+    :mod:`actnet.control.chain`; ``variants``: more network controllers, one per gap
+    correction). With the dome the switching controller (:mod:`actnet.control.switching`) is
+    evaluated too."""
     result = RunEvaluation(clip.label)
-    for name, ctrl in controllers(bundle, latency_steps, predict, switching=dome is not None).items():
+    ctrls = controllers(bundle, latency_steps, predict, switching=dome is not None, gap_correction=gap_correction, variants=variants)
+    for name, ctrl in ctrls.items():
         hooks = [ColliderDome(dome)] if dome else []
         options = replace(scene, extra_worldbody=dome.xml() if dome else "")
         traj = run(clip, ctrl, options=options, latency_steps=latency_steps, hooks=hooks)
         m = compute_metrics(traj, clip.rig)
         result.outcomes[name] = Outcome(ctrl.name, traj, m, summarize(traj, m))
     return result
+
+
+def variant_name(gap_correction: float) -> str:
+    """The outcome name of the network controller with this gap correction."""
+    return f"network@gap{gap_correction:g}"
 
 
 def group_errors(metrics: Metrics) -> dict[str, np.ndarray]:
