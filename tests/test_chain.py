@@ -48,7 +48,7 @@ def test_network_controller_with_correction_keeps_joints_closed_under_latency():
     from actnet.nn.bundle import resolve_bundle
 
     clip = prepare(load_clip("kick"), seconds=3.0)
-    ev = evaluate_run(clip, resolve_bundle(None), latency_steps=3, variants=(1.0,))
+    ev = evaluate_run(clip, resolve_bundle(None), latency_steps=3, gap_correction=0.0, variants=(1.0,))  # the default: 1
     plain, corrected, ref = (ev.outcomes[k].summary for k in ("network", "network@gap1", "compensated"))
     assert corrected["gap_max_m"] < 1e-6 < plain["gap_max_m"]
     assert corrected["pos_err_mean_m"] == pytest.approx(ref["pos_err_mean_m"], rel=0.05)

@@ -44,7 +44,7 @@ def test_folds_keep_mirrors_with_their_clips_and_cover_every_clip(dataset):
 
 def test_crossval_trains_a_bundle_per_fold_and_evaluates_its_unseen_clips(dataset, tmp_path):
     res = _actnet("crossval", str(CONFIG), "--data", str(dataset), "--out", "cv", "--folds", "2", "--latencies", "0,2",
-                  "--seconds", "0.5", "--unroll-iterations", "2", cwd=tmp_path)  # fmt: skip
+                  "--seconds", "0.5", "--unroll-iterations", "2", "--workers", "2", cwd=tmp_path)  # fmt: skip
     assert res.returncode == 0, res.stderr
     assert "cross-validation by clip" in res.stdout
     report = json.loads((tmp_path / "cv" / "crossval.json").read_text())

@@ -42,6 +42,7 @@ def crossval_command(
     seconds: Annotated[Optional[float], typer.Option(callback=positive, help="Play at most this many seconds of each held-out clip (default: whole).")] = None,
     seed: Annotated[int, typer.Option(min=0, max=SEED_MAX, help="Shuffles the clips into folds; the dome's seed.")] = 0,
     threads: Annotated[int, typer.Option(min=0, help="PyTorch CPU threads (0: PyTorch's default).")] = 1,
+    workers: Annotated[int, typer.Option(min=1, max=64, help="Folds run at a time, each in its own process (one core each).")] = 1,
     gap_corrections: Annotated[str, typer.Option(help="Evaluate the network controller with each of these joint-gap corrections (0..1, comma-separated; 0: none), side by side on the same runs.")] = "0,1",
 ) -> None:
     """Cross-validate a training recipe by clip: per fold, train (and fine-tune) a bundle
@@ -66,7 +67,7 @@ def crossval_command(
             unroll=UnrollOptions(iterations=unroll_iterations, threads=threads) if unroll_iterations else None,
         )  # fmt: skip
         kernels.warm_up()
-        report = run_crossval(cfg, data, out_dir, options, log=lambda m: console.print(m, highlight=False))
+        report = run_crossval(cfg, data, out_dir, options, log=lambda m: console.print(m, highlight=False), workers=workers)
     except (TrainingFailed, *USER_ERRORS) as exc:
         fail(exc)
     out.print(summary_table(report["summary"]))

@@ -22,6 +22,7 @@ def evaluate_command(
     mirror: Annotated[bool, typer.Option("--mirror/--no-mirror", help="Also evaluate the mirrored copy of every clip.")] = True,
     seconds: Annotated[Optional[float], typer.Option(callback=positive, help="At most this many seconds of each clip (default: whole).")] = None,
     seed: Annotated[Optional[int], typer.Option(min=0, max=SEED_MAX, help="Collider dome seed (with --dome; default 0).", show_default=False)] = None,
+    gap_correction: Annotated[float, typer.Option(min=0.0, max=1.0, help="The network controller's joint-gap correction: how much of each bone's linear velocity (all but the Hips) is replaced by the one that keeps its joint on its parent's segment; 0: the network's velocities as they are.")] = 1.0,
     predict: Annotated[bool, typer.Option("--predict/--no-predict", help="The network acts on the present predicted from its commands in flight (default), or on the late observation as it is (the thesis's setting).")] = True,
     servo_stiffness: ServoStiffness = DEFAULT_SERVO_STIFFNESS,
     sequence_minutes: Annotated[Optional[float], typer.Option(callback=positive, help="Instead of one run per clip: one continuous run of the clips (and, with --mirror, their mirrored copies) played one after another with 0.5 s blends, repeated to at least this many minutes.")] = None,
@@ -43,7 +44,7 @@ def evaluate_command(
     if body == "jointed":
         from .jointed import refuse_free_body_options
 
-        refuse_free_body_options(report=report is not None, sequence_minutes=sequence_minutes is not None, no_predict=not predict, servo_stiffness=servo_stiffness != DEFAULT_SERVO_STIFFNESS)
+        refuse_free_body_options(report=report is not None, sequence_minutes=sequence_minutes is not None, no_predict=not predict, servo_stiffness=servo_stiffness != DEFAULT_SERVO_STIFFNESS, gap_correction=gap_correction != 1.0)
         dome_seed = warn_unused_seed(seed, dome)
         _evaluate_jointed(args, mirror, seconds, latency_steps, as_json, dome_seed if dome else None)
     if body != "free":
@@ -63,7 +64,7 @@ def evaluate_command(
     evaluations = []
     for i, clip in enumerate(runs):
         try:
-            ev = evaluate_run(clip, bundle, latency_steps, DomeOptions(seed=seed + i) if dome else None, predict, SceneOptions(servo_stiffness=servo_stiffness))
+            ev = evaluate_run(clip, bundle, latency_steps, DomeOptions(seed=seed + i) if dome else None, predict, SceneOptions(servo_stiffness=servo_stiffness), gap_correction)
         except USER_ERRORS as exc:  # e.g. a model.onnx that ONNX Runtime cannot load
             fail(exc)
         evaluations.append(ev)

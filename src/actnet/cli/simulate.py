@@ -13,7 +13,7 @@ from .common import SEED_MAX, UNITS_HELP, USER_ERRORS, ServoStiffness, console, 
 from ..sim import DEFAULT_SERVO_STIFFNESS
 from rich.table import Table
 
-def _controller(spec: str, gain: float, deadline_ms: float | None = None):
+def _controller(spec: str, gain: float, deadline_ms: float | None = None, gap_correction: float = 1.0):
     from ..control.analytic import AnalyticController, PlaybackController
 
     if spec == "analytic":
@@ -24,7 +24,7 @@ def _controller(spec: str, gain: float, deadline_ms: float | None = None):
         from ..nn.bundle import resolve_bundle
         from ..control.network import NetworkController
 
-        return NetworkController(resolve_bundle(spec.partition(":")[2]))
+        return NetworkController(resolve_bundle(spec.partition(":")[2]), gap_correction=gap_correction)
     if spec.startswith("remote:"):
         from ..serve.client import RemoteController, ServerError
         from ..serve.protocol import ErrorCode
@@ -32,7 +32,7 @@ def _controller(spec: str, gain: float, deadline_ms: float | None = None):
         deadline = None if deadline_ms is None else deadline_ms / 1e3
         url, token = spec.split(":", 1)[1], os.environ.get("ACTNET_TOKEN")
         try:
-            return RemoteController(url, token=token, deadline=deadline)
+            return RemoteController(url, token=token, deadline=deadline, gap_correction=gap_correction)
         except ServerError as exc:
             if exc.code == ErrorCode.UNAUTHORIZED:
                 raise ServerError(exc.error, f"{exc}: the server wants a token; set $ACTNET_TOKEN to it{' (it is set, to another token)' if token else ''}") from None
@@ -55,6 +55,7 @@ def simulate(
     controller: Annotated[Optional[str], typer.Option(help="Free body: 'analytic' (default), 'playback:FILE' (commands CSV/.npy, see --save-commands), 'network' (the pretrained bundle, in-process), 'network:BUNDLE' or 'remote:ws://HOST:PORT' (an `actnet serve` server, real time; token from $ACTNET_TOKEN). Jointed body: 'inverse-dynamics' (default) or 'pd'.", show_default=False)] = None,
     gain: Annotated[float, typer.Option(max=2.0, callback=positive, help="Analytic controller gain k, in (0, 2] (1 = deadbeat, the thesis; 2 oscillates without decay).")] = 1.0,
     deadline_ms: Annotated[Optional[float], typer.Option(min=0.0, help="With remote: how long each step waits for its ACTION before holding the previous command, ms (default: one step, dt).")] = None,
+    gap_correction: Annotated[float, typer.Option(min=0.0, max=1.0, help="With network or remote: how much of each bone's linear velocity (all but the Hips) is replaced by the one that keeps its joint on its parent's segment; 0: the network's velocities as they are.")] = 1.0,
     latency_steps: Annotated[int, typer.Option(min=0, help="Observation latency in control steps (the controller acts on N-step-old state).")] = 0,
     seconds: Annotated[Optional[float], typer.Option(callback=positive, help="Simulate at most this many seconds of each clip (default: whole clip).")] = None,
     dt: Annotated[float, typer.Option(min=1e-5, max=1.0, help="Control and physics step, seconds.")] = 0.02,
@@ -93,7 +94,8 @@ def simulate(
 
         refuse_free_body_options(gain=gain != 1.0, gravity=gravity, self_collision=self_collision, keep_root_motion=keep_root_motion,
                                  save_commands=save_commands is not None, view=view, no_browser=no_browser, deadline_ms=deadline_ms is not None,
-                                 servo_stiffness=servo_stiffness != DEFAULT_SERVO_STIFFNESS, break_threshold=break_threshold != 0.05)  # fmt: skip
+                                 servo_stiffness=servo_stiffness != DEFAULT_SERVO_STIFFNESS, break_threshold=break_threshold != 0.05,
+                                 gap_correction=gap_correction != 1.0)  # fmt: skip
         try:
             loaded = load_clips(clip_specs, bvh, warn=warn)
             runs = [c.first_seconds(seconds) if seconds else c for c in loaded]
@@ -110,7 +112,7 @@ def simulate(
         raise typer.BadParameter("the root assist is for the jointed body (--body jointed)", param_hint="'--assist'")
     controller = controller or "analytic"
     try:
-        ctrl = _controller(controller, gain, deadline_ms)
+        ctrl = _controller(controller, gain, deadline_ms, gap_correction)
         ctrl.check_latency(latency_steps)
         loaded = load_clips(clip_specs, bvh, warn=warn)
         runs = [prepare(c, dt, in_place=not keep_root_motion, seconds=seconds) for c in loaded]

@@ -21,6 +21,11 @@ import numpy as np
 from .. import transforms as tf
 from ..rig import PARENTS
 
+#: What actnet's network-driven controllers use unless told otherwise: cross-validated by
+#: clip it keeps every joint closed at 0 to 3 steps of latency for a position error within
+#: 0.3 % of the uncorrected network's (docs/RESULTS.md).
+DEFAULT_GAP_CORRECTION = 1.0
+
 
 def chain_velocities(
     pos: np.ndarray, quat: np.ndarray, target_pos: np.ndarray, target_quat: np.ndarray, v: np.ndarray, w: np.ndarray, dt: float, amount: float = 1.0

@@ -14,8 +14,10 @@ in flight and the groundtruth extrapolated by as many steps (:class:`StatePredic
 same prediction as the latency-compensated analytic controller's), and the network acts on
 that predicted observation. With no latency the prediction is the observation itself.
 ``predict=False`` feeds the late observation to the network as it is (the thesis's setting).
-``gap_correction`` (0..1) replaces the predicted linear velocities of every bone but the Hips
-by the ones that keep each joint on its parent's segment (:mod:`actnet.control.chain`).
+``gap_correction`` (0..1, by default 1) replaces the predicted linear velocities of every bone
+but the Hips by the ones that keep each joint on its parent's segment
+(:mod:`actnet.control.chain`), so the network cannot open the joints; 0 applies the network's
+velocities as they are (the thesis's setting).
 A bundle whose features include the commands in flight (``inflight_steps``, trained by
 ``actnet unroll --latency-steps N``) learned the compensation itself: it gets the late
 observation and its own last ``N`` commands, and no predictor.
@@ -29,7 +31,7 @@ import numpy as np
 
 from ..data.features import FeatureSpec, compute_rows, labels_to_world
 from .. import transforms as tf
-from .chain import chain_velocities
+from .chain import DEFAULT_GAP_CORRECTION, chain_velocities
 from .compensated import StatePredictor
 from .analytic import AnalyticController
 from ..nn.windows import History
@@ -78,7 +80,7 @@ def feature_row(spec: FeatureSpec, obs: Observation, inflight: np.ndarray | None
 class NetworkController(Controller):
     """Commands from a model bundle (see the module docstring)."""
 
-    def __init__(self, bundle: str | Path, threads: int = 1, predict: bool = True, gap_correction: float = 0.0) -> None:
+    def __init__(self, bundle: str | Path, threads: int = 1, predict: bool = True, gap_correction: float = DEFAULT_GAP_CORRECTION) -> None:
         from ..nn.bundle import OnnxRunner, load_bundle
 
         self.bundle = load_bundle(bundle)
@@ -90,7 +92,7 @@ class NetworkController(Controller):
         if not 0.0 <= gap_correction <= 1.0:
             raise ValueError(f"gap_correction must be in [0, 1], got {gap_correction}")
         self.gap_correction = float(gap_correction)
-        self.name = f"network:{Path(bundle).name}" + ("" if predict else " (no prediction)") + (f" (gap correction {gap_correction:g})" if gap_correction else "")
+        self.name = f"network:{Path(bundle).name}" + ("" if predict else " (no prediction)") + ("" if gap_correction == DEFAULT_GAP_CORRECTION else f" (gap correction {gap_correction:g})")
         self.predictor = StatePredictor() if predict and not self.spec.inflight_steps else None
         self._predicted: Observation | None = None
         self.sent = SentCommands(self.spec.inflight_steps)

@@ -21,6 +21,7 @@ import numpy as np
 from .analytic import AnalyticController
 
 from ..sim.controllers import Controller, Observation
+from .chain import DEFAULT_GAP_CORRECTION
 from .network import NetworkController
 
 
@@ -35,7 +36,7 @@ class SwitchingController(Controller):
             the compensated one).
     """
 
-    def __init__(self, bundle: str | Path, hold_s: float = 0.5, predict: bool = True, free: Controller | None = None, gap_correction: float = 0.0) -> None:
+    def __init__(self, bundle: str | Path, hold_s: float = 0.5, predict: bool = True, free: Controller | None = None, gap_correction: float = DEFAULT_GAP_CORRECTION) -> None:
         self.network = NetworkController(bundle, predict=predict, gap_correction=gap_correction)
         self.free = free if free is not None else AnalyticController()
         self.hold_s = float(hold_s)

@@ -162,17 +162,39 @@ def summarize(rows: list[dict], by_fold: bool = True) -> list[dict]:
     return out
 
 
+def _quiet(message: str) -> None:
+    """The log of a fold run in another process (its progress is reported when it ends)."""
+
+
+def _in_processes(config, dataset_path: Path, out_dir: Path, folds: list[list[str]], options: CrossvalOptions, workers: int, log) -> list[FoldResult]:
+    """The folds, ``workers`` at a time, each in its own process (spawned: no state shared)."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+        futures = {pool.submit(run_fold, config, dataset_path, out_dir, k, held, options, _quiet): k for k, held in enumerate(folds)}
+        results = []
+        for future in as_completed(futures):
+            results.append(future.result())
+            log(f"fold {futures[future]}: done")
+    return sorted(results, key=lambda r: r.fold)
+
+
 def run_crossval(
-    config, dataset_path: str | Path, out_dir: str | Path, options: CrossvalOptions = CrossvalOptions(), log: Callable[[str], None] = lambda m: None
+    config, dataset_path: str | Path, out_dir: str | Path, options: CrossvalOptions = CrossvalOptions(), log: Callable[[str], None] = lambda m: None,
+    workers: int = 1,
 ) -> dict:
-    """Every fold of the cross-validation; writes ``crossval.json`` (options, folds, rows,
-    summary) into ``out_dir`` and returns its contents."""
+    """Every fold of the cross-validation (``workers`` folds at a time, in processes); writes
+    ``crossval.json`` (options, folds, rows, summary) into ``out_dir`` and returns its contents."""
     from ..data.splits import clip_folds
     from ..data.store import load_dataset
 
     dataset_path, out_dir = Path(dataset_path), Path(out_dir)
     folds = clip_folds(load_dataset(dataset_path), options.folds, options.seed)
-    results = [run_fold(config, dataset_path, out_dir, k, held, options, log) for k, held in enumerate(folds)]
+    if workers <= 1:
+        results = [run_fold(config, dataset_path, out_dir, k, held, options, log) for k, held in enumerate(folds)]
+    else:
+        results = _in_processes(config, dataset_path, out_dir, folds, options, workers, log)
     rows = [r for f in results for r in f.rows]
     report = {
         "format": "actnet-crossval", "version": 1, "dataset": str(dataset_path), "config": config.to_dict(),

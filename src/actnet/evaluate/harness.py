@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from ..motion.clip import MotionClip
+from ..control.chain import DEFAULT_GAP_CORRECTION
 from ..control.compensated import CompensatedController
 from ..control.analytic import AnalyticController
 from ..sim.controllers import Controller
@@ -56,7 +57,7 @@ class RunEvaluation:
 
 
 def controllers(
-    bundle: str | Path, latency_steps: int, predict: bool = True, switching: bool = False, gap_correction: float = 0.0, variants: tuple[float, ...] = ()
+    bundle: str | Path, latency_steps: int, predict: bool = True, switching: bool = False, gap_correction: float = DEFAULT_GAP_CORRECTION, variants: tuple[float, ...] = ()
 ) -> dict[str, Controller]:
     """The network controller and the references; with ``switching`` also the switching
     controller (the compensated controller while free, the network in contact); per value of
@@ -75,7 +76,7 @@ def controllers(
 
 def evaluate_run(
     clip: MotionClip, bundle: str | Path, latency_steps: int = 0, dome: DomeOptions | None = None, predict: bool = True,
-    scene: SceneOptions = SceneOptions(), gap_correction: float = 0.0, variants: tuple[float, ...] = (),
+    scene: SceneOptions = SceneOptions(), gap_correction: float = DEFAULT_GAP_CORRECTION, variants: tuple[float, ...] = (),
 ) -> RunEvaluation:
     """Every controller on ``clip`` (prepared), under identical conditions (``predict``: the
     network controller's latency predictor, see :mod:`actnet.control.network`; ``scene``: the

@@ -181,13 +181,23 @@ class RemoteController(Controller):
     until the step's deadline (``dt`` after sending). In time: apply it (the same command as
     the in-process network controller, so the same tracking at the same latency). Late: count
     a missed deadline and hold the previous command; the late ACTION is discarded when it
-    arrives. Round trips are measured per step; :meth:`summary` reports them.
+    arrives. Round trips are measured per step; :meth:`summary` reports them. The server's
+    velocities get the same joint-gap correction as in-process (``gap_correction``, default
+    :data:`~actnet.control.chain.DEFAULT_GAP_CORRECTION`; see :mod:`actnet.control.chain`).
     """
 
-    def __init__(self, url: str, token: str | None = None, pace: bool = True, deadline: float | None = None, session: int = 0, timeout: float = 5.0) -> None:
+    def __init__(
+        self, url: str, token: str | None = None, pace: bool = True, deadline: float | None = None, session: int = 0, timeout: float = 5.0,
+        gap_correction: float | None = None,
+    ) -> None:
         from ..data.features import FeatureSpec
         from ..control.analytic import AnalyticController
+        from ..control.chain import DEFAULT_GAP_CORRECTION
         from ..control.network import SentCommands
+
+        self.gap_correction = DEFAULT_GAP_CORRECTION if gap_correction is None else float(gap_correction)
+        if not 0.0 <= self.gap_correction <= 1.0:
+            raise ValueError(f"gap_correction must be in [0, 1], got {gap_correction}")
 
         self.url = url
         self.client = Client(url, token=token, timeout=timeout)
@@ -270,4 +280,9 @@ class RemoteController(Controller):
             self.fallback.command(obs, v_out, w_out)
         v_out[self.bones] = self._last[:, :3]
         w_out[self.bones] = self._last[:, 3:]
+        if self.gap_correction and got is not None:  # a held command is held as it was applied
+            from ..control.chain import chain_velocities
+
+            v_out[:] = chain_velocities(obs.pos, obs.quat, obs.target_pos, obs.target_quat, v_out, w_out, dt, self.gap_correction)
+            self._last[:, :3] = v_out[self.bones]
         self.sent.push(v_out, w_out)
