@@ -71,3 +71,14 @@ def test_crossval_trains_a_bundle_per_fold_and_evaluates_its_unseen_clips(datase
 def test_crossval_refuses_bad_latencies(dataset, tmp_path):
     res = _actnet("crossval", str(CONFIG), "--data", str(dataset), "--out", "cv", "--latencies", "0,x", cwd=tmp_path)
     assert res.returncode == 2 and "latencies" in res.stderr and "Traceback" not in res.stderr
+
+
+def test_clips_sharing_a_name_share_a_fold_and_are_all_evaluated(tmp_path):
+    """The built-in walk and a walk.glb file are one clip group (one fold), two sources."""
+    from actnet.evaluate.crossval import clip_sources
+
+    glb = Path(__file__).parent / "data" / "formats" / "walk.glb"
+    res = _actnet("record", "walk", str(glb), "--seconds", "0.3", "--out", "two.parquet", cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    sources = clip_sources(load_dataset(tmp_path / "two.parquet"))
+    assert list(sources) == ["walk"] and sources["walk"] == ["walk", str(glb)]

@@ -65,14 +65,18 @@ def conditions(options: CrossvalOptions) -> list[tuple[str, int, bool]]:
     return out + ([("dome", 0, True)] if options.dome else [])
 
 
-def clip_sources(dataset) -> dict[str, str]:
-    """Clip group -> what loads it again: the file a run was recorded from, else its name (a
-    built-in clip)."""
+def clip_sources(dataset) -> dict[str, list[str]]:
+    """Clip group -> what loads its clips again: the file each run was recorded from, else its
+    name (a built-in clip). One group may hold several (``dance.bvh`` and the built-in
+    ``dance`` share a name, so they share a fold)."""
     from ..data.splits import group_key
 
-    out: dict[str, str] = {}
+    out: dict[str, list[str]] = {}
     for run in dataset.runs:
-        out.setdefault(group_key(run["clip"]), run.get("source") or group_key(run["clip"]))
+        group = group_key(run["clip"])
+        source = run.get("source") or group
+        if source not in out.setdefault(group, []):
+            out[group].append(source)
     return out
 
 
@@ -94,20 +98,22 @@ def run_fold(config, dataset_path: Path, out_dir: Path, fold: int, held_out: lis
     if options.unroll is not None:
         from ..nn.unroll import finetune
 
-        kept = [g for g in sources if g not in held_out]
-        clips = [prepare(load_clip(sources[g]), dt=dt) for g in kept]
+        kept = [s for g, found in sources.items() if g not in held_out for s in found]
+        clips = [prepare(load_clip(s), dt=dt) for s in kept]
         bundle, _ = finetune(bundle, [r for c in clips for r in (c, c.mirror())], folder / "unroll", options.unroll)
     result = FoldResult(fold, list(held_out), str(bundle))
     for group in held_out:
-        clip = prepare(load_clip(sources[group]), dt=dt, seconds=options.seconds)
-        for run in (clip, clip.mirror()):
-            result.rows += evaluate_conditions(run, bundle, options, fold)
+        for source in sources[group]:
+            clip = prepare(load_clip(source), dt=dt, seconds=options.seconds)
+            for run in (clip, clip.mirror()):
+                result.rows += evaluate_conditions(run, bundle, options, fold, source)
         log(f"fold {fold}: evaluated {group}")
     return result
 
 
-def evaluate_conditions(clip, bundle: str | Path, options: CrossvalOptions, fold: int) -> list[dict]:
-    """One row per condition for one run (a prepared clip, plain or mirrored)."""
+def evaluate_conditions(clip, bundle: str | Path, options: CrossvalOptions, fold: int, source: str = "") -> list[dict]:
+    """One row per condition (and gap correction) for one run (a prepared clip, plain or
+    mirrored, loaded from ``source``)."""
     from ..sim.dome import DomeOptions
     from .harness import evaluate_run, variant_name
 
@@ -121,7 +127,7 @@ def evaluate_conditions(clip, bundle: str | Path, options: CrossvalOptions, fold
         for g in options.gap_corrections:
             net = ev.outcomes["network" if g == first else variant_name(g)].summary
             rows.append({
-                "fold": fold, "clip": clip.label, "condition": name, "latency_steps": latency, "dome": dome, "gap_correction": g,
+                "fold": fold, "clip": clip.label, "source": source, "condition": name, "latency_steps": latency, "dome": dome, "gap_correction": g,
                 "network_broken": net["broken"], "network_first_break_s": net["first_break_s"], "network_diverged": net["diverged"],
                 "compensated_broken": ref["broken"], "analytic_broken": plain["broken"],
                 "network_pos_err_mm": _mm(net["pos_err_mean_m"]), "compensated_pos_err_mm": _mm(ref["pos_err_mean_m"]),
