@@ -137,3 +137,34 @@ def test_record_and_evaluate_take_scene_files(tmp_path):
     res = _actnet("evaluate", str(FORMATS / "walk.fbx"), "--json")
     assert res.returncode == 0, res.stderr
     assert json.loads(res.stdout.splitlines()[-1])["clip"].startswith("walk")
+
+
+def _edited_glb(tmp_path, name: str, edit) -> Path:
+    gltf = pygltflib.GLTF2().load(str(FORMATS / "walk.glb"))
+    edit(gltf)
+    out = tmp_path / name
+    gltf.save_binary(str(out))
+    return out
+
+
+def _joint(gltf, name: str) -> int:
+    return next(i for i, n in enumerate(gltf.nodes) if n.name == name)
+
+
+def test_what_the_reader_cannot_follow_is_refused(tmp_path):
+    def scaled(g):
+        g.nodes[_joint(g, "Character1_LeftArm")].scale = [2.0, 2.0, 2.0]
+
+    with pytest.raises(SceneImportError, match="scaled.glb: skeleton node 'Character1_LeftArm' has scale"):
+        load_motion(_edited_glb(tmp_path, "scaled.glb", scaled))
+
+    def parent_moves(g):
+        hips = _joint(g, "Character1_Hips")
+        parent = next(i for i, n in enumerate(g.nodes) if hips in (n.children or []))
+        channel = next(c for c in g.animations[0].channels if c.target.node == hips and c.target.path == "translation")
+        g.animations[0].channels.append(pygltflib.AnimationChannel(sampler=channel.sampler, target=pygltflib.AnimationChannelTarget(node=parent, path="translation")))
+
+    with pytest.raises(SceneImportError, match="above the skeleton is animated"):
+        load_motion(_edited_glb(tmp_path, "moving_parent.glb", parent_moves))
+    with pytest.raises(ValueError, match="'absolute' is for BVH files"):
+        load_motion(FORMATS / "walk.glb", root_translation="absolute")

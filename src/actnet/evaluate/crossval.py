@@ -46,7 +46,12 @@ class CrossvalOptions:
     seconds: float | None = None
     unroll: object | None = None  # actnet.nn.unroll.UnrollOptions (imported lazily: torch)
     threads: int = 1
-    gap_corrections: tuple[float, ...] = (0.0,)
+    gap_corrections: tuple[float, ...] = (0.0, 1.0)
+
+    def __post_init__(self) -> None:
+        if not self.gap_corrections or not all(0.0 <= g <= 1.0 for g in self.gap_corrections):
+            raise ValueError(f"gap corrections must be amounts from 0 to 1, got {self.gap_corrections}")
+        object.__setattr__(self, "gap_corrections", tuple(dict.fromkeys(float(g) for g in self.gap_corrections)))
 
 
 @dataclass

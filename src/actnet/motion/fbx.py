@@ -39,6 +39,17 @@ def _parent_transform(node, unit_m: float, source: str) -> tuple[np.ndarray, np.
     return unit_m * _vec(m.c3), tf.matrix_to_quat(cols / scale), unit_m * float(scale[0])
 
 
+def _check_static_parents(node, anim, times: np.ndarray, source: str) -> None:
+    """Refuse an animated node above the skeleton: its motion would be lost."""
+    while node is not None and not node.is_root:
+        for t in (times[0], times[len(times) // 2], times[-1]):
+            x, rest = node.evaluate_transform(anim, float(t)), node.local_transform
+            moved = np.abs(_vec(x.translation) - _vec(rest.translation)).max() > 1e-6 * max(1.0, np.abs(_vec(rest.translation)).max())
+            if moved or abs(abs(np.dot(_quat(x.rotation), _quat(rest.rotation))) - 1.0) > 1e-9:
+                raise SceneImportError(f"{source}: node {node.name!r} above the skeleton is animated; bake its motion into the skeleton's root")
+        node = node.parent
+
+
 def read_fbx(path: str | Path) -> NodeAnimation:
     """The first animation stack of the FBX file at ``path`` on its skeleton."""
     import ufbx
@@ -65,7 +76,10 @@ def read_fbx(path: str | Path) -> NodeAnimation:
     if not fps > 0:
         raise SceneImportError(f"{path}: the file states no frame rate")
     count = int(round((stack.time_end - stack.time_begin) * fps)) + 1
+    if count < 2:
+        raise SceneImportError(f"{path}: the animation ({stack.name!r}) is shorter than two frames")
     times = stack.time_begin + np.arange(count) / fps
+    _check_static_parents(nodes[root].parent, stack.anim, times, str(path))
     trans = np.empty((count, len(members), 3))
     rots = np.empty((count, len(members), 4))
     for j, i in enumerate(members):
@@ -73,6 +87,8 @@ def read_fbx(path: str | Path) -> NodeAnimation:
         for f, t in enumerate(times):
             x = node.evaluate_transform(stack.anim, float(t))
             trans[f, j], rots[f, j] = _vec(x.translation), _quat(x.rotation)
+            if abs(x.scale.x - 1.0) > 1e-4 or abs(x.scale.y - 1.0) > 1e-4 or abs(x.scale.z - 1.0) > 1e-4:
+                raise SceneImportError(f"{path}: bone {node.name!r} scales ({x.scale.x:.4g}, {x.scale.y:.4g}, {x.scale.z:.4g}) at {t:.3f} s; actnet reads unscaled skeletons")
     index = {i: j for j, i in enumerate(members)}
     unit_m = float(scene.settings.unit_meters) if scene.settings.unit_meters > 0 else 1.0
     rest = [nodes[i].local_transform for i in members]

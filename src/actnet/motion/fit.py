@@ -21,6 +21,8 @@ import numpy as np
 from .. import transforms as tf
 from ..rig import CHAIN_CHILD, NUM_BONES, PARENTS
 
+#: Frames fitted at once (each holds a 48 x 33 Jacobian, about 13 kB).
+CHUNK_FRAMES = 4096
 #: Bones that carry another bone's joint: their rotation moves joints, so it is fitted.
 CARRIERS: tuple[int, ...] = tuple(sorted({p for p in PARENTS if p >= 0}))
 _CHILDREN: dict[int, tuple[int, ...]] = {b: tuple(c for c in range(NUM_BONES) if PARENTS[c] == b) for b in range(NUM_BONES)}
@@ -97,6 +99,13 @@ def fit_pose(
         ``root (F, 3)`` and ``rotations (F, 16, 4)``.
     """
     root, rot = (targets[:, 0], prior) if start is None else start
+    if len(targets) > CHUNK_FRAMES:  # frames are independent: bound the memory of the Jacobians
+        parts = [
+            fit_pose(targets[i : i + CHUNK_FRAMES], offsets, prior[i : i + CHUNK_FRAMES], weights, prior_weight, iterations,
+                     (root[i : i + CHUNK_FRAMES], rot[i : i + CHUNK_FRAMES]))
+            for i in range(0, len(targets), CHUNK_FRAMES)
+        ]  # fmt: skip
+        return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
     root, rot = np.array(root, dtype=np.float64), np.array(rot, dtype=np.float64)
     sw = np.repeat(np.sqrt(np.asarray(weights, dtype=np.float64)), 3)
     n = 3 + 3 * len(CARRIERS)

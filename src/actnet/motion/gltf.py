@@ -1,10 +1,12 @@
 """Reading skeletal animation from glTF 2.0 files (``.glb``, ``.gltf``) with pygltflib.
 
-The skeleton is the first skin's joints when the file has skins, else the tree of nodes the
-first animation moves; its root's ancestors (an armature or scene node) give a fixed parent
-transform. Channels are sampled at the animation's own key spacing (the median gap between
-keys): LINEAR keys are interpolated (rotations by slerp), STEP keys held, CUBICSPLINE keys
-read at their values. glTF is metres, y up, quaternions ``(x, y, z, w)``; the result is a
+The skeleton is the joints of the skin the first animation moves most when the file has
+skins, else the tree of nodes that animation moves; its root's ancestors (an armature or scene
+node, not animated) give a fixed parent transform. Channels are sampled at the animation's own
+key spacing (the smallest gap between keys of the skeleton's channels): LINEAR keys are
+interpolated (rotations by slerp), STEP keys held, CUBICSPLINE keys taken at their values and
+interpolated linearly between them (the tangents are dropped). Skeleton nodes must not scale.
+glTF is metres, y up, quaternions ``(x, y, z, w)``; the result is a
 :class:`~actnet.motion.skeleton.NodeAnimation` in file axes.
 """
 
@@ -22,15 +24,39 @@ _DTYPES = {5120: np.int8, 5121: np.uint8, 5122: np.int16, 5123: np.uint16, 5125:
 _NORMALISE = {5120: 127.0, 5121: 255.0, 5122: 32767.0, 5123: 65535.0}
 
 
-def _accessor(gltf, blob: bytes, index: int) -> np.ndarray:
+def _buffers(gltf, path: Path) -> list[bytes]:
+    """The bytes of every buffer: the GLB's own chunk, a data URI or a file beside ``path``."""
+    from urllib.parse import unquote
+
+    out = []
+    for i, b in enumerate(gltf.buffers):
+        try:
+            if b.uri is None:
+                out.append(gltf.binary_blob() or b"")
+            elif b.uri.startswith("data:"):
+                out.append(gltf.get_data_from_buffer_uri(b.uri))
+            else:
+                out.append((path.parent / unquote(b.uri)).read_bytes())
+        except (OSError, ValueError) as exc:
+            raise SceneImportError(f"{path}: buffer {i} ({b.uri or 'GLB chunk'}) cannot be read ({exc})") from None
+    return out
+
+
+def _accessor(gltf, buffers: list[bytes], index: int, source: str = "") -> np.ndarray:
     """``(count, components)`` float64 values of accessor ``index`` (normalised integers scaled)."""
     acc = gltf.accessors[index]
+    if acc.bufferView is None or acc.sparse is not None or acc.componentType not in _DTYPES or acc.type not in _COMPONENTS:
+        raise SceneImportError(f"{source}: accessor {index}: sparse, empty or of an unknown type; actnet reads plain accessors")
     view = gltf.bufferViews[acc.bufferView]
     dtype = np.dtype(_DTYPES[acc.componentType])
     width = _COMPONENTS[acc.type]
     stride = view.byteStride or dtype.itemsize * width
     start = (view.byteOffset or 0) + (acc.byteOffset or 0)
-    raw = np.frombuffer(blob, dtype=np.uint8, count=stride * (acc.count - 1) + dtype.itemsize * width, offset=start)
+    blob = buffers[view.buffer] if 0 <= view.buffer < len(buffers) else b""
+    need = stride * (acc.count - 1) + dtype.itemsize * width if acc.count else 0
+    if acc.count < 1 or start + need > len(blob):
+        raise SceneImportError(f"{source}: accessor {index}: {acc.count} values at byte {start} do not fit buffer {view.buffer} ({len(blob)} bytes)")
+    raw = np.frombuffer(blob, dtype=np.uint8, count=need, offset=start)
     rows = np.lib.stride_tricks.as_strided(raw, shape=(acc.count, dtype.itemsize * width), strides=(stride, 1))
     values = np.ascontiguousarray(rows).view(dtype).reshape(acc.count, width).astype(np.float64)
     if acc.normalized and acc.componentType in _NORMALISE:
@@ -67,7 +93,7 @@ def _sample(times: np.ndarray, values: np.ndarray, mode: str, at: np.ndarray, ro
 def _skeleton_nodes(gltf, animated: set[int], source: str) -> tuple[int, list[int]]:
     """(root node, its subtree) for the skin's joints or the animated nodes."""
     parent_of = {c: i for i, n in enumerate(gltf.nodes) for c in (n.children or [])}
-    members = set(gltf.skins[0].joints) if gltf.skins else animated
+    members = set(max(gltf.skins, key=lambda s: len(animated & set(s.joints))).joints) if gltf.skins else animated
     if not members:
         raise SceneImportError(f"{source}: no skin and no animated node: nothing to read as a skeleton")
     roots = [j for j in members if not any(a in members for a in _ancestors(parent_of, j))]
@@ -99,6 +125,22 @@ def _parent_transform(gltf, parent_of: dict[int, int], root: int, source: str) -
     return pos, rot, scale
 
 
+def _check_static_and_unscaled(gltf, anim, nodes: list[int], ancestors: list[int], buffers: list[bytes], source: str) -> None:
+    """Refuse what the reader does not follow: an animated node above the skeleton (its motion
+    would be lost) and a skeleton node that scales (its children would be misplaced)."""
+    for c in anim.channels:
+        if c.target.node in ancestors and c.target.path in ("translation", "rotation", "scale"):
+            raise SceneImportError(f"{source}: node {gltf.nodes[c.target.node].name!r} above the skeleton is animated ({c.target.path}); bake its motion into the skeleton's root")
+        if c.target.node in nodes and c.target.path == "scale":
+            values = _accessor(gltf, buffers, anim.samplers[c.sampler].output, source)
+            if np.abs(values - 1.0).max() > 1e-4:
+                raise SceneImportError(f"{source}: skeleton node {gltf.nodes[c.target.node].name!r} scales (animated scale up to {np.abs(values).max():.4g}); actnet reads unscaled skeletons")
+    for n in nodes:
+        scale = _node_rest(gltf.nodes[n])[2]
+        if np.abs(scale - 1.0).max() > 1e-4:
+            raise SceneImportError(f"{source}: skeleton node {gltf.nodes[n].name!r} has scale {scale.tolist()}; actnet reads unscaled skeletons")
+
+
 def read_gltf(path: str | Path) -> NodeAnimation:
     """The first animation of the glTF file at ``path`` on its skeleton (file units and axes)."""
     import pygltflib
@@ -110,35 +152,38 @@ def read_gltf(path: str | Path) -> NodeAnimation:
         raise SceneImportError(f"{path}: not a readable glTF file ({type(exc).__name__}: {exc})") from None
     if gltf is None or not gltf.animations:
         raise SceneImportError(f"{path}: the file holds no animation")
-    gltf.convert_buffers(pygltflib.BufferFormat.BINARYBLOB)
-    blob = gltf.binary_blob() or b""
+    buffers = _buffers(gltf, path)
     anim = gltf.animations[0]
-    channels = [c for c in anim.channels if c.target.node is not None and c.target.path in ("translation", "rotation")]
-    root, nodes = _skeleton_nodes(gltf, {c.target.node for c in channels}, str(path))
-    keys = [_accessor(gltf, blob, anim.samplers[c.sampler].input)[:, 0] for c in channels]
-    longest = max(keys, key=len)
-    if len(longest) < 2:
-        raise SceneImportError(f"{path}: the animation has fewer than two keys")
-    frame_time = float(np.median(np.diff(longest)))
-    start, end = min(k[0] for k in keys), max(k[-1] for k in keys)
-    at = start + frame_time * np.arange(int(round((end - start) / frame_time)) + 1)
+    moving = [c for c in anim.channels if c.target.node is not None and c.target.path in ("translation", "rotation")]
+    root, nodes = _skeleton_nodes(gltf, {c.target.node for c in moving}, str(path))
+    parent_of = {c: i for i, n in enumerate(gltf.nodes) for c in (n.children or [])}
+    _check_static_and_unscaled(gltf, anim, nodes, _ancestors(parent_of, root), buffers, str(path))
     index = {n: i for i, n in enumerate(nodes)}
+    channels = [c for c in moving if c.target.node in index]
+    keys = [_accessor(gltf, buffers, anim.samplers[c.sampler].input, str(path))[:, 0] for c in channels]
+    gaps = np.concatenate([np.diff(k) for k in keys]) if keys else np.zeros(0)
+    gaps = gaps[gaps > 1e-6]
+    if not len(gaps):
+        raise SceneImportError(f"{path}: the animation moves the skeleton at fewer than two distinct times")
+    frame_time = max(float(gaps.min()), 1e-3)
+    start, end = min(k[0] for k in keys), max(k[-1] for k in keys)
+    count = int(round((end - start) / frame_time)) + 1
+    if count > 1_000_000:
+        raise SceneImportError(f"{path}: {count} frames of {frame_time:g} s: keys too dense or the animation too long")
+    at = start + frame_time * np.arange(count)
     rest = [_node_rest(gltf.nodes[n]) for n in nodes]
     rest_t = np.array([r[0] for r in rest])
     rest_r = np.array([r[1] for r in rest])
     trans = np.broadcast_to(rest_t, (len(at),) + rest_t.shape).copy()
     rots = np.broadcast_to(rest_r, (len(at),) + rest_r.shape).copy()
     for c, times in zip(channels, keys):
-        if c.target.node not in index:
-            continue
         sampler = anim.samplers[c.sampler]
-        values = _accessor(gltf, blob, sampler.output)
+        values = _accessor(gltf, buffers, sampler.output, str(path))
         rotation = c.target.path == "rotation"
         if rotation:
             values = tf.quat_positive(values[:, [3, 0, 1, 2]])
         got = _sample(times, values, sampler.interpolation or "LINEAR", at, rotation)
         (rots if rotation else trans)[:, index[c.target.node]] = got
-    parent_of = {c: i for i, n in enumerate(gltf.nodes) for c in (n.children or [])}
     parents = np.array([-1 if n == root else index[parent_of[n]] for n in nodes])
     return NodeAnimation(
         names=tuple(unique_names([gltf.nodes[n].name for n in nodes])), parents=parents,

@@ -700,6 +700,8 @@ def load_motion(
         ``meta`` records the decisions taken.
     """
     bvh = read_motion_file(path)
+    if Path(path).suffix.lower() != ".bvh" and root_translation == "absolute":
+        raise ValueError(f"{path}: root_translation='absolute' is for BVH files; an FBX or glTF skeleton is read with its root's world position (leave it 'auto' or 'offset')")
     clip = retarget(
         bvh, mapping=mapping, units=units, up=up, root_translation=root_translation,
         skip_first_frame=skip_first_frame, body_mass=body_mass, name=Path(path).stem,
