@@ -8,7 +8,6 @@ import pytest
 from actnet import transforms as tf
 from actnet.control.chain import chain_velocities
 from actnet.motion.library import load_clip, prepare
-from actnet.rig import PARENTS
 
 
 def _pose(seed: int):
@@ -40,7 +39,6 @@ def test_amount_blends_and_zero_changes_nothing():
     full = chain_velocities(pos, quat, target_pos, target_quat, v, w, 0.02, 1.0)
     half = chain_velocities(pos, quat, target_pos, target_quat, v, w, 0.02, 0.5)
     assert np.abs(half[1] - 0.5 * (v[1] + full[1])).max() < 1e-12  # the Spine: its parent is the root
-    assert len(PARENTS) == 16
 
 
 def test_network_controller_with_correction_keeps_joints_closed_under_latency():

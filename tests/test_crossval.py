@@ -15,6 +15,17 @@ from actnet.data.store import load_dataset
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "tiny.toml"
 
 
+@pytest.fixture(scope="module")
+def quick_config(tmp_path_factory) -> Path:
+    """tiny.toml cut to one trial of 40 steps: the test is about the folds, not the fit."""
+    text = CONFIG.read_text().replace("iterations = 300", "iterations = 40").replace("eval_every = 50", "eval_every = 20")
+    text = text.replace("learning_rate = [3e-3, 1e-3]", "learning_rate = [3e-3]")
+    assert "iterations = 40" in text and "learning_rate = [3e-3]" in text
+    path = tmp_path_factory.mktemp("config") / "quick.toml"
+    path.write_text(text)
+    return path
+
+
 def _actnet(*args: str, cwd: Path) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "actnet.cli", *args], capture_output=True, text=True, timeout=600, cwd=cwd)
 
@@ -42,8 +53,8 @@ def test_folds_keep_mirrors_with_their_clips_and_cover_every_clip(dataset):
         held_out_split(ds, ["run"])
 
 
-def test_crossval_trains_a_bundle_per_fold_and_evaluates_its_unseen_clips(dataset, tmp_path):
-    res = _actnet("crossval", str(CONFIG), "--data", str(dataset), "--out", "cv", "--folds", "2", "--latencies", "0,2",
+def test_crossval_trains_a_bundle_per_fold_and_evaluates_its_unseen_clips(dataset, quick_config, tmp_path):
+    res = _actnet("crossval", str(quick_config), "--data", str(dataset), "--out", "cv", "--folds", "2", "--latencies", "0,2",
                   "--seconds", "0.5", "--unroll-iterations", "2", "--workers", "2", cwd=tmp_path)  # fmt: skip
     assert res.returncode == 0, res.stderr
     assert "cross-validation by clip" in res.stdout

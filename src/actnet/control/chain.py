@@ -23,7 +23,7 @@ from ..rig import PARENTS
 
 #: What actnet's network-driven controllers use unless told otherwise: cross-validated by
 #: clip it keeps every joint closed at 0 to 3 steps of latency for a position error within
-#: 0.3 % of the uncorrected network's (docs/RESULTS.md).
+#: 0.4 % of the uncorrected network's (docs/RESULTS.md).
 DEFAULT_GAP_CORRECTION = 1.0
 
 

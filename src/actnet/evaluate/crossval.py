@@ -13,6 +13,7 @@ where the reference is exact).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -96,7 +97,7 @@ def run_fold(config, dataset_path: Path, out_dir: Path, fold: int, held_out: lis
     dataset = load_dataset(dataset_path)
     sources = clip_sources(dataset)
     folder = out_dir / f"fold{fold}"
-    config.threads = options.threads
+    config = dataclasses.replace(config, threads=options.threads)
     log(f"fold {fold}: training without {', '.join(held_out)}")
     bundle = train(config, dataset_path, folder / "train", splits=held_out_split(dataset, held_out, options.seed)).bundle
     dt = load_bundle(bundle).dt
@@ -120,7 +121,7 @@ def evaluate_conditions(clip, bundle: str | Path, options: CrossvalOptions, fold
     """One row per condition (and gap correction) for one run (a prepared clip, plain or
     mirrored, loaded from ``source``)."""
     from ..sim.dome import DomeOptions
-    from .harness import evaluate_run, variant_name
+    from .harness import evaluate_run, ratio, variant_name
 
     rows = []
     first, *more = options.gap_corrections
@@ -137,14 +138,10 @@ def evaluate_conditions(clip, bundle: str | Path, options: CrossvalOptions, fold
                 "compensated_broken": ref["broken"], "analytic_broken": plain["broken"],
                 "network_pos_err_mm": _mm(net["pos_err_mean_m"]), "compensated_pos_err_mm": _mm(ref["pos_err_mean_m"]),
                 "network_gap_max_mm": _mm(net["gap_max_m"]), "compensated_gap_max_mm": _mm(ref["gap_max_m"]),
-                "ratio": _ratio(net["pos_err_mean_m"], ref["pos_err_mean_m"]),
+                "ratio": ratio(net["pos_err_mean_m"], ref["pos_err_mean_m"]),
             })  # fmt: skip
     return rows
 
-
-def _ratio(net: float | None, ref: float | None) -> float | None:
-    """Network over reference error; ``None`` where the reference is exact (float precision)."""
-    return net / ref if net is not None and ref and ref > 1e-9 else None
 
 
 def _mm(metres: float | None) -> float | None:

@@ -49,8 +49,7 @@ class RunEvaluation:
     @property
     def ratios(self) -> dict[str, float | None]:
         net, ref = self.outcomes["network"].summary, self.outcomes["compensated"].summary
-        # A reference at float precision (no latency) gives no meaningful ratio.
-        return {k: (net[k] / ref[k] if net[k] is not None and ref[k] and ref[k] > 1e-9 else None) for k in RATIO_KEYS}
+        return {k: ratio(net[k], ref[k]) for k in RATIO_KEYS}
 
     def to_dict(self) -> dict:
         return {"clip": self.clip, **{name: o.summary for name, o in self.outcomes.items()}, "ratio_network_to_compensated": self.ratios}
@@ -93,6 +92,12 @@ def evaluate_run(
         m = compute_metrics(traj, clip.rig)
         result.outcomes[name] = Outcome(ctrl.name, traj, m, summarize(traj, m))
     return result
+
+
+def ratio(network: float | None, reference: float | None) -> float | None:
+    """``network / reference``; ``None`` where either is missing or the reference is at float
+    precision (no latency, no contact: it gives no meaningful ratio)."""
+    return network / reference if network is not None and reference and reference > 1e-9 else None
 
 
 def variant_name(gap_correction: float) -> str:

@@ -40,15 +40,12 @@ _SUBTREES: dict[int, list[int]] = {b: _subtree(b) for b in range(NUM_BONES)}
 assert all(CHAIN_CHILD[b] in _CHILDREN[b] for b in CARRIERS)
 
 
-def forward(root: np.ndarray, rotations: np.ndarray, offsets: np.ndarray) -> np.ndarray:
-    """Joint positions ``(F, 16, 3)`` metres from the Hips ``root (F, 3)``, world rotations
-    ``(F, 16, 4)`` and the rig's ``offsets (16, 3)`` (parent frames)."""
-    pos = np.empty(rotations.shape[:-2] + (NUM_BONES, 3))
-    pos[..., 0, :] = root
-    for b in range(1, NUM_BONES):
-        p = PARENTS[b]
-        pos[..., b, :] = pos[..., p, :] + tf.quat_rotate(rotations[..., p, :], offsets[b])
-    return pos
+def _forward(root: np.ndarray, rotations: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """Joint positions ``(F, 16, 3)``: the rig's forward kinematics (compiled; imported here so
+    that reading this module needs no numba)."""
+    from .. import fastkin
+
+    return fastkin.fk(root, rotations, offsets, PARENTS)
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
@@ -112,7 +109,7 @@ def fit_pose(
     damping = np.zeros((n, n))
     damping[3:, 3:] = prior_weight * np.eye(n - 3)
     for _ in range(iterations):
-        err = (forward(root, rot, offsets) - targets).reshape(len(rot), -1) * sw
+        err = (_forward(root, rot, offsets) - targets).reshape(len(rot), -1) * sw
         jac = _jacobian(rot, offsets) * sw[:, None]
         away = tf.quat_to_rotvec(tf.quat_mul(rot[:, CARRIERS], tf.quat_conj(prior[:, CARRIERS]))).reshape(len(rot), -1)
         jac_t = jac.transpose(0, 2, 1)
@@ -136,7 +133,7 @@ def refit_offsets(
     subtree, so it takes the weighted mean error of that subtree, seen in the parent's frame."""
     weights = np.asarray(weights, dtype=np.float64)
     out = np.array(offsets, dtype=np.float64)
-    pos = forward(root, rotations, out)
+    pos = _forward(root, rotations, out)
     for c in range(1, NUM_BONES):
         sub, p = _SUBTREES[c], PARENTS[c]
         w = weights[sub]

@@ -96,9 +96,10 @@ def _skeleton_nodes(gltf, animated: set[int], source: str) -> tuple[int, list[in
     members = set(max(gltf.skins, key=lambda s: len(animated & set(s.joints))).joints) if gltf.skins else animated
     if not members:
         raise SceneImportError(f"{source}: no skin and no animated node: nothing to read as a skeleton")
+    parents = [parent_of.get(i, -1) for i in range(len(gltf.nodes))]
     roots = [j for j in members if not any(a in members for a in _ancestors(parent_of, j))]
-    root = max(roots, key=lambda r: len(subtree(_parent_list(gltf, parent_of), r)))
-    return root, subtree(_parent_list(gltf, parent_of), root)
+    root = max(roots, key=lambda r: len(subtree(parents, r)))
+    return root, subtree(parents, root)
 
 
 def _ancestors(parent_of: dict[int, int], j: int) -> list[int]:
@@ -107,10 +108,6 @@ def _ancestors(parent_of: dict[int, int], j: int) -> list[int]:
         j = parent_of[j]
         out.append(j)
     return out
-
-
-def _parent_list(gltf, parent_of: dict[int, int]) -> list[int]:
-    return [parent_of.get(i, -1) for i in range(len(gltf.nodes))]
 
 
 def _parent_transform(gltf, parent_of: dict[int, int], root: int, source: str) -> tuple[np.ndarray, np.ndarray, float]:

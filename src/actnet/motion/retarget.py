@@ -51,7 +51,7 @@ from .bvh import BvhFile, read_bvh
 from .formats import MOTION_SUFFIXES, read_motion_file
 from .clip import MotionClip
 from .fidelity import fidelity
-from .fit import fit_pose, forward, refit_offsets
+from .fit import fit_pose, refit_offsets
 
 __all__ = [
     "PRESETS",
@@ -646,7 +646,7 @@ def retarget(
         "source": bvh.source, "preset": preset, "mapping": bone_joints, "tips": tips,
         "units": unit_label, "metres_per_unit": scale, "up": up, "root_translation": root_translation,
         "skipped_first_frame": skip, "frame_time": bvh.frame_time, "source_frames": bvh.num_frames,
-        "fidelity": fidelity(forward(root, rotations, rig.offsets), data.positions),
+        "fidelity": fidelity(rig.forward_kinematics(root, rotations), data.positions),
     }  # fmt: skip
     return MotionClip(
         name=name or Path(bvh.source).stem, fps=1.0 / bvh.frame_time, root_positions=root,

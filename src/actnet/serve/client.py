@@ -15,6 +15,7 @@ import numpy as np
 
 from websockets.exceptions import InvalidHandshake
 
+from ..control.chain import chain_velocities
 from ..sim.controllers import Controller
 from . import protocol as P
 
@@ -281,8 +282,6 @@ class RemoteController(Controller):
         v_out[self.bones] = self._last[:, :3]
         w_out[self.bones] = self._last[:, 3:]
         if self.gap_correction and got is not None:  # a held command is held as it was applied
-            from ..control.chain import chain_velocities
-
             v_out[:] = chain_velocities(obs.pos, obs.quat, obs.target_pos, obs.target_quat, v_out, w_out, dt, self.gap_correction)
             self._last[:, :3] = v_out[self.bones]
         self.sent.push(v_out, w_out)
