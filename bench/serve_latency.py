@@ -11,7 +11,8 @@ cores (what any server on this machine pays before doing anything). Then the lar
 no lost or shed reply; then overload and recovery: four times that many avatars (at least
 64) for a few seconds (ACTIONs in time, EXPIRED shed, lost) and right after one avatar (its
 p99: the server is back to normal); with 1 and 2 worker processes (``--workers``), the
-largest number of avatars of the shipped bundle; and a soak run (32 B2 avatars at 50 Hz): lost replies and the server's memory.
+largest number of avatars of the shipped bundle; the same through Ray Serve (``actnet
+serve-ray``, 1 and 2 replicas on a local Ray); and a soak run (32 B2 avatars at 50 Hz): lost replies and the server's memory.
 Then, on the B2-shaped bundle, fairness: one avatar at 50 Hz (its round trip p50 / p99 / max)
 alone and while another connection (its own process) bursts 1 000 sessions x 2 steps again
 and again; and memory: the server's RSS before, during (peak) and after four connections
@@ -46,6 +47,7 @@ sys.path.insert(0, str(ROOT / "src"))
 from actnet.nn.bundle import OnnxRunner, load_bundle  # noqa: E402
 from actnet.serve import protocol as P  # noqa: E402
 from actnet.serve.client import AsyncClient  # noqa: E402
+from actnet.serve.server import run_event_loop  # noqa: E402
 
 DT = 0.02
 GOAL_P99_MS = 20.0
@@ -77,11 +79,20 @@ def shaped_bundle(name: str, tmp: Path) -> Path:
     return save_bundle(tmp / name, build_model(cfg), cfg, spec, xs, fit_scaler("none", np.zeros((2, 96))), dt=DT)
 
 
+#: The cores this bench may use, read before ``main`` pins itself to the clients' core: an
+#: unpinned server gets all of them back (a child inherits its parent's affinity).
+ALL_CORES = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+
+
+def on_cores(cmd: list[str], core: int | None) -> list[str]:
+    """``cmd`` run on ``core``, or (None) on every core of :data:`ALL_CORES`."""
+    cores = [core] if core is not None else ALL_CORES
+    return ["taskset", "-c", ",".join(map(str, cores))] + cmd if cores else cmd
+
+
 class ServerProcess:
     def __init__(self, bundle: Path, core: int | None, workers: int = 1) -> None:
-        cmd = [sys.executable, "-m", "actnet.cli", "serve", str(bundle), "--port", "0", "--workers", str(workers)]
-        if core is not None:
-            cmd = ["taskset", "-c", str(core)] + cmd
+        cmd = on_cores([sys.executable, "-m", "actnet.cli", "serve", str(bundle), "--port", "0", "--workers", str(workers)], core)
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=dict(os.environ, PYTHONUNBUFFERED="1"))
         line = self.proc.stdout.readline()
         if "ws://" not in line:
@@ -169,15 +180,20 @@ async def drive(url: str, avatars: int, seconds: float, width: int, connections:
             "p50": pct(50), "p99": pct(99), "max": pct(100)}  # fmt: skip
 
 
-def max_avatars(url: str, width: int, seconds: float, levels=(1, 2, 4, 8, 16, 32, 48, 64, 96, 128, 192, 256, 384, 512), spread: bool = False) -> int:
+#: Avatar counts tried in turn for the largest load (fine enough above 64 to resolve a ratio
+#: of 1.6 between two runs).
+LEVELS = (1, 2, 4, 8, 16, 32, 48, 64, 80, 96, 112, 128, 160, 192, 224, 256, 320, 384, 448, 512)
+
+
+def max_avatars(url: str, width: int, seconds: float, levels=LEVELS, connections=None) -> int:
     """The largest avatar count of ``levels`` served at 50 Hz with p99 < the goal and nothing
-    lost, shed or in error (each level printed). ``spread``: up to 8 connections (so that
-    several workers get some), else the default (one per 16 avatars, at most 4)."""
+    lost, shed or in error (each level printed). ``connections(n)``: how many connections
+    carry ``n`` avatars (default: one per 16 avatars, at most 4)."""
     best = 0
     for n in levels:
-        r = asyncio.run(drive(url, n, seconds, width, connections=min(n, 8) if spread else None))
+        r = run_event_loop(drive(url, n, seconds, width, connections=connections(n) if connections else None))
         ok = r["p99"] < GOAL_P99_MS and r["lost"] == 0 and r["errors"] == 0 and r["expired"] == 0
-        print(f"  {n} avatars: p99 {r['p99']:.2f} ms, lost {r['lost']}, expired {r['expired']} -> {'ok' if ok else 'over'}", flush=True)
+        print(f"  {n} avatars over {r['connections']} connections: p99 {r['p99']:.2f} ms, lost {r['lost']}, expired {r['expired']} -> {'ok' if ok else 'over'}", flush=True)
         if not ok:
             break
         best = n
@@ -193,7 +209,7 @@ def workers_runs(bundle: Path, seconds: float) -> dict:
         print(f"\nworkers: actnet serve --workers {workers} (unpinned)", flush=True)
         server = ServerProcess(bundle, None, workers)
         try:
-            out[workers] = max_avatars(server.url, width, seconds, spread=True)
+            out[workers] = max_avatars(server.url, width, seconds, connections=lambda n: min(n, 8))  # the kernel spreads connections, not avatars
         finally:
             server.stop()
     print(f"largest number of avatars of {bundle.name} at 50 Hz with p99 < {GOAL_P99_MS:g} ms: 1 worker {out[1]}, 2 workers {out[2]} "
@@ -201,11 +217,56 @@ def workers_runs(bundle: Path, seconds: float) -> dict:
     return out
 
 
+class RayServeProcess(ServerProcess):
+    """``actnet serve-ray`` on a local Ray instance (unpinned: Ray's proxy, its replicas and
+    the clients share the machine's cores)."""
+
+    def __init__(self, bundle: Path, replicas: int) -> None:
+        with socket.socket() as sock:
+            sock.bind(("127.0.0.1", 0))
+            self.port = sock.getsockname()[1]
+        cmd = on_cores([sys.executable, "-m", "actnet.cli", "serve-ray", str(bundle), "--port", str(self.port), "--replicas", str(replicas), "--replica-cpus", "0.5"], None)
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+        line = self.proc.stdout.readline()
+        if "ws://" not in line:
+            raise RuntimeError(f"serve-ray did not start: {line!r}")
+        self.url = f"ws://127.0.0.1:{self.port}/"
+
+    def stop(self) -> None:
+        self.proc.terminate()
+        try:
+            self.proc.wait(60)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+
+
+def ray_runs(bundle: Path, seconds: float) -> dict:
+    """The shipped bundle through Ray Serve's proxy (``actnet serve-ray``, 1 and 2 replicas):
+    one avatar's round trip, and the largest number of avatars (8 or more per connection, up to
+    8 connections)."""
+    width = load_bundle(bundle).num_features
+    out = {}
+    for replicas in (1, 2):
+        print(f"\nRay Serve: actnet serve-ray --replicas {replicas} (local Ray, unpinned)", flush=True)
+        server = RayServeProcess(bundle, replicas)
+        try:
+            run_event_loop(drive(server.url, 1, 1.0, width))  # warm up
+            one = run_event_loop(drive(server.url, 1, seconds, width))
+            print(f"  1 avatar: rtt p50 {one['p50']:.3f} ms, p99 {one['p99']:.3f} ms, lost {one['lost']}", flush=True)
+            # Ray's proxy costs per message: 8 or more avatars per connection, up to 8 connections
+            out[replicas] = {"one_avatar": one, "max_avatars": max_avatars(server.url, width, seconds, connections=lambda n: max(1, min(8, n // 8)))}
+        finally:
+            server.stop()
+    print(f"largest number of avatars through Ray Serve at 50 Hz with p99 < {GOAL_P99_MS:g} ms: 1 replica {out[1]['max_avatars']}, "
+          f"2 replicas {out[2]['max_avatars']}", flush=True)  # fmt: skip
+    return out
+
+
 def overload_then_recovery(url: str, width: int, avatars: int, seconds: float) -> tuple[dict, dict]:
     """``avatars`` at 50 Hz (more than the server can answer in time) for ``seconds``, then one
     avatar for ``seconds``: (the overload run, the one-avatar run)."""
-    over = asyncio.run(drive(url, avatars, seconds, width))
-    return over, asyncio.run(drive(url, 1, seconds, width))
+    over = run_event_loop(drive(url, avatars, seconds, width))
+    return over, run_event_loop(drive(url, 1, seconds, width))
 
 
 def burst_message(step0: int, width: int, sessions: range = range(BURST_SESSIONS), steps: int = 2) -> bytes:
@@ -254,7 +315,7 @@ def fairness(url: str, width: int, seconds: float) -> dict:
     meanwhile and their rows per second."""
     import multiprocessing as mp
 
-    idle = asyncio.run(drive(url, 1, seconds, width))
+    idle = run_event_loop(drive(url, 1, seconds, width))
     ctx = mp.get_context("fork")
     stop, bursts = ctx.Event(), ctx.Value("i", 0)
     proc = ctx.Process(target=_burster, args=(url, width, stop, bursts), daemon=True)
@@ -263,7 +324,7 @@ def fairness(url: str, width: int, seconds: float) -> dict:
     while bursts.value < 1 and time.monotonic() < deadline and proc.is_alive():
         time.sleep(0.01)  # the burster is in its stride
     start = bursts.value
-    during = asyncio.run(drive(url, 1, seconds, width))
+    during = run_event_loop(drive(url, 1, seconds, width))
     answered = bursts.value - start
     stop.set()
     proc.join(120)
@@ -294,7 +355,7 @@ def memory(server: "ServerProcess", width: int, rounds: int) -> dict:
     """The server's RSS (MB) before, during (peak, sampled every 10 ms) and after: four
     connections burst 1 024 sessions x 4 steps each at once (messages of <= 2 000 STATEs,
     replies read), ``rounds`` times, then a client that never reads until it is dropped."""
-    asyncio.run(drive(server.url, 64, 1.0, width))  # warm up
+    run_event_loop(drive(server.url, 64, 1.0, width))  # warm up
     time.sleep(0.5)
     before = server.rss_mb()
     peak, sampling = [before], threading.Event()
@@ -418,6 +479,7 @@ def main() -> None:
     ap.add_argument("--models", default="pretrained,b2,c9", help="comma-separated models (pretrained: the shipped bundle; b2, c9: shapes); '' for the soak alone")
     ap.add_argument("--no-load", action="store_true", help="skip the fairness and memory runs")
     ap.add_argument("--workers", action=argparse.BooleanOptionalAction, default=True, help="the shipped bundle with 1 and 2 worker processes")
+    ap.add_argument("--ray", action=argparse.BooleanOptionalAction, default=True, help="the shipped bundle through Ray Serve (actnet serve-ray) with 1 and 2 replicas")
     args = ap.parse_args()
     seconds = 1.5 if args.quick else args.seconds
     soak = min(args.soak, 20.0) if args.quick else args.soak
@@ -447,7 +509,7 @@ def main() -> None:
                     print(f"{n:>8}   skipped: inference alone takes {ip['hot']['p50']:.1f} ms per call (> 5 steps)", flush=True)
                     rows.append({"avatars": n, "inproc": ip, "skipped": True})
                     continue
-                r = asyncio.run(drive(server.url, n, seconds, width))
+                r = run_event_loop(drive(server.url, n, seconds, width))
                 r["inproc"] = ip
                 rows.append(r)
                 pc = ip["paced"]
@@ -466,9 +528,9 @@ def main() -> None:
         bundle = shaped_bundle("b2", tmp)
         server = ServerProcess(bundle, server_core)
         try:
-            asyncio.run(drive(server.url, 32, min(5.0, soak / 4), load_bundle(bundle).num_features))  # warm up
+            run_event_loop(drive(server.url, 32, min(5.0, soak / 4), load_bundle(bundle).num_features))  # warm up
             rss0 = server.rss_mb()
-            r = asyncio.run(drive(server.url, 32, soak, load_bundle(bundle).num_features))
+            r = run_event_loop(drive(server.url, 32, soak, load_bundle(bundle).num_features))
             rss1 = server.rss_mb()
             time.sleep(0.5)
             st = server.stats()
@@ -480,6 +542,8 @@ def main() -> None:
             server.stop()
     if args.workers:
         results["workers"] = workers_runs(shaped_bundle("pretrained", tmp), seconds)
+    if args.ray:
+        results["ray"] = ray_runs(shaped_bundle("pretrained", tmp), seconds)
     if not args.no_load:
         results |= load_runs(shaped_bundle("b2", tmp), server_core, max(seconds, 3.0), rounds=1 if args.quick else 3)
     (tmp / "serve_latency.json").write_text(json.dumps(results, indent=1, default=float))

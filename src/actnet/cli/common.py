@@ -208,12 +208,14 @@ class ActnetGroup(TyperGroup):
 
 #: The optional dependency groups of pyproject.toml, by the module a command imports: the
 #: base install is the command line alone; ``serve`` runs bundles (ONNX Runtime, WebSocket,
-#: Ubi Interact); ``sim`` the physics, datasets and environments; ``train`` the networks.
+#: Ubi Interact); ``sim`` the physics, datasets and environments; ``train`` the networks;
+#: ``cluster`` serving on Ray (Ray Serve).
 EXTRAS = {
     "onnxruntime": "serve", "websockets": "serve", "zmq": "serve", "google": "serve",
     "mujoco": "sim", "numba": "sim", "pyarrow": "sim", "matplotlib": "sim", "gymnasium": "sim",
     "ufbx": "sim", "pygltflib": "sim",
     "torch": "train", "onnx": "train", "safetensors": "train", "ray": "train", "tensorboard": "train",
+    "fastapi": "cluster", "starlette": "cluster",
 }  # fmt: skip
 
 

@@ -111,7 +111,7 @@ def serve(
     import asyncio
 
     from ..nn.bundle import resolve_bundle
-    from ..serve.server import ServerOptions, serve_forever
+    from ..serve.server import ServerOptions, run_event_loop, serve_forever
 
     bundle = resolve_bundle(bundle)
 
@@ -126,7 +126,7 @@ def serve(
     try:
         options = ServerOptions(host=host, port=port, token=token, threads=threads, batch_budget_ms=batch_budget_ms, deadline_ms=deadline_ms)
         if workers == 1:
-            asyncio.run(serve_forever(bundle, options, ready))
+            run_event_loop(serve_forever(bundle, options, ready))
         else:
             from ..nn.bundle import load_bundle
             from ..serve.workers import serve_workers
@@ -143,6 +143,50 @@ def serve(
         error("actnet serve: a worker died; the others were stopped")
         raise typer.Exit(1)
     print("actnet serve: stopped", flush=True)
+
+
+def serve_ray(
+    bundle: Annotated[Optional[Path], typer.Argument(help="Model bundle directory (actnet train); default: the pretrained bundle. Only this machine needs it: it travels to the replicas.", show_default=False)] = None,
+    replicas: Annotated[int, typer.Option(min=1, max=4096, help="Server replicas across the cluster; a connection and its sessions stay on one.")] = 1,
+    replica_cpus: Annotated[float, typer.Option(callback=positive, help="CPUs Ray reserves per replica.")] = 1.0,
+    address: Annotated[Optional[str], typer.Option(help="Ray cluster to deploy on ('auto': the one this machine joined with `ray start`; default: start a local Ray).", show_default=False)] = None,
+    host: Annotated[str, typer.Option(help="Address Ray Serve's proxy binds (127.0.0.1: this machine only).")] = "127.0.0.1",
+    port: Annotated[int, typer.Option(min=1, max=65535, help="Port of Ray Serve's proxy.")] = 8000,
+    token: Annotated[Optional[str], typer.Option(help="Clients must send this token in HELLO (default: $ACTNET_TOKEN, else none).")] = None,
+    threads: Annotated[int, typer.Option(min=0, help="ONNX Runtime intra-op threads per replica.")] = 1,
+    batch_budget_ms: Annotated[float, typer.Option(callback=positive, help="Largest inference time one batch may take, ms (as actnet serve).")] = 10.0,
+    deadline_ms: Annotated[Optional[float], typer.Option(min=0.0, help="Shed STATEs not answerable this long after they arrived, ms (as actnet serve); default: two control steps.", show_default=False)] = None,
+) -> None:
+    """Serve a bundle on a Ray cluster through Ray Serve: the same protocol on
+    ws://HOST:PORT/ (GET /health, /stats per replica). Stops on Ctrl-C or SIGTERM."""
+    import signal
+    import threading
+
+    from ..nn.bundle import resolve_bundle
+    from ..serve.server import ServerOptions
+
+    try:
+        from ..serve import ray_app
+    except ImportError as exc:
+        fail(f"actnet serve-ray needs Ray Serve ({exc.name or exc}): pip install 'actnet[cluster]'", code=1)
+    token = token if token is not None else os.environ.get("ACTNET_TOKEN")
+    if host not in ("127.0.0.1", "localhost", "::1") and not token:
+        warn(f"binding {host} without a token: anyone who can reach it can use it")
+    stop = threading.Event()
+
+    def ready(bound: int) -> None:
+        for sig in (signal.SIGINT, signal.SIGTERM):  # after ray.init, which installs its own
+            signal.signal(sig, lambda *_: stop.set())
+        where = address or "a local Ray"
+        print(f"actnet serve-ray: {bundle} on ws://{host}:{bound}/ (GET /health, /stats), {replicas} replicas on {where}", flush=True)
+
+    try:
+        bundle = resolve_bundle(bundle)
+        options = ServerOptions(host=host, port=port, token=token, threads=threads, batch_budget_ms=batch_budget_ms, deadline_ms=deadline_ms)
+        ray_app.run(bundle, options, replicas, replica_cpus, address, ready, stop.is_set)
+    except USER_ERRORS as exc:
+        fail(exc)
+    print("actnet serve-ray: stopped", flush=True)
 
 
 #: How many rollouts the viewer shows side by side.
@@ -199,6 +243,7 @@ app.command()(clips)
 app.command()(simulate)
 app.command()(record)
 app.command()(serve)
+app.command("serve-ray")(serve_ray)
 app.command()(view)
 app.add_typer(data_app, name="data")
 app.command("train")(train_command)

@@ -116,6 +116,9 @@ class ServerOptions:
 #: A STATE's answer is useful for this many control steps after the STATE arrived (the
 #: default ``deadline_ms``): a client one step late can still use it, one later cannot.
 DEADLINE_STEPS = 2
+#: A batch whose inference should take at most this long (s, at the measured cost) runs on
+#: the event loop itself: handing it to the inference thread and back costs more than that.
+INLINE_INFERENCE_S = 0.5e-3
 #: Frames of one message decoded before the connection gives the event loop back.
 CHUNK_FRAMES = 64
 #: Weight of the newest batch in the moving average of inference time per row.
@@ -249,16 +252,29 @@ class InferenceServer:
     # -- lifecycle ------------------------------------------------------------------------------
 
     async def start(self) -> "InferenceServer":
+        """Start batching and listen on ``options.host:port`` (``self.port``: the port bound)."""
         o = self.options
-        self._wake = asyncio.Event()
-        self._batcher = asyncio.create_task(self._batch_loop())
+        self.start_batching()
         self._server = await serve(
-            self._handle, o.host, o.port, process_request=self._http, compression=None,
+            self.handle, o.host, o.port, process_request=self._http, compression=None,
             max_size=4 * o.max_message_bytes, max_queue=o.max_queue, ping_interval=o.ping_interval,
             ping_timeout=o.ping_timeout, close_timeout=2, logger=log, reuse_port=o.reuse_port,
         )  # fmt: skip
         self.port = self._server.sockets[0].getsockname()[1]
         return self
+
+    def start_batching(self) -> None:
+        """Start the batcher on the running event loop (idempotent). :meth:`start` calls it;
+        a host that brings its own WebSocket connections (:mod:`actnet.serve.ray_app`) calls
+        it and then :meth:`handle` per connection."""
+        if self._batcher is None:
+            self._wake = asyncio.Event()
+            self._batcher = asyncio.create_task(self._batch_loop())
+
+    @property
+    def batcher_failed(self) -> bool:
+        """Whether the batcher started and then stopped (nothing would be answered)."""
+        return self._batcher is not None and self._batcher.done()
 
     async def stop(self) -> None:
         if self._server is not None:
@@ -298,7 +314,7 @@ class InferenceServer:
     def _http(self, connection, request):
         path = request.path.split("?", 1)[0]
         if path == "/health":
-            body = {"status": "ok", "bundle": self.bundle.path.name, "sha256": self.sha256, "uptime_s": round(time.time() - self.stats.started, 3), "worker": os.getpid()}
+            body = self.health_dict()
         elif path == "/stats":
             body = self.stats_dict()
         else:
@@ -306,6 +322,10 @@ class InferenceServer:
         data = json.dumps(body).encode()
         headers = Headers([("Content-Type", "application/json"), ("Content-Length", str(len(data))), ("Connection", "close")])
         return Response(200, "OK", headers, data)
+
+    def health_dict(self) -> dict:
+        """``GET /health``: the bundle served, uptime (s) and this worker's process id."""
+        return {"status": "ok", "bundle": self.bundle.path.name, "sha256": self.sha256, "uptime_s": round(time.time() - self.stats.started, 3), "worker": os.getpid()}
 
     def stats_dict(self) -> dict:
         s = self.stats
@@ -338,7 +358,10 @@ class InferenceServer:
 
     # -- connections -----------------------------------------------------------------------------
 
-    async def _handle(self, ws: ServerConnection) -> None:
+    async def handle(self, ws: ServerConnection) -> None:
+        """Serve one WebSocket connection until it closes: a ``websockets`` server connection,
+        or anything with its ``recv``, ``send``, ``close`` and async iteration that raises
+        ``ConnectionClosed`` when the peer is gone (and ``abort()`` to drop it at once)."""
         conn = _Conn(ws, self.options.outbox)
         self.conns.add(conn)
         self.stats.connections_total += 1
@@ -422,7 +445,10 @@ class InferenceServer:
         ``unsent`` + queued reply bytes thrown away."""
         self.stats.stalled += 1
         self.stats.stalled_bytes += conn.outbox_bytes + unsent
-        if conn.ws.transport is not None:
+        abort = getattr(conn.ws, "abort", None)
+        if abort is not None:
+            abort()
+        elif conn.ws.transport is not None:
             conn.ws.transport.abort()
         self._release(conn)
 
@@ -624,7 +650,10 @@ class InferenceServer:
         x = np.stack([b[3] for b in batch])
         t0 = time.perf_counter()
         try:
-            y = await loop.run_in_executor(self._pool, self.runner.predict, x, False)
+            if self._per_call + self._per_row * len(batch) <= INLINE_INFERENCE_S:
+                y = self.runner.predict(x, False)  # cheaper than the hand-off to the pool
+            else:
+                y = await loop.run_in_executor(self._pool, self.runner.predict, x, False)
             failed = None
         except Exception as exc:  # noqa: BLE001 - reported to the clients
             y, failed = None, str(exc)[:200]
@@ -670,6 +699,17 @@ def _hello_field(hello: dict, name: str, types, what: str):
     if value is not None and (isinstance(value, bool) or not isinstance(value, types)):
         raise P.ProtocolError(P.ErrorCode.BAD_HELLO, f"{name} must be {what}, got {value!r:.80}")
     return value
+
+
+def run_event_loop(main):
+    """Run the coroutine ``main`` to completion and return its result, on uvloop when it is
+    installed (its event loop costs a fraction of asyncio's per message: docs/RESULTS.md),
+    else on asyncio's own."""
+    try:
+        import uvloop
+    except ImportError:
+        return asyncio.run(main)
+    return uvloop.run(main)
 
 
 async def serve_forever(bundle: str | Path, options: ServerOptions, ready=None) -> None:

@@ -38,10 +38,10 @@ def reserve_port(host: str, port: int) -> tuple[socket.socket, int]:
 def _worker(bundle: str, options: ServerOptions, ready) -> None:  # pragma: no cover - runs in a child process
     import asyncio
 
-    from .server import serve_forever
+    from .server import run_event_loop, serve_forever
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent passes SIGTERM on; Ctrl-C goes to it
-    asyncio.run(serve_forever(bundle, options, lambda server: ready.put(os.getpid())))
+    run_event_loop(serve_forever(bundle, options, lambda server: ready.put(os.getpid())))
 
 
 def serve_workers(bundle: str | Path, options: ServerOptions, workers: int, ready=None, start_timeout: float = 120.0) -> int:
