@@ -534,7 +534,7 @@ def main() -> None:
             rss1 = server.rss_mb()
             time.sleep(0.5)
             st = server.stats()
-            print(f"\nsoak: 32 B2 avatars at 50 Hz for {soak:g} s: {r['replies']:,} replies, lost {r['lost']}, errors {r['errors']}, "
+            print(f"\nsoak: 32 B2 avatars at 50 Hz for {soak:g} s: {r['replies']:,} ACTIONs, {r['expired']:,} EXPIRED, lost {r['lost']}, errors {r['errors']}, "
                   f"rtt p50 {r['p50']:.3f} ms p99 {r['p99']:.3f} ms; server RSS {rss0:.1f} -> {rss1:.1f} MB "
                   f"({rss1 - rss0:+.1f}); sessions left {st['sessions']} after close", flush=True)  # fmt: skip
             results["soak"] = {**r, "rss_start_mb": rss0, "rss_end_mb": rss1, "seconds": soak}

@@ -296,7 +296,7 @@ def test_units_help_and_evaluate_ratio_at_latency_zero():
 # ---------------------------------------------------------------- fuzz over numeric options
 VALID_ARGS = {
     "simulate": ["walk"], "record": ["walk", "--out", "x.parquet"], "train": ["c.toml", "--data", "d.parquet", "--out", "o"],
-    "evaluate": ["walk"], "serve": [], "view": ["x.rollout"], "dagger": ["c.toml", "walk", "--data", "d.parquet", "--out", "o"],
+    "evaluate": ["walk"], "serve": [], "serve-ray": [], "view": ["x.rollout"], "dagger": ["c.toml", "walk", "--data", "d.parquet", "--out", "o"],
     "unroll": ["pretrained", "walk", "--out", "o"], "demo": [], "ubii": [], "data import-csv": ["x.csv", "y.csv", "--out", "o.parquet"],
     "export-mjcf": ["out.xml"], "crossval": ["c.toml", "--data", "d.parquet", "--out", "o"],
 }  # fmt: skip

@@ -244,6 +244,39 @@ def test_the_dome_hits_the_jointed_body_and_it_reacts():
     assert np.abs(traj.qpos[-1] - traj.target_qpos[-1]).max() < 1e-3
 
 
+def test_clipped_joint_torques_still_give_the_root_its_planned_acceleration():
+    """When a joint's torque is clipped, the assist is recomputed for the torques the joints
+    get: a forward step with them gives the root the acceleration inverse dynamics planned
+    (in the air, so no contact differs between the inverse and the step)."""
+    from actnet.sim.jointed_loop import JointObservation
+
+    clip = load_clip("walk").first_seconds(1.0)
+    body = build_jointed(clip.rig)
+    ref = joint_reference(clip, body)
+    body.torque_limit = body.torque_limit * 0.05  # most joints at their limit
+    ctrl = InverseDynamicsController()
+    ctrl.reset(body, ref)
+    d = body.data
+    d.qpos[: body.nq] = ref.qpos[20]
+    d.qpos[2] += 1.0  # lifted clear of the floor
+    d.qvel[: body.nv] = ref.qvel[20] + np.random.default_rng(0).normal(0, 1.0, body.nv)
+    mujoco.mj_forward(body.model, d)
+    assert d.nefc == 0  # no contact, no joint at its limit: the step's constraint forces are the inverse's
+    obs = JointObservation()
+    obs.step = obs.observed_step = 20
+    obs.qpos, obs.qvel, obs.reference, obs.live = d.qpos, d.qvel, ref, d
+    torque, assist = np.zeros(body.nv - 6), np.zeros(6)
+    ctrl.act(obs, torque, assist)
+    planned = d.qacc[:6].copy()
+    limit = body.torque_limit
+    assert np.all(np.abs(torque) <= limit + 1e-9) and np.any(np.abs(torque) >= limit - 1e-9)
+    d.qfrc_applied[: body.nv] = np.r_[assist, torque]
+    v0 = d.qvel[:6].copy()
+    mujoco.mj_step(body.model, d)  # Euler with implicit damping: the step's acceleration is (v1 - v0) / h
+    h = body.model.opt.timestep
+    np.testing.assert_allclose((d.qvel[:6] - v0) / h, planned, rtol=1e-6, atol=1e-6 * np.abs(planned).max())
+
+
 def test_simulate_jointed_writes_rollouts(tmp_path):
     from actnet.sim.rollout import read_rollout
 

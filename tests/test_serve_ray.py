@@ -109,3 +109,9 @@ def test_sigterm_stops_the_deployment(deployment):
     assert "actnet serve-ray: stopped" in proc.stdout.read()
     with pytest.raises(Exception):
         Client(url, timeout=2.0)
+
+
+def test_a_bad_bundle_is_one_line_before_ray_starts(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "actnet.cli", "serve-ray", str(tmp_path / "missing")], capture_output=True, text=True, timeout=120)
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(lines) == 1 and "not a bundle directory" in lines[0], proc.stderr

@@ -162,9 +162,13 @@ def serve_ray(
     import signal
     import threading
 
-    from ..nn.bundle import resolve_bundle
+    from ..nn.bundle import load_bundle, resolve_bundle
     from ..serve.server import ServerOptions
 
+    try:
+        bundle = load_bundle(resolve_bundle(bundle)).path  # a bad bundle fails before Ray is imported
+    except USER_ERRORS as exc:
+        fail(exc)
     try:
         from ..serve import ray_app
     except ImportError as exc:
@@ -181,7 +185,6 @@ def serve_ray(
         print(f"actnet serve-ray: {bundle} on ws://{host}:{bound}/ (GET /health, /stats), {replicas} replicas on {where}", flush=True)
 
     try:
-        bundle = resolve_bundle(bundle)
         options = ServerOptions(host=host, port=port, token=token, threads=threads, batch_budget_ms=batch_budget_ms, deadline_ms=deadline_ms)
         ray_app.run(bundle, options, replicas, replica_cpus, address, ready, stop.is_set)
     except USER_ERRORS as exc:

@@ -10,9 +10,13 @@ Both act once per physics step ``h`` toward the reference's next frame ``q*`` (s
   step: ``a = (v_ref[k] + clip(gain e / h) - v) / h`` (``gain = 1``: deadbeat, all in one
   step; a smaller gain keeps a torque that hit its limit from ringing; the corrective
   velocity is clipped to ``MAX_CORRECTION``). ``mj_inverse``
-  (discrete-time, contacts included) gives the generalised force for ``a``: its joint rows
-  are the torques (the loop clips them to their limits), its root rows the assist the body
-  would need. With an assist the root's acceleration is the reference's too (a limited
+  (discrete-time, contacts included up to a net force of ``MAX_PLANNED_CONTACT`` body
+  weights; a plan that needs more is made without them, see
+  ``_implausible_contact_force``) gives the generalised force for ``a``: its joint rows
+  are the torques, its root rows the assist the body would need. When a torque is beyond
+  its limit, it is clipped and the assist recomputed for the torques the joints get, so the
+  root still gets its planned acceleration (a root wrench planned for joint accelerations
+  that do not happen turned hard pushes into divergences). With an assist the root's acceleration is the reference's too (a limited
   assist is clipped by the loop); with none (``free_root``) nothing can impose it, so it is
   what the joints' accelerations make of it (the floating-base inverse: the root rows of ``M a + c = f``
   with no root force give ``M_rr a_r = -c_r - M_rj a_j``; contacts left out of that solve),
@@ -42,6 +46,13 @@ from ..sim.jointed_body import JointedBody
 from ..sim import kernels
 from ..sim.jointed_loop import JointObservation
 
+
+#: MuJoCo's constraint types from this one on are contacts (frictionless, pyramidal, elliptic).
+_FIRST_CONTACT_TYPE = int(mujoco.mjtConstraint.mjCNSTR_CONTACT_FRICTIONLESS)
+
+#: The largest net contact force inverse dynamics plans with, in body weights (landing from a
+#: jump takes about 3); a plan that needs more is made without contacts.
+MAX_PLANNED_CONTACT = 4.0
 
 #: Largest corrective velocity of inverse dynamics, rad/s or m/s per DOF: a large error is
 #: closed at most this fast. It bounds what one bad step can ask for; while tracking it never
@@ -80,6 +91,9 @@ class InverseDynamicsController:
         self._full_m = mass_matrix_function()
         self._no_diagonal = np.zeros(6)
         self._root_acc = np.zeros(6)
+        self._limit = body.torque_limit
+        self._contact = np.zeros(body.model.nv)
+        self._max_contact_n = MAX_PLANNED_CONTACT * body.weight_n
         # Views of both datas' arrays, taken once (each attribute access builds a new view).
         nv = self.nv
         self._arrays = {id(d): (d.qacc, d.qacc[:nv], d.qfrc_inverse) for d in (body.data, self.scratch)}
@@ -97,16 +111,62 @@ class InverseDynamicsController:
         if self.free_root:
             self._root_follows_joints(d, qacc)
         mujoco.mj_inverseSkip(self.model, d, mujoco.mjtStage.mjSTAGE_VEL, 0)
+        contact = self._implausible_contact_force(d)
         torque[:] = qfrc[6:nv]
         assist[:] = qfrc[:6]
+        if contact is not None:  # plan without contacts: put back what the inverse expected of them
+            torque += contact[6:nv]
+            assist += contact[:6]
+        if not self.free_root and np.any(np.abs(torque) > self._limit):
+            self._root_for_clipped_joints(d, torque, assist, contact)
+
+    def _implausible_contact_force(self, d: mujoco.MjData) -> np.ndarray | None:
+        """``(model.nv,)`` the generalised force ``J_c^T f_c`` of the contacts in the inverse
+        just computed when their net force on the body passes :data:`MAX_PLANNED_CONTACT`
+        body weights, else None (the plan keeps its contacts: on the reference they are the
+        floor's support, and the step lands on it exactly). MuJoCo's soft-contact inverse
+        asks for whatever force makes the planned acceleration happen against a contact: a
+        foot knocked off its reference and planned into the floor gets 10^5 N, and the run
+        diverges. Such a step is planned without contacts (their force is added back to the
+        inverse's), and the contacts act in it as the physics makes them."""
+        if not d.nefc:
+            return None
+        rows = d.efc_type >= _FIRST_CONTACT_TYPE
+        if not rows.any():
+            return None
+        out = self._contact
+        mujoco.mj_mulJacTVec(self.model, d, out, np.where(rows, d.efc_force, 0.0))
+        if float(np.linalg.norm(out[:3])) <= self._max_contact_n:  # the root's translation rows: the net force
+            return None
+        return out
+
+    def _root_for_clipped_joints(self, d: mujoco.MjData, torque: np.ndarray, assist: np.ndarray, contact: np.ndarray | None) -> None:
+        """Clip ``torque`` to the limits and give the root the wrench that still gives it its
+        planned acceleration with those torques (``assist``, in place). The inverse's root rows
+        assume every joint gets its torque; when one cannot, the joints' accelerations follow
+        from the clipped torques (the joint rows of ``M' a + c = f``, ``M' = M + h D`` as in the
+        discrete inverse, the joint limits' forces as the inverse found them, no contacts), and
+        the root's wrench from those. Without this the root is driven by a wrench planned for
+        joint accelerations that do not happen, and a hard push grows into a divergence."""
+        nv = self.nv
+        np.clip(torque, -self._limit, self._limit, out=torque)
+        mass = self._mass
+        self._full_m(self.model, d, mass)
+        m = mass[:nv, :nv]
+        m[np.diag_indices(nv)] += self.h * self.model.dof_damping[:nv]
+        c = d.qfrc_bias[:nv] - d.qfrc_passive[:nv] - d.qfrc_constraint[:nv]
+        if contact is not None:
+            c += contact[:nv]
+        root_acc = d.qacc[:6]
+        joint_acc = np.linalg.solve(m[6:, 6:], torque - c[6:] - m[6:, :6] @ root_acc)
+        assist[:] = m[:6, :6] @ root_acc + m[:6, 6:] @ joint_acc + c[:6]
 
     def _data_for(self, obs: JointObservation) -> mujoco.MjData:
         """The data to compute the inverse on, its positions and velocities computed: the
         body's own after ``mj_step1``, or the scratch copy for a late observation or when the
         model holds anything else (a thrown box). There the others are parked where the model
         puts them, so the inverse plans for the body and the floor alone: a box's push is a
-        disturbance the next steps correct, not a force to predict (MuJoCo's soft-contact
-        inverse would ask for kilonewtons to stop a box that is not decelerating)."""
+        disturbance the next steps correct, not a force to predict."""
         if obs.live is not None and len(self._others) == 0:
             return obs.live
         d = self.scratch
