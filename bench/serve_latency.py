@@ -7,7 +7,8 @@ present, else untrained ones of the same shape) and per avatar count: every 20 m
 with a STATE per avatar; the round trip of each avatar is the time from that send to the
 arrival of its ACTION. Next to it, in-process ``OnnxRunner.predict`` (1 thread) on the same
 batch, and the ratio. First the host's own floor: a raw TCP echo at 50 Hz between the same
-cores (what any server on this machine pays before doing anything). Then the largest number of avatars served at 50 Hz with p99 < 20 ms and
+cores (what any server on this machine pays before doing anything), and the WebSocket
+layer's: the same library and event loop as the server, echoing. Then the largest number of avatars served at 50 Hz with p99 < 20 ms and
 no lost or shed reply; then overload and recovery: four times that many avatars (at least
 64) for a few seconds (ACTIONs in time, EXPIRED shed, lost) and right after one avatar (its
 p99: the server is back to normal); with 1 and 2 worker processes (``--workers``), the
@@ -448,6 +449,57 @@ def host_floor(server_core: int | None, seconds: float, size: int = 8 + 12 + 4 *
     return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99))}
 
 
+def _websocket_echo_server(sock, core) -> None:
+    from websockets.asyncio.server import serve
+
+    if core is not None:
+        os.sched_setaffinity(0, {core})
+
+    async def echo(ws) -> None:
+        async for message in ws:
+            await ws.send(message)
+
+    async def main() -> None:
+        async with serve(echo, sock=sock, compression=None) as server:
+            await server.serve_forever()
+
+    run_event_loop(main())
+
+
+def websocket_floor(server_core: int | None, seconds: float, size: int = 8 + 12 + 4 * 96) -> dict:
+    """The WebSocket layer's own floor: the same library and event loop as the server, an
+    echo of one STATE-sized binary message at 50 Hz (no protocol, no batching, no inference):
+    what the round trip costs before the server does anything."""
+    import multiprocessing as mp
+    import socket as so
+
+    from websockets.asyncio.client import connect
+
+    sock = so.socket()
+    sock.bind(("127.0.0.1", 0))
+    sock.listen()
+    proc = mp.get_context("fork").Process(target=_websocket_echo_server, args=(sock, server_core), daemon=True)
+    proc.start()
+
+    async def client() -> list[float]:
+        times = []
+        async with connect(f"ws://127.0.0.1:{sock.getsockname()[1]}", compression=None) as ws:
+            msg = b"x" * size
+            for _ in range(int(seconds / DT)):
+                await asyncio.sleep(DT)
+                t = time.perf_counter()
+                await ws.send(msg)
+                await ws.recv()
+                times.append(time.perf_counter() - t)
+        return times
+
+    times = run_event_loop(client())
+    proc.terminate()
+    proc.join(5)
+    a = np.asarray(times) * 1e3
+    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99))}
+
+
 def load_runs(bundle: Path, server_core: int | None, seconds: float, rounds: int) -> dict:
     """Fairness and memory on a fresh server; prints their tables."""
     width = load_bundle(bundle).num_features
@@ -492,7 +544,9 @@ def main() -> None:
     tmp = Path(tempfile.mkdtemp(prefix="actnet-bench-"))
     floor = host_floor(server_core, max(seconds, 3.0))
     print(f"host floor (raw TCP echo at 50 Hz, same cores): p50 {floor['p50']:.3f} ms, p99 {floor['p99']:.3f} ms", flush=True)
-    results = {"host_floor": floor}
+    ws_floor = websocket_floor(server_core, max(seconds, 3.0))
+    print(f"WebSocket floor (the server's library and event loop, an echo at 50 Hz): p50 {ws_floor['p50']:.3f} ms, p99 {ws_floor['p99']:.3f} ms", flush=True)
+    results = {"host_floor": floor, "websocket_floor": ws_floor}
     for name in [m for m in args.models.split(",") if m]:  # --models '' : the soak alone
         bundle = shaped_bundle(name, tmp)
         meta = load_bundle(bundle)

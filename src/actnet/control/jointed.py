@@ -117,7 +117,7 @@ class InverseDynamicsController:
         if contact is not None:  # plan without contacts: put back what the inverse expected of them
             torque += contact[6:nv]
             assist += contact[:6]
-        if not self.free_root and np.any(np.abs(torque) > self._limit):
+        if not self.free_root and kernels.beyond_limit(torque, self._limit):
             self._root_for_clipped_joints(d, torque, assist, contact)
 
     def _implausible_contact_force(self, d: mujoco.MjData) -> np.ndarray | None:
@@ -129,7 +129,7 @@ class InverseDynamicsController:
         foot knocked off its reference and planned into the floor gets 10^5 N, and the run
         diverges. Such a step is planned without contacts (their force is added back to the
         inverse's), and the contacts act in it as the physics makes them."""
-        if not d.nefc:
+        if not d.ncon:
             return None
         rows = d.efc_type >= _FIRST_CONTACT_TYPE
         if not rows.any():

@@ -168,6 +168,15 @@ def apply_torques(torque: np.ndarray, wrench: np.ndarray, limit: np.ndarray, qfr
 
 
 @_jit
+def beyond_limit(torque: np.ndarray, limit: np.ndarray) -> bool:
+    """Whether any ``|torque[i]| > limit[i]``."""
+    for i in range(torque.shape[0]):
+        if abs(torque[i]) > limit[i]:
+            return True
+    return False
+
+
+@_jit
 def tracking_acceleration(error: np.ndarray, gain: float, max_correction: float, reference_velocity: np.ndarray, velocity: np.ndarray, h: float, out: np.ndarray) -> None:
     """``out = (reference_velocity + c - velocity) / h`` with the correction
     ``c = gain * error / h`` clipped to ``+-max_correction``: the acceleration that closes a
@@ -239,6 +248,7 @@ def warm_up() -> None:
     z2 = np.zeros(2)
     stable_pd(z2, z2, z2, z2, z2, 0.01, np.eye(2), parent, z2, z2, np.zeros((2, 2)), np.zeros((2, 2)), np.zeros(2), np.zeros(2))
     apply_torques(np.zeros(2), np.zeros(6), np.ones(2), np.zeros(8), np.zeros(2), np.zeros(6))
+    beyond_limit(np.zeros(2), np.ones(2))
     tracking_acceleration(np.zeros(2), 1.0, 1.0, np.zeros(2), np.zeros(2), 0.01, np.zeros(2))
     types, adr = np.array([3, 1], np.int32), np.array([0, 1], np.int32)
     qpos1 = np.array([0.0, 1.0, 0.0, 0.0, 0.0])
