@@ -277,6 +277,48 @@ def test_clipped_joint_torques_still_give_the_root_its_planned_acceleration():
     np.testing.assert_allclose((d.qvel[:6] - v0) / h, planned, rtol=1e-6, atol=1e-6 * np.abs(planned).max())
 
 
+@pytest.mark.parametrize("reference_drop_m", [0.0, 0.02])
+def test_inverse_dynamics_plans_with_contacts_unless_they_push_with_body_weights(reference_drop_m):
+    """Feet 1 cm in the floor. A reference at the clip's height plans out of the floor: the
+    plan keeps its contacts (the torques are ``mj_inverse``'s). A reference 2 cm lower plans
+    into the floor, which MuJoCo's soft contact answers with many body weights: that plan is
+    made without contacts (the torques and assist are ``mj_inverse``'s with contacts off)."""
+    import copy
+    import dataclasses
+
+    from actnet.sim.jointed_loop import JointObservation
+
+    clip = load_clip("walk").first_seconds(1.0)
+    body = build_jointed(clip.rig)
+    ref = joint_reference(clip, body)
+    target = dataclasses.replace(ref, qpos=ref.qpos.copy())
+    target.qpos[:, 2] -= reference_drop_m
+    ctrl = InverseDynamicsController()
+    ctrl.reset(body, target)
+    d = body.data
+    d.qpos[: body.nq] = ref.qpos[20]
+    d.qpos[2] -= 0.01
+    d.qvel[: body.nv] = ref.qvel[20]
+    mujoco.mj_step1(body.model, d)
+    assert d.ncon > 0
+    obs = JointObservation()
+    obs.step = obs.observed_step = 20
+    obs.qpos, obs.qvel, obs.reference, obs.live = d.qpos, d.qvel, target, d
+    torque, assist = np.zeros(body.nv - 6), np.zeros(6)
+    ctrl.act(obs, torque, assist)
+    model = copy.copy(body.model)
+    if reference_drop_m:
+        model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT
+    expected = mujoco.MjData(model)
+    expected.qpos[:], expected.qvel[:] = d.qpos, d.qvel
+    mujoco.mj_forward(model, expected)
+    expected.qacc[:] = d.qacc  # the planned acceleration
+    mujoco.mj_inverse(model, expected)
+    assert not np.any(np.abs(torque) >= body.torque_limit)  # nothing clipped: the inverse's own torques
+    np.testing.assert_allclose(torque, expected.qfrc_inverse[6 : body.nv], atol=1e-8)
+    np.testing.assert_allclose(assist, expected.qfrc_inverse[:6], atol=1e-8)
+
+
 def test_simulate_jointed_writes_rollouts(tmp_path):
     from actnet.sim.rollout import read_rollout
 

@@ -1,7 +1,8 @@
 """``actnet serve-ray``: the inference server on a local Ray instance through Ray Serve's proxy.
 Connections spread over the replicas; each connection's sessions stay on its replica (their
 windows carry over from step to step); the replies are ONNX Runtime's in-process ones; the
-network controller tracks over it as it does in-process; SIGTERM stops it cleanly."""
+network controller tracks over it as it does in-process; SIGTERM stops it cleanly (checked
+when the module's deployment is torn down)."""
 
 from __future__ import annotations
 
@@ -36,7 +37,8 @@ def _free_port() -> int:
 
 @pytest.fixture(scope="module")
 def deployment(tmp_path_factory):
-    """``actnet serve-ray`` with 2 replicas on a local Ray: ``(url, process, stderr path)``."""
+    """``actnet serve-ray`` with 2 replicas on a local Ray: ``(url, process, stderr path)``;
+    torn down with SIGTERM, which must stop it with exit status 0."""
     port = _free_port()
     log = tmp_path_factory.mktemp("ray") / "stderr.txt"
     cmd = [sys.executable, "-m", "actnet.cli", "serve-ray", "--replicas", str(REPLICAS), "--replica-cpus", "0.5", "--port", str(port)]
@@ -49,10 +51,18 @@ def deployment(tmp_path_factory):
     finally:
         guard.cancel()
     assert f"ws://127.0.0.1:{port}/" in line, line + log.read_text()
-    yield f"ws://127.0.0.1:{port}/", proc, log
-    if proc.poll() is None:
-        proc.kill()
-        proc.wait(30)
+    try:
+        yield f"ws://127.0.0.1:{port}/", proc, log
+        # whatever ran before: SIGTERM stops the deployment and Ray, exit status 0
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=60) == 0, log.read_text()
+        assert "actnet serve-ray: stopped" in proc.stdout.read()
+        with pytest.raises(Exception):
+            Client(f"ws://127.0.0.1:{port}/", timeout=2.0)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(30)
 
 
 def test_connections_spread_and_sessions_stay_on_their_replica(deployment):
@@ -100,15 +110,6 @@ def test_the_network_controller_tracks_over_ray_as_in_process(deployment):
     assert ctrl.summary()["missed_deadlines"] == 0
     np.testing.assert_allclose(remote.commands, local.commands, rtol=1e-4, atol=1e-4 * np.abs(local.commands).max())
     np.testing.assert_allclose(remote.qpos[..., :3], local.qpos[..., :3], atol=1e-5)
-
-
-def test_sigterm_stops_the_deployment(deployment):
-    url, proc, log = deployment
-    proc.send_signal(signal.SIGTERM)
-    assert proc.wait(timeout=60) == 0, log.read_text()
-    assert "actnet serve-ray: stopped" in proc.stdout.read()
-    with pytest.raises(Exception):
-        Client(url, timeout=2.0)
 
 
 def test_a_bad_bundle_is_one_line_before_ray_starts(tmp_path):

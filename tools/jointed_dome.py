@@ -44,15 +44,16 @@ def main() -> None:
             traj = run_jointed(body, joint_reference(clip, body), reference_controller(args.controller, assist), assist=assist, hooks=[ColliderDome(dome)])
             summary = summarize_jointed(traj)
             runs += 1
-            errors.append(summary["mpjpe_m"])
             if traj.diverged_step is not None:
                 diverged += 1
                 events.append(f"seed {seed} diverged at {traj.diverged_step * traj.dt:.2f} s")
-            elif summary["fell"]:
-                fell += 1
-                events.append(f"seed {seed} fell at {summary['first_fall_s']:.2f} s")
+            else:
+                errors.append(summary["mpjpe_m"])  # until the fall, if it fell
+                if summary["fell"]:
+                    fell += 1
+                    events.append(f"seed {seed} fell at {summary['first_fall_s']:.2f} s")
         print(f"{name}: {len(events)} of {args.seeds} runs fell or diverged" + (f" ({'; '.join(events)})" if events else ""), flush=True)
-    print(f"{args.controller}, assist {assist.label}: {runs} runs, {fell} fell, {diverged} diverged; mpjpe median {np.median(errors) * 1e3:.2f} mm")
+    print(f"{args.controller}, assist {assist.label}: {runs} runs, {fell} fell, {diverged} diverged; mpjpe median {np.median(errors) * 1e3:.2f} mm (runs that did not diverge)")
 
 
 if __name__ == "__main__":

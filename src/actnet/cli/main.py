@@ -189,6 +189,10 @@ def serve_ray(
         ray_app.run(bundle, options, replicas, replica_cpus, address, ready, stop.is_set)
     except USER_ERRORS as exc:
         fail(exc)
+    except KeyboardInterrupt:  # Ctrl-C while Ray starts
+        fail("actnet serve-ray: interrupted while starting", code=1)
+    except Exception as exc:  # noqa: BLE001 - Ray's own errors (a replica failed to start, the port taken)
+        fail(f"actnet serve-ray: Ray Serve: {' '.join(str(exc).split())[:500]}", code=1)
     print("actnet serve-ray: stopped", flush=True)
 
 

@@ -141,13 +141,17 @@ class InverseDynamicsController:
         return out
 
     def _root_for_clipped_joints(self, d: mujoco.MjData, torque: np.ndarray, assist: np.ndarray, contact: np.ndarray | None) -> None:
-        """Clip ``torque`` to the limits and give the root the wrench that still gives it its
-        planned acceleration with those torques (``assist``, in place). The inverse's root rows
-        assume every joint gets its torque; when one cannot, the joints' accelerations follow
-        from the clipped torques (the joint rows of ``M' a + c = f``, ``M' = M + h D`` as in the
-        discrete inverse, the joint limits' forces as the inverse found them, no contacts), and
-        the root's wrench from those. Without this the root is driven by a wrench planned for
-        joint accelerations that do not happen, and a hard push grows into a divergence."""
+        """Clip ``torque (nv - 6,)`` N·m to the limits and give the root the wrench that still
+        gives it its planned acceleration with those torques (``assist (6,)``, in place;
+        ``contact (model.nv,)`` the contact force taken out of the plan, or None). The
+        inverse's root rows assume every joint gets its torque; when one cannot, the joints'
+        accelerations follow from the clipped torques (the joint rows of ``M' a + c = f``,
+        ``M' = M + h D`` as in the discrete inverse), and the root's wrench from those. The
+        constraint forces (joint limits, and the contacts the plan kept) are held at what the
+        inverse found: exact with no constraint active; with some, the step's soft constraints
+        answer the new accelerations a little differently. Without this the root is driven by
+        a wrench planned for joint accelerations that do not happen, and a hard push grows
+        into a divergence."""
         nv = self.nv
         np.clip(torque, -self._limit, self._limit, out=torque)
         mass = self._mass

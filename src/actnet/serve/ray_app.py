@@ -18,6 +18,12 @@ application builder :func:`build_app`::
 Ray Serve adds one hop through its proxy and the replica's actor: a few milliseconds per
 message at the median (docs/RESULTS.md), so a single machine is best served by
 ``actnet serve``; this is for more avatars than one machine holds.
+
+What Ray holds is bounded by Ray, not by the server's options: Ray's queues between the proxy
+and a replica are unbounded, so a client that stops reading its replies is not detected (its
+replies pile up in Ray) and ``max_queue`` does not apply; uvicorn, in Ray's proxy, accepts
+messages of up to 16 MiB (the server still answers one over ``max_message_bytes`` with
+TOO_LARGE). Put clients you do not trust behind ``actnet serve``.
 """
 
 # No `from __future__ import annotations`: FastAPI reads the routes' parameter types at run time.
@@ -51,13 +57,18 @@ class StarletteConnection:
     def __init__(self, ws: WebSocket) -> None:
         self._ws = ws
         self._closed = False
+        self._closing: asyncio.Task | None = None  # the close that abort() started (kept: a task nobody holds may be collected)
         self.transport = None
 
     async def recv(self) -> bytes | str:
         """The next message: ``bytes`` (binary) or ``str`` (text)."""
         if self._closed:
             raise ConnectionClosed(None, None)
-        message = await self._ws.receive()
+        try:
+            message = await self._ws.receive()
+        except Exception:  # noqa: BLE001 - Ray's proxy gone, or the ASGI stream broken: the peer is
+            self._closed = True
+            raise ConnectionClosed(None, None) from None
         if message["type"] == "websocket.disconnect":
             self._closed = True
             raise ConnectionClosed(None, None)
@@ -83,9 +94,10 @@ class StarletteConnection:
             pass
 
     def abort(self) -> None:
-        """Drop the connection without waiting for the peer (a client that does not read)."""
+        """Drop the connection (a client that does not read): a close with code 1008 through
+        Ray's proxy, sent without waiting (Ray holds the TCP connection, not this process)."""
         if not self._closed:
-            asyncio.get_running_loop().create_task(self.close(1008, "not reading its replies"))
+            self._closing = asyncio.get_running_loop().create_task(self.close(1008, "not reading its replies"))
 
     def __aiter__(self):
         return self
@@ -105,12 +117,12 @@ class ActnetReplica:
     Args:
         bundle_name: the bundle's folder name (WELCOME and ``/health`` report it).
         files: the bundle's files by name, as bytes.
-        options: :class:`ServerOptions` fields (``host``, ``port`` and ``workers`` are Ray
-            Serve's business and ignored).
+        options: :class:`ServerOptions` fields but ``host``, ``port`` and ``reuse_port``
+            (Ray Serve's proxy owns the address).
     """
 
     def __init__(self, bundle_name: str, files: dict[str, bytes], options: dict) -> None:
-        self._folder = tempfile.TemporaryDirectory(prefix="actnet-replica-")
+        self._folder = tempfile.TemporaryDirectory(prefix="actnet-replica-")  # removed with the replica
         path = Path(self._folder.name) / bundle_name
         path.mkdir()
         for name, data in files.items():
@@ -125,18 +137,20 @@ class ActnetReplica:
         self.server.start_batching()
         await self.server.handle(StarletteConnection(ws))
 
+    # async: on the event loop that owns the connections (a plain def would run in a thread
+    # pool while the loop changes the sets stats_dict reads)
     @app.get("/health")
-    def health(self) -> dict:
+    async def health(self) -> dict:
         return self.server.health_dict()
 
     @app.get("/stats")
-    def stats(self) -> dict:
+    async def stats(self) -> dict:
         return self.server.stats_dict()
 
     def check_health(self) -> None:
         """Ray Serve's replica health check: a replica whose batcher died is restarted."""
         if self.server.batcher_failed:
-            raise RuntimeError("the batcher stopped")
+            raise RuntimeError(f"the batcher stopped: {self.server.batcher_error()!r}")
 
 
 def bundle_files(path: str | Path) -> tuple[str, dict[str, bytes]]:
@@ -164,7 +178,8 @@ def application(bundle: str | Path, options: ServerOptions = ServerOptions(), re
 def build_app(args: dict[str, str]):
     """Ray Serve's application builder (``serve run actnet.serve.ray_app:build_app KEY=VALUE``):
     ``bundle`` (default: the pretrained bundle), ``replicas`` [1], ``replica_cpus`` [1],
-    ``token`` [``$ACTNET_TOKEN``], ``deadline_ms`` and ``batch_budget_ms`` (as ``actnet serve``)."""
+    ``token`` [``$ACTNET_TOKEN``], ``threads``, ``deadline_ms`` and ``batch_budget_ms`` (as
+    ``actnet serve``)."""
     from ..nn.bundle import resolve_bundle
 
     known = {"bundle", "replicas", "replica_cpus", "token", "deadline_ms", "batch_budget_ms", "threads"}
@@ -182,16 +197,17 @@ def build_app(args: dict[str, str]):
 
 
 def run(bundle: str | Path, options: ServerOptions, replicas: int, replica_cpus: float, address: str | None, ready=None, should_stop=None) -> None:
-    """Deploy on Ray (``address``: a running cluster, ``auto`` for the local node's, None to
-    start a local instance) with Serve's proxy on ``options.host:port``; block until
-    ``should_stop()`` (polled; default: never, until KeyboardInterrupt), then delete the
-    application and, for a local instance, stop Ray. ``ready(port)`` once it answers."""
+    """Deploy on Ray (``address``: a running cluster, ``auto`` for the one this machine
+    joined; None starts a new local instance, whatever ``$RAY_ADDRESS`` says) with Serve's
+    proxy on ``options.host:port``; block until ``should_stop()`` (polled; default: never,
+    until KeyboardInterrupt), then delete the application and, for a local instance, stop
+    Serve and Ray. ``ready(port)`` once it answers."""
     import time
 
     import ray
 
     app_ = application(bundle, options, replicas, replica_cpus)
-    ray.init(address=address, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    ray.init(address=address or "local", include_dashboard=False, log_to_driver=False, configure_logging=False)
     try:
         serve.start(http_options={"host": options.host, "port": options.port})
         serve.run(app_, name=APP_NAME, route_prefix=ROUTE_PREFIX)

@@ -276,6 +276,12 @@ class InferenceServer:
         """Whether the batcher started and then stopped (nothing would be answered)."""
         return self._batcher is not None and self._batcher.done()
 
+    def batcher_error(self) -> BaseException | None:
+        """What stopped the batcher (None while it runs, or if it was cancelled)."""
+        if not self.batcher_failed or self._batcher.cancelled():
+            return None
+        return self._batcher.exception()
+
     async def stop(self) -> None:
         if self._server is not None:
             self._server.close()
@@ -361,7 +367,8 @@ class InferenceServer:
     async def handle(self, ws: ServerConnection) -> None:
         """Serve one WebSocket connection until it closes: a ``websockets`` server connection,
         or anything with its ``recv``, ``send``, ``close`` and async iteration that raises
-        ``ConnectionClosed`` when the peer is gone (and ``abort()`` to drop it at once)."""
+        ``ConnectionClosed`` when the peer is gone, and ``abort()`` to drop a client that does
+        not read (:class:`actnet.serve.ray_app.StarletteConnection`)."""
         conn = _Conn(ws, self.options.outbox)
         self.conns.add(conn)
         self.stats.connections_total += 1
