@@ -111,13 +111,10 @@ class InverseDynamicsController:
         if self.free_root:
             self._root_follows_joints(d, qacc)
         mujoco.mj_inverseSkip(self.model, d, mujoco.mjtStage.mjSTAGE_VEL, 0)
-        contact = self._implausible_contact_force(d)
-        torque[:] = qfrc[6:nv]
-        assist[:] = qfrc[:6]
-        if contact is not None:  # plan without contacts: put back what the inverse expected of them
-            torque += contact[6:nv]
-            assist += contact[:6]
-        if not self.free_root and kernels.beyond_limit(torque, self._limit):
+        contact = self._implausible_contact_force(d) if d.ncon else None
+        # the inverse's rows (plus, for a plan without contacts, what it expected of them)
+        beyond = kernels.inverse_command(qfrc, self._contact, contact is not None, self._limit, torque, assist)
+        if beyond and not self.free_root:
             self._root_for_clipped_joints(d, torque, assist, contact)
 
     def _implausible_contact_force(self, d: mujoco.MjData) -> np.ndarray | None:
@@ -129,8 +126,6 @@ class InverseDynamicsController:
         foot knocked off its reference and planned into the floor gets 10^5 N, and the run
         diverges. Such a step is planned without contacts (their force is added back to the
         inverse's), and the contacts act in it as the physics makes them."""
-        if not d.ncon:
-            return None
         rows = d.efc_type >= _FIRST_CONTACT_TYPE
         if not rows.any():
             return None

@@ -168,12 +168,19 @@ def apply_torques(torque: np.ndarray, wrench: np.ndarray, limit: np.ndarray, qfr
 
 
 @_jit
-def beyond_limit(torque: np.ndarray, limit: np.ndarray) -> bool:
-    """Whether any ``|torque[i]| > limit[i]``."""
+def inverse_command(qfrc: np.ndarray, contact: np.ndarray, with_contact: bool, limit: np.ndarray, torque: np.ndarray, assist: np.ndarray) -> bool:
+    """Split an inverse's generalised force ``qfrc (>= 6 + n,)`` into the root ``assist (6,)``
+    and the joint ``torque (n,)``, adding ``contact (>= 6 + n,)`` first when ``with_contact``;
+    returns whether any ``|torque[i]| > limit[i]``."""
+    for i in range(6):
+        assist[i] = qfrc[i] + contact[i] if with_contact else qfrc[i]
+    beyond = False
     for i in range(torque.shape[0]):
-        if abs(torque[i]) > limit[i]:
-            return True
-    return False
+        t = qfrc[6 + i] + contact[6 + i] if with_contact else qfrc[6 + i]
+        torque[i] = t
+        if abs(t) > limit[i]:
+            beyond = True
+    return beyond
 
 
 @_jit
@@ -248,7 +255,7 @@ def warm_up() -> None:
     z2 = np.zeros(2)
     stable_pd(z2, z2, z2, z2, z2, 0.01, np.eye(2), parent, z2, z2, np.zeros((2, 2)), np.zeros((2, 2)), np.zeros(2), np.zeros(2))
     apply_torques(np.zeros(2), np.zeros(6), np.ones(2), np.zeros(8), np.zeros(2), np.zeros(6))
-    beyond_limit(np.zeros(2), np.ones(2))
+    inverse_command(np.zeros(8), np.zeros(8), False, np.ones(2), np.zeros(2), np.zeros(6))
     tracking_acceleration(np.zeros(2), 1.0, 1.0, np.zeros(2), np.zeros(2), 0.01, np.zeros(2))
     types, adr = np.array([3, 1], np.int32), np.array([0, 1], np.int32)
     qpos1 = np.array([0.0, 1.0, 0.0, 0.0, 0.0])
