@@ -114,10 +114,12 @@ class ServerProcess:
             pass
         return float("nan")
 
+    stop_timeout = 15.0  # s between SIGTERM and SIGKILL
+
     def stop(self) -> None:
         self.proc.terminate()
         try:
-            self.proc.wait(15)
+            self.proc.wait(self.stop_timeout)
         except subprocess.TimeoutExpired:
             self.proc.kill()
 
@@ -222,6 +224,8 @@ class RayServeProcess(ServerProcess):
     """``actnet serve-ray`` on a local Ray instance (unpinned: Ray's proxy, its replicas and
     the clients share the machine's cores)."""
 
+    stop_timeout = 60.0  # Ray's shutdown takes longer
+
     def __init__(self, bundle: Path, replicas: int) -> None:
         with socket.socket() as sock:
             sock.bind(("127.0.0.1", 0))
@@ -233,12 +237,6 @@ class RayServeProcess(ServerProcess):
             raise RuntimeError(f"serve-ray did not start: {line!r}")
         self.url = f"ws://127.0.0.1:{self.port}/"
 
-    def stop(self) -> None:
-        self.proc.terminate()
-        try:
-            self.proc.wait(60)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
 
 
 def ray_runs(bundle: Path, seconds: float) -> dict:

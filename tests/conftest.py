@@ -81,19 +81,24 @@ def linear_bundle(path, spec, kind: str = "actnet", dt: float = 0.02):
     return save_bundle(path, model, cfg, spec, none_x, none_y, dt)
 
 
-def start_serving(cmd: list[str], timeout: float = 120.0):
+def start_serving(cmd: list[str], timeout: float = 120.0, stderr=None):
     """Start ``actnet serve`` (``cmd``, its own process) and wait for its address line:
     ``(process, port, line)``. The process is killed if no line comes within ``timeout``
-    (never hang the suite); the caller stops it."""
+    (never hang the suite); the caller stops it. ``stderr``: a path to write the process's
+    stderr to (a chatty one, such as Ray's, would fill a pipe), else a pipe."""
     import subprocess
     import threading
 
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    if stderr is None:
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    else:
+        with open(stderr, "w") as err:
+            proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err, text=True)
     guard = threading.Timer(timeout, proc.kill)
     guard.start()
     try:
         line = proc.stdout.readline()
     finally:
         guard.cancel()
-    assert "ws://127.0.0.1:" in line, line + proc.stderr.read()
-    return proc, int(line.split("ws://127.0.0.1:")[1].split()[0]), line
+    assert "ws://127.0.0.1:" in line, line + (proc.stderr.read() if stderr is None else Path(stderr).read_text())
+    return proc, int(line.split("ws://127.0.0.1:")[1].split()[0].rstrip("/")), line

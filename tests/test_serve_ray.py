@@ -11,7 +11,6 @@ import signal
 import socket
 import subprocess
 import sys
-import threading
 import urllib.request
 
 import numpy as np
@@ -24,6 +23,8 @@ from actnet.nn.bundle import PRETRAINED_BUNDLE, OnnxRunner, load_bundle
 from actnet.nn.windows import History
 from actnet.serve.client import Client, RemoteController
 from actnet.sim.loop import run
+
+from conftest import start_serving
 
 REPLICAS = 2
 START_TIMEOUT = 240.0  # s: a local Ray and its Serve proxy take about a minute on 2 cores
@@ -42,15 +43,8 @@ def deployment(tmp_path_factory):
     port = _free_port()
     log = tmp_path_factory.mktemp("ray") / "stderr.txt"
     cmd = [sys.executable, "-m", "actnet.cli", "serve-ray", "--replicas", str(REPLICAS), "--replica-cpus", "0.5", "--port", str(port)]
-    with open(log, "w") as err:
-        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err, text=True)
-    guard = threading.Timer(START_TIMEOUT, proc.kill)
-    guard.start()
-    try:
-        line = proc.stdout.readline()
-    finally:
-        guard.cancel()
-    assert f"ws://127.0.0.1:{port}/" in line, line + log.read_text()
+    proc, bound, line = start_serving(cmd, timeout=START_TIMEOUT, stderr=log)
+    assert bound == port and f"ws://127.0.0.1:{port}/" in line, line
     try:
         yield f"ws://127.0.0.1:{port}/", proc, log
         # whatever ran before: SIGTERM stops the deployment and Ray, exit status 0

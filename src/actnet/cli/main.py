@@ -96,6 +96,15 @@ def _fidelity_table(specs: list[str], as_json: bool) -> None:
         out.print(table)
 
 
+def _serving_token(host: str, token: str | None) -> str | None:
+    """The clients' token: ``token``, else ``$ACTNET_TOKEN``, else none (a warning when a
+    server without one binds beyond this machine)."""
+    token = token if token is not None else os.environ.get("ACTNET_TOKEN")
+    if host not in ("127.0.0.1", "localhost", "::1") and not token:
+        warn(f"binding {host} without a token: anyone who can reach it can use it")
+    return token
+
+
 def serve(
     bundle: Annotated[Optional[Path], typer.Argument(help="Model bundle directory (actnet train); default: the pretrained bundle.", show_default=False)] = None,
     host: Annotated[str, typer.Option(help="Address to bind (127.0.0.1: this machine only).")] = "127.0.0.1",
@@ -115,9 +124,7 @@ def serve(
 
     bundle = resolve_bundle(bundle)
 
-    token = token if token is not None else os.environ.get("ACTNET_TOKEN")
-    if host not in ("127.0.0.1", "localhost", "::1") and not token:
-        warn(f"binding {host} without a token: anyone who can reach it can use it")
+    token = _serving_token(host, token)
 
     def ready(server) -> None:
         print(f"actnet serve: {server.bundle.path} on ws://{host}:{server.port} (GET /health, /stats)", flush=True)
@@ -173,9 +180,7 @@ def serve_ray(
         from ..serve import ray_app
     except ImportError as exc:
         fail(f"actnet serve-ray needs Ray Serve ({exc.name or exc}): pip install 'actnet[cluster]'", code=1)
-    token = token if token is not None else os.environ.get("ACTNET_TOKEN")
-    if host not in ("127.0.0.1", "localhost", "::1") and not token:
-        warn(f"binding {host} without a token: anyone who can reach it can use it")
+    token = _serving_token(host, token)
     stop = threading.Event()
 
     def ready(bound: int) -> None:
