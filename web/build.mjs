@@ -18,8 +18,12 @@ if (tests) {
   const out = join(here, "..", "src", "actnet", "view", "static");
   rmSync(out, { recursive: true, force: true });
   mkdirSync(join(out, "assets"), { recursive: true });
+  // The in-page run (src/sim/) loads MuJoCo's WebAssembly build on demand: a separate chunk,
+  // its .wasm beside it (the module finds it next to its own URL).
   await build({ entryPoints: { viewer: join(here, "src", "main.ts") }, outdir: join(out, "assets"), bundle: true,
+    splitting: true, chunkNames: "[name]-[hash]", external: ["module"],
     format: "esm", target: "es2022", minify: true, sourcemap: true, sourcesContent: false, legalComments: "linked", logLevel: "warning" });
+  cpSync(join(here, "node_modules", "@mujoco", "mujoco", "mujoco.wasm"), join(out, "assets", "mujoco.wasm"));
   cpSync(join(here, "src", "viewer.css"), join(out, "assets", "viewer.css"));
   cpSync(join(here, "index.html"), join(out, "index.html"));
   console.log(`built the viewer into ${out}`);

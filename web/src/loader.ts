@@ -7,12 +7,18 @@ export interface SessionInfo {
   rollouts: Array<{ url: string; name: string }>;
   live: string | null;
   title?: string;
+  /** A clip file to run in the page (`?local=URL`, or the static site's first clip). */
+  local?: string;
+  /** The static site's clips (clips/index.json). */
+  clips?: Array<{ name: string; file: string }>;
 }
 
 /** What to show: `?rollout=URL` (repeatable) and `?live=URL` override the server's session. */
 export async function sessionInfo(search: string): Promise<SessionInfo> {
   const params = new URLSearchParams(search);
   const urls = params.getAll("rollout");
+  const local = params.get("local");
+  if (local) return { rollouts: [], live: null, local, clips: await siteClips() };
   if (urls.length || params.get("live")) {
     return { rollouts: urls.map((url) => ({ url, name: url.split("/").pop() || url })), live: params.get("live") };
   }
@@ -23,9 +29,23 @@ export async function sessionInfo(search: string): Promise<SessionInfo> {
     throw new RolloutError(`could not reach the actnet viewer server: ${(exc as Error).message}`);
   }
   if (!res.ok) {
+    const clips = await siteClips();
+    if (clips.length) return { rollouts: [], live: null, local: clips[0].file, clips };
     throw new RolloutError(`no rollout to show: this page needs the actnet viewer server (actnet view FILE) or ?rollout=URL (api/session: HTTP ${res.status})`);
   }
   return (await res.json()) as SessionInfo;
+}
+
+/** The static site's clips (`actnet site`): clips/index.json beside the page, or none. */
+async function siteClips(): Promise<Array<{ name: string; file: string }>> {
+  try {
+    const res = await fetch("clips/index.json", { cache: "no-store" });
+    if (!res.ok) return [];
+    const index = await res.json();
+    return Array.isArray(index?.clips) ? index.clips.filter((c: any) => typeof c?.file === "string") : [];
+  } catch {
+    return [];
+  }
 }
 
 export interface LoadCallbacks {

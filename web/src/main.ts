@@ -7,6 +7,7 @@ import { RolloutFigure } from "./avatar";
 import { followLive, sessionInfo, streamRollout } from "./loader";
 import { EffortPlot, ErrorPlot, type PlotLine } from "./plot";
 import { ActnetClient } from "./protocol";
+import type { LocalRun, LocalRunOptions } from "./sim/local";
 import type { Rollout } from "./rollout";
 
 const SPEEDS = [0.1, 0.25, 0.5, 1, 2, 4, 8];
@@ -45,6 +46,12 @@ const el = {
   plot: $<HTMLCanvasElement>("plot"),
   effort: $<HTMLCanvasElement>("effort"),
   info: $("info"),
+  localctl: $("localctl"),
+  localclip: $<HTMLSelectElement>("localclip"),
+  localctrl: $<HTMLSelectElement>("localctrl"),
+  localgain: $<HTMLInputElement>("localgain"),
+  locallatency: $<HTMLInputElement>("locallatency"),
+  localrestart: $<HTMLButtonElement>("localrestart"),
 };
 
 // ---------------------------------------------------------------- three.js
@@ -316,6 +323,66 @@ function startLive(url: string): void {
     },
   });
 }
+
+// ---------------------------------------------------------------- in-page run
+let localRun: LocalRun | null = null;
+let localPanel: Panel | null = null;
+
+function localOptions(): LocalRunOptions {
+  const gain = Number(el.localgain.value);
+  const latency = Number(el.locallatency.value);
+  if (!(gain > 0 && gain <= 1)) throw new Error(`gain must be in (0, 1], got ${el.localgain.value}`);
+  if (!(Number.isInteger(latency) && latency >= 0)) throw new Error(`latency must be a whole number of steps >= 0, got ${el.locallatency.value}`);
+  return { controller: "analytic", gain, latency };
+}
+
+/** Run a clip file in the page (the static site, `?local=URL`); the viewer follows it live. */
+async function startLocal(url: string, clips: Array<{ name: string; file: string }>): Promise<void> {
+  el.localctl.hidden = false;
+  el.live.hidden = false;
+  if (!el.localclip.options.length) {
+    const params = new URLSearchParams(location.search);
+    if (params.get("gain")) el.localgain.value = params.get("gain") as string;
+    if (params.get("latency")) el.locallatency.value = params.get("latency") as string;
+    const list = clips.some((c) => c.file === url) ? clips : [{ name: url.split("/").pop() || url, file: url }, ...clips];
+    for (const c of list) el.localclip.add(new Option(c.name, c.file, false, c.file === url));
+  }
+  localPanel ??= makePanel("live", "in-page run", true);
+  const panel = localPanel;
+  panel.tag.textContent = "in-page: loading MuJoCo and the clip…";
+  localRun?.dispose();
+  localRun = null;
+  const { startLocalRun } = await import("./sim/local");
+  try {
+    localRun = await startLocalRun(url, localOptions(), {
+      onRun(r) {
+        attach(panel, r);
+        panel.tag.textContent = `in-page: ${r.header.clip ?? "run"} · ${r.header.controller ?? "?"}${r.header.latency_steps ? `, latency ${r.header.latency_steps}` : ""}`;
+        framed = false;
+        liveFollow = true;
+        playing = false;
+      },
+      onFrames() {
+        setPlotLines();
+        dirty = true;
+      },
+      onEnd(r, summary) {
+        r.header.summary = summary;
+        setPlotLines();
+        updateInfo();
+        dirty = true;
+      },
+      onError(message) {
+        fail(panel, message);
+      },
+    });
+  } catch (exc) {
+    fail(panel, (exc as Error).message);
+  }
+}
+
+el.localrestart.addEventListener("click", () => void startLocal(el.localclip.value, []));
+el.localclip.addEventListener("change", () => void startLocal(el.localclip.value, []));
 
 // ---------------------------------------------------------------- camera
 function frameCamera(): void {
@@ -591,6 +658,18 @@ window.actnetViewer = {
   setSpeed,
   /** The browser client of `actnet serve` (docs/PROTOCOL.md), for scripts and the console. */
   ActnetClient,
+  /** The in-page run (the static site): its stats, and the follower's float64 states so far. */
+  local: {
+    get stats() {
+      return localRun ? { ...localRun.stats, clip: localRun.clip.name, controller: localRun.loop.controller.name, latency: localRun.loop.latency } : null;
+    },
+    states(): number[] {
+      return localRun ? Array.from(localRun.loop.qpos.subarray(0, (localRun.loop.t + 1) * 112)) : [];
+    },
+    restart: () => startLocal(el.localclip.value, []),
+    /** Steps per second of the loop unpaced (a fresh run of the same clip and settings). */
+    throughput: (steps: number) => (localRun ? localRun.throughput(steps) : null),
+  },
 };
 
 // ---------------------------------------------------------------- start
@@ -600,8 +679,9 @@ sessionInfo(location.search)
   .then((session) => {
     if (session.title) document.title = session.title;
     if (session.live) startLive(session.live);
+    if (session.local) void startLocal(session.local, session.clips ?? []);
     const labels = ["A", "B", "C", "D"];
     session.rollouts.forEach((r, i) => void loadFile(makePanel(labels[i] ?? String(i + 1), r.name), r.url));
-    if (!session.live && !session.rollouts.length) fail(null, "no rollout to show: pass a file to `actnet view FILE`");
+    if (!session.live && !session.local && !session.rollouts.length) fail(null, "no rollout to show: pass a file to `actnet view FILE`");
   })
   .catch((exc) => fail(null, (exc as Error).message));

@@ -206,21 +206,55 @@ MAX_SIDE_BY_SIDE = 4
 
 
 def view(
-    rollouts: Annotated[list[Path], typer.Argument(metavar="ROLLOUT...", help=f"Rollout files (actnet simulate --out) or folders of them; up to {MAX_SIDE_BY_SIDE}, shown side by side on one timeline.", show_default=False)],
+    rollouts: Annotated[Optional[list[Path]], typer.Argument(metavar="ROLLOUT...", help=f"Rollout files (actnet simulate --out) or folders of them; up to {MAX_SIDE_BY_SIDE}, shown side by side on one timeline.", show_default=False)] = None,
+    local: Annotated[bool, typer.Option("--local", help="Run the closed loop in the page instead (MuJoCo's WebAssembly build): the static site of `actnet site`, with the built-in clips or those given by --clip, served from a temporary folder.")] = False,
+    clip: Annotated[Optional[list[str]], typer.Option("--clip", help="With --local: a clip to offer (a motion file or a built-in name; repeatable).")] = None,
     port: Annotated[int, typer.Option(min=0, max=65535, help="Port to serve on (0: any free port; the default falls back to a free one when taken).")] = 8765,
     host: Annotated[str, typer.Option(help="Address to bind (127.0.0.1: this machine only).")] = "127.0.0.1",
     no_browser: Annotated[bool, typer.Option("--no-browser", help="Print the address instead of opening a browser.")] = False,
 ) -> None:
     """Show rollouts in the browser viewer (three.js): both avatars, a timeline and the error
     plot. A folder (simulate --out DIR) stands for the rollouts in it. Serves the page locally
-    until Ctrl-C."""
+    until Ctrl-C. With --local the page runs the loop itself."""
     from ..view import view as serve_view
 
+    if local:
+        if rollouts:
+            fail(ValueError("--local runs clips in the page: name them with --clip, not as rollout files"))
+        raise typer.Exit(_view_local(clip, host, port, not no_browser))
+    if clip:
+        fail(ValueError("--clip goes with --local"))
+    if not rollouts:
+        fail(ValueError("name a rollout file to show (actnet view FILE), or run clips in the page with --local"))
     try:
         files = _rollout_files(rollouts)
     except USER_ERRORS as exc:
         fail(exc)
     raise typer.Exit(serve_view(files, host=host, port=port, open_browser=not no_browser, log=console.print))
+
+
+def _view_local(specs: list[str] | None, host: str, port: int, open_browser: bool) -> int:
+    """Write the static site into a temporary folder and serve it until Ctrl-C."""
+    import tempfile
+
+    from ..view.server import open_in_browser, stop_signals, wait_for
+    from ..view.site import SiteServer, write_site
+    from .site import site_clips
+
+    with tempfile.TemporaryDirectory(prefix="actnet-site-") as folder:
+        try:
+            clips = site_clips(specs)
+            write_site(folder, clips)
+            server = SiteServer(folder, host, port)
+        except USER_ERRORS as exc:
+            fail(exc)
+        with stop_signals() as stop, server:
+            print(f"actnet viewer (in-page runs): {server.url}", flush=True)
+            console.print(f"serving {len(clips)} clip(s) from {folder}; Ctrl-C to stop")
+            if open_browser:
+                open_in_browser(server.url, console.print)
+            wait_for(stop)
+    return 0
 
 
 def _rollout_files(paths: list[Path]) -> list[Path]:
@@ -250,6 +284,7 @@ from .crossval import crossval_command  # noqa: E402
 from .train import bundle_app, dagger_command, train_command, unroll_command  # noqa: E402
 from .ubii import ubii_command  # noqa: E402
 from .jointed import export_mjcf_command  # noqa: E402
+from .site import site_command  # noqa: E402
 
 app.command()(clips)
 app.command()(simulate)
@@ -267,6 +302,7 @@ app.command("crossval")(crossval_command)
 app.add_typer(bundle_app, name="bundle")
 app.command("ubii")(ubii_command)
 app.command("export-mjcf")(export_mjcf_command)
+app.command("site")(site_command)
 
 if __name__ == "__main__":  # pragma: no cover
     app()

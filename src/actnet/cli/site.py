@@ -1,0 +1,38 @@
+"""``actnet site``: the static site (the viewer with the closed loop in the page)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from .common import UNITS_HELP, USER_ERRORS, fail, out
+
+
+def site_clips(specs: list[str] | None, units: str = "auto", seconds: float | None = None) -> list:
+    """The clips a site offers: those named, or every built-in clip."""
+    from ..motion.library import BvhOptions, builtin_names, load_clips
+
+    clips = load_clips(specs or builtin_names(), BvhOptions(units=units))
+    return [c.first_seconds(seconds) if seconds else c for c in clips]
+
+
+def site_command(
+    out_dir: Annotated[Path, typer.Argument(metavar="OUT/", help="The folder to write (created; its assets/ and clips/ are replaced).")],
+    clip: Annotated[Optional[list[str]], typer.Option("--clip", help="A clip the page offers (a motion file or a built-in name; repeatable). Default: every built-in clip.")] = None,
+    seconds: Annotated[Optional[float], typer.Option(min=0.1, help="Cut each clip to its first SECONDS.")] = None,
+    units: Annotated[str, typer.Option(help=UNITS_HELP)] = "auto",
+) -> None:
+    """Write the static site: the viewer page that runs the closed loop itself (MuJoCo's
+    WebAssembly build, the analytic controller), with its clips. Publish the folder on any
+    plain file server (no Python behind it), e.g. `python -m http.server -d OUT/`, then open
+    index.html."""
+    from ..view.site import write_site
+
+    try:
+        clips = site_clips(clip, units, seconds)
+        write_site(out_dir, clips)
+    except USER_ERRORS as exc:
+        fail(exc)
+    out.print(f"wrote {out_dir}: {len(clips)} clip(s) ({', '.join(c.label for c in clips)}); serve it, e.g. python -m http.server -d {out_dir} 8000, then open http://127.0.0.1:8000/")

@@ -1,0 +1,149 @@
+"""The static site: the viewer page with the closed loop running in the browser tab.
+
+``actnet site OUT/`` writes a folder any plain file server can publish: the viewer
+(``index.html``, ``assets/``: the page, MuJoCo's WebAssembly build) and the clips it offers
+(``clips/index.json`` and one ``clips/NAME.json`` per clip). Opening
+``index.html?local=clips/walk.json`` runs the clip in the page: MuJoCo steps the same scene
+actnet builds (its MJCF is in the clip file), the controller runs in the page, and the
+viewer shows the run live.
+
+A clip file is JSON (:func:`clip_document`):
+
+- ``format``: ``"actnet-clip"``, ``version``: 1;
+- ``name``, ``dt`` (s), ``num_frames`` ``T``, ``rig`` (as in rollout files);
+- ``positions``: base64 of ``(T, 16, 3)`` float64 little-endian, m, world frame;
+- ``rotations``: base64 of ``(T, 16, 4)`` float64, quaternions w, x, y, z;
+- ``scene``: ``mjcf`` (the scene's MJCF text: follower and groundtruth), ``dof_damping``
+  (the follower's 96 DOF dampings, N s/m and N m s/rad, as the scene sets them after compiling).
+
+The clip is the one ``actnet simulate`` runs: resampled to the control step and played in place.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from ..io import atomic_path
+from ..motion.clip import MotionClip
+
+CLIP_FORMAT = "actnet-clip"
+CLIP_VERSION = 1
+
+#: The built viewer (``make`` builds it from ``web/`` with esbuild).
+STATIC = Path(__file__).parent / "static"
+
+
+def _f64(values: np.ndarray) -> str:
+    return base64.b64encode(np.ascontiguousarray(values, dtype="<f8").tobytes()).decode("ascii")
+
+
+def clip_document(clip: MotionClip, dt: float = 0.02, in_place: bool = True) -> dict:
+    """The clip file's content for ``clip`` as ``actnet simulate`` would run it."""
+    from ..motion.library import prepare
+    from ..sim.scene import SceneOptions, build_scene, scene_xml
+
+    run = prepare(clip, dt, in_place=in_place)
+    options = SceneOptions(dt=dt)
+    scene = build_scene(run.rig, options)
+    return {
+        "format": CLIP_FORMAT,
+        "version": CLIP_VERSION,
+        "name": run.label,
+        "dt": dt,
+        "num_frames": int(run.num_frames),
+        "rig": run.rig.to_dict(),
+        "positions": _f64(run.positions),
+        "rotations": _f64(run.rotations),
+        "scene": {"mjcf": scene_xml(run.rig, options), "dof_damping": scene.model.dof_damping[: 16 * 6].tolist()},
+    }
+
+
+def write_site(out: str | Path, clips: list[MotionClip], dt: float = 0.02) -> Path:
+    """Write the static site into ``out`` (created; the viewer's files and ``clips/`` are
+    replaced, anything else in it is left alone). Returns ``out``."""
+    out = Path(out)
+    if not (STATIC / "index.html").is_file():
+        raise FileNotFoundError(f"the viewer is not built ({STATIC} has no index.html): run `make` (or `cd web && npm run build`) first")
+    if out.exists() and not out.is_dir():
+        raise NotADirectoryError(f"{out} exists and is not a folder")
+    if not clips:
+        raise ValueError("a site needs at least one clip")
+    names = _file_names([c.label for c in clips])
+    out.mkdir(parents=True, exist_ok=True)
+    for part in ("assets", "clips"):
+        shutil.rmtree(out / part, ignore_errors=True)
+    shutil.copytree(STATIC / "assets", out / "assets")
+    index = []
+    for clip, name in zip(clips, names):
+        doc = clip_document(clip, dt)
+        _write_json(out / "clips" / f"{name}.json", doc)
+        index.append({"name": doc["name"], "file": f"clips/{name}.json", "num_frames": doc["num_frames"], "dt": dt})
+    _write_json(out / "clips" / "index.json", {"format": "actnet-clip-index", "version": 1, "clips": index})
+    with atomic_path(out / "index.html") as tmp:
+        shutil.copyfile(STATIC / "index.html", tmp)
+    return out
+
+
+def _write_json(path: Path, doc: dict) -> None:
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(doc, separators=(",", ":")))
+
+
+def _file_names(labels: list[str]) -> list[str]:
+    """File stems for clip labels: safe characters only, unique."""
+    out, seen = [], set()
+    for label in labels:
+        stem = "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in Path(label).stem) or "clip"
+        name, i = stem, 2
+        while name in seen:
+            name, i = f"{stem}_{i}", i + 1
+        seen.add(name)
+        out.append(name)
+    return out
+
+
+class SiteServer:
+    """A plain static file server for a site folder (what any web host does: files, no
+    Python logic behind them), on a background thread. ``url`` is the page's address."""
+
+    def __init__(self, folder: str | Path, host: str = "127.0.0.1", port: int = 0) -> None:
+        import functools
+        import http.server
+
+        class Handler(http.server.SimpleHTTPRequestHandler):
+            extensions_map = {**http.server.SimpleHTTPRequestHandler.extensions_map, ".wasm": "application/wasm", ".js": "text/javascript", ".json": "application/json"}
+
+            def log_message(self, format: str, *args) -> None:  # noqa: A002
+                pass
+
+        self.folder = Path(folder)
+        self._server = http.server.ThreadingHTTPServer((host, port), functools.partial(Handler, directory=str(self.folder)))
+        self._server.daemon_threads = True
+        self._thread = None
+
+    @property
+    def url(self) -> str:
+        host, port = self._server.server_address[:2]
+        return f"http://{host}:{port}/"
+
+    def start(self) -> "SiteServer":
+        import threading
+
+        self._thread = threading.Thread(target=self._server.serve_forever, name="actnet-site", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._server.shutdown()
+        self._server.server_close()
+
+    def __enter__(self) -> "SiteServer":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()

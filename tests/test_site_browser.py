@@ -1,0 +1,101 @@
+"""The static site (``actnet site``) in headless Chromium, served by a plain file server: the
+closed loop runs in the page on MuJoCo's WebAssembly build and matches ``actnet simulate``'s
+loop step by step. Needs what the viewer's browser tests need (see test_view_browser.py)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from actnet.control.analytic import AnalyticController
+from actnet.motion.library import load_clip, prepare
+from actnet.sim.loop import run
+from actnet.view.site import SiteServer
+from test_view_browser import Browser, _require_tools
+
+ACTNET = str(Path(sys.executable).with_name("actnet"))
+MOCAP = Path(__file__).resolve().parents[2] / "shared" / "mocap" / "02_01.bvh"
+SECONDS = 3.0
+CLIPS = {"walk": "walk", "02_01": str(MOCAP)}
+
+
+@pytest.fixture(scope="module")
+def site(tmp_path_factory):
+    _require_tools()
+    folder = tmp_path_factory.mktemp("site")
+    args = [ACTNET, "site", str(folder), "--seconds", str(SECONDS)] + [a for spec in CLIPS.values() for a in ("--clip", spec)]
+    done = subprocess.run(args, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    (folder / "clips" / "broken.json").write_text(json.dumps({"format": "something else"}))
+    with SiteServer(folder) as server:
+        yield server
+
+
+@pytest.fixture(scope="module")
+def browser(site):
+    b = Browser()
+    yield b
+    b.close()
+
+
+def _run_in_page(browser, site, query: str, timeout: float = 60) -> tuple[dict, np.ndarray]:
+    page = browser.open(site.url + "index.html" + query)
+    try:
+        page.wait("(() => { const l = window.actnetViewer && window.actnetViewer.local; return l && l.stats && l.stats.done; })()", timeout)
+        stats = page.eval("window.actnetViewer.local.stats")
+        states = np.asarray(page.eval("window.actnetViewer.local.states()")).reshape(-1, 16, 7)
+        assert not [e for e in page.errors() if e["type"] in ("error", "pageerror")]
+    finally:
+        page.close()
+    return stats, states
+
+
+def _python_states(spec: str, gain: float = 1.0, latency: int = 0) -> np.ndarray:
+    clip = prepare(load_clip(spec).first_seconds(SECONDS), 0.02)
+    return run(clip, AnalyticController(gain), latency_steps=latency).qpos
+
+
+@pytest.mark.parametrize("name", list(CLIPS))
+def test_the_page_runs_the_analytic_loop_as_python_does(browser, site, name):
+    stats, states = _run_in_page(browser, site, f"?local=clips/{name}.json")
+    expected = _python_states(CLIPS[name])
+    assert states.shape == expected.shape
+    # Every step's joint positions within 1e-6 m of the Python loop's (same MuJoCo, same scene).
+    assert np.abs(states[..., :3] - expected[..., :3]).max() <= 1e-6
+    assert np.abs(np.abs(np.sum(states[..., 3:] * expected[..., 3:], axis=-1)) - 1).max() <= 1e-9
+    assert stats["steps"] == len(expected) - 1 and stats["controller"] == "analytic"
+    # Paced at the clip's 50 Hz (a loose bound: the bench measures it on a quiet machine).
+    assert 20 <= stats["stepsPerSecond"] <= 55
+
+
+def test_latency_and_gain_from_the_page_match_python(browser, site):
+    stats, states = _run_in_page(browser, site, "?local=clips/walk.json&latency=2&gain=0.5")
+    expected = _python_states("walk", gain=0.5, latency=2)
+    assert stats["latency"] == 2 and stats["controller"] == "analytic(gain=0.5)"
+    assert np.abs(states[..., :3] - expected[..., :3]).max() <= 1e-6
+
+
+def test_the_site_alone_runs_its_first_clip_and_lists_the_others(browser, site):
+    page = browser.open(site.url)
+    try:
+        page.wait("(() => { const l = window.actnetViewer && window.actnetViewer.local; return l && l.stats && l.stats.steps > 5; })()", 60)
+        assert page.eval("window.actnetViewer.local.stats.clip") == "walk"
+        assert page.eval("Array.from(document.querySelectorAll('#localclip option')).map(o => o.textContent)") == ["walk", "02_01"]
+        page.wait("window.actnetViewer.state.renders > 0 && window.actnetViewer.state.panels[0].count > 5", 20)
+    finally:
+        page.close()
+
+
+def test_a_broken_clip_file_is_named_on_the_page(browser, site):
+    page = browser.open(site.url + "index.html?local=clips/broken.json")
+    try:
+        page.wait("window.actnetViewer && window.actnetViewer.state.messages.length > 0", 30)
+        messages = page.eval("window.actnetViewer.state.messages")
+        assert any("clips/broken.json" in m and "not an actnet clip file" in m for m in messages), messages
+    finally:
+        page.close()

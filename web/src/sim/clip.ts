@@ -1,0 +1,69 @@
+/**
+ * Clip files of the static site (`actnet site`, src/actnet/view/site.py): JSON with the clip's
+ * groundtruth as base64 float64 arrays and the scene's MJCF.
+ */
+
+import type { RigInfo } from "../rollout";
+
+export interface ClipScene {
+  /** MJCF text of the scene actnet builds for this clip (follower and groundtruth). */
+  mjcf: string;
+  /** The follower's 96 DOF dampings, set after compiling (as the Python scene does). */
+  dof_damping: number[];
+}
+
+export interface Clip {
+  name: string;
+  /** Control (and physics) step, s. */
+  dt: number;
+  numFrames: number;
+  rig: RigInfo;
+  /** (T, 16, 3) m, world frame, flat. */
+  positions: Float64Array;
+  /** (T, 16, 4) quaternions w, x, y, z, flat. */
+  rotations: Float64Array;
+  scene: ClipScene;
+}
+
+export class ClipError extends Error {
+  constructor(message: string) {
+    super(message);
+    this.name = "ClipError";
+  }
+}
+
+function base64ToFloat64(text: string, what: string): Float64Array {
+  const raw = atob(text);
+  if (raw.length % 8) throw new ClipError(`${what}: ${raw.length} bytes is not a whole number of float64 values`);
+  const bytes = new Uint8Array(raw.length);
+  for (let i = 0; i < raw.length; i++) bytes[i] = raw.charCodeAt(i);
+  return new Float64Array(bytes.buffer);
+}
+
+/** Check and decode a clip document; errors name the source and what is wrong. */
+export function parseClip(doc: unknown, source: string): Clip {
+  const d = doc as Record<string, any>;
+  if (!d || d.format !== "actnet-clip") throw new ClipError(`${source}: not an actnet clip file (format ${JSON.stringify(d?.format)})`);
+  if (d.version !== 1) throw new ClipError(`${source}: clip file version ${d.version} is not supported (this page reads version 1)`);
+  const n = d.num_frames;
+  if (!Number.isInteger(n) || n < 2) throw new ClipError(`${source}: num_frames must be an integer >= 2, got ${n}`);
+  if (!(typeof d.dt === "number" && d.dt > 0)) throw new ClipError(`${source}: dt must be a positive number, got ${d.dt}`);
+  if (typeof d.scene?.mjcf !== "string" || !Array.isArray(d.scene?.dof_damping) || d.scene.dof_damping.length !== 96) {
+    throw new ClipError(`${source}: scene must hold the MJCF text and 96 DOF dampings`);
+  }
+  const positions = base64ToFloat64(d.positions ?? "", `${source}: positions`);
+  const rotations = base64ToFloat64(d.rotations ?? "", `${source}: rotations`);
+  if (positions.length !== n * 48) throw new ClipError(`${source}: positions hold ${positions.length / 48} frames, num_frames says ${n}`);
+  if (rotations.length !== n * 64) throw new ClipError(`${source}: rotations hold ${rotations.length / 64} frames, num_frames says ${n}`);
+  for (const [name, a] of [["positions", positions], ["rotations", rotations]] as const) {
+    const bad = a.findIndex((x) => !Number.isFinite(x));
+    if (bad >= 0) throw new ClipError(`${source}: ${name} has a non-finite value at frame ${Math.floor(bad / (name === "positions" ? 48 : 64))}`);
+  }
+  return { name: String(d.name ?? source), dt: d.dt, numFrames: n, rig: d.rig, positions, rotations, scene: d.scene };
+}
+
+export async function fetchClip(url: string): Promise<Clip> {
+  const response = await fetch(url);
+  if (!response.ok) throw new ClipError(`${url}: HTTP ${response.status}`);
+  return parseClip(await response.json(), url);
+}

@@ -1,0 +1,193 @@
+/**
+ * A run in the page: the free body's closed loop stepped in real time (50 Hz for dt = 0.02 s)
+ * on MuJoCo's WebAssembly build, its frames appended to a live rollout the viewer shows as it
+ * shows a live run from `actnet simulate --view`.
+ */
+
+import type { MainModule } from "@mujoco/mujoco";
+import { liveRollout, type Rollout } from "../rollout";
+import { fetchClip, type Clip } from "./clip";
+import { AnalyticController, FreeBodyLoop } from "./freebody";
+import { stepErrors } from "./kernels";
+
+/** What the page runs: the controller and its observation latency. */
+export interface LocalRunOptions {
+  controller: "analytic";
+  gain: number;
+  /** Observation latency, control steps. */
+  latency: number;
+}
+
+export interface LocalRunCallbacks {
+  onRun(rollout: Rollout): void;
+  onFrames(rollout: Rollout): void;
+  onEnd(rollout: Rollout, summary: Record<string, unknown>): void;
+  onError(message: string): void;
+}
+
+/** Measured while the run goes: how closely the page kept real time. */
+export interface LocalRunStats {
+  steps: number;
+  /** Physics steps per wall-clock second since the run started. */
+  stepsPerSecond: number;
+  /** Longest time one tick spent stepping, ms. */
+  longestTickMs: number;
+  /** Steps the page fell behind by and dropped (it never runs more than a few steps per tick). */
+  droppedSteps: number;
+  done: boolean;
+}
+
+const FIELDS = [
+  { name: "time", shape: [], unit: "s" },
+  { name: "groundtruth_pos", shape: [16, 3], unit: "m" },
+  { name: "groundtruth_quat", shape: [16, 4], unit: "wxyz" },
+  { name: "follower_pos", shape: [16, 3], unit: "m" },
+  { name: "follower_quat", shape: [16, 4], unit: "wxyz" },
+  { name: "pos_err", shape: [16], unit: "m" },
+  { name: "rot_err", shape: [16], unit: "deg" },
+  { name: "gap", shape: [15], unit: "m" },
+  { name: "contact", shape: [], unit: "bool" },
+];
+const FLOATS_PER_FRAME = 1 + 48 + 64 + 48 + 64 + 16 + 16 + 15 + 1;
+/** At most this many steps per tick: after a stall the run slows down rather than freezing. */
+const MAX_STEPS_PER_TICK = 5;
+
+let mujocoModule: Promise<MainModule> | null = null;
+
+/** MuJoCo's WebAssembly build, loaded once (its .wasm sits beside the page's script). */
+export function loadMujoco(): Promise<MainModule> {
+  mujocoModule ??= import("@mujoco/mujoco").then((m) => m.default());
+  return mujocoModule;
+}
+
+export class LocalRun {
+  readonly loop: FreeBodyLoop;
+  readonly rollout: Rollout;
+  private readonly frame = new Float32Array(FLOATS_PER_FRAME);
+  private readonly posErr = new Float64Array(16);
+  private readonly rotErr = new Float64Array(16);
+  private readonly gap = new Float64Array(15);
+  private readonly offsets: Float64Array;
+  private readonly parents: Int32Array;
+  private started = 0;
+  private timer: ReturnType<typeof setInterval> | null = null;
+  stats: LocalRunStats = { steps: 0, stepsPerSecond: 0, longestTickMs: 0, droppedSteps: 0, done: false };
+
+  constructor(private readonly mj: MainModule, readonly clip: Clip, readonly options: LocalRunOptions, private readonly cb: LocalRunCallbacks) {
+    const controller = new AnalyticController(options.gain);
+    this.loop = new FreeBodyLoop(mj, clip, controller, options.latency);
+    this.offsets = new Float64Array(clip.rig.offsets.flat());
+    this.parents = new Int32Array(clip.rig.parents ?? [-1, 0, 1, 2, 2, 4, 5, 2, 7, 8, 0, 10, 11, 0, 13, 14]);
+    this.rollout = liveRollout(
+      {
+        format: "actnet-rollout", version: 1, dt: clip.dt, num_frames: clip.numFrames + 1, bones: clip.rig.bones,
+        parents: Array.from(this.parents), rig: clip.rig, clip: clip.name, controller: controller.name,
+        latency_steps: options.latency, summary: {}, fields: FIELDS, local: true,
+      },
+      `in-page run of ${clip.name}`,
+    );
+    this.appendFrame(0);
+  }
+
+  /** Start stepping in real time. */
+  start(): void {
+    this.cb.onRun(this.rollout);
+    this.started = performance.now();
+    const period = this.loop.dt * 1000;
+    this.timer = setInterval(() => this.tick(), Math.max(1, period / 2));
+  }
+
+  stop(): void {
+    if (this.timer !== null) clearInterval(this.timer);
+    this.timer = null;
+  }
+
+  private tick(): void {
+    const due = Math.floor((performance.now() - this.started) / (this.loop.dt * 1000)) - this.stats.droppedSteps;
+    let todo = Math.min(due - this.loop.t, this.loop.steps - this.loop.t);
+    if (todo > MAX_STEPS_PER_TICK) {
+      this.stats.droppedSteps += todo - MAX_STEPS_PER_TICK;
+      todo = MAX_STEPS_PER_TICK;
+    }
+    if (todo <= 0) return;
+    const t0 = performance.now();
+    try {
+      for (let i = 0; i < todo; i++) {
+        this.loop.step();
+        this.appendFrame(this.loop.t);
+      }
+    } catch (exc) {
+      this.stop();
+      this.cb.onError(`in-page run: ${(exc as Error).message}`);
+      return;
+    }
+    const took = performance.now() - t0;
+    const s = this.stats;
+    s.steps = this.loop.t;
+    s.longestTickMs = Math.max(s.longestTickMs, took);
+    s.stepsPerSecond = s.steps / ((performance.now() - this.started) / 1000);
+    this.cb.onFrames(this.rollout);
+    if (this.loop.done) {
+      this.stop();
+      s.done = true;
+      this.rollout.complete = true;
+      this.cb.onEnd(this.rollout, { steps: s.steps, steps_per_second: s.stepsPerSecond, longest_tick_ms: took });
+    }
+  }
+
+  /** Frame i of the rollout: state s_i, the groundtruth frame shown with it, s_i's errors. */
+  private appendFrame(i: number): void {
+    const { clip, frame } = this;
+    const g = Math.min(i, clip.numFrames - 1);
+    const q = this.loop.state(i);
+    frame[0] = i * clip.dt;
+    frame.set(clip.positions.subarray(48 * g, 48 * g + 48), 1);
+    frame.set(clip.rotations.subarray(64 * g, 64 * g + 64), 49);
+    for (let b = 0; b < 16; b++) {
+      for (let k = 0; k < 3; k++) frame[113 + 3 * b + k] = q[7 * b + k];
+      for (let k = 0; k < 4; k++) frame[161 + 4 * b + k] = q[7 * b + 3 + k];
+    }
+    if (i > 0) {
+      const t = i - 1; // s_i was commanded toward g_{i-1}
+      stepErrors(q, clip.positions.subarray(48 * t, 48 * t + 48), clip.rotations.subarray(64 * t, 64 * t + 64), this.offsets, this.parents, this.posErr, this.rotErr, this.gap);
+      frame.set(this.posErr, 225);
+      frame.set(this.rotErr, 241);
+      frame.set(this.gap, 257);
+    } else {
+      frame.fill(0, 225, 272);
+    }
+    frame[272] = 0;
+    this.rollout.appendBytes(new Uint8Array(frame.buffer));
+  }
+
+  /** Unpaced: a fresh loop on the same clip and settings, `steps` steps as fast as the page
+   * can; returns steps per second (for the bench). */
+  throughput(steps: number): number {
+    const loop = new FreeBodyLoop(this.mj, this.clip, this.loop.controller, this.loop.latency);
+    try {
+      const t0 = performance.now();
+      let done = 0;
+      while (done < steps) {
+        if (loop.done) loop.reset();
+        loop.step();
+        done++;
+      }
+      return done / ((performance.now() - t0) / 1000);
+    } finally {
+      loop.dispose();
+    }
+  }
+
+  dispose(): void {
+    this.stop();
+    this.loop.dispose();
+  }
+}
+
+/** Load a clip file and MuJoCo, then start a run. */
+export async function startLocalRun(url: string, options: LocalRunOptions, cb: LocalRunCallbacks): Promise<LocalRun> {
+  const [mj, clip] = await Promise.all([loadMujoco(), fetchClip(url)]);
+  const run = new LocalRun(mj, clip, options, cb);
+  run.start();
+  return run;
+}
