@@ -35,6 +35,7 @@ bench: $(STAMP) $(UBII_DEPS)
 	$(PY) bench/serve_latency.py
 	$(PY) bench/ubii_latency.py
 	$(PY) bench/serve_start.py
+	$(PY) bench/page_loop.py
 
 clean:
 	rm -rf $(VENV) build src/*.egg-info .pytest_cache

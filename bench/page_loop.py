@@ -71,7 +71,7 @@ def main() -> None:
                     )  # fmt: skip
         finally:
             browser.close()
-    Console().print(table)
+    Console(width=200).print(table)
 
 
 if __name__ == "__main__":

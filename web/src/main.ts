@@ -354,7 +354,7 @@ async function startLocal(url: string, clips: Array<{ name: string; file: string
   localRun = null;
   const { startLocalRun } = await import("./sim/local");
   try {
-    localRun = await startLocalRun(url, localOptions(), {
+    localRun = startLocalRun(url, localOptions(), {
       onRun(r) {
         attach(panel, r);
         panel.tag.textContent = `in-page: ${r.header.clip ?? "run"} · ${r.header.controller ?? "?"}${r.header.latency_steps ? `, latency ${r.header.latency_steps}` : ""}`;
@@ -661,14 +661,12 @@ window.actnetViewer = {
   /** The in-page run (the static site): its stats, and the follower's float64 states so far. */
   local: {
     get stats() {
-      return localRun ? { ...localRun.stats, clip: localRun.clip.name, controller: localRun.loop.controller.name, latency: localRun.loop.latency } : null;
+      return localRun?.stats ?? null;
     },
-    states(): number[] {
-      return localRun ? Array.from(localRun.loop.qpos.subarray(0, (localRun.loop.t + 1) * 112)) : [];
-    },
+    states: (): Promise<number[]> => (localRun ? localRun.states() : Promise.resolve([])),
     restart: () => startLocal(el.localclip.value, []),
     /** Steps per second of the loop unpaced (a fresh run of the same clip and settings). */
-    throughput: (steps: number) => (localRun ? localRun.throughput(steps) : null),
+    throughput: (steps: number): Promise<number | null> => (localRun ? localRun.throughput(steps) : Promise.resolve(null)),
   },
 };
 

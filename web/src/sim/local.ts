@@ -1,12 +1,13 @@
 /**
  * A run in the page: the free body's closed loop stepped in real time (50 Hz for dt = 0.02 s)
- * on MuJoCo's WebAssembly build, its frames appended to a live rollout the viewer shows as it
- * shows a live run from `actnet simulate --view`.
+ * on MuJoCo's WebAssembly build, in a Web Worker (src/sim/worker.ts) so that rendering never
+ * holds the physics back; its frames go to a live rollout the viewer shows as it shows a live
+ * run from `actnet simulate --view`.
  */
 
 import type { MainModule } from "@mujoco/mujoco";
-import { liveRollout, type Rollout } from "../rollout";
-import { fetchClip, type Clip } from "./clip";
+import { liveRollout, type Rollout, type RolloutHeader } from "../rollout";
+import type { Clip } from "./clip";
 import { AnalyticController, FreeBodyLoop } from "./freebody";
 import { stepErrors } from "./kernels";
 
@@ -25,9 +26,20 @@ export interface LocalRunCallbacks {
   onError(message: string): void;
 }
 
+/** Where a paced run's output goes (the worker posts it to the page). */
+export interface RunSink {
+  header(header: RolloutHeader): void;
+  frames(bytes: Uint8Array, stats: LocalRunStats): void;
+  end(summary: Record<string, unknown>, stats: LocalRunStats): void;
+  error(message: string): void;
+}
+
 /** Measured while the run goes: how closely the page kept real time. */
 export interface LocalRunStats {
   steps: number;
+  clip: string;
+  controller: string;
+  latency: number;
   /** Physics steps per wall-clock second since the run started. */
   stepsPerSecond: number;
   /** Longest time one tick spent stepping, ms. */
@@ -60,10 +72,11 @@ export function loadMujoco(): Promise<MainModule> {
   return mujocoModule;
 }
 
-export class LocalRun {
+/** The paced loop and the frames it makes (runs in the worker). */
+export class PacedRun {
   readonly loop: FreeBodyLoop;
-  readonly rollout: Rollout;
   private readonly frame = new Float32Array(FLOATS_PER_FRAME);
+  private pending: Float32Array[] = [];
   private readonly posErr = new Float64Array(16);
   private readonly rotErr = new Float64Array(16);
   private readonly gap = new Float64Array(15);
@@ -71,27 +84,26 @@ export class LocalRun {
   private readonly parents: Int32Array;
   private started = 0;
   private timer: ReturnType<typeof setInterval> | null = null;
-  stats: LocalRunStats = { steps: 0, stepsPerSecond: 0, longestTickMs: 0, droppedSteps: 0, done: false };
+  stats: LocalRunStats;
 
-  constructor(private readonly mj: MainModule, readonly clip: Clip, readonly options: LocalRunOptions, private readonly cb: LocalRunCallbacks) {
+  constructor(private readonly mj: MainModule, readonly clip: Clip, readonly options: LocalRunOptions, private readonly sink: RunSink) {
     const controller = new AnalyticController(options.gain);
     this.loop = new FreeBodyLoop(mj, clip, controller, options.latency);
     this.offsets = new Float64Array(clip.rig.offsets.flat());
     this.parents = new Int32Array(clip.rig.parents ?? [-1, 0, 1, 2, 2, 4, 5, 2, 7, 8, 0, 10, 11, 0, 13, 14]);
-    this.rollout = liveRollout(
-      {
-        format: "actnet-rollout", version: 1, dt: clip.dt, num_frames: clip.numFrames + 1, bones: clip.rig.bones,
-        parents: Array.from(this.parents), rig: clip.rig, clip: clip.name, controller: controller.name,
-        latency_steps: options.latency, summary: {}, fields: FIELDS, local: true,
-      },
-      `in-page run of ${clip.name}`,
-    );
-    this.appendFrame(0);
+    this.stats = { steps: 0, clip: clip.name, controller: controller.name, latency: options.latency, stepsPerSecond: 0, longestTickMs: 0, droppedSteps: 0, done: false };
   }
 
-  /** Start stepping in real time. */
+  /** Announce the run and start stepping in real time. */
   start(): void {
-    this.cb.onRun(this.rollout);
+    const clip = this.clip;
+    this.sink.header({
+      format: "actnet-rollout", version: 1, dt: clip.dt, num_frames: clip.numFrames + 1, bones: clip.rig.bones ?? [],
+      parents: Array.from(this.parents), rig: clip.rig, clip: clip.name, controller: this.stats.controller,
+      latency_steps: this.options.latency, summary: {}, fields: FIELDS, local: true,
+    });
+    this.appendFrame(0);
+    this.flush();
     this.started = performance.now();
     const period = this.loop.dt * 1000;
     this.timer = setInterval(() => this.tick(), Math.max(1, period / 2));
@@ -118,7 +130,7 @@ export class LocalRun {
       }
     } catch (exc) {
       this.stop();
-      this.cb.onError(`in-page run: ${(exc as Error).message}`);
+      this.sink.error(`in-page run: ${(exc as Error).message}`);
       return;
     }
     const took = performance.now() - t0;
@@ -126,13 +138,21 @@ export class LocalRun {
     s.steps = this.loop.t;
     s.longestTickMs = Math.max(s.longestTickMs, took);
     s.stepsPerSecond = s.steps / ((performance.now() - this.started) / 1000);
-    this.cb.onFrames(this.rollout);
+    this.flush();
     if (this.loop.done) {
       this.stop();
       s.done = true;
-      this.rollout.complete = true;
-      this.cb.onEnd(this.rollout, { steps: s.steps, steps_per_second: s.stepsPerSecond, longest_tick_ms: took });
+      this.sink.end({ steps: s.steps, steps_per_second: s.stepsPerSecond, longest_tick_ms: s.longestTickMs, dropped_steps: s.droppedSteps }, s);
     }
+  }
+
+  private flush(): void {
+    const n = this.pending.length;
+    if (!n) return;
+    const out = new Float32Array(n * FLOATS_PER_FRAME);
+    this.pending.forEach((f, i) => out.set(f, i * FLOATS_PER_FRAME));
+    this.pending = [];
+    this.sink.frames(new Uint8Array(out.buffer), this.stats);
   }
 
   /** Frame i of the rollout: state s_i, the groundtruth frame shown with it, s_i's errors. */
@@ -157,7 +177,7 @@ export class LocalRun {
       frame.fill(0, 225, 272);
     }
     frame[272] = 0;
-    this.rollout.appendBytes(new Uint8Array(frame.buffer));
+    this.pending.push(frame.slice());
   }
 
   /** Unpaced: a fresh loop on the same clip and settings, `steps` steps as fast as the page
@@ -184,10 +204,68 @@ export class LocalRun {
   }
 }
 
-/** Load a clip file and MuJoCo, then start a run. */
-export async function startLocalRun(url: string, options: LocalRunOptions, cb: LocalRunCallbacks): Promise<LocalRun> {
-  const [mj, clip] = await Promise.all([loadMujoco(), fetchClip(url)]);
-  const run = new LocalRun(mj, clip, options, cb);
-  run.start();
+/** The page's side of a run in the worker. */
+export class LocalRun {
+  stats: LocalRunStats | null = null;
+  rollout: Rollout | null = null;
+  private nextId = 1;
+  private readonly replies = new Map<number, (value: any) => void>();
+
+  constructor(private readonly worker: Worker, cb: LocalRunCallbacks) {
+    worker.onmessage = (e: MessageEvent) => {
+      const m = e.data;
+      try {
+        if (m.type === "run") {
+          this.rollout = liveRollout(m.header, `in-page run of ${m.header.clip}`);
+          cb.onRun(this.rollout);
+        } else if (m.type === "frames" && this.rollout) {
+          this.stats = m.stats;
+          this.rollout.appendBytes(new Uint8Array(m.bytes));
+          cb.onFrames(this.rollout);
+        } else if (m.type === "end" && this.rollout) {
+          this.stats = m.stats;
+          this.rollout.complete = true;
+          cb.onEnd(this.rollout, m.summary);
+        } else if (m.type === "error") {
+          cb.onError(m.message);
+        } else if (m.type === "reply") {
+          this.replies.get(m.id)?.(m.value);
+          this.replies.delete(m.id);
+        }
+      } catch (exc) {
+        cb.onError(`in-page run: ${(exc as Error).message}`);
+      }
+    };
+    worker.onerror = (e) => cb.onError(`in-page run: the worker failed: ${e.message}`);
+  }
+
+  private ask(what: string, arg?: number): Promise<any> {
+    const id = this.nextId++;
+    return new Promise((resolve) => {
+      this.replies.set(id, resolve);
+      this.worker.postMessage({ type: what, id, arg });
+    });
+  }
+
+  /** The follower's float64 states so far, (t + 1) x 16 x 7 flat. */
+  states(): Promise<number[]> {
+    return this.ask("states");
+  }
+
+  /** Steps per second of the loop unpaced (a fresh run of the same clip and settings). */
+  throughput(steps: number): Promise<number> {
+    return this.ask("throughput", steps);
+  }
+
+  dispose(): void {
+    this.worker.terminate();
+  }
+}
+
+/** Start a run of the clip file at `url` in a worker (the URL is taken relative to the page). */
+export function startLocalRun(url: string, options: LocalRunOptions, cb: LocalRunCallbacks): LocalRun {
+  const worker = new Worker(new URL("sim-worker.js", import.meta.url), { type: "module" });
+  const run = new LocalRun(worker, cb);
+  worker.postMessage({ type: "start", url: new URL(url, location.href).href, options });
   return run;
 }
