@@ -7,7 +7,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from .common import UNITS_HELP, USER_ERRORS, fail, out
+from .common import UNITS_HELP, USER_ERRORS, fail, out, positive
 
 
 def site_clips(specs: list[str] | None, units: str = "auto", seconds: float | None = None) -> list:
@@ -21,7 +21,7 @@ def site_clips(specs: list[str] | None, units: str = "auto", seconds: float | No
 def site_command(
     out_dir: Annotated[Path, typer.Argument(metavar="OUT/", help="The folder to write (created; its assets/ and clips/ are replaced).")],
     clip: Annotated[Optional[list[str]], typer.Option("--clip", help="A clip the page offers (a motion file or a built-in name; repeatable). Default: every built-in clip.")] = None,
-    seconds: Annotated[Optional[float], typer.Option(min=0.1, help="Cut each clip to its first SECONDS.")] = None,
+    seconds: Annotated[Optional[float], typer.Option(callback=positive, help="Cut each clip to its first SECONDS.")] = None,
     units: Annotated[str, typer.Option(help=UNITS_HELP)] = "auto",
 ) -> None:
     """Write the static site: the viewer page that runs the closed loop itself (MuJoCo's
