@@ -13,14 +13,17 @@ import numpy as np
 import pytest
 
 from actnet.control.analytic import AnalyticController
+from actnet.control.compensated import CompensatedController
+from actnet.control.network import NetworkController
 from actnet.motion.library import load_clip, prepare
+from actnet.nn.bundle import PRETRAINED_BUNDLE
 from actnet.sim.loop import run
 from actnet.view.site import SiteServer
 from test_view_browser import Browser, _require_tools
 
 ACTNET = str(Path(sys.executable).with_name("actnet"))
 MOCAP = Path(__file__).resolve().parents[2] / "shared" / "mocap" / "02_01.bvh"
-SECONDS = 3.0
+SECONDS = 5.0
 CLIPS = {"walk": "walk", "02_01": str(MOCAP)}
 
 
@@ -43,8 +46,9 @@ def browser(site):
     b.close()
 
 
-def _run_in_page(browser, site, query: str, timeout: float = 60) -> tuple[dict, np.ndarray]:
-    page = browser.open(site.url + "index.html" + query)
+def _run_in_page(browser, site, query: str, timeout: float = 60, paced: bool = False) -> tuple[dict, np.ndarray]:
+    """Run a clip in the page to its end (unless ``paced``, at 5 times real time)."""
+    page = browser.open(site.url + "index.html" + query + ("" if paced else "&speed=5"))
     try:
         page.wait("(() => { const l = window.actnetViewer && window.actnetViewer.local; return l && l.stats && l.stats.done; })()", timeout)
         stats = page.eval("window.actnetViewer.local.stats")
@@ -55,22 +59,23 @@ def _run_in_page(browser, site, query: str, timeout: float = 60) -> tuple[dict, 
     return stats, states
 
 
-def _python_states(spec: str, gain: float = 1.0, latency: int = 0) -> np.ndarray:
+def _python_states(spec: str, gain: float = 1.0, latency: int = 0, controller=None) -> np.ndarray:
     clip = prepare(load_clip(spec).first_seconds(SECONDS), 0.02)
-    return run(clip, AnalyticController(gain), latency_steps=latency).qpos
+    return run(clip, controller or AnalyticController(gain), latency_steps=latency).qpos
 
 
 @pytest.mark.parametrize("name", list(CLIPS))
 def test_the_page_runs_the_analytic_loop_as_python_does(browser, site, name):
-    stats, states = _run_in_page(browser, site, f"?local=clips/{name}.json")
+    paced = name == "walk"
+    stats, states = _run_in_page(browser, site, f"?local=clips/{name}.json", paced=paced)
     expected = _python_states(CLIPS[name])
     assert states.shape == expected.shape
     # Every step's joint positions within 1e-6 m of the Python loop's (same MuJoCo, same scene).
     assert np.abs(states[..., :3] - expected[..., :3]).max() <= 1e-6
     assert np.abs(np.abs(np.sum(states[..., 3:] * expected[..., 3:], axis=-1)) - 1).max() <= 1e-9
     assert stats["steps"] == len(expected) - 1 and stats["controller"] == "analytic"
-    # Paced at the clip's 50 Hz (a loose bound: the bench measures it on a quiet machine).
-    assert 20 <= stats["stepsPerSecond"] <= 55
+    if paced:  # at the clip's 50 Hz (a loose bound: the bench measures it on a quiet machine)
+        assert 20 <= stats["stepsPerSecond"] <= 55
 
 
 def test_latency_and_gain_from_the_page_match_python(browser, site):
@@ -78,6 +83,43 @@ def test_latency_and_gain_from_the_page_match_python(browser, site):
     expected = _python_states("walk", gain=0.5, latency=2)
     assert stats["latency"] == 2 and stats["controller"] == "analytic(gain=0.5)"
     assert np.abs(states[..., :3] - expected[..., :3]).max() <= 1e-6
+
+
+def test_the_compensated_controller_in_the_page_predicts_as_python_does(browser, site):
+    stats, states = _run_in_page(browser, site, "?local=clips/walk.json&controller=compensated&latency=2")
+    expected = _python_states("walk", latency=2, controller=CompensatedController(2))
+    assert stats["controller"] == "compensated(latency=2)"
+    assert np.abs(states[..., :3] - expected[..., :3]).max() <= 1e-6
+
+
+@pytest.mark.parametrize(("name", "latency"), [("walk", 0), ("02_01", 0), ("walk", 2)])
+def test_the_shipped_network_in_the_page_drives_as_it_does_in_process(browser, site, name, latency):
+    """onnxruntime-web in the page's worker, the same feature rows, windows, prediction and
+    gap correction as the Python controller: within 1e-4 m over 5 s (measured: about 1e-8 m)."""
+    stats, states = _run_in_page(browser, site, f"?local=clips/{name}.json&controller=network&latency={latency}", timeout=90)
+    expected = _python_states(CLIPS[name], latency=latency, controller=NetworkController(PRETRAINED_BUNDLE))
+    assert stats["controller"] == "network:pretrained" and stats["latency"] == latency
+    assert states.shape == expected.shape
+    assert np.abs(states[..., :3] - expected[..., :3]).max() <= 1e-4
+
+
+def test_a_controller_chosen_mid_run_takes_over_the_run(browser, site):
+    page = browser.open(site.url + "index.html?local=clips/walk.json")
+    try:
+        page.wait("(() => { const l = window.actnetViewer.local; return l.stats && l.stats.steps >= 50; })()", 30)
+        assert page.eval("window.actnetViewer.local.switchTo('network')") == "network:pretrained"
+        page.wait("window.actnetViewer.local.stats.done", 60)
+        stats = page.eval("window.actnetViewer.local.stats")
+        states = np.asarray(page.eval("window.actnetViewer.local.states()")).reshape(-1, 16, 7)
+    finally:
+        page.close()
+    (switch,) = stats["switches"]
+    assert switch["controller"] == "network:pretrained" and 50 <= switch["step"] < stats["steps"]
+    assert stats["controller"] == "network:pretrained" and len(states) == stats["steps"] + 1
+    # The network tracks from where the analytic controller left: still on the groundtruth.
+    clip = prepare(load_clip("walk").first_seconds(SECONDS), 0.02)
+    error = np.linalg.norm(states[1:, :, :3] - clip.positions[: len(states) - 1], axis=-1)
+    assert error[: switch["step"]].max() < 1e-9 and 0 < error[switch["step"] :].max() < 0.05
 
 
 def test_the_site_alone_runs_its_first_clip_and_lists_the_others(browser, site):

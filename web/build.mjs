@@ -24,6 +24,8 @@ if (tests) {
     splitting: true, chunkNames: "[name]-[hash]", external: ["module"],
     format: "esm", target: "es2022", minify: true, sourcemap: true, sourcesContent: false, legalComments: "linked", logLevel: "warning" });
   cpSync(join(here, "node_modules", "@mujoco", "mujoco", "mujoco.wasm"), join(out, "assets", "mujoco.wasm"));
+  // onnxruntime-web's WebAssembly backend (the network controller), fetched beside the worker.
+  cpSync(join(here, "node_modules", "onnxruntime-web", "dist", "ort-wasm-simd-threaded.wasm"), join(out, "assets", "ort-wasm-simd-threaded.wasm"));
   cpSync(join(here, "src", "viewer.css"), join(out, "assets", "viewer.css"));
   cpSync(join(here, "index.html"), join(out, "index.html"));
   console.log(`built the viewer into ${out}`);

@@ -328,12 +328,17 @@ function startLive(url: string): void {
 let localRun: LocalRun | null = null;
 let localPanel: Panel | null = null;
 
+/** The site's shipped bundle (`actnet site` writes it beside the clips). */
+const SITE_BUNDLE = "models/pretrained/";
+
 function localOptions(): LocalRunOptions {
   const gain = Number(el.localgain.value);
   const latency = Number(el.locallatency.value);
   if (!(gain > 0 && gain <= 1)) throw new Error(`gain must be in (0, 1], got ${el.localgain.value}`);
   if (!(Number.isInteger(latency) && latency >= 0)) throw new Error(`latency must be a whole number of steps >= 0, got ${el.locallatency.value}`);
-  return { controller: "analytic", gain, latency };
+  const pace = Number(new URLSearchParams(location.search).get("speed") ?? 1);
+  if (!(pace > 0 && pace <= 100)) throw new Error(`speed must be in (0, 100], got ${pace}`);
+  return { controller: el.localctrl.value as LocalRunOptions["controller"], gain, latency, bundle: SITE_BUNDLE, speed: pace };
 }
 
 /** Run a clip file in the page (the static site, `?local=URL`); the viewer follows it live. */
@@ -344,6 +349,7 @@ async function startLocal(url: string, clips: Array<{ name: string; file: string
     const params = new URLSearchParams(location.search);
     if (params.get("gain")) el.localgain.value = params.get("gain") as string;
     if (params.get("latency")) el.locallatency.value = params.get("latency") as string;
+    if (params.get("controller")) el.localctrl.value = params.get("controller") as string;
     const list = clips.some((c) => c.file === url) ? clips : [{ name: url.split("/").pop() || url, file: url }, ...clips];
     for (const c of list) el.localclip.add(new Option(c.name, c.file, false, c.file === url));
   }
@@ -354,7 +360,8 @@ async function startLocal(url: string, clips: Array<{ name: string; file: string
   localRun = null;
   const { startLocalRun } = await import("./sim/local");
   try {
-    localRun = startLocalRun(url, localOptions(), {
+    const options = localOptions();
+    localRun = startLocalRun(url, options, {
       onRun(r) {
         attach(panel, r);
         panel.tag.textContent = `in-page: ${r.header.clip ?? "run"} · ${r.header.controller ?? "?"}${r.header.latency_steps ? `, latency ${r.header.latency_steps}` : ""}`;
@@ -382,6 +389,15 @@ async function startLocal(url: string, clips: Array<{ name: string; file: string
 }
 
 el.localrestart.addEventListener("click", () => void startLocal(el.localclip.value, []));
+// A controller chosen while a run goes takes over that run, from the next step on.
+el.localctrl.addEventListener("change", () => {
+  if (!localRun || localRun.stats?.done) return void startLocal(el.localclip.value, []);
+  try {
+    void localRun.switchTo(localOptions());
+  } catch (exc) {
+    fail(localPanel, (exc as Error).message);
+  }
+});
 el.localclip.addEventListener("change", () => void startLocal(el.localclip.value, []));
 
 // ---------------------------------------------------------------- camera
@@ -667,6 +683,11 @@ window.actnetViewer = {
     restart: () => startLocal(el.localclip.value, []),
     /** Steps per second of the loop unpaced (a fresh run of the same clip and settings). */
     throughput: (steps: number): Promise<number | null> => (localRun ? localRun.throughput(steps) : Promise.resolve(null)),
+    /** Switch the running loop to another controller ("analytic", "compensated", "network"). */
+    switchTo: (controller: string): Promise<string | null> => {
+      el.localctrl.value = controller;
+      return localRun ? localRun.switchTo(localOptions()) : Promise.resolve(null);
+    },
   },
 };
 

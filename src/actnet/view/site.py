@@ -1,8 +1,9 @@
 """The static site: the viewer page with the closed loop running in the browser tab.
 
 ``actnet site OUT/`` writes a folder any plain file server can publish: the viewer
-(``index.html``, ``assets/``: the page, MuJoCo's WebAssembly build) and the clips it offers
-(``clips/index.json`` and one ``clips/NAME.json`` per clip). Opening
+(``index.html``, ``assets/``: the page, its worker, MuJoCo's and ONNX Runtime's WebAssembly
+builds), the clips it offers (``clips/index.json`` and one ``clips/NAME.json`` per clip) and
+the shipped network bundle (``models/pretrained/``: ``bundle.json``, ``model.onnx``). Opening
 ``index.html?local=clips/walk.json`` runs the clip in the page: MuJoCo steps the same scene
 actnet builds (its MJCF is in the clip file), the controller runs in the page, and the
 viewer shows the run live.
@@ -75,9 +76,10 @@ def write_site(out: str | Path, clips: list[MotionClip], dt: float = 0.02) -> Pa
         raise ValueError("a site needs at least one clip")
     names = _file_names([c.label for c in clips])
     out.mkdir(parents=True, exist_ok=True)
-    for part in ("assets", "clips"):
+    for part in ("assets", "clips", "models"):
         shutil.rmtree(out / part, ignore_errors=True)
     shutil.copytree(STATIC / "assets", out / "assets")
+    _copy_bundle(out / "models" / "pretrained")
     index = []
     for clip, name in zip(clips, names):
         doc = clip_document(clip, dt)
@@ -87,6 +89,18 @@ def write_site(out: str | Path, clips: list[MotionClip], dt: float = 0.02) -> Pa
     with atomic_path(out / "index.html") as tmp:
         shutil.copyfile(STATIC / "index.html", tmp)
     return out
+
+
+def _copy_bundle(dest: Path) -> None:
+    """The shipped bundle's files the page reads (checked first: hashes, shapes)."""
+    from ..nn.bundle import PRETRAINED_BUNDLE, load_bundle
+
+    bundle = load_bundle(PRETRAINED_BUNDLE)
+    dest.mkdir(parents=True)
+    for name in ("bundle.json", "README.md"):
+        if (PRETRAINED_BUNDLE / name).is_file():
+            shutil.copyfile(PRETRAINED_BUNDLE / name, dest / name)
+    shutil.copyfile(bundle.onnx_path, dest / "model.onnx")
 
 
 def _write_json(path: Path, doc: dict) -> None:

@@ -15,14 +15,31 @@ const BONES = 16;
 const NQ = BONES * 7;
 const NV = BONES * 6;
 
+/** What a controller sees at step `step` (views: do not keep them). */
+export interface FreeObservation {
+  step: number;
+  /** The step the state and the groundtruth were taken at (step minus the latency). */
+  observedStep: number;
+  /** (16 x 7) follower joint positions m and quaternions, world frame. */
+  qpos: Float64Array;
+  /** (16 x 6) follower velocities: linear m/s world, angular rad/s body frame. */
+  qvel: Float64Array;
+  /** (16 x 3) m and (16 x 4): the groundtruth pose. */
+  targetPos: Float64Array;
+  targetQuat: Float64Array;
+  /** Control step, s. */
+  dt: number;
+}
+
 /** A controller of the free body: per-bone velocities from what it observes. */
 export interface FreeBodyController {
   readonly name: string;
-  /**
-   * Write v (16 x 3) m/s and w (16 x 3) rad/s, world frame, from the observed follower state
-   * qpos (16 x 7) and the observed groundtruth targetPos (16 x 3), targetQuat (16 x 4).
-   */
-  command(qpos: Float64Array, targetPos: Float64Array, targetQuat: Float64Array, dt: number, v: Float64Array, w: Float64Array): void;
+  /** Before a run, or when it takes over a run. */
+  reset(): void;
+  /** Write v (16 x 3) m/s and w (16 x 3) rad/s, world frame (a network's is asynchronous). */
+  command(obs: FreeObservation, v: Float64Array, w: Float64Array): void | Promise<void>;
+  /** Another controller's command was applied this step (a switch): predict with it. */
+  applied?(v: Float64Array, w: Float64Array): void;
 }
 
 /** The thesis's deadbeat controller (see src/actnet/control/analytic.py). */
@@ -32,8 +49,9 @@ export class AnalyticController implements FreeBodyController {
     if (!(Number.isFinite(gain) && gain > 0)) throw new Error(`gain must be positive, got ${gain}`);
     this.name = gain === 1 ? "analytic" : `analytic(gain=${gain})`;
   }
-  command(qpos: Float64Array, targetPos: Float64Array, targetQuat: Float64Array, dt: number, v: Float64Array, w: Float64Array): void {
-    analyticCommand(qpos, targetPos, targetQuat, this.gain, 1 / dt, v, w);
+  reset(): void {}
+  command(obs: FreeObservation, v: Float64Array, w: Float64Array): void {
+    analyticCommand(obs.qpos, obs.targetPos, obs.targetQuat, this.gain, 1 / obs.dt, v, w);
   }
 }
 
@@ -55,6 +73,11 @@ export class FreeBodyLoop {
   private readonly damping: Float64Array;
   private readonly mocapStart: number;
   private readonly mDeltaBuffer: DoubleBuffer;
+
+  /** The last command applied: v (16 x 3) m/s, w (16 x 3) rad/s, world frame. */
+  get command(): [Float64Array, Float64Array] {
+    return [this.v, this.w];
+  }
 
   constructor(private readonly mj: MainModule, readonly clip: Clip, public controller: FreeBodyController, public latency = 0) {
     this.model = mj.MjModel.from_xml_string(clip.scene.mjcf);
@@ -88,6 +111,7 @@ export class FreeBodyLoop {
     this.qpos.set(qpos.subarray(0, NQ), 0);
     this.qvelHistory.set(data.qvel.subarray(0, NV), 0);
     this.t = 0;
+    this.controller.reset();
   }
 
   private setGroundtruth(frame: number): void {
@@ -101,17 +125,20 @@ export class FreeBodyLoop {
     return this.t >= this.steps;
   }
 
-  /** One control step; returns false when the clip is over. */
-  step(): boolean {
+  /** One control step; resolves false when the clip is over. */
+  async step(): Promise<boolean> {
     if (this.done) return false;
     const { mj, model, data, t } = this;
     this.setGroundtruth(t);
     mj.mj_step1(model, data);
     const k = t > this.latency ? t - this.latency : 0;
-    const observed = this.qpos.subarray(NQ * k, NQ * k + NQ);
-    const targetPos = this.clip.positions.subarray(48 * k, 48 * k + 48);
-    const targetQuat = this.clip.rotations.subarray(64 * k, 64 * k + 64);
-    this.controller.command(observed, targetPos, targetQuat, this.dt, this.v, this.w);
+    const obs: FreeObservation = {
+      step: t, observedStep: k, dt: this.dt,
+      qpos: this.qpos.subarray(NQ * k, NQ * k + NQ), qvel: this.qvelHistory.subarray(NV * k, NV * k + NV),
+      targetPos: this.clip.positions.subarray(48 * k, 48 * k + 48), targetQuat: this.clip.rotations.subarray(64 * k, 64 * k + 64),
+    };  // prettier-ignore
+    const pending = this.controller.command(obs, this.v, this.w);
+    if (pending) await pending;
     this.actuate();
     mj.mj_step2(model, data);
     this.t = t + 1;

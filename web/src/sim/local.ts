@@ -8,15 +8,24 @@
 import type { MainModule } from "@mujoco/mujoco";
 import { liveRollout, type Rollout, type RolloutHeader } from "../rollout";
 import type { Clip } from "./clip";
-import { AnalyticController, FreeBodyLoop } from "./freebody";
+import { FreeBodyLoop, type FreeBodyController } from "./freebody";
 import { stepErrors } from "./kernels";
+
+/** The controllers the page runs. */
+export const CONTROLLERS = ["analytic", "compensated", "network"] as const;
+export type ControllerKind = (typeof CONTROLLERS)[number];
 
 /** What the page runs: the controller and its observation latency. */
 export interface LocalRunOptions {
-  controller: "analytic";
+  controller: ControllerKind;
+  /** Analytic and compensated: the fraction of the error closed per step. */
   gain: number;
   /** Observation latency, control steps. */
   latency: number;
+  /** Network: the bundle folder's URL (bundle.json and model.onnx in it), relative to the page. */
+  bundle?: string;
+  /** Pace: 1 is real time (the default), 2 twice as fast, ... */
+  speed?: number;
 }
 
 export interface LocalRunCallbacks {
@@ -44,8 +53,11 @@ export interface LocalRunStats {
   stepsPerSecond: number;
   /** Longest time one tick spent stepping, ms. */
   longestTickMs: number;
-  /** Steps the page fell behind by and dropped (it never runs more than a few steps per tick). */
+  /** Steps the run fell behind real time by (it then slows down: no clip frame is skipped;
+   * it never runs more than a few steps per tick). */
   droppedSteps: number;
+  /** Controller switches during the run: the step the new one took over at, and its name. */
+  switches: Array<{ step: number; controller: string }>;
   done: boolean;
 }
 
@@ -84,14 +96,14 @@ export class PacedRun {
   private readonly parents: Int32Array;
   private started = 0;
   private timer: ReturnType<typeof setInterval> | null = null;
+  private busy = false;
   stats: LocalRunStats;
 
-  constructor(private readonly mj: MainModule, readonly clip: Clip, readonly options: LocalRunOptions, private readonly sink: RunSink) {
-    const controller = new AnalyticController(options.gain);
+  constructor(private readonly mj: MainModule, readonly clip: Clip, readonly options: LocalRunOptions, controller: FreeBodyController, private readonly sink: RunSink) {
     this.loop = new FreeBodyLoop(mj, clip, controller, options.latency);
     this.offsets = new Float64Array(clip.rig.offsets.flat());
     this.parents = new Int32Array(clip.rig.parents ?? [-1, 0, 1, 2, 2, 4, 5, 2, 7, 8, 0, 10, 11, 0, 13, 14]);
-    this.stats = { steps: 0, clip: clip.name, controller: controller.name, latency: options.latency, stepsPerSecond: 0, longestTickMs: 0, droppedSteps: 0, done: false };
+    this.stats = { steps: 0, clip: clip.name, controller: controller.name, latency: options.latency, stepsPerSecond: 0, longestTickMs: 0, droppedSteps: 0, switches: [], done: false };
   }
 
   /** Announce the run and start stepping in real time. */
@@ -114,18 +126,38 @@ export class PacedRun {
     this.timer = null;
   }
 
-  private tick(): void {
-    const due = Math.floor((performance.now() - this.started) / (this.loop.dt * 1000)) - this.stats.droppedSteps;
+  /** Another controller takes over from the next step on (its state starts fresh). */
+  switchTo(controller: FreeBodyController): void {
+    controller.reset();
+    this.loop.controller = controller;
+    this.stats.controller = controller.name;
+    this.stats.switches.push({ step: this.loop.t, controller: controller.name });
+  }
+
+  private async tick(): Promise<void> {
+    if (this.busy) return;
+    this.busy = true;
+    try {
+      await this.steps();
+    } finally {
+      this.busy = false;
+    }
+  }
+
+  private async steps(): Promise<void> {
+    const speed = this.options.speed ?? 1;
+    const due = Math.floor(((performance.now() - this.started) * speed) / (this.loop.dt * 1000)) - this.stats.droppedSteps;
     let todo = Math.min(due - this.loop.t, this.loop.steps - this.loop.t);
-    if (todo > MAX_STEPS_PER_TICK) {
-      this.stats.droppedSteps += todo - MAX_STEPS_PER_TICK;
-      todo = MAX_STEPS_PER_TICK;
+    const most = MAX_STEPS_PER_TICK * Math.ceil(speed);
+    if (todo > most) {
+      this.stats.droppedSteps += todo - most;
+      todo = most;
     }
     if (todo <= 0) return;
     const t0 = performance.now();
     try {
       for (let i = 0; i < todo; i++) {
-        this.loop.step();
+        await this.loop.step();
         this.appendFrame(this.loop.t);
       }
     } catch (exc) {
@@ -137,7 +169,7 @@ export class PacedRun {
     const s = this.stats;
     s.steps = this.loop.t;
     s.longestTickMs = Math.max(s.longestTickMs, took);
-    s.stepsPerSecond = s.steps / ((performance.now() - this.started) / 1000);
+    s.stepsPerSecond = s.steps / ((performance.now() - this.started) / 1000);  // at speed 1: 1 / dt
     this.flush();
     if (this.loop.done) {
       this.stop();
@@ -182,14 +214,14 @@ export class PacedRun {
 
   /** Unpaced: a fresh loop on the same clip and settings, `steps` steps as fast as the page
    * can; returns steps per second (for the bench). */
-  throughput(steps: number): number {
-    const loop = new FreeBodyLoop(this.mj, this.clip, this.loop.controller, this.loop.latency);
+  async throughput(steps: number, controller: FreeBodyController): Promise<number> {
+    const loop = new FreeBodyLoop(this.mj, this.clip, controller, this.loop.latency);
     try {
       const t0 = performance.now();
       let done = 0;
       while (done < steps) {
         if (loop.done) loop.reset();
-        loop.step();
+        await loop.step();
         done++;
       }
       return done / ((performance.now() - t0) / 1000);
@@ -239,11 +271,11 @@ export class LocalRun {
     worker.onerror = (e) => cb.onError(`in-page run: the worker failed: ${e.message}`);
   }
 
-  private ask(what: string, arg?: number): Promise<any> {
+  private ask(what: string, arg?: number, options?: LocalRunOptions): Promise<any> {
     const id = this.nextId++;
     return new Promise((resolve) => {
       this.replies.set(id, resolve);
-      this.worker.postMessage({ type: what, id, arg });
+      this.worker.postMessage({ type: what, id, arg, options: options && withAbsoluteBundle(options) });
     });
   }
 
@@ -257,6 +289,11 @@ export class LocalRun {
     return this.ask("throughput", steps);
   }
 
+  /** Switch the running loop to another controller (its settings: `options`). */
+  switchTo(options: LocalRunOptions): Promise<string> {
+    return this.ask("switch", undefined, options);
+  }
+
   dispose(): void {
     this.worker.terminate();
   }
@@ -266,6 +303,10 @@ export class LocalRun {
 export function startLocalRun(url: string, options: LocalRunOptions, cb: LocalRunCallbacks): LocalRun {
   const worker = new Worker(new URL("sim-worker.js", import.meta.url), { type: "module" });
   const run = new LocalRun(worker, cb);
-  worker.postMessage({ type: "start", url: new URL(url, location.href).href, options });
+  worker.postMessage({ type: "start", url: new URL(url, location.href).href, options: withAbsoluteBundle(options) });
   return run;
+}
+
+function withAbsoluteBundle(options: LocalRunOptions): LocalRunOptions {
+  return options.bundle ? { ...options, bundle: new URL(options.bundle, location.href).href } : options;
 }
