@@ -18,7 +18,8 @@ from actnet.control.network import NetworkController
 from actnet.motion.library import load_clip, prepare
 from actnet.nn.bundle import PRETRAINED_BUNDLE
 from actnet.sim.loop import run
-from actnet.view.site import SiteServer
+from actnet.sim.scene import SceneOptions
+from actnet.view.site import SiteServer, site_scene_options
 from test_view_browser import Browser, _require_tools
 
 ACTNET = str(Path(sys.executable).with_name("actnet"))
@@ -60,8 +61,9 @@ def _run_in_page(browser, site, query: str, timeout: float = 60, paced: bool = F
 
 
 def _python_states(spec: str, gain: float = 1.0, latency: int = 0, controller=None) -> np.ndarray:
+    """The Python loop on the page's scene (``simulate --dome``'s, the box parked: no throw)."""
     clip = prepare(load_clip(spec).first_seconds(SECONDS), 0.02)
-    return run(clip, controller or AnalyticController(gain), latency_steps=latency).qpos
+    return run(clip, controller or AnalyticController(gain), latency_steps=latency, options=site_scene_options()).qpos
 
 
 @pytest.mark.parametrize("name", list(CLIPS))
@@ -70,6 +72,9 @@ def test_the_page_runs_the_analytic_loop_as_python_does(browser, site, name):
     stats, states = _run_in_page(browser, site, f"?local=clips/{name}.json", paced=paced)
     expected = _python_states(CLIPS[name])
     assert states.shape == expected.shape
+    # The page's scene holds the dome's box; parked, it changes nothing: `actnet simulate` too.
+    plain = prepare(load_clip(CLIPS[name]).first_seconds(SECONDS), 0.02)
+    assert np.abs(states[..., :3] - run(plain, AnalyticController(), options=SceneOptions()).qpos[..., :3]).max() <= 1e-6
     # Every step's joint positions within 1e-6 m of the Python loop's (same MuJoCo, same scene).
     assert np.abs(states[..., :3] - expected[..., :3]).max() <= 1e-6
     assert np.abs(np.abs(np.sum(states[..., 3:] * expected[..., 3:], axis=-1)) - 1).max() <= 1e-9
@@ -120,6 +125,51 @@ def test_a_controller_chosen_mid_run_takes_over_the_run(browser, site):
     clip = prepare(load_clip("walk").first_seconds(SECONDS), 0.02)
     error = np.linalg.norm(states[1:, :, :3] - clip.positions[: len(states) - 1], axis=-1)
     assert error[: switch["step"]].max() < 1e-9 and 0 < error[switch["step"] :].max() < 0.05
+
+
+def _tracking_error(states: np.ndarray) -> np.ndarray:
+    """``(T,)`` m: the largest joint position error of each state s_1..s_T against the frame it was commanded toward."""
+    clip = prepare(load_clip("walk").first_seconds(SECONDS), 0.02)
+    return np.linalg.norm(states[1:, :, :3] - clip.positions[: len(states) - 1], axis=-1).max(axis=1)
+
+
+@pytest.mark.parametrize("controller", ["analytic", "network"])
+def test_a_box_thrown_with_the_mouse_hits_the_follower_and_it_recovers(browser, site, controller):
+    page = browser.open(site.url + f"index.html?local=clips/walk.json&controller={controller}")
+    try:
+        page.wait("(() => { const l = window.actnetViewer.local; return l.stats && l.stats.steps > 40 && window.actnetViewer.state.panels[0].count > 40; })()", 60)
+        chest = page.eval("window.actnetViewer.local.screenPoint(2)")
+        page.click("#view3d", x=chest["x"], y=chest["y"])  # a click on the drawn chest: a real mouse event
+        page.wait("window.actnetViewer.local.stats.done", 60)
+        stats = page.eval("window.actnetViewer.local.stats")
+        states = np.asarray(page.eval("window.actnetViewer.local.states()")).reshape(-1, 16, 7)
+        assert page.eval("document.getElementById('status').textContent") != "click on the follower (orange) to throw a box at it"
+    finally:
+        page.close()
+    (launch,) = stats["launches"]
+    assert launch["by"] == "user"
+    contacts = [t for t in stats["contactSteps"] if t >= launch["step"]]
+    assert contacts and contacts[0] - launch["step"] < 25  # it flew 1.2 m at 5 m/s and hit
+    # Until the throw the page's run is the Python loop's; the box pushes it off that run.
+    unhit = _python_states("walk", controller=NetworkController(PRETRAINED_BUNDLE) if controller == "network" else None)
+    pushed = np.abs(states[1:, :, :3] - unhit[1:, :, :3]).max(axis=(1, 2))
+    assert pushed[: launch["step"]].max() <= 1e-6 and pushed[contacts[0] : contacts[-1] + 5].max() > 5e-4
+    error = _tracking_error(states)
+    before = error[: launch["step"]].max()
+    after = error[contacts[-1] + 25 :]  # half a second after the last contact: back on its track
+    assert len(after) and after.max() < max(2 * before, 1e-3), (before, after.max())
+
+
+def test_the_dome_throws_boxes_the_follower_recovers_from_each(browser, site):
+    stats, states = _run_in_page(browser, site, "?local=clips/walk.json&controller=network&dome=1")
+    launches = [entry["step"] for entry in stats["launches"]]
+    assert [entry["by"] for entry in stats["launches"]] == ["dome"] * len(launches) and launches == list(range(0, stats["steps"], 50))
+    assert stats["contactSteps"], "no box hit the follower"
+    error = _tracking_error(states)
+    quiet = np.ones(len(error), bool)
+    for t in stats["contactSteps"]:
+        quiet[t : t + 25] = False
+    assert error[quiet].max() < 5e-3 and error[~quiet].max() > error[quiet].max()
 
 
 def test_the_site_alone_runs_its_first_clip_and_lists_the_others(browser, site):

@@ -2,7 +2,7 @@
  * capsule segments, and the dome box when the rollout has one. */
 
 import * as THREE from "three";
-import { setPosition, setQuaternion, toThree } from "./coords";
+import { fromThree, setPosition, setQuaternion, toThree } from "./coords";
 import type { RigInfo, Rollout } from "./rollout";
 
 /** MuJoCo scene colours (actnet.sim.scene): groundtruth rgba 0.2 0.45 1.0, follower 1.0 0.55 0.1. */
@@ -175,6 +175,24 @@ export class RolloutFigure {
     setPosition(out, r.data, base + this.fields.fp);
     out.add(this.followerRoot.position);
     return out.add(a).multiplyScalar(0.5);
+  }
+
+  /** Where a ray (three.js world frame) first hits the follower: the point and the ray's
+   * direction in the actnet frame, or null when it misses. */
+  pickFollower(ray: THREE.Raycaster): { point: number[]; direction: number[] } | null {
+    const hits = ray.intersectObject(this.follower.group, true);
+    if (!hits.length) return null;
+    this.root.updateMatrixWorld();
+    const inverse = this.followerRoot.matrixWorld.clone().invert();
+    const point = hits[0].point.clone().applyMatrix4(inverse);
+    const direction = ray.ray.direction.clone().transformDirection(inverse);
+    return { point: fromThree(point), direction: fromThree(direction) };
+  }
+
+  /** three.js world position of the middle of follower bone `bone`'s segment, as shown. */
+  followerSegmentMiddle(bone: number, out = new THREE.Vector3()): THREE.Vector3 {
+    this.root.updateMatrixWorld();
+    return new THREE.Box3().setFromObject(this.follower.group.children[bone]).getCenter(out);
   }
 
   /** Follower joint positions of `frame` in the actnet frame (for tests and readouts). */

@@ -37,3 +37,8 @@ export function toThree(v: ArrayLike<number>, i = 0): [number, number, number] {
 export function quatToThree(q: ArrayLike<number>, i = 0): [number, number, number, number] {
   return [q[i + 1], q[i + 3], -q[i + 2], q[i]];
 }
+
+/** The actnet (x, y, z) of a three.js vector: the inverse of {@link toThree}. */
+export function fromThree(v: { x: number; y: number; z: number }): [number, number, number] {
+  return [v.x, -v.z, v.y];
+}

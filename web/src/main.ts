@@ -52,6 +52,7 @@ const el = {
   localgain: $<HTMLInputElement>("localgain"),
   locallatency: $<HTMLInputElement>("locallatency"),
   localrestart: $<HTMLButtonElement>("localrestart"),
+  localdome: $<HTMLInputElement>("localdome"),
 };
 
 // ---------------------------------------------------------------- three.js
@@ -338,7 +339,7 @@ function localOptions(): LocalRunOptions {
   if (!(Number.isInteger(latency) && latency >= 0)) throw new Error(`latency must be a whole number of steps >= 0, got ${el.locallatency.value}`);
   const pace = Number(new URLSearchParams(location.search).get("speed") ?? 1);
   if (!(pace > 0 && pace <= 100)) throw new Error(`speed must be in (0, 100], got ${pace}`);
-  return { controller: el.localctrl.value as LocalRunOptions["controller"], gain, latency, bundle: SITE_BUNDLE, speed: pace };
+  return { controller: el.localctrl.value as LocalRunOptions["controller"], gain, latency, bundle: SITE_BUNDLE, speed: pace, dome: el.localdome.checked };
 }
 
 /** Run a clip file in the page (the static site, `?local=URL`); the viewer follows it live. */
@@ -350,6 +351,7 @@ async function startLocal(url: string, clips: Array<{ name: string; file: string
     if (params.get("gain")) el.localgain.value = params.get("gain") as string;
     if (params.get("latency")) el.locallatency.value = params.get("latency") as string;
     if (params.get("controller")) el.localctrl.value = params.get("controller") as string;
+    el.localdome.checked = params.get("dome") === "1";
     const list = clips.some((c) => c.file === url) ? clips : [{ name: url.split("/").pop() || url, file: url }, ...clips];
     for (const c of list) el.localclip.add(new Option(c.name, c.file, false, c.file === url));
   }
@@ -389,6 +391,40 @@ async function startLocal(url: string, clips: Array<{ name: string; file: string
 }
 
 el.localrestart.addEventListener("click", () => void startLocal(el.localclip.value, []));
+el.localdome.addEventListener("change", () => localRun?.setDome(el.localdome.checked));
+
+/** Speed of a box the user throws, m/s. */
+const THROW_SPEED = 5;
+/** A thrown box starts this far before the point clicked on the follower, m. */
+const THROW_DISTANCE = 1.2;
+const raycaster = new THREE.Raycaster();
+
+/** A click (not a drag) on the follower throws a box at the point clicked. */
+function throwAt(clientX: number, clientY: number): boolean {
+  const figure = localPanel?.figure;
+  if (!localRun || !figure) return false;
+  const rect = el.canvas.getBoundingClientRect();
+  const ndc = new THREE.Vector2(((clientX - rect.left) / rect.width) * 2 - 1, -((clientY - rect.top) / rect.height) * 2 + 1);
+  raycaster.setFromCamera(ndc, camera);
+  const hit = figure.pickFollower(raycaster);
+  if (!hit) {
+    el.status.textContent = "click on the follower (orange) to throw a box at it";
+    return false;
+  }
+  const start = hit.point.map((p, i) => p - THROW_DISTANCE * hit.direction[i]);
+  localRun.throwBox(start, hit.direction.map((d) => THROW_SPEED * d));
+  el.status.textContent = "box thrown";
+  return true;
+}
+
+let pointerDown: [number, number] | null = null;
+el.canvas.addEventListener("pointerdown", (e) => (pointerDown = [e.clientX, e.clientY]));
+el.canvas.addEventListener("pointerup", (e) => {
+  const down = pointerDown;
+  pointerDown = null;
+  if (down && Math.hypot(e.clientX - down[0], e.clientY - down[1]) < 5 && localRun) throwAt(e.clientX, e.clientY);
+});
+
 // A controller chosen while a run goes takes over that run, from the next step on.
 el.localctrl.addEventListener("change", () => {
   if (!localRun || localRun.stats?.done) return void startLocal(el.localclip.value, []);
@@ -683,6 +719,15 @@ window.actnetViewer = {
     restart: () => startLocal(el.localclip.value, []),
     /** Steps per second of the loop unpaced (a fresh run of the same clip and settings). */
     throughput: (steps: number): Promise<number | null> => (localRun ? localRun.throughput(steps) : Promise.resolve(null)),
+    /** Where the middle of follower bone `bone`'s segment is drawn: CSS px from the 3D view's top left. */
+    screenPoint(bone: number): { x: number; y: number } | null {
+      const figure = localPanel?.figure;
+      if (!figure) return null;
+      const p = figure.followerSegmentMiddle(bone).project(camera);
+      const rect = el.canvas.getBoundingClientRect();
+      return { x: ((p.x + 1) / 2) * rect.width, y: ((1 - p.y) / 2) * rect.height };
+    },
+    throwAt,
     /** Switch the running loop to another controller ("analytic", "compensated", "network"). */
     switchTo: (controller: string): Promise<string | null> => {
       el.localctrl.value = controller;

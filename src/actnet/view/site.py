@@ -14,10 +14,14 @@ A clip file is JSON (:func:`clip_document`):
 - ``name``, ``dt`` (s), ``num_frames`` ``T``, ``rig`` (as in rollout files);
 - ``positions``: base64 of ``(T, 16, 3)`` float64 little-endian, m, world frame;
 - ``rotations``: base64 of ``(T, 16, 4)`` float64, quaternions w, x, y, z;
-- ``scene``: ``mjcf`` (the scene's MJCF text: follower and groundtruth), ``dof_damping``
-  (the follower's 96 DOF dampings, N s/m and N m s/rad, as the scene sets them after compiling).
+- ``scene``: ``mjcf`` (the scene's MJCF text: follower, groundtruth and the collider dome's
+  box, parked), ``dof_damping`` (the follower's 96 DOF dampings, N s/m and N m s/rad, as the
+  scene sets them after compiling: with the box the follower can be touched, so its servo
+  stiffness applies), ``dome`` (the dome's settings: ``radius``, ``points``, ``box_size``,
+  ``box_mass``, ``speed``, ``lifetime``, m, kg, m/s, s).
 
-The clip is the one ``actnet simulate`` runs: resampled to the control step and played in place.
+The clip is the one ``actnet simulate --dome`` runs (resampled to the control step, played in
+place); until a box is thrown its box stays parked, and the run is ``actnet simulate``'s.
 """
 
 from __future__ import annotations
@@ -31,9 +35,13 @@ import numpy as np
 
 from ..io import atomic_path
 from ..motion.clip import MotionClip
+from ..sim.dome import DomeOptions
 
 CLIP_FORMAT = "actnet-clip"
 CLIP_VERSION = 1
+
+#: The collider dome of the page (``simulate --dome``'s settings).
+DOME = DomeOptions()
 
 #: The built viewer (``make`` builds it from ``web/`` with esbuild).
 STATIC = Path(__file__).parent / "static"
@@ -46,11 +54,12 @@ def _f64(values: np.ndarray) -> str:
 def clip_document(clip: MotionClip, dt: float = 0.02, in_place: bool = True) -> dict:
     """The clip file's content for ``clip`` as ``actnet simulate`` would run it."""
     from ..motion.library import prepare
-    from ..sim.scene import SceneOptions, build_scene, scene_xml
+    from ..sim.scene import build_scene, scene_xml
 
     run = prepare(clip, dt, in_place=in_place)
-    options = SceneOptions(dt=dt)
+    options = site_scene_options(dt)
     scene = build_scene(run.rig, options)
+    dome = DOME
     return {
         "format": CLIP_FORMAT,
         "version": CLIP_VERSION,
@@ -60,8 +69,19 @@ def clip_document(clip: MotionClip, dt: float = 0.02, in_place: bool = True) -> 
         "rig": run.rig.to_dict(),
         "positions": _f64(run.positions),
         "rotations": _f64(run.rotations),
-        "scene": {"mjcf": scene_xml(run.rig, options), "dof_damping": scene.model.dof_damping[: 16 * 6].tolist()},
+        "scene": {
+            "mjcf": scene_xml(run.rig, options),
+            "dof_damping": scene.model.dof_damping[: 16 * 6].tolist(),
+            "dome": {"radius": dome.radius, "points": dome.points, "box_size": dome.box_size, "box_mass": dome.box_mass, "speed": dome.speed, "lifetime": dome.lifetime},
+        },
     }
+
+
+def site_scene_options(dt: float = 0.02):
+    """The scene the page steps: ``actnet simulate --dome``'s (the box parked until thrown)."""
+    from ..sim.scene import SceneOptions
+
+    return SceneOptions(dt=dt, extra_worldbody=DOME.xml())
 
 
 def write_site(out: str | Path, clips: list[MotionClip], dt: float = 0.02) -> Path:

@@ -5,11 +5,22 @@
 
 import type { RigInfo } from "../rollout";
 
+/** The collider dome's settings (src/actnet/sim/dome.py DomeOptions): m, kg, m/s, s. */
+export interface DomeSettings {
+  radius: number;
+  points: number;
+  box_size: number;
+  box_mass: number;
+  speed: number;
+  lifetime: number;
+}
+
 export interface ClipScene {
-  /** MJCF text of the scene actnet builds for this clip (follower and groundtruth). */
+  /** MJCF text of the scene actnet builds for this clip (follower, groundtruth, the dome's box). */
   mjcf: string;
   /** The follower's 96 DOF dampings, set after compiling (as the Python scene does). */
   dof_damping: number[];
+  dome: DomeSettings;
 }
 
 export interface Clip {
@@ -50,6 +61,10 @@ export function parseClip(doc: unknown, source: string): Clip {
   if (!(typeof d.dt === "number" && d.dt > 0)) throw new ClipError(`${source}: dt must be a positive number, got ${d.dt}`);
   if (typeof d.scene?.mjcf !== "string" || !Array.isArray(d.scene?.dof_damping) || d.scene.dof_damping.length !== 96) {
     throw new ClipError(`${source}: scene must hold the MJCF text and 96 DOF dampings`);
+  }
+  const dome = d.scene.dome;
+  for (const k of ["radius", "points", "box_size", "box_mass", "speed", "lifetime"]) {
+    if (!(typeof dome?.[k] === "number" && dome[k] > 0)) throw new ClipError(`${source}: scene.dome.${k} must be a positive number, got ${JSON.stringify(dome?.[k])}`);
   }
   const positions = base64ToFloat64(d.positions ?? "", `${source}: positions`);
   const rotations = base64ToFloat64(d.rotations ?? "", `${source}: rotations`);

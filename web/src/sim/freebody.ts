@@ -9,7 +9,10 @@
 
 import type { DoubleBuffer, MainModule, MjData, MjModel } from "@mujoco/mujoco";
 import type { Clip } from "./clip";
-import { analyticCommand, generalizedForce, velocityDelta } from "./kernels";
+import { analyticCommand, generalizedForce, rotateInto, velocityDelta } from "./kernels";
+
+/** Where the dome's box waits when it is not thrown (src/actnet/sim/dome.py). */
+export const PARKED = [0, 0, -100];
 
 const BONES = 16;
 const NQ = BONES * 7;
@@ -73,6 +76,12 @@ export class FreeBodyLoop {
   private readonly damping: Float64Array;
   private readonly mocapStart: number;
   private readonly mDeltaBuffer: DoubleBuffer;
+  /** The dome box's free joint: qpos and qvel addresses. */
+  private readonly boxQpos: number;
+  private readonly boxQvel: number;
+  /** Whether the follower touched anything during each step (T). */
+  readonly contact: Uint8Array;
+  private readonly followerIds: number[];
 
   /** The last command applied: v (16 x 3) m/s, w (16 x 3) rad/s, world frame. */
   get command(): [Float64Array, Float64Array] {
@@ -94,6 +103,13 @@ export class FreeBodyLoop {
     this.qpos = new Float64Array((this.steps + 1) * NQ);
     this.qvelHistory = new Float64Array((this.steps + 1) * NV);
     this.mocapStart = this.model.body_mocapid[this.model.body("groundtruth/Hips").id];
+    const box = this.model.body("dome/box").id;
+    const joint = this.model.body_jntadr[box];
+    this.boxQpos = this.model.jnt_qposadr[joint];
+    this.boxQvel = this.model.jnt_dofadr[joint];
+    this.contact = new Uint8Array(this.steps);
+    this.followerIds = (clip.rig.bones ?? []).map((name) => this.model.body(`follower/${name}`).id);
+    if (this.followerIds.length !== BONES) throw new Error(`${clip.name}: the clip's rig names ${this.followerIds.length} bones, not ${BONES}`);
     this.reset();
   }
 
@@ -141,6 +157,7 @@ export class FreeBodyLoop {
     if (pending) await pending;
     this.actuate();
     mj.mj_step2(model, data);
+    this.contact[t] = data.ncon > 0 ? 1 : 0;
     this.t = t + 1;
     this.qpos.set(data.qpos.subarray(0, NQ), NQ * this.t);
     this.qvelHistory.set(data.qvel.subarray(0, NV), NV * this.t);
@@ -154,6 +171,35 @@ export class FreeBodyLoop {
     mj.mj_mulM(model, data, this.mDeltaBuffer, this.delta as unknown as number[]);
     this.mDelta.set(this.mDeltaBuffer.GetView());
     generalizedForce(this.mDelta, data.qfrc_bias, this.damping, this.qvelDes, 1 / this.dt, data.qfrc_applied);
+  }
+
+  /** Put the box at `pos` (3) m with rotation `quat` (4), moving at `velocity` (3) m/s, world
+   * frame (takes effect at the next step); `parkBox` puts it back far below the floor. */
+  placeBox(pos: ArrayLike<number>, quat: ArrayLike<number>, velocity: ArrayLike<number>): void {
+    const qpos = this.data.qpos, qvel = this.data.qvel;
+    for (let i = 0; i < 3; i++) qpos[this.boxQpos + i] = pos[i];
+    for (let i = 0; i < 4; i++) qpos[this.boxQpos + 3 + i] = quat[i];
+    for (let i = 0; i < 3; i++) qvel[this.boxQvel + i] = velocity[i];
+    for (let i = 3; i < 6; i++) qvel[this.boxQvel + i] = 0;
+  }
+
+  parkBox(): void {
+    this.placeBox(PARKED, [1, 0, 0, 0], [0, 0, 0]);
+  }
+
+  /** The box's pose now: (7) position m, quaternion. */
+  boxPose(out: Float32Array | Float64Array, offset = 0): void {
+    const qpos = this.data.qpos;
+    for (let i = 0; i < 7; i++) out[offset + i] = qpos[this.boxQpos + i];
+  }
+
+  /** Bone `b`'s centre of mass now, world frame (3) m: where the dome aims. */
+  boneCentre(b: number, out: Float64Array): void {
+    const q = this.state(this.t);
+    const ipos = this.model.body_ipos;
+    const id = this.followerIds[b];
+    rotateInto(q[7 * b + 3], q[7 * b + 4], q[7 * b + 5], q[7 * b + 6], ipos[3 * id], ipos[3 * id + 1], ipos[3 * id + 2], out, 0);
+    for (let i = 0; i < 3; i++) out[i] += q[7 * b + i];
   }
 
   /** Follower state s_i: (16 x 7) view. */

@@ -9,6 +9,7 @@ import type { MainModule } from "@mujoco/mujoco";
 import { liveRollout, type Rollout, type RolloutHeader } from "../rollout";
 import type { Clip } from "./clip";
 import { FreeBodyLoop, type FreeBodyController } from "./freebody";
+import { Dome } from "./dome";
 import { stepErrors } from "./kernels";
 
 /** The controllers the page runs. */
@@ -26,6 +27,10 @@ export interface LocalRunOptions {
   bundle?: string;
   /** Pace: 1 is real time (the default), 2 twice as fast, ... */
   speed?: number;
+  /** The collider dome throws boxes at the follower (the user can throw them either way). */
+  dome?: boolean;
+  /** Seeds the dome's random choices. */
+  seed?: number;
 }
 
 export interface LocalRunCallbacks {
@@ -58,6 +63,9 @@ export interface LocalRunStats {
   droppedSteps: number;
   /** Controller switches during the run: the step the new one took over at, and its name. */
   switches: Array<{ step: number; controller: string }>;
+  /** Boxes thrown (by the dome or the user) and the steps the follower was touched during. */
+  launches: Array<{ step: number; by: string }>;
+  contactSteps: number[];
   done: boolean;
 }
 
@@ -67,12 +75,15 @@ const FIELDS = [
   { name: "groundtruth_quat", shape: [16, 4], unit: "wxyz" },
   { name: "follower_pos", shape: [16, 3], unit: "m" },
   { name: "follower_quat", shape: [16, 4], unit: "wxyz" },
+  { name: "box_qpos", shape: [7], unit: "m, wxyz" },
   { name: "pos_err", shape: [16], unit: "m" },
   { name: "rot_err", shape: [16], unit: "deg" },
   { name: "gap", shape: [15], unit: "m" },
   { name: "contact", shape: [], unit: "bool" },
 ];
-const FLOATS_PER_FRAME = 1 + 48 + 64 + 48 + 64 + 16 + 16 + 15 + 1;
+/** Where each field starts in a frame (float32 values) and the frame's length. */
+const AT: Record<string, number> = {};
+const FLOATS_PER_FRAME = FIELDS.reduce((at, f) => ((AT[f.name] = at), at + f.shape.reduce((a, b) => a * b, 1)), 0);
 /** At most this many steps per tick: after a stall the run slows down rather than freezing. */
 const MAX_STEPS_PER_TICK = 5;
 
@@ -97,13 +108,18 @@ export class PacedRun {
   private started = 0;
   private timer: ReturnType<typeof setInterval> | null = null;
   private busy = false;
+  readonly dome: Dome;
   stats: LocalRunStats;
 
   constructor(private readonly mj: MainModule, readonly clip: Clip, readonly options: LocalRunOptions, controller: FreeBodyController, private readonly sink: RunSink) {
     this.loop = new FreeBodyLoop(mj, clip, controller, options.latency);
     this.offsets = new Float64Array(clip.rig.offsets.flat());
     this.parents = new Int32Array(clip.rig.parents ?? [-1, 0, 1, 2, 2, 4, 5, 2, 7, 8, 0, 10, 11, 0, 13, 14]);
-    this.stats = { steps: 0, clip: clip.name, controller: controller.name, latency: options.latency, stepsPerSecond: 0, longestTickMs: 0, droppedSteps: 0, switches: [], done: false };
+    this.dome = new Dome(clip.scene.dome, options.dome ?? false, options.seed ?? 0, clip.dt);
+    this.stats = {
+      steps: 0, clip: clip.name, controller: controller.name, latency: options.latency, stepsPerSecond: 0, longestTickMs: 0,
+      droppedSteps: 0, switches: [], launches: this.dome.launches, contactSteps: [], done: false,
+    };  // prettier-ignore
   }
 
   /** Announce the run and start stepping in real time. */
@@ -112,7 +128,7 @@ export class PacedRun {
     this.sink.header({
       format: "actnet-rollout", version: 1, dt: clip.dt, num_frames: clip.numFrames + 1, bones: clip.rig.bones ?? [],
       parents: Array.from(this.parents), rig: clip.rig, clip: clip.name, controller: this.stats.controller,
-      latency_steps: this.options.latency, summary: {}, fields: FIELDS, local: true,
+      latency_steps: this.options.latency, summary: {}, fields: FIELDS, local: true, dome: { ...clip.scene.dome },
     });
     this.appendFrame(0);
     this.flush();
@@ -157,7 +173,9 @@ export class PacedRun {
     const t0 = performance.now();
     try {
       for (let i = 0; i < todo; i++) {
+        this.dome.beforeStep(this.loop.t, this.loop);
         await this.loop.step();
+        if (this.loop.contact[this.loop.t - 1]) this.stats.contactSteps.push(this.loop.t - 1);
         this.appendFrame(this.loop.t);
       }
     } catch (exc) {
@@ -192,23 +210,24 @@ export class PacedRun {
     const { clip, frame } = this;
     const g = Math.min(i, clip.numFrames - 1);
     const q = this.loop.state(i);
-    frame[0] = i * clip.dt;
-    frame.set(clip.positions.subarray(48 * g, 48 * g + 48), 1);
-    frame.set(clip.rotations.subarray(64 * g, 64 * g + 64), 49);
+    frame[AT.time] = i * clip.dt;
+    frame.set(clip.positions.subarray(48 * g, 48 * g + 48), AT.groundtruth_pos);
+    frame.set(clip.rotations.subarray(64 * g, 64 * g + 64), AT.groundtruth_quat);
     for (let b = 0; b < 16; b++) {
-      for (let k = 0; k < 3; k++) frame[113 + 3 * b + k] = q[7 * b + k];
-      for (let k = 0; k < 4; k++) frame[161 + 4 * b + k] = q[7 * b + 3 + k];
+      for (let k = 0; k < 3; k++) frame[AT.follower_pos + 3 * b + k] = q[7 * b + k];
+      for (let k = 0; k < 4; k++) frame[AT.follower_quat + 4 * b + k] = q[7 * b + 3 + k];
     }
+    this.loop.boxPose(frame, AT.box_qpos);
     if (i > 0) {
       const t = i - 1; // s_i was commanded toward g_{i-1}
       stepErrors(q, clip.positions.subarray(48 * t, 48 * t + 48), clip.rotations.subarray(64 * t, 64 * t + 64), this.offsets, this.parents, this.posErr, this.rotErr, this.gap);
-      frame.set(this.posErr, 225);
-      frame.set(this.rotErr, 241);
-      frame.set(this.gap, 257);
+      frame.set(this.posErr, AT.pos_err);
+      frame.set(this.rotErr, AT.rot_err);
+      frame.set(this.gap, AT.gap);
+      frame[AT.contact] = this.loop.contact[t];
     } else {
-      frame.fill(0, 225, 272);
+      frame.fill(0, AT.pos_err, FLOATS_PER_FRAME);
     }
-    frame[272] = 0;
     this.pending.push(frame.slice());
   }
 
@@ -287,6 +306,16 @@ export class LocalRun {
   /** Steps per second of the loop unpaced (a fresh run of the same clip and settings). */
   throughput(steps: number): Promise<number> {
     return this.ask("throughput", steps);
+  }
+
+  /** Turn the dome on or off. */
+  setDome(enabled: boolean): void {
+    this.worker.postMessage({ type: "dome", enabled });
+  }
+
+  /** Throw a box from `start` (3) m at `velocity` (3) m/s, world frame, at the next step. */
+  throwBox(start: number[], velocity: number[]): void {
+    this.worker.postMessage({ type: "throw", start, velocity });
   }
 
   /** Switch the running loop to another controller (its settings: `options`). */

@@ -63,6 +63,10 @@ scope.onmessage = (e: MessageEvent) => {
     const current = run;
     if (!current) scope.postMessage({ type: "reply", id: m.id, value: null });
     else void makeController(current.options).then((c) => current.throughput(m.arg, c)).then((value) => scope.postMessage({ type: "reply", id: m.id, value }));
+  } else if (m.type === "throw") {
+    run?.dome.throwBox(m.start, m.velocity);
+  } else if (m.type === "dome") {
+    if (run) run.dome.enabled = Boolean(m.enabled);
   } else if (m.type === "switch") {
     const current = run;
     makeController(m.options)
