@@ -31,7 +31,7 @@ def python_steps_per_second(spec: str, seconds: float, repeats: int = 3) -> floa
     from actnet.motion.library import load_clip, prepare
     from actnet.sim.loop import run
 
-    clip = prepare(load_clip(spec).first_seconds(seconds), 0.02)
+    clip = prepare(load_clip(spec), 0.02, seconds=seconds)
     run(clip, AnalyticController())  # compile and warm up
     return max(run(clip, AnalyticController()).steps_per_second for _ in range(repeats))
 
@@ -50,8 +50,8 @@ def main() -> None:
     for col in ("clip", "steps", "paced steps/s", "longest tick ms", "long tasks", "dropped", "page unpaced steps/s", "python steps/s", "page / python"):
         table.add_column(col, justify="right")
     with tempfile.TemporaryDirectory() as folder:
-        clips = site_clips(specs, seconds=args.seconds)
-        write_site(folder, clips)
+        clips = site_clips(specs)
+        write_site(folder, clips, seconds=args.seconds)
         browser = Browser()
         try:
             with SiteServer(folder) as server:

@@ -62,7 +62,7 @@ def _run_in_page(browser, site, query: str, timeout: float = 60, paced: bool = F
 
 def _python_states(spec: str, gain: float = 1.0, latency: int = 0, controller=None) -> np.ndarray:
     """The Python loop on the page's scene (``simulate --dome``'s, the box parked: no throw)."""
-    clip = prepare(load_clip(spec).first_seconds(SECONDS), 0.02)
+    clip = prepare(load_clip(spec), 0.02, seconds=SECONDS)
     return run(clip, controller or AnalyticController(gain), latency_steps=latency, options=site_scene_options()).qpos
 
 
@@ -73,7 +73,7 @@ def test_the_page_runs_the_analytic_loop_as_python_does(browser, site, name):
     expected = _python_states(CLIPS[name])
     assert states.shape == expected.shape
     # The page's scene holds the dome's box; parked, it changes nothing: `actnet simulate` too.
-    plain = prepare(load_clip(CLIPS[name]).first_seconds(SECONDS), 0.02)
+    plain = prepare(load_clip(CLIPS[name]), 0.02, seconds=SECONDS)
     assert np.abs(states[..., :3] - run(plain, AnalyticController(), options=SceneOptions()).qpos[..., :3]).max() <= 1e-6
     # Every step's joint positions within 1e-6 m of the Python loop's (same MuJoCo, same scene).
     assert np.abs(states[..., :3] - expected[..., :3]).max() <= 1e-6
@@ -122,14 +122,14 @@ def test_a_controller_chosen_mid_run_takes_over_the_run(browser, site):
     assert switch["controller"] == "network:pretrained" and 50 <= switch["step"] < stats["steps"]
     assert stats["controller"] == "network:pretrained" and len(states) == stats["steps"] + 1
     # The network tracks from where the analytic controller left: still on the groundtruth.
-    clip = prepare(load_clip("walk").first_seconds(SECONDS), 0.02)
+    clip = prepare(load_clip("walk"), 0.02, seconds=SECONDS)
     error = np.linalg.norm(states[1:, :, :3] - clip.positions[: len(states) - 1], axis=-1)
     assert error[: switch["step"]].max() < 1e-9 and 0 < error[switch["step"] :].max() < 0.05
 
 
 def _tracking_error(states: np.ndarray) -> np.ndarray:
     """``(T,)`` m: the largest joint position error of each state s_1..s_T against the frame it was commanded toward."""
-    clip = prepare(load_clip("walk").first_seconds(SECONDS), 0.02)
+    clip = prepare(load_clip("walk"), 0.02, seconds=SECONDS)
     return np.linalg.norm(states[1:, :, :3] - clip.positions[: len(states) - 1], axis=-1).max(axis=1)
 
 
@@ -179,6 +179,37 @@ def test_the_site_alone_runs_its_first_clip_and_lists_the_others(browser, site):
         assert page.eval("window.actnetViewer.local.stats.clip") == "walk"
         assert page.eval("Array.from(document.querySelectorAll('#localclip option')).map(o => o.textContent)") == ["walk", "02_01"]
         page.wait("window.actnetViewer.state.renders > 0 && window.actnetViewer.state.panels[0].count > 5", 20)
+    finally:
+        page.close()
+
+
+def test_an_opened_rollout_runs_its_groundtruth_in_the_page(browser, site, tmp_path):
+    rollout = tmp_path / "walk.rollout"
+    done = subprocess.run([ACTNET, "simulate", "walk", "--seconds", str(SECONDS), "--out", str(rollout)], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    page = browser.open(site.url + "index.html?local=clips/02_01.json&speed=5")
+    try:
+        page.wait("(() => { const l = window.actnetViewer.local; return l.stats && l.stats.steps > 0; })()", 30)
+        page.upload("#localfile", rollout)
+        page.wait("(() => { const s = window.actnetViewer.local.stats; return s && s.done && s.clip.startsWith('walk'); })()", 60)
+        states = np.asarray(page.eval("window.actnetViewer.local.states()")).reshape(-1, 16, 7)
+        assert page.eval("document.getElementById('localclip').selectedOptions[0].textContent") == "walk (from walk.rollout)"
+    finally:
+        page.close()
+    # The rollout's float32 groundtruth on the scene rebuilt from its rig: the Python run of the clip.
+    expected = _python_states("walk")
+    assert states.shape == expected.shape and np.abs(states[..., :3] - expected[..., :3]).max() <= 1e-6
+
+
+def test_a_motion_file_opened_on_the_page_says_how_to_run_it(browser, site, tmp_path):
+    bvh = tmp_path / "take.bvh"
+    bvh.write_text("HIERARCHY\n")
+    page = browser.open(site.url + "index.html?local=clips/walk.json&speed=5")
+    try:
+        page.wait("(() => { const l = window.actnetViewer.local; return l.stats && l.stats.steps > 0; })()", 30)
+        page.upload("#localfile", bvh)
+        page.wait("window.actnetViewer.state.messages.length > 0", 10)
+        assert any("actnet site OUT/ --clip take.bvh" in m for m in page.eval("window.actnetViewer.state.messages"))
     finally:
         page.close()
 

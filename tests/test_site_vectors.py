@@ -27,6 +27,7 @@ from actnet.sim import kernels
 from actnet.sim.loop import run
 
 VECTORS = Path(__file__).resolve().parent / "data" / "sim_vectors.json"
+MOCAP = Path(__file__).resolve().parents[2] / "shared" / "mocap" / "02_01.bvh"
 #: Feature sets the page computes (the shipped bundle's is the first).
 SPECS = {
     "rotvec": FeatureSpec(),
@@ -64,7 +65,20 @@ def vectors() -> dict:
             "next_qpos": traj.qpos[t + 1].tolist(), "pos_err": pos_err[0].tolist(), "rot_err": rot_err[0].tolist(), "gap": gap[0].tolist(),
         })  # fmt: skip
     out["specs"] = {name: spec.to_dict() for name, spec in SPECS.items()}
+    out["scene"] = _scene(load_clip(str(MOCAP)).rig)
     return out
+
+
+def _scene(rig) -> dict:
+    """A rig as a rollout carries it, and the scene Python builds for it (the page rebuilds it
+    for a dropped rollout)."""
+    from actnet.rig import Rig
+    from actnet.sim.scene import build_scene, scene_xml
+    from actnet.view.site import scene_settings, site_scene_options
+
+    carried = Rig.from_dict(rig.to_dict())
+    options = site_scene_options()
+    return {"rig": rig.to_dict(), "dt": options.dt, "mjcf": scene_xml(carried, options), "dof_damping": build_scene(carried, options).model.dof_damping[:96].tolist(), **scene_settings()}
 
 
 def test_the_committed_vectors_are_what_python_computes_now():
@@ -77,6 +91,8 @@ def test_the_committed_vectors_are_what_python_computes_now():
         for key, x, y in pairs:
             np.testing.assert_allclose(np.asarray(x, dtype=float), np.asarray(y, dtype=float), rtol=0, atol=1e-12, err_msg=key)
     assert committed["specs"] == now["specs"]
+    assert committed["scene"]["mjcf"] == now["scene"]["mjcf"] and committed["scene"]["rig"] == now["scene"]["rig"]
+    np.testing.assert_allclose(committed["scene"]["dof_damping"], now["scene"]["dof_damping"], rtol=1e-12)
 
 
 if __name__ == "__main__":

@@ -115,6 +115,9 @@ class Page:
     def click(self, selector: str, **position) -> None:
         self.b.call("click", page=self.id, selector=selector, position=position or None)
 
+    def upload(self, selector: str, path: Path) -> None:
+        self.b.call("upload", page=self.id, selector=selector, path=str(path))
+
     def press(self, key: str) -> None:
         self.b.call("press", page=self.id, key=key)
 

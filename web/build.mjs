@@ -12,7 +12,8 @@ if (tests) {
   const out = join(here, "build", "test");
   rmSync(out, { recursive: true, force: true });
   const entries = readdirSync(join(here, "test")).filter((f) => f.endsWith(".test.ts")).map((f) => join(here, "test", f));
-  await build({ entryPoints: entries, outdir: out, bundle: true, platform: "node", format: "esm", target: "node20",
+  // MuJoCo's module stays outside the bundle: node loads it (and its .wasm) from node_modules.
+  await build({ entryPoints: entries, outdir: out, bundle: true, platform: "node", format: "esm", target: "node20", external: ["@mujoco/mujoco"],
     outExtension: { ".js": ".mjs" }, sourcemap: "inline", logLevel: "warning" });
 } else {
   const out = join(here, "..", "src", "actnet", "view", "static");

@@ -1,6 +1,7 @@
 /** Getting rollouts into the page: a streamed HTTP download decoded chunk by chunk, and a live
  * feed (Server-Sent Events from `actnet simulate --view`). */
 
+import type { SceneSettings } from "./sim/clip";
 import { Rollout, RolloutDecoder, RolloutError, base64ToBytes, liveRollout, requirePoseFields } from "./rollout";
 
 export interface SessionInfo {
@@ -11,6 +12,8 @@ export interface SessionInfo {
   local?: string;
   /** The static site's clips (clips/index.json). */
   clips?: Array<{ name: string; file: string }>;
+  /** The static site's scene settings, for rigs that come without a scene (dropped rollouts). */
+  scene?: SceneSettings;
 }
 
 /** What to show: `?rollout=URL` (repeatable) and `?live=URL` override the server's session. */
@@ -18,7 +21,7 @@ export async function sessionInfo(search: string): Promise<SessionInfo> {
   const params = new URLSearchParams(search);
   const urls = params.getAll("rollout");
   const local = params.get("local");
-  if (local) return { rollouts: [], live: null, local, clips: await siteClips() };
+  if (local) return { rollouts: [], live: null, local, ...(await siteIndex()) };
   if (urls.length || params.get("live")) {
     return { rollouts: urls.map((url) => ({ url, name: url.split("/").pop() || url })), live: params.get("live") };
   }
@@ -29,22 +32,24 @@ export async function sessionInfo(search: string): Promise<SessionInfo> {
     throw new RolloutError(`could not reach the actnet viewer server: ${(exc as Error).message}`);
   }
   if (!res.ok) {
-    const clips = await siteClips();
-    if (clips.length) return { rollouts: [], live: null, local: clips[0].file, clips };
+    const site = await siteIndex();
+    if (site.clips.length) return { rollouts: [], live: null, local: site.clips[0].file, ...site };
     throw new RolloutError(`no rollout to show: this page needs the actnet viewer server (actnet view FILE) or ?rollout=URL (api/session: HTTP ${res.status})`);
   }
   return (await res.json()) as SessionInfo;
 }
 
-/** The static site's clips (`actnet site`): clips/index.json beside the page, or none. */
-async function siteClips(): Promise<Array<{ name: string; file: string }>> {
+/** The static site's clips and scene settings (`actnet site`): clips/index.json beside the
+ * page, or none. */
+async function siteIndex(): Promise<{ clips: Array<{ name: string; file: string }>; scene?: SceneSettings }> {
   try {
     const res = await fetch("clips/index.json", { cache: "no-store" });
-    if (!res.ok) return [];
+    if (!res.ok) return { clips: [] };
     const index = await res.json();
-    return Array.isArray(index?.clips) ? index.clips.filter((c: any) => typeof c?.file === "string") : [];
+    const clips = Array.isArray(index?.clips) ? index.clips.filter((c: any) => typeof c?.file === "string") : [];
+    return { clips, scene: index?.scene };
   } catch {
-    return [];
+    return { clips: [] };
   }
 }
 

@@ -7,7 +7,9 @@ import { RolloutFigure } from "./avatar";
 import { followLive, sessionInfo, streamRollout } from "./loader";
 import { EffortPlot, ErrorPlot, type PlotLine } from "./plot";
 import { ActnetClient } from "./protocol";
+import type { Clip, SceneSettings } from "./sim/clip";
 import type { LocalRun, LocalRunOptions } from "./sim/local";
+import { decodeRollout } from "./rollout";
 import type { Rollout } from "./rollout";
 
 const SPEEDS = [0.1, 0.25, 0.5, 1, 2, 4, 8];
@@ -53,6 +55,7 @@ const el = {
   locallatency: $<HTMLInputElement>("locallatency"),
   localrestart: $<HTMLButtonElement>("localrestart"),
   localdome: $<HTMLInputElement>("localdome"),
+  localfile: $<HTMLInputElement>("localfile"),
 };
 
 // ---------------------------------------------------------------- three.js
@@ -328,6 +331,9 @@ function startLive(url: string): void {
 // ---------------------------------------------------------------- in-page run
 let localRun: LocalRun | null = null;
 let localPanel: Panel | null = null;
+let siteScene: SceneSettings | undefined;
+/** A clip from a dropped or opened file, run instead of the site's. */
+let openedClip: Clip | null = null;
 
 /** The site's shipped bundle (`actnet site` writes it beside the clips). */
 const SITE_BUNDLE = "models/pretrained/";
@@ -341,6 +347,40 @@ function localOptions(): LocalRunOptions {
   if (!(pace > 0 && pace <= 100)) throw new Error(`speed must be in (0, 100], got ${pace}`);
   return { controller: el.localctrl.value as LocalRunOptions["controller"], gain, latency, bundle: SITE_BUNDLE, speed: pace, dome: el.localdome.checked };
 }
+
+/** Run a file the user dropped or opened: a rollout's groundtruth, or a clip file. */
+async function openLocalFile(file: File): Promise<void> {
+  const panel = (localPanel ??= makePanel("live", "in-page run", true));
+  try {
+    const bytes = new Uint8Array(await file.arrayBuffer());
+    const { parseClip } = await import("./sim/clip");
+    if (file.name.endsWith(".json")) openedClip = parseClip(JSON.parse(new TextDecoder().decode(bytes)), file.name);
+    else if (file.name.endsWith(".rollout")) {
+      if (!siteScene) throw new Error(`${file.name}: open the site's page (actnet site) to run a rollout: it needs the site's scene settings`);
+      const { clipFromRollout } = await import("./sim/dropped");
+      openedClip = clipFromRollout(decodeRollout(bytes, file.name), siteScene);
+    } else {
+      throw new Error(`${file.name}: the page runs rollouts (.rollout) and clip files (.json); retarget motion files with actnet site OUT/ --clip ${file.name}`);
+    }
+    const label = `${openedClip.name}`;
+    if (![...el.localclip.options].some((o) => o.value === "opened:" + file.name)) el.localclip.add(new Option(label, "opened:" + file.name));
+    el.localclip.value = "opened:" + file.name;
+    await startLocal("opened:" + file.name, []);
+  } catch (exc) {
+    fail(panel, (exc as Error).message);
+  }
+}
+
+el.localfile.addEventListener("change", () => {
+  const file = el.localfile.files?.[0];
+  if (file) void openLocalFile(file);
+});
+el.view.addEventListener("dragover", (e) => e.preventDefault());
+el.view.addEventListener("drop", (e) => {
+  e.preventDefault();
+  const file = e.dataTransfer?.files?.[0];
+  if (file && !el.localctl.hidden) void openLocalFile(file);
+});
 
 /** Run a clip file in the page (the static site, `?local=URL`); the viewer follows it live. */
 async function startLocal(url: string, clips: Array<{ name: string; file: string }>): Promise<void> {
@@ -363,7 +403,8 @@ async function startLocal(url: string, clips: Array<{ name: string; file: string
   const { startLocalRun } = await import("./sim/local");
   try {
     const options = localOptions();
-    localRun = startLocalRun(url, options, {
+    const source = url.startsWith("opened:") && openedClip ? openedClip : url;
+    localRun = startLocalRun(source, options, {
       onRun(r) {
         attach(panel, r);
         panel.tag.textContent = `in-page: ${r.header.clip ?? "run"} · ${r.header.controller ?? "?"}${r.header.latency_steps ? `, latency ${r.header.latency_steps}` : ""}`;
@@ -743,6 +784,7 @@ sessionInfo(location.search)
   .then((session) => {
     if (session.title) document.title = session.title;
     if (session.live) startLive(session.live);
+    siteScene = session.scene;
     if (session.local) void startLocal(session.local, session.clips ?? []);
     const labels = ["A", "B", "C", "D"];
     session.rollouts.forEach((r, i) => void loadFile(makePanel(labels[i] ?? String(i + 1), r.name), r.url));

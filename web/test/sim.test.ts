@@ -85,3 +85,27 @@ describe("the window of feature rows", () => {
     assert.throws(() => checkSpec({ name: "thesis", heading_frame: false, velocities: false, bones: ["Hips"] }, "b"), /"rotvec" features only/);
   });
 });
+
+describe("the scene of a bare rig (a dropped rollout)", () => {
+  const scene = (vectors as any).scene;
+  it("is the MJCF text Python writes", async () => {
+    const { freeSceneXml } = await import("../src/sim/mjcf");
+    assert.equal(freeSceneXml(scene.rig, scene.dt, scene.dome), scene.mjcf);
+  });
+  it("formats numbers as Python's .9g does", async () => {
+    const { g9 } = await import("../src/sim/mjcf");
+    const cases: Array<[number, string]> = [[0.15, "0.15"], [1e-5, "1e-05"], [-0.0, "0"], [0.075, "0.075"], [123456789012, "1.23456789e+11"], [1.0000000001, "1"], [-2.5e-7, "-2.5e-07"], [10.8, "10.8"], [0.02, "0.02"]];
+    for (const [x, want] of cases) assert.equal(g9(x), want, String(x));
+  });
+  it("gets Python's dampings from the servo stiffness", async () => {
+    const loadMujoco = (await import("@mujoco/mujoco")).default;
+    const mj = await loadMujoco();
+    const model = mj.MjModel.from_xml_string(scene.mjcf);
+    try {
+      const got = Array.from({ length: 96 }, (_, i) => (scene.servo_stiffness * model.dof_M0[i]) / model.opt.timestep);
+      close(got, scene.dof_damping, 1e-9, "dof_damping");
+    } finally {
+      model.delete();
+    }
+  });
+});

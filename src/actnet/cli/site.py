@@ -10,12 +10,11 @@ import typer
 from .common import UNITS_HELP, USER_ERRORS, fail, out, positive
 
 
-def site_clips(specs: list[str] | None, units: str = "auto", seconds: float | None = None) -> list:
+def site_clips(specs: list[str] | None, units: str = "auto") -> list:
     """The clips a site offers: those named, or every built-in clip."""
     from ..motion.library import BvhOptions, builtin_names, load_clips
 
-    clips = load_clips(specs or builtin_names(), BvhOptions(units=units))
-    return [c.first_seconds(seconds) if seconds else c for c in clips]
+    return load_clips(specs or builtin_names(), BvhOptions(units=units))
 
 
 def site_command(
@@ -31,8 +30,8 @@ def site_command(
     from ..view.site import write_site
 
     try:
-        clips = site_clips(clip, units, seconds)
-        write_site(out_dir, clips)
+        clips = site_clips(clip, units)
+        write_site(out_dir, clips, seconds=seconds)
     except USER_ERRORS as exc:
         fail(exc)
     out.print(f"wrote {out_dir}: {len(clips)} clip(s) ({', '.join(c.label for c in clips)}); serve it, e.g. python -m http.server -d {out_dir} 8000, then open http://127.0.0.1:8000/")

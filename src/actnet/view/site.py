@@ -51,15 +51,14 @@ def _f64(values: np.ndarray) -> str:
     return base64.b64encode(np.ascontiguousarray(values, dtype="<f8").tobytes()).decode("ascii")
 
 
-def clip_document(clip: MotionClip, dt: float = 0.02, in_place: bool = True) -> dict:
-    """The clip file's content for ``clip`` as ``actnet simulate`` would run it."""
+def clip_document(clip: MotionClip, dt: float = 0.02, in_place: bool = True, seconds: float | None = None) -> dict:
+    """The clip file's content for ``clip`` as ``actnet simulate [--seconds S]`` would run it."""
     from ..motion.library import prepare
     from ..sim.scene import build_scene, scene_xml
 
-    run = prepare(clip, dt, in_place=in_place)
+    run = prepare(clip, dt, in_place=in_place, seconds=seconds)
     options = site_scene_options(dt)
     scene = build_scene(run.rig, options)
-    dome = DOME
     return {
         "format": CLIP_FORMAT,
         "version": CLIP_VERSION,
@@ -72,8 +71,20 @@ def clip_document(clip: MotionClip, dt: float = 0.02, in_place: bool = True) -> 
         "scene": {
             "mjcf": scene_xml(run.rig, options),
             "dof_damping": scene.model.dof_damping[: 16 * 6].tolist(),
-            "dome": {"radius": dome.radius, "points": dome.points, "box_size": dome.box_size, "box_mass": dome.box_mass, "speed": dome.speed, "lifetime": dome.lifetime},
+            "dome": scene_settings()["dome"],
         },
+    }
+
+
+def scene_settings() -> dict:
+    """What the page needs to build the scene for a rig that comes without one (a dropped
+    rollout): the follower's servo stiffness and the dome's settings."""
+    from ..sim.scene import SceneOptions
+
+    d = DOME
+    return {
+        "servo_stiffness": SceneOptions().servo_stiffness,
+        "dome": {"radius": d.radius, "points": d.points, "box_size": d.box_size, "box_mass": d.box_mass, "speed": d.speed, "lifetime": d.lifetime},
     }
 
 
@@ -84,9 +95,10 @@ def site_scene_options(dt: float = 0.02):
     return SceneOptions(dt=dt, extra_worldbody=DOME.xml())
 
 
-def write_site(out: str | Path, clips: list[MotionClip], dt: float = 0.02) -> Path:
-    """Write the static site into ``out`` (created; the viewer's files and ``clips/`` are
-    replaced, anything else in it is left alone). Returns ``out``."""
+def write_site(out: str | Path, clips: list[MotionClip], dt: float = 0.02, seconds: float | None = None) -> Path:
+    """Write the static site into ``out`` (created; the viewer's files, ``clips/`` and
+    ``models/`` are replaced, anything else in it is left alone), each clip cut to its first
+    ``seconds`` if given. Returns ``out``."""
     out = Path(out)
     if not (STATIC / "index.html").is_file():
         raise FileNotFoundError(f"the viewer is not built ({STATIC} has no index.html): run `make` (or `cd web && npm run build`) first")
@@ -102,10 +114,10 @@ def write_site(out: str | Path, clips: list[MotionClip], dt: float = 0.02) -> Pa
     _copy_bundle(out / "models" / "pretrained")
     index = []
     for clip, name in zip(clips, names):
-        doc = clip_document(clip, dt)
+        doc = clip_document(clip, dt, seconds=seconds)
         _write_json(out / "clips" / f"{name}.json", doc)
         index.append({"name": doc["name"], "file": f"clips/{name}.json", "num_frames": doc["num_frames"], "dt": dt})
-    _write_json(out / "clips" / "index.json", {"format": "actnet-clip-index", "version": 1, "clips": index})
+    _write_json(out / "clips" / "index.json", {"format": "actnet-clip-index", "version": 1, "clips": index, "scene": scene_settings()})
     with atomic_path(out / "index.html") as tmp:
         shutil.copyfile(STATIC / "index.html", tmp)
     return out

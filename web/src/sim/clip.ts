@@ -18,8 +18,16 @@ export interface DomeSettings {
 export interface ClipScene {
   /** MJCF text of the scene actnet builds for this clip (follower, groundtruth, the dome's box). */
   mjcf: string;
-  /** The follower's 96 DOF dampings, set after compiling (as the Python scene does). */
-  dof_damping: number[];
+  /** The follower's 96 DOF dampings, set after compiling (as the Python scene does); without
+   * them, `servo_stiffness` gives them (k M0_ii / dt, src/actnet/sim/scene.py). */
+  dof_damping?: number[];
+  servo_stiffness?: number;
+  dome: DomeSettings;
+}
+
+/** What the page needs to build a scene for a bare rig (clips/index.json "scene"). */
+export interface SceneSettings {
+  servo_stiffness: number;
   dome: DomeSettings;
 }
 

@@ -94,8 +94,10 @@ export class FreeBodyLoop {
     this.dt = this.model.opt.timestep;
     if (Math.abs(this.dt - clip.dt) > 1e-12) throw new Error(`${clip.name}: the scene's step ${this.dt} s is not the clip's ${clip.dt} s`);
     const damping = this.model.dof_damping;
-    for (let i = 0; i < NV; i++) damping[i] = clip.scene.dof_damping[i];
-    this.damping = new Float64Array(clip.scene.dof_damping);
+    const m0 = this.model.dof_M0;
+    const given = clip.scene.dof_damping;
+    for (let i = 0; i < NV; i++) damping[i] = given ? given[i] : ((clip.scene.servo_stiffness ?? 0) * m0[i]) / this.dt;
+    this.damping = Float64Array.from(damping.subarray(0, NV));
     this.delta = new Float64Array(this.model.nv);
     this.mDelta = new Float64Array(this.model.nv);
     this.mDeltaBuffer = new mj.DoubleBuffer(this.model.nv);

@@ -328,11 +328,12 @@ export class LocalRun {
   }
 }
 
-/** Start a run of the clip file at `url` in a worker (the URL is taken relative to the page). */
-export function startLocalRun(url: string, options: LocalRunOptions, cb: LocalRunCallbacks): LocalRun {
+/** Start a run in a worker: of the clip file at a URL (relative to the page), or of a clip. */
+export function startLocalRun(source: string | Clip, options: LocalRunOptions, cb: LocalRunCallbacks): LocalRun {
   const worker = new Worker(new URL("sim-worker.js", import.meta.url), { type: "module" });
   const run = new LocalRun(worker, cb);
-  worker.postMessage({ type: "start", url: new URL(url, location.href).href, options: withAbsoluteBundle(options) });
+  const what = typeof source === "string" ? { url: new URL(source, location.href).href } : { clip: source };
+  worker.postMessage({ type: "start", ...what, options: withAbsoluteBundle(options) });
   return run;
 }
 

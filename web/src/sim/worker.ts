@@ -8,7 +8,7 @@
  */
 
 import type * as Ort from "onnxruntime-web";
-import { fetchClip } from "./clip";
+import { fetchClip, type Clip } from "./clip";
 import { CompensatedController } from "./compensated";
 import { AnalyticController, type FreeBodyController } from "./freebody";
 import { CONTROLLERS, loadMujoco, PacedRun, type LocalRunOptions } from "./local";
@@ -38,9 +38,9 @@ async function makeController(options: LocalRunOptions): Promise<FreeBodyControl
   return NetworkController.load(await loadOrt(), options.bundle.endsWith("/") ? options.bundle : options.bundle + "/", label);
 }
 
-async function start(url: string, options: LocalRunOptions): Promise<void> {
+async function start(source: string | Clip, options: LocalRunOptions): Promise<void> {
   try {
-    const [mj, clip, controller] = await Promise.all([loadMujoco(), fetchClip(url), makeController(options)]);
+    const [mj, clip, controller] = await Promise.all([loadMujoco(), typeof source === "string" ? fetchClip(source) : source, makeController(options)]);
     run = new PacedRun(mj, clip, options, controller, {
       header: (header) => scope.postMessage({ type: "run", header }),
       frames: (bytes, stats) => scope.postMessage({ type: "frames", bytes: bytes.buffer, stats }, [bytes.buffer]),
@@ -55,7 +55,7 @@ async function start(url: string, options: LocalRunOptions): Promise<void> {
 
 scope.onmessage = (e: MessageEvent) => {
   const m = e.data;
-  if (m.type === "start") void start(m.url, m.options);
+  if (m.type === "start") void start(m.url ?? m.clip, m.options);
   else if (m.type === "states") {
     const value = run ? Array.from(run.loop.qpos.subarray(0, (run.loop.t + 1) * 112)) : [];
     scope.postMessage({ type: "reply", id: m.id, value });

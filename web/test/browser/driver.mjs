@@ -57,6 +57,10 @@ const commands = {
     await get(page).click(selector, position ? { position } : {});
     return true;
   },
+  async upload({ page, selector, path }) {
+    await get(page).setInputFiles(selector, path);
+    return true;
+  },
   async press({ page, key }) {
     await get(page).keyboard.press(key);
     return true;
