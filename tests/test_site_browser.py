@@ -20,7 +20,7 @@ from actnet.nn.bundle import PRETRAINED_BUNDLE
 from actnet.sim.loop import run
 from actnet.sim.scene import SceneOptions
 from actnet.view.site import SiteServer, site_scene_options
-from test_view_browser import Browser, _require_tools
+from test_view_browser import Browser, _require_tools, served
 
 ACTNET = str(Path(sys.executable).with_name("actnet"))
 MOCAP = Path(__file__).resolve().parents[2] / "shared" / "mocap" / "02_01.bvh"
@@ -222,3 +222,17 @@ def test_a_broken_clip_file_is_named_on_the_page(browser, site):
         assert any("clips/broken.json" in m and "not an actnet clip file" in m for m in messages), messages
     finally:
         page.close()
+
+
+def test_view_local_serves_a_site_from_a_temporary_folder_until_stopped(browser):
+    with served("view", "--local", "--clip", "walk", "--clip", "02_01", "--no-browser", "--port", "0") as s:
+        page = browser.open(s.url)
+        try:
+            page.wait("(() => { const l = window.actnetViewer && window.actnetViewer.local; return l && l.stats && l.stats.steps > 5; })()", 60)
+            assert page.eval("window.actnetViewer.local.stats.clip") == "walk"
+        finally:
+            page.close()
+        folder = Path(next(line for line in s.lines if line.startswith("serving ")).split(" from ")[1].split(";")[0])
+        assert (folder / "clips" / "02_01.json").is_file() and (folder / "models" / "pretrained" / "model.onnx").is_file()
+        assert s.stop() == 0
+    assert not folder.exists()

@@ -249,7 +249,7 @@ def _view_local(specs: list[str] | None, host: str, port: int, open_browser: boo
         except USER_ERRORS as exc:
             fail(exc)
         with stop_signals() as stop, server:
-            print(f"actnet viewer (in-page runs): {server.url}", flush=True)
+            print(f"actnet viewer: {server.url}", flush=True)
             console.print(f"serving {len(clips)} clip(s) from {folder}; Ctrl-C to stop")
             if open_browser:
                 open_in_browser(server.url, console.print)
