@@ -17,15 +17,16 @@ from actnet.control.compensated import CompensatedController
 from actnet.control.network import NetworkController
 from actnet.motion.library import load_clip, prepare
 from actnet.nn.bundle import PRETRAINED_BUNDLE
+from actnet.sim.controllers import Controller
 from actnet.sim.loop import run
 from actnet.sim.scene import SceneOptions
 from actnet.view.site import SiteServer, site_scene_options
 from test_view_browser import Browser, _require_tools, served
 
 ACTNET = str(Path(sys.executable).with_name("actnet"))
-MOCAP = Path(__file__).resolve().parents[2] / "shared" / "mocap" / "02_01.bvh"
+MOCAP = Path(__file__).resolve().parents[2] / "shared" / "mocap" / "005_02.bvh"
 SECONDS = 5.0
-CLIPS = {"walk": "walk", "02_01": str(MOCAP)}
+CLIPS = {"walk": "walk", "005_02": str(MOCAP)}
 
 
 @pytest.fixture(scope="module")
@@ -51,7 +52,8 @@ def _run_in_page(browser, site, query: str, timeout: float = 60, paced: bool = F
     """Run a clip in the page to its end (unless ``paced``, at 5 times real time)."""
     page = browser.open(site.url + "index.html" + query + ("" if paced else "&speed=5"))
     try:
-        page.wait("(() => { const l = window.actnetViewer && window.actnetViewer.local; return l && l.stats && l.stats.done; })()", timeout)
+        page.wait("(() => { const v = window.actnetViewer; return v && ((v.local.stats && v.local.stats.done) || v.state.messages.length); })()", timeout)
+        assert page.eval("window.actnetViewer.state.messages") == []
         stats = page.eval("window.actnetViewer.local.stats")
         states = np.asarray(page.eval("window.actnetViewer.local.states()")).reshape(-1, 16, 7)
         assert not [e for e in page.errors() if e["type"] in ("error", "pageerror")]
@@ -97,7 +99,7 @@ def test_the_compensated_controller_in_the_page_predicts_as_python_does(browser,
     assert np.abs(states[..., :3] - expected[..., :3]).max() <= 1e-6
 
 
-@pytest.mark.parametrize(("name", "latency"), [("walk", 0), ("02_01", 0), ("walk", 2)])
+@pytest.mark.parametrize(("name", "latency"), [("walk", 0), ("005_02", 0), ("walk", 2)])
 def test_the_shipped_network_in_the_page_drives_as_it_does_in_process(browser, site, name, latency):
     """onnxruntime-web in the page's worker, the same feature rows, windows, prediction and
     gap correction as the Python controller: within 1e-4 m over 5 s (measured: about 1e-8 m)."""
@@ -106,6 +108,44 @@ def test_the_shipped_network_in_the_page_drives_as_it_does_in_process(browser, s
     assert stats["controller"] == "network:pretrained" and stats["latency"] == latency
     assert states.shape == expected.shape
     assert np.abs(states[..., :3] - expected[..., :3]).max() <= 1e-4
+
+
+class _SwitchAt(Controller):
+    """``first`` until step ``at``, then ``then``, which ran alongside and was told each command
+    applied (as Python's SwitchingController keeps its network current): the page's switch."""
+
+    name = "switch"
+
+    def __init__(self, at: int, first: Controller, then: Controller) -> None:
+        self.at, self.first, self.then = at, first, then
+        self._v, self._w = np.zeros((16, 3)), np.zeros((16, 3))
+
+    def reset(self, num_steps: int) -> None:
+        self.first.reset(num_steps)
+        self.then.reset(num_steps)
+
+    def command(self, obs, v_out, w_out) -> None:
+        if obs.step >= self.at:
+            return self.then.command(obs, v_out, w_out)
+        self.first.command(obs, v_out, w_out)
+        self.then.command(obs, self._v, self._w)
+        self.then.applied(v_out, w_out)
+
+
+def test_a_switch_under_latency_hands_the_commands_in_flight_over(browser, site):
+    """Analytic at 2 steps of latency, then the compensated controller: it predicts with the
+    commands the analytic one left in flight, as if it had run alongside."""
+    page = browser.open(site.url + "index.html?local=clips/walk.json&latency=2&speed=2")
+    try:
+        page.wait("(() => { const l = window.actnetViewer.local; return l.stats && l.stats.steps >= 40; })()", 30)
+        assert page.eval("window.actnetViewer.local.switchTo('compensated')") == "compensated(latency=2)"
+        page.wait("window.actnetViewer.local.stats.done", 60)
+        (switch,) = page.eval("window.actnetViewer.local.stats.switches")
+        states = np.asarray(page.eval("window.actnetViewer.local.states()")).reshape(-1, 16, 7)
+    finally:
+        page.close()
+    expected = _python_states("walk", latency=2, controller=_SwitchAt(switch["step"], AnalyticController(), CompensatedController(2)))
+    assert np.abs(states[..., :3] - expected[..., :3]).max() <= 1e-6
 
 
 def test_a_controller_chosen_mid_run_takes_over_the_run(browser, site):
@@ -177,7 +217,7 @@ def test_the_site_alone_runs_its_first_clip_and_lists_the_others(browser, site):
     try:
         page.wait("(() => { const l = window.actnetViewer && window.actnetViewer.local; return l && l.stats && l.stats.steps > 5; })()", 60)
         assert page.eval("window.actnetViewer.local.stats.clip") == "walk"
-        assert page.eval("Array.from(document.querySelectorAll('#localclip option')).map(o => o.textContent)") == ["walk", "02_01"]
+        assert page.eval("Array.from(document.querySelectorAll('#localclip option')).map(o => o.textContent)") == ["walk", "005_02"]
         page.wait("window.actnetViewer.state.renders > 0 && window.actnetViewer.state.panels[0].count > 5", 20)
     finally:
         page.close()
@@ -187,7 +227,7 @@ def test_an_opened_rollout_runs_its_groundtruth_in_the_page(browser, site, tmp_p
     rollout = tmp_path / "walk.rollout"
     done = subprocess.run([ACTNET, "simulate", "walk", "--seconds", str(SECONDS), "--out", str(rollout)], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
-    page = browser.open(site.url + "index.html?local=clips/02_01.json&speed=5")
+    page = browser.open(site.url + "index.html?local=clips/005_02.json&speed=5")
     try:
         page.wait("(() => { const l = window.actnetViewer.local; return l.stats && l.stats.steps > 0; })()", 30)
         page.upload("#localfile", rollout)

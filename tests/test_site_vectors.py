@@ -21,13 +21,12 @@ from actnet.control.analytic import AnalyticController
 from actnet.control.chain import chain_velocities
 from actnet.control.compensated import extrapolate_pose
 from actnet.data.features import FeatureSpec, compute_rows
-from actnet.motion.library import load_clip, prepare
+from actnet.motion.library import load_clip, load_clips, prepare
 from actnet.rig import PARENTS
 from actnet.sim import kernels
 from actnet.sim.loop import run
 
 VECTORS = Path(__file__).resolve().parent / "data" / "sim_vectors.json"
-MOCAP = Path(__file__).resolve().parents[2] / "shared" / "mocap" / "02_01.bvh"
 #: Feature sets the page computes (the shipped bundle's is the first).
 SPECS = {
     "rotvec": FeatureSpec(),
@@ -65,7 +64,7 @@ def vectors() -> dict:
             "next_qpos": traj.qpos[t + 1].tolist(), "pos_err": pos_err[0].tolist(), "rot_err": rot_err[0].tolist(), "gap": gap[0].tolist(),
         })  # fmt: skip
     out["specs"] = {name: spec.to_dict() for name, spec in SPECS.items()}
-    out["scene"] = _scene(load_clip(str(MOCAP)).rig)
+    out["scene"] = _scene(load_clips(["02_01"])[0].rig)  # a bundled CMU clip: its own skeleton
     return out
 
 
@@ -91,7 +90,7 @@ def test_the_committed_vectors_are_what_python_computes_now():
         for key, x, y in pairs:
             np.testing.assert_allclose(np.asarray(x, dtype=float), np.asarray(y, dtype=float), rtol=0, atol=1e-12, err_msg=key)
     assert committed["specs"] == now["specs"]
-    assert committed["scene"]["mjcf"] == now["scene"]["mjcf"] and committed["scene"]["rig"] == now["scene"]["rig"]
+    assert {k: v for k, v in committed["scene"].items() if k != "dof_damping"} == {k: v for k, v in now["scene"].items() if k != "dof_damping"}
     np.testing.assert_allclose(committed["scene"]["dof_damping"], now["scene"]["dof_damping"], rtol=1e-12)
 
 

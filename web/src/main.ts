@@ -332,8 +332,10 @@ function startLive(url: string): void {
 let localRun: LocalRun | null = null;
 let localPanel: Panel | null = null;
 let siteScene: SceneSettings | undefined;
-/** A clip from a dropped or opened file, run instead of the site's. */
-let openedClip: Clip | null = null;
+/** Clips from dropped or opened files, by their menu entry ("opened:NAME"). */
+const openedClips = new Map<string, Clip>();
+/** Counts the starts of in-page runs: only the latest one started goes on. */
+let localGeneration = 0;
 
 /** The site's shipped bundle (`actnet site` writes it beside the clips). */
 const SITE_BUNDLE = "models/pretrained/";
@@ -341,10 +343,11 @@ const SITE_BUNDLE = "models/pretrained/";
 function localOptions(): LocalRunOptions {
   const gain = Number(el.localgain.value);
   const latency = Number(el.locallatency.value);
-  if (!(gain > 0 && gain <= 1)) throw new Error(`gain must be in (0, 1], got ${el.localgain.value}`);
-  if (!(Number.isInteger(latency) && latency >= 0)) throw new Error(`latency must be a whole number of steps >= 0, got ${el.locallatency.value}`);
-  const pace = Number(new URLSearchParams(location.search).get("speed") ?? 1);
-  if (!(pace > 0 && pace <= 100)) throw new Error(`speed must be in (0, 100], got ${pace}`);
+  if (!(el.localgain.value.trim() && gain > 0 && gain <= 1)) throw new Error(`gain must be a number in (0, 1], got ${JSON.stringify(el.localgain.value)}`);
+  if (!(el.locallatency.value.trim() && Number.isInteger(latency) && latency >= 0)) throw new Error(`latency must be a whole number of steps >= 0, got ${JSON.stringify(el.locallatency.value)}`);
+  const speedText = new URLSearchParams(location.search).get("speed") ?? "1";
+  const pace = Number(speedText);
+  if (!(pace > 0 && pace <= 100)) throw new Error(`speed must be a number in (0, 100], got ${JSON.stringify(speedText)}`);
   return { controller: el.localctrl.value as LocalRunOptions["controller"], gain, latency, bundle: SITE_BUNDLE, speed: pace, dome: el.localdome.checked };
 }
 
@@ -354,18 +357,29 @@ async function openLocalFile(file: File): Promise<void> {
   try {
     const bytes = new Uint8Array(await file.arrayBuffer());
     const { parseClip } = await import("./sim/clip");
-    if (file.name.endsWith(".json")) openedClip = parseClip(JSON.parse(new TextDecoder().decode(bytes)), file.name);
-    else if (file.name.endsWith(".rollout")) {
+    let clip: Clip;
+    if (file.name.endsWith(".json")) {
+      let doc: unknown;
+      try {
+        doc = JSON.parse(new TextDecoder().decode(bytes));
+      } catch (exc) {
+        throw new Error(`${file.name}: not JSON (${(exc as Error).message})`);
+      }
+      clip = parseClip(doc, file.name);
+    } else if (file.name.endsWith(".rollout")) {
       if (!siteScene) throw new Error(`${file.name}: open the site's page (actnet site) to run a rollout: it needs the site's scene settings`);
       const { clipFromRollout } = await import("./sim/dropped");
-      openedClip = clipFromRollout(decodeRollout(bytes, file.name), siteScene);
+      clip = clipFromRollout(decodeRollout(bytes, file.name), siteScene);
     } else {
       throw new Error(`${file.name}: the page runs rollouts (.rollout) and clip files (.json); retarget motion files with actnet site OUT/ --clip ${file.name}`);
     }
-    const label = `${openedClip.name}`;
-    if (![...el.localclip.options].some((o) => o.value === "opened:" + file.name)) el.localclip.add(new Option(label, "opened:" + file.name));
-    el.localclip.value = "opened:" + file.name;
-    await startLocal("opened:" + file.name, []);
+    const key = "opened:" + file.name;
+    openedClips.set(key, clip);
+    const existing = [...el.localclip.options].find((o) => o.value === key);
+    if (existing) existing.textContent = clip.name;
+    else el.localclip.add(new Option(clip.name, key));
+    el.localclip.value = key;
+    await startLocal(key, []);
   } catch (exc) {
     fail(panel, (exc as Error).message);
   }
@@ -390,20 +404,34 @@ async function startLocal(url: string, clips: Array<{ name: string; file: string
     const params = new URLSearchParams(location.search);
     if (params.get("gain")) el.localgain.value = params.get("gain") as string;
     if (params.get("latency")) el.locallatency.value = params.get("latency") as string;
-    if (params.get("controller")) el.localctrl.value = params.get("controller") as string;
+    const controller = params.get("controller");
+    if (controller !== null) {
+      if ([...el.localctrl.options].some((o) => o.value === controller)) el.localctrl.value = controller;
+      else messages.push(`controller ${JSON.stringify(controller)} is not one the page runs (${[...el.localctrl.options].map((o) => o.value).join(", ")}): running ${el.localctrl.value}`), showMessages();
+    }
     el.localdome.checked = params.get("dome") === "1";
     const list = clips.some((c) => c.file === url) ? clips : [{ name: url.split("/").pop() || url, file: url }, ...clips];
     for (const c of list) el.localclip.add(new Option(c.name, c.file, false, c.file === url));
   }
   localPanel ??= makePanel("live", "in-page run", true);
   const panel = localPanel;
+  let options: LocalRunOptions;
+  try {
+    options = localOptions(); // bad settings leave the run going
+  } catch (exc) {
+    fail(panel, (exc as Error).message);
+    return;
+  }
+  const generation = ++localGeneration;
+  panel.error = null;
+  panel.tag.classList.remove("failed");
   panel.tag.textContent = "in-page: loading MuJoCo and the clip…";
   localRun?.dispose();
   localRun = null;
   const { startLocalRun } = await import("./sim/local");
+  if (generation !== localGeneration) return; // a later start came in while this one loaded
   try {
-    const options = localOptions();
-    const source = url.startsWith("opened:") && openedClip ? openedClip : url;
+    const source = openedClips.get(url) ?? url;
     localRun = startLocalRun(source, options, {
       onRun(r) {
         attach(panel, r);
@@ -468,12 +496,18 @@ el.canvas.addEventListener("pointerup", (e) => {
 
 // A controller chosen while a run goes takes over that run, from the next step on.
 el.localctrl.addEventListener("change", () => {
-  if (!localRun || localRun.stats?.done) return void startLocal(el.localclip.value, []);
+  if (!localRun || !localRun.stats || localRun.stats.done || localPanel?.error) return void startLocal(el.localclip.value, []);
+  let options: LocalRunOptions;
   try {
-    void localRun.switchTo(localOptions());
+    options = localOptions();
   } catch (exc) {
-    fail(localPanel, (exc as Error).message);
+    el.status.textContent = (exc as Error).message;
+    return;
   }
+  localRun.switchTo(options).then(
+    (name) => name && localPanel && (localPanel.tag.textContent = `in-page: ${localRun?.stats?.clip ?? "run"} · ${name} (from step ${localRun?.stats?.steps ?? "?"})`),
+    (exc) => (el.status.textContent = (exc as Error).message), // the run goes on with its controller
+  );
 });
 el.localclip.addEventListener("change", () => void startLocal(el.localclip.value, []));
 

@@ -237,7 +237,7 @@ def _view_local(specs: list[str] | None, host: str, port: int, open_browser: boo
     """Write the static site into a temporary folder and serve it until Ctrl-C."""
     import tempfile
 
-    from ..view.server import open_in_browser, stop_signals, wait_for
+    from ..view.server import DEFAULT_PORT, open_in_browser, stop_signals, wait_for
     from ..view.site import SiteServer, write_site
     from .site import site_clips
 
@@ -245,7 +245,7 @@ def _view_local(specs: list[str] | None, host: str, port: int, open_browser: boo
         try:
             clips = site_clips(specs)
             write_site(folder, clips)
-            server = SiteServer(folder, host, port)
+            server = SiteServer(folder, host, port, fallback=port == DEFAULT_PORT)
         except USER_ERRORS as exc:
             fail(exc)
         with stop_signals() as stop, server:

@@ -18,15 +18,16 @@ def site_clips(specs: list[str] | None, units: str = "auto") -> list:
 
 
 def site_command(
-    out_dir: Annotated[Path, typer.Argument(metavar="OUT/", help="The folder to write (created; its assets/ and clips/ are replaced).")],
+    out_dir: Annotated[Path, typer.Argument(metavar="OUT/", help="The folder to write: new, empty, or a site written before (its assets/, clips/ and models/ are replaced).")],
     clip: Annotated[Optional[list[str]], typer.Option("--clip", help="A clip the page offers (a motion file or a built-in name; repeatable). Default: every built-in clip.")] = None,
     seconds: Annotated[Optional[float], typer.Option(callback=positive, help="Cut each clip to its first SECONDS.")] = None,
     units: Annotated[str, typer.Option(help=UNITS_HELP)] = "auto",
 ) -> None:
     """Write the static site: the viewer page that runs the closed loop itself (MuJoCo's
-    WebAssembly build, the analytic controller), with its clips. Publish the folder on any
-    plain file server (no Python behind it), e.g. `python -m http.server -d OUT/`, then open
-    index.html."""
+    WebAssembly build; the analytic, compensated and network controllers, the network through
+    onnxruntime-web; the collider dome), with its clips and the shipped network bundle. Publish
+    the folder on any plain file server (no Python behind it), e.g. `python -m http.server -d
+    OUT/`, then open index.html."""
     from ..view.site import write_site
 
     try:

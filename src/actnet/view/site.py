@@ -27,6 +27,7 @@ place); until a box is thrown its box stays parked, and the run is ``actnet simu
 from __future__ import annotations
 
 import base64
+import errno
 import json
 import shutil
 from pathlib import Path
@@ -106,6 +107,8 @@ def write_site(out: str | Path, clips: list[MotionClip], dt: float = 0.02, secon
         raise NotADirectoryError(f"{out} exists and is not a folder")
     if not clips:
         raise ValueError("a site needs at least one clip")
+    if out.is_dir() and any(out.iterdir()) and not _is_site(out):
+        raise FileExistsError(f"{out} is a folder with other files in it and no site (clips/index.json): write the site into an empty or new folder")
     names = _file_names([c.label for c in clips])
     out.mkdir(parents=True, exist_ok=True)
     for part in ("assets", "clips", "models"):
@@ -121,6 +124,14 @@ def write_site(out: str | Path, clips: list[MotionClip], dt: float = 0.02, secon
     with atomic_path(out / "index.html") as tmp:
         shutil.copyfile(STATIC / "index.html", tmp)
     return out
+
+
+def _is_site(folder: Path) -> bool:
+    """Whether ``folder`` holds a site this writes (so its parts may be replaced)."""
+    try:
+        return json.loads((folder / "clips" / "index.json").read_text()).get("format") == "actnet-clip-index"
+    except (OSError, ValueError, AttributeError):
+        return False
 
 
 def _copy_bundle(dest: Path) -> None:
@@ -157,7 +168,8 @@ class SiteServer:
     """A plain static file server for a site folder (what any web host does: files, no
     Python logic behind them), on a background thread. ``url`` is the page's address."""
 
-    def __init__(self, folder: str | Path, host: str = "127.0.0.1", port: int = 0) -> None:
+    def __init__(self, folder: str | Path, host: str = "127.0.0.1", port: int = 0, fallback: bool = False) -> None:
+        """``fallback``: if ``port`` is taken, take any free one."""
         import functools
         import http.server
 
@@ -168,7 +180,13 @@ class SiteServer:
                 pass
 
         self.folder = Path(folder)
-        self._server = http.server.ThreadingHTTPServer((host, port), functools.partial(Handler, directory=str(self.folder)))
+        handler = functools.partial(Handler, directory=str(self.folder))
+        try:
+            self._server = http.server.ThreadingHTTPServer((host, port), handler)
+        except OSError as exc:
+            if not (fallback and exc.errno == errno.EADDRINUSE):
+                raise
+            self._server = http.server.ThreadingHTTPServer((host, 0), handler)
         self._server.daemon_threads = True
         self._thread = None
 

@@ -52,11 +52,28 @@ export class ClipError extends Error {
 }
 
 function base64ToFloat64(text: string, what: string): Float64Array {
-  const raw = atob(text);
+  let raw: string;
+  try {
+    raw = atob(typeof text === "string" ? text : "");
+  } catch {
+    throw new ClipError(`${what}: not base64`);
+  }
   if (raw.length % 8) throw new ClipError(`${what}: ${raw.length} bytes is not a whole number of float64 values`);
   const bytes = new Uint8Array(raw.length);
   for (let i = 0; i < raw.length; i++) bytes[i] = raw.charCodeAt(i);
   return new Float64Array(bytes.buffer);
+}
+
+const isNumbers = (v: unknown, n: number, width = 0): boolean =>
+  Array.isArray(v) && v.length === n && v.every((x) => (width ? Array.isArray(x) && x.length === width && x.every(Number.isFinite) : Number.isFinite(x)));
+
+/** Check a rig (as rollout and clip files carry it): 16 named bones, their geometry and masses. */
+export function checkRig(rig: any, source: string): void {
+  if (typeof rig !== "object" || rig === null) throw new ClipError(`${source}: "rig" is missing`);
+  if (!(Array.isArray(rig.bones) && rig.bones.length === 16 && rig.bones.every((b: unknown) => typeof b === "string"))) throw new ClipError(`${source}: rig.bones must name 16 bones`);
+  for (const [key, width] of [["offsets", 3], ["segment_ends", 3], ["radii", 0], ["masses", 0]] as const) {
+    if (!isNumbers(rig[key], 16, width)) throw new ClipError(`${source}: rig.${key} must be 16${width ? " x 3" : ""} finite numbers`);
+  }
 }
 
 /** Check and decode a clip document; errors name the source and what is wrong. */
@@ -74,6 +91,7 @@ export function parseClip(doc: unknown, source: string): Clip {
   for (const k of ["radius", "points", "box_size", "box_mass", "speed", "lifetime"]) {
     if (!(typeof dome?.[k] === "number" && dome[k] > 0)) throw new ClipError(`${source}: scene.dome.${k} must be a positive number, got ${JSON.stringify(dome?.[k])}`);
   }
+  checkRig(d.rig, source);
   const positions = base64ToFloat64(d.positions ?? "", `${source}: positions`);
   const rotations = base64ToFloat64(d.rotations ?? "", `${source}: rotations`);
   if (positions.length !== n * 48) throw new ClipError(`${source}: positions hold ${positions.length / 48} frames, num_frames says ${n}`);

@@ -4,7 +4,7 @@
  * commands still in flight, the groundtruth extrapolated as a body at its last joint rates.
  */
 
-import type { FreeBodyController, FreeObservation } from "./freebody";
+import type { FreeBodyController, FreeBodyLoop, FreeObservation } from "./freebody";
 import { conjMul, fromRotvec, mul, mulConj, PARENTS, rotate, toRotvec } from "./quat";
 
 const N = 16;
@@ -54,6 +54,15 @@ export class StatePredictor {
     }
     const [targetPos, targetQuat] = this.predictedTarget(obs, inFlight);
     return { pos, quat, targetPos, targetQuat, inFlight };
+  }
+
+  /** Start from another controller's run: the commands it applied (oldest first) and the
+   * groundtruth it last observed (at `observedStep`). */
+  prime(commands: Array<[Float64Array, Float64Array]>, target: { step: number; pos: Float64Array; quat: Float64Array }): void {
+    this.sentV = commands.map(([v]) => v.slice());
+    this.sentW = commands.map(([, w]) => w.slice());
+    this.lastTarget = [target.pos, target.quat];
+    this.lastObsStep = target.step;
   }
 
   /** The last command [v (16 x 3), w (16 x 3)], world frame, or null. */
@@ -146,8 +155,8 @@ export class CompensatedController implements FreeBodyController {
     this.predictor.reset();
   }
 
-  applied(v: Float64Array, w: Float64Array): void {
-    this.predictor.replaceLast(v, w);
+  takeOver(loop: FreeBodyLoop): void {
+    this.predictor.prime(loop.recentCommands(this.latency + 1), loop.observedAt(loop.t - 1));
   }
 
   command(obs: FreeObservation, v: Float64Array, w: Float64Array): void {

@@ -3,7 +3,7 @@
  * scene rebuilt from its rig (src/sim/mjcf.ts).
  */
 
-import { ClipError, type Clip, type SceneSettings } from "./clip";
+import { checkRig, ClipError, type Clip, type SceneSettings } from "./clip";
 import { freeSceneXml } from "./mjcf";
 import type { Rollout } from "../rollout";
 
@@ -14,7 +14,7 @@ export function clipFromRollout(r: Rollout, settings: SceneSettings): Clip {
   const n = r.count - 1;
   if (!r.complete || n < 2) throw new ClipError(`${r.source}: ${r.count} frames: too short to run`);
   const bones = h.rig.bones ?? h.bones;
-  if (!bones || bones.length !== 16) throw new ClipError(`${r.source}: the rig names ${bones?.length ?? 0} bones, not 16`);
+  checkRig({ ...h.rig, bones }, r.source);
   const positions = new Float64Array(48 * n), rotations = new Float64Array(64 * n);
   for (let i = 0; i < n; i++) {
     positions.set(r.field("groundtruth_pos", i), 48 * i);

@@ -41,8 +41,11 @@ export interface FreeBodyController {
   reset(): void;
   /** Write v (16 x 3) m/s and w (16 x 3) rad/s, world frame (a network's is asynchronous). */
   command(obs: FreeObservation, v: Float64Array, w: Float64Array): void | Promise<void>;
-  /** Another controller's command was applied this step (a switch): predict with it. */
-  applied?(v: Float64Array, w: Float64Array): void;
+  /** It takes over a run at step `loop.t` from another controller: it learns what it would
+   * have seen (the commands in flight, the last observed groundtruth). */
+  takeOver?(loop: FreeBodyLoop): void;
+  /** Resources it holds (an inference session) are no longer needed. */
+  dispose?(): void;
 }
 
 /** The thesis's deadbeat controller (see src/actnet/control/analytic.py). */
@@ -73,6 +76,8 @@ export class FreeBodyLoop {
   private readonly delta: Float64Array;
   private readonly mDelta: Float64Array;
   private readonly qvelHistory: Float64Array;
+  /** The command applied at each step: (T x 16 x 6) [v, w], world frame. */
+  private readonly applied: Float64Array;
   private readonly damping: Float64Array;
   private readonly mocapStart: number;
   private readonly mDeltaBuffer: DoubleBuffer;
@@ -91,8 +96,14 @@ export class FreeBodyLoop {
   constructor(private readonly mj: MainModule, readonly clip: Clip, public controller: FreeBodyController, public latency = 0) {
     this.model = mj.MjModel.from_xml_string(clip.scene.mjcf);
     this.data = new mj.MjData(this.model);
+    try {
+      this.check(clip);
+    } catch (exc) {
+      this.data.delete();
+      this.model.delete();
+      throw exc;
+    }
     this.dt = this.model.opt.timestep;
-    if (Math.abs(this.dt - clip.dt) > 1e-12) throw new Error(`${clip.name}: the scene's step ${this.dt} s is not the clip's ${clip.dt} s`);
     const damping = this.model.dof_damping;
     const m0 = this.model.dof_M0;
     const given = clip.scene.dof_damping;
@@ -104,6 +115,7 @@ export class FreeBodyLoop {
     this.steps = clip.numFrames;
     this.qpos = new Float64Array((this.steps + 1) * NQ);
     this.qvelHistory = new Float64Array((this.steps + 1) * NV);
+    this.applied = new Float64Array(this.steps * NV);
     this.mocapStart = this.model.body_mocapid[this.model.body("groundtruth/Hips").id];
     const box = this.model.body("dome/box").id;
     const joint = this.model.body_jntadr[box];
@@ -111,8 +123,22 @@ export class FreeBodyLoop {
     this.boxQvel = this.model.jnt_dofadr[joint];
     this.contact = new Uint8Array(this.steps);
     this.followerIds = (clip.rig.bones ?? []).map((name) => this.model.body(`follower/${name}`).id);
-    if (this.followerIds.length !== BONES) throw new Error(`${clip.name}: the clip's rig names ${this.followerIds.length} bones, not ${BONES}`);
     this.reset();
+  }
+
+  /** What the scene must be for this loop: the clip's step, 16 named bones, the dome's box. */
+  private check(clip: Clip): void {
+    const m = this.model;
+    if (Math.abs(m.opt.timestep - clip.dt) > 1e-12) throw new Error(`${clip.name}: the scene's step ${m.opt.timestep} s is not the clip's ${clip.dt} s`);
+    if ((clip.rig.bones ?? []).length !== BONES) throw new Error(`${clip.name}: the clip's rig names ${(clip.rig.bones ?? []).length} bones, not ${BONES}`);
+    if (this.latency >= clip.numFrames) throw new Error(`a latency of ${this.latency} steps does not fit ${clip.name} (${clip.numFrames} steps): the controller would never see the run`);
+    for (const name of ["groundtruth/Hips", "dome/box", ...(clip.rig.bones ?? []).map((b) => `follower/${b}`)]) {
+      try {
+        m.body(name);
+      } catch {
+        throw new Error(`${clip.name}: the scene has no body ${name}`);
+      }
+    }
   }
 
   /** The follower at rest on the clip's first frame, the groundtruth with it. */
@@ -157,6 +183,8 @@ export class FreeBodyLoop {
     };  // prettier-ignore
     const pending = this.controller.command(obs, this.v, this.w);
     if (pending) await pending;
+    this.applied.set(this.v, NV * t);
+    this.applied.set(this.w, NV * t + 48);
     this.actuate();
     mj.mj_step2(model, data);
     this.contact[t] = data.ncon > 0 ? 1 : 0;
@@ -202,6 +230,20 @@ export class FreeBodyLoop {
     const id = this.followerIds[b];
     rotateInto(q[7 * b + 3], q[7 * b + 4], q[7 * b + 5], q[7 * b + 6], ipos[3 * id], ipos[3 * id + 1], ipos[3 * id + 2], out, 0);
     for (let i = 0; i < 3; i++) out[i] += q[7 * b + i];
+  }
+
+  /** The commands applied at the last `count` steps before the next one, oldest first
+   * (fewer at the start of a run): [v (16 x 3), w (16 x 3)] each, world frame. */
+  recentCommands(count: number): Array<[Float64Array, Float64Array]> {
+    const out: Array<[Float64Array, Float64Array]> = [];
+    for (let k = Math.max(0, this.t - count); k < this.t; k++) out.push([this.applied.slice(NV * k, NV * k + 48), this.applied.slice(NV * k + 48, NV * k + NV)]);
+    return out;
+  }
+
+  /** The step observed at step `step` (late by the latency) and the groundtruth it showed. */
+  observedAt(step: number): { step: number; pos: Float64Array; quat: Float64Array } {
+    const k = step > this.latency ? step - this.latency : 0;
+    return { step: k, pos: this.clip.positions.slice(48 * k, 48 * k + 48), quat: this.clip.rotations.slice(64 * k, 64 * k + 64) };
   }
 
   /** Follower state s_i: (16 x 7) view. */

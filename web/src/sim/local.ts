@@ -142,19 +142,33 @@ export class PacedRun {
     this.timer = null;
   }
 
-  /** Another controller takes over from the next step on (its state starts fresh). */
+  private nextController: FreeBodyController | null = null;
+
+  /** Another controller takes over from the next step on: it learns the commands in flight
+   * and the last observed groundtruth (see `FreeBodyController.takeOver`). */
   switchTo(controller: FreeBodyController): void {
+    this.nextController?.dispose?.();
+    this.nextController = controller;
+  }
+
+  private takeOver(): void {
+    const controller = this.nextController as FreeBodyController;
+    this.nextController = null;
     controller.reset();
+    controller.takeOver?.(this.loop);
     this.loop.controller = controller;
     this.stats.controller = controller.name;
     this.stats.switches.push({ step: this.loop.t, controller: controller.name });
   }
 
   private async tick(): Promise<void> {
-    if (this.busy) return;
+    if (this.busy || this.timer === null) return;
     this.busy = true;
     try {
       await this.steps();
+    } catch (exc) {
+      this.stop();
+      this.sink.error(`in-page run: ${(exc as Error).message}`);
     } finally {
       this.busy = false;
     }
@@ -171,17 +185,14 @@ export class PacedRun {
     }
     if (todo <= 0) return;
     const t0 = performance.now();
-    try {
+    {
       for (let i = 0; i < todo; i++) {
+        if (this.nextController) this.takeOver();
         this.dome.beforeStep(this.loop.t, this.loop);
         await this.loop.step();
         if (this.loop.contact[this.loop.t - 1]) this.stats.contactSteps.push(this.loop.t - 1);
         this.appendFrame(this.loop.t);
       }
-    } catch (exc) {
-      this.stop();
-      this.sink.error(`in-page run: ${(exc as Error).message}`);
-      return;
     }
     const took = performance.now() - t0;
     const s = this.stats;
@@ -260,7 +271,7 @@ export class LocalRun {
   stats: LocalRunStats | null = null;
   rollout: Rollout | null = null;
   private nextId = 1;
-  private readonly replies = new Map<number, (value: any) => void>();
+  private readonly replies = new Map<number, { resolve: (value: any) => void; reject: (error: Error) => void }>();
 
   constructor(private readonly worker: Worker, cb: LocalRunCallbacks) {
     worker.onmessage = (e: MessageEvent) => {
@@ -280,20 +291,30 @@ export class LocalRun {
         } else if (m.type === "error") {
           cb.onError(m.message);
         } else if (m.type === "reply") {
-          this.replies.get(m.id)?.(m.value);
+          const pending = this.replies.get(m.id);
           this.replies.delete(m.id);
+          if (m.error) pending?.reject(new Error(m.error));
+          else pending?.resolve(m.value);
         }
       } catch (exc) {
         cb.onError(`in-page run: ${(exc as Error).message}`);
       }
     };
-    worker.onerror = (e) => cb.onError(`in-page run: the worker failed: ${e.message}`);
+    worker.onerror = (e) => {
+      cb.onError(`in-page run: the worker failed: ${e.message}`);
+      this.rejectAll("the worker failed");
+    };
+  }
+
+  private rejectAll(why: string): void {
+    for (const { reject } of this.replies.values()) reject(new Error(`in-page run: ${why}`));
+    this.replies.clear();
   }
 
   private ask(what: string, arg?: number, options?: LocalRunOptions): Promise<any> {
     const id = this.nextId++;
-    return new Promise((resolve) => {
-      this.replies.set(id, resolve);
+    return new Promise((resolve, reject) => {
+      this.replies.set(id, { resolve, reject });
       this.worker.postMessage({ type: what, id, arg, options: options && withAbsoluteBundle(options) });
     });
   }
@@ -324,7 +345,10 @@ export class LocalRun {
   }
 
   dispose(): void {
+    this.worker.onmessage = null;
+    this.worker.onerror = null;
     this.worker.terminate();
+    this.rejectAll("the run was replaced");
   }
 }
 

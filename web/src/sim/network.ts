@@ -7,7 +7,7 @@
 
 import type * as Ort from "onnxruntime-web";
 import { StatePredictor } from "./compensated";
-import type { FreeBodyController, FreeObservation } from "./freebody";
+import type { FreeBodyController, FreeBodyLoop, FreeObservation } from "./freebody";
 import { analyticCommand } from "./kernels";
 import { fromRotvec, mul, mulConj, PARENTS, rotate, toRotvec } from "./quat";
 
@@ -140,6 +140,15 @@ export function chainVelocities(pos: ArrayLike<number>, quat: ArrayLike<number>,
   return out;
 }
 
+/** A bundle folder's bundle.json and an inference session of its model.onnx (URL ending in "/"). */
+export async function loadBundle(ort: typeof Ort, url: string): Promise<{ info: BundleInfo; session: Ort.InferenceSession }> {
+  const [infoRes, modelRes] = await Promise.all([fetch(new URL("bundle.json", url)), fetch(new URL("model.onnx", url))]);
+  if (!infoRes.ok || !modelRes.ok) throw new Error(`${url}: the bundle's files are not there (HTTP ${infoRes.status}, ${modelRes.status})`);
+  const info = (await infoRes.json()) as BundleInfo;
+  const session = await ort.InferenceSession.create(new Uint8Array(await modelRes.arrayBuffer()), { executionProviders: ["wasm"], graphOptimizationLevel: "all" });
+  return { info, session };
+}
+
 /** Commands from a bundle (see the module docstring); `command` is asynchronous (inference). */
 export class NetworkController implements FreeBodyController {
   readonly name: string;
@@ -152,24 +161,22 @@ export class NetworkController implements FreeBodyController {
   private readonly posBuf = new Float64Array(3 * N);
   private readonly quatBuf = new Float64Array(4 * N);
 
-  constructor(private readonly ort: typeof Ort, private readonly session: Ort.InferenceSession, readonly info: BundleInfo, label: string, readonly gapCorrection = 1, predict = true) {
+  constructor(private readonly ort: typeof Ort, private readonly session: Ort.InferenceSession, readonly info: BundleInfo, label: string, latency: number, readonly gapCorrection = 1, predict = true) {
     this.bones = checkSpec(info.features, label);
     this.inflightSteps = info.features.inflight_steps ?? 0;
+    if (this.inflightSteps && latency !== this.inflightSteps) {
+      throw new Error(`${label}: the bundle's in-flight command inputs were trained for ${this.inflightSteps} steps of latency, not ${latency}`);
+    }
     const width = this.bones.length * 6 * (1 + (info.features.velocities ? 1 : 0) + this.inflightSteps);
+    const shape = info.inputs?.shape ?? [];
+    if (shape.length !== 3 || shape[1] !== info.seq_length || shape[2] !== width) {
+      throw new Error(`${label}: the bundle's input shape ${JSON.stringify(shape)} is not [batch, ${info.seq_length}, ${width}] for its features`);
+    }
     this.history = new History(info.seq_length, width);
     this.row = new Float32Array(width);
     this.predictor = predict && !this.inflightSteps ? new StatePredictor() : null;
     this.sent = new Float64Array(this.inflightSteps * N * 6);
     this.name = `network:${label}` + (predict ? "" : " (no prediction)") + (gapCorrection === 1 ? "" : ` (gap correction ${gapCorrection})`);
-  }
-
-  /** Load a bundle folder's bundle.json and model.onnx (URL ending in "/"). */
-  static async load(ort: typeof Ort, url: string, label: string): Promise<NetworkController> {
-    const [infoRes, modelRes] = await Promise.all([fetch(new URL("bundle.json", url)), fetch(new URL("model.onnx", url))]);
-    if (!infoRes.ok || !modelRes.ok) throw new Error(`${url}: the bundle's files are not there (HTTP ${infoRes.status}, ${modelRes.status})`);
-    const info = (await infoRes.json()) as BundleInfo;
-    const session = await ort.InferenceSession.create(new Uint8Array(await modelRes.arrayBuffer()), { executionProviders: ["wasm"], graphOptimizationLevel: "all" });
-    return new NetworkController(ort, session, info, label);
   }
 
   reset(): void {
@@ -178,9 +185,20 @@ export class NetworkController implements FreeBodyController {
     this.predictor?.reset();
   }
 
-  applied(v: Float64Array, w: Float64Array): void {
-    this.predictor?.replaceLast(v, w);
-    this.replaceLastSent(v, w);
+  /** Takes over with the commands in flight and the last observed groundtruth; its window of
+   * feature rows starts at this step (padded, as at the start of a run). */
+  takeOver(loop: FreeBodyLoop): void {
+    this.predictor?.prime(loop.recentCommands(Math.min(loop.t, loop.latency + 1)), loop.observedAt(loop.t - 1));
+    const recent = loop.recentCommands(this.inflightSteps);
+    recent.forEach(([v, w], i) => {
+      const base = (this.inflightSteps - recent.length + i) * N * 6;
+      for (let b = 0; b < N; b++) {
+        for (let k = 0; k < 3; k++) {
+          this.sent[base + 6 * b + k] = v[3 * b + k];
+          this.sent[base + 6 * b + 3 + k] = w[3 * b + k];
+        }
+      }
+    });
   }
 
   async command(obs: FreeObservation, v: Float64Array, w: Float64Array): Promise<void> {
