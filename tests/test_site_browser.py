@@ -19,6 +19,8 @@ from actnet.motion.library import load_clip, prepare
 from actnet.nn.bundle import PRETRAINED_BUNDLE
 from actnet.sim.controllers import Controller
 from actnet.sim.loop import run
+from actnet.sim.metrics import compute_metrics
+from actnet.sim.rollout import write_rollout
 from actnet.sim.scene import SceneOptions
 from actnet.view.site import SiteServer, site_scene_options
 from test_view_browser import Browser, _require_tools, served
@@ -149,7 +151,7 @@ def test_a_switch_under_latency_hands_the_commands_in_flight_over(browser, site)
 
 
 def test_a_controller_chosen_mid_run_takes_over_the_run(browser, site):
-    page = browser.open(site.url + "index.html?local=clips/walk.json")
+    page = browser.open(site.url + "index.html?local=clips/walk.json&speed=2")
     try:
         page.wait("(() => { const l = window.actnetViewer.local; return l.stats && l.stats.steps >= 50; })()", 30)
         assert page.eval("window.actnetViewer.local.switchTo('network')") == "network:pretrained"
@@ -175,7 +177,7 @@ def _tracking_error(states: np.ndarray) -> np.ndarray:
 
 @pytest.mark.parametrize("controller", ["analytic", "network"])
 def test_a_box_thrown_with_the_mouse_hits_the_follower_and_it_recovers(browser, site, controller):
-    page = browser.open(site.url + f"index.html?local=clips/walk.json&controller={controller}")
+    page = browser.open(site.url + f"index.html?local=clips/walk.json&controller={controller}&speed=2")
     try:
         page.wait("(() => { const l = window.actnetViewer.local; return l.stats && l.stats.steps > 40 && window.actnetViewer.state.panels[0].count > 40; })()", 60)
         chest = page.eval("window.actnetViewer.local.screenPoint(2)")
@@ -224,9 +226,9 @@ def test_the_site_alone_runs_its_first_clip_and_lists_the_others(browser, site):
 
 
 def test_an_opened_rollout_runs_its_groundtruth_in_the_page(browser, site, tmp_path):
-    rollout = tmp_path / "walk.rollout"
-    done = subprocess.run([ACTNET, "simulate", "walk", "--seconds", str(SECONDS), "--out", str(rollout)], capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, done.stderr
+    clip = prepare(load_clip("walk"), 0.02, seconds=SECONDS)
+    traj = run(clip, AnalyticController())
+    rollout = write_rollout(tmp_path / "walk.rollout", traj, compute_metrics(traj, clip.rig), clip.rig)  # as simulate --out writes it
     page = browser.open(site.url + "index.html?local=clips/005_02.json&speed=5")
     try:
         page.wait("(() => { const l = window.actnetViewer.local; return l.stats && l.stats.steps > 0; })()", 30)

@@ -63,7 +63,8 @@ export interface LocalRunStats {
   droppedSteps: number;
   /** Controller switches during the run: the step the new one took over at, and its name. */
   switches: Array<{ step: number; controller: string }>;
-  /** Boxes thrown (by the dome or the user) and the steps the follower was touched during. */
+  /** Boxes thrown (by the dome or the user) and the steps the follower was touched during
+   * (like `switches`: complete in the stats of the run's end; empty while it goes). */
   launches: Array<{ step: number; by: string }>;
   contactSteps: number[];
   done: boolean;

@@ -55,7 +55,8 @@ async function start(source: string | Clip, options: LocalRunOptions): Promise<P
     const [mj, clip, controller] = await Promise.all([loadMujoco(), typeof source === "string" ? fetchClip(source) : source, makeController(options)]);
     run = new PacedRun(mj, clip, options, controller, {
       header: (header) => scope.postMessage({ type: "run", header }),
-      frames: (bytes, stats) => scope.postMessage({ type: "frames", bytes: bytes.buffer, stats }, [bytes.buffer]),
+      // The lists of launches, contacts and switches grow with the run: they go with the end only.
+      frames: (bytes, stats) => scope.postMessage({ type: "frames", bytes: bytes.buffer, stats: { ...stats, launches: [], contactSteps: [], switches: [] } }, [bytes.buffer]),
       end: (summary, stats) => scope.postMessage({ type: "end", summary, stats }),
       error: (message) => scope.postMessage({ type: "error", message }),
     });
