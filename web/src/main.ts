@@ -296,17 +296,13 @@ function plotLines(): PlotLine[] {
   });
 }
 
-function startLive(url: string): void {
-  const panel = makePanel("live", "live run", true);
-  panel.tag.textContent = "live: waiting for the run…";
-  el.live.hidden = false;
-  followLive(url, {
-    onOpen() {
-      panel.tag.textContent = panel.rollout ? panel.tag.textContent : "live: connected, waiting for the run…";
-    },
-    onRun(r) {
+/** What a live run (streamed, or in the page) does to its panel as it goes. */
+function liveCallbacks(panel: Panel, prefix: string) {
+  const title = (r: Rollout) => `${prefix}: ${r.header.clip ?? "run"}`;
+  return {
+    onRun(r: Rollout) {
       attach(panel, r);
-      panel.tag.textContent = `live: ${r.header.clip ?? "run"} · ${r.header.controller ?? "?"}`;
+      panel.tag.textContent = `${title(r)} · ${r.header.controller ?? "?"}${r.header.latency_steps ? `, latency ${r.header.latency_steps}` : ""}`;
       framed = false;
       liveFollow = true;
       playing = false;
@@ -315,13 +311,25 @@ function startLive(url: string): void {
       setPlotLines();
       dirty = true;
     },
-    onEnd(r, summary) {
-      panel.tag.textContent = `live: ${r.header.clip ?? "run"} · finished (${r.count} frames)`;
+    onEnd(r: Rollout, summary: Record<string, unknown>) {
+      panel.tag.textContent = `${title(r)} · finished (${r.count} frames)`;
       r.header.summary = summary;
       updateInfo();
       setPlotLines();
       dirty = true;
     },
+  };
+}
+
+function startLive(url: string): void {
+  const panel = makePanel("live", "live run", true);
+  panel.tag.textContent = "live: waiting for the run…";
+  el.live.hidden = false;
+  followLive(url, {
+    onOpen() {
+      panel.tag.textContent = panel.rollout ? panel.tag.textContent : "live: connected, waiting for the run…";
+    },
+    ...liveCallbacks(panel, "live"),
     onError(message) {
       el.status.textContent = message;
     },
@@ -433,23 +441,7 @@ async function startLocal(url: string, clips: Array<{ name: string; file: string
   try {
     const source = openedClips.get(url) ?? url;
     localRun = startLocalRun(source, options, {
-      onRun(r) {
-        attach(panel, r);
-        panel.tag.textContent = `in-page: ${r.header.clip ?? "run"} · ${r.header.controller ?? "?"}${r.header.latency_steps ? `, latency ${r.header.latency_steps}` : ""}`;
-        framed = false;
-        liveFollow = true;
-        playing = false;
-      },
-      onFrames() {
-        setPlotLines();
-        dirty = true;
-      },
-      onEnd(r, summary) {
-        r.header.summary = summary;
-        setPlotLines();
-        updateInfo();
-        dirty = true;
-      },
+      ...liveCallbacks(panel, "in-page"),
       onError(message) {
         fail(panel, message);
       },

@@ -5,7 +5,7 @@
  */
 
 import type { FreeBodyController, FreeBodyLoop, FreeObservation } from "./freebody";
-import { conjMul, fromRotvec, mul, mulConj, PARENTS, rotate, toRotvec } from "./quat";
+import { conjMul, fromRotvec, mul, mulConj, PARENTS, parentOffsets, rotate, splitQpos, toRotvec, turnAll } from "./quat";
 
 const N = 16;
 
@@ -37,20 +37,13 @@ export class StatePredictor {
 
   predict(obs: FreeObservation): Prediction {
     const pos = new Float64Array(3 * N), quat = new Float64Array(4 * N);
-    for (let b = 0; b < N; b++) {
-      for (let i = 0; i < 3; i++) pos[3 * b + i] = obs.qpos[7 * b + i];
-      for (let i = 0; i < 4; i++) quat[4 * b + i] = obs.qpos[7 * b + 3 + i];
-    }
+    splitQpos(obs.qpos, pos, quat);
     const inFlight = Math.min(obs.step - obs.observedStep, this.sentV.length);
-    const turn = new Float64Array(4), next = new Float64Array(4 * N);
+    const next = new Float64Array(4 * N);
     for (let j = this.sentV.length - inFlight; j < this.sentV.length; j++) {
-      const v = this.sentV[j], w = this.sentW[j];
+      const v = this.sentV[j];
       for (let i = 0; i < 3 * N; i++) pos[i] += v[i] * obs.dt;
-      for (let b = 0; b < N; b++) {
-        fromRotvec(w, b, obs.dt, turn, 0);
-        mul(turn, 0, quat, b, next, b);
-      }
-      quat.set(next);
+      quat.set(turnAll(this.sentW[j], obs.dt, quat, next));
     }
     const [targetPos, targetQuat] = this.predictedTarget(obs, inFlight);
     return { pos, quat, targetPos, targetQuat, inFlight };
@@ -116,12 +109,7 @@ export function extrapolatePose(prevPos: Float64Array, prevQuat: Float64Array, p
   const outQuat = new Float64Array(4 * N);
   outQuat.set(outLocal.subarray(0, 4));
   for (let b = 1; b < N; b++) mul(outQuat, PARENTS[b], outLocal, b, outQuat, b);
-  const offsets = new Float64Array(3 * N), rel = new Float64Array(3);
-  for (let b = 1; b < N; b++) {
-    const p = PARENTS[b];
-    for (let i = 0; i < 3; i++) rel[i] = pos[3 * b + i] - pos[3 * p + i];
-    rotate(quat, p, rel, 0, offsets, b, true);
-  }
+  const offsets = parentOffsets(pos, quat, new Float64Array(3 * N));
   const outPos = new Float64Array(3 * N), r = new Float64Array(3);
   for (let i = 0; i < 3; i++) outPos[i] = pos[i] + ahead * (pos[i] - prevPos[i]);
   for (let b = 1; b < N; b++) {

@@ -9,7 +9,7 @@ import type * as Ort from "onnxruntime-web";
 import { StatePredictor } from "./compensated";
 import type { FreeBodyController, FreeBodyLoop, FreeObservation } from "./freebody";
 import { analyticCommand } from "./kernels";
-import { fromRotvec, mul, mulConj, PARENTS, rotate, toRotvec } from "./quat";
+import { mulConj, PARENTS, parentOffsets, rotate, splitQpos, toRotvec, turnAll } from "./quat";
 
 const N = 16;
 const RIG_BONES = ["Hips", "Spine", "Chest", "Head", "LeftArm", "LeftForeArm", "LeftHand", "RightArm", "RightForeArm", "RightHand", "LeftUpLeg", "LeftLeg", "LeftFoot", "RightUpLeg", "RightLeg", "RightFoot"];
@@ -113,17 +113,8 @@ export class History {
  * that keeps its joint on its parent's segment (src/actnet/control/chain.py).
  */
 export function chainVelocities(pos: ArrayLike<number>, quat: ArrayLike<number>, targetPos: ArrayLike<number>, targetQuat: ArrayLike<number>, v: Float64Array, w: Float64Array, dt: number, amount: number): Float64Array {
-  const offsets = new Float64Array(3 * N), rel = new Float64Array(3);
-  for (let c = 1; c < N; c++) {
-    const p = PARENTS[c];
-    for (let i = 0; i < 3; i++) rel[i] = targetPos[3 * c + i] - targetPos[3 * p + i];
-    rotate(targetQuat, p, rel, 0, offsets, c, true);
-  }
-  const turned = new Float64Array(4 * N), turn = new Float64Array(4);
-  for (let b = 0; b < N; b++) {
-    fromRotvec(w, b, dt, turn, 0);
-    mul(turn, 0, quat, b, turned, b);
-  }
+  const offsets = parentOffsets(targetPos, targetQuat, new Float64Array(3 * N));
+  const turned = turnAll(w, dt, quat, new Float64Array(4 * N));
   const carried = new Float64Array(3 * N);
   for (let c = 1; c < N; c++) rotate(turned, PARENTS[c], offsets, c, carried, c);
   const out = Float64Array.from(v);
@@ -190,15 +181,7 @@ export class NetworkController implements FreeBodyController {
   takeOver(loop: FreeBodyLoop): void {
     this.predictor?.prime(loop.recentCommands(Math.min(loop.t, loop.latency + 1)), loop.observedAt(loop.t - 1));
     const recent = loop.recentCommands(this.inflightSteps);
-    recent.forEach(([v, w], i) => {
-      const base = (this.inflightSteps - recent.length + i) * N * 6;
-      for (let b = 0; b < N; b++) {
-        for (let k = 0; k < 3; k++) {
-          this.sent[base + 6 * b + k] = v[3 * b + k];
-          this.sent[base + 6 * b + 3 + k] = w[3 * b + k];
-        }
-      }
-    });
+    recent.forEach(([v, w], i) => this.writeSent(this.inflightSteps - recent.length + i, v, w));
   }
 
   async command(obs: FreeObservation, v: Float64Array, w: Float64Array): Promise<void> {
@@ -207,14 +190,14 @@ export class NetworkController implements FreeBodyController {
     await this.infer(seen, v, w);
     if (this.inflightSteps) {
       this.sent.copyWithin(0, N * 6);
-      this.replaceLastSent(v, w);
+      this.writeSent(this.inflightSteps - 1, v, w);
     }
     this.predictor?.sent(v, w, inFlight + 1);
   }
 
-  private replaceLastSent(v: Float64Array, w: Float64Array): void {
-    if (!this.inflightSteps) return;
-    const base = (this.inflightSteps - 1) * N * 6;
+  /** In-flight command slot `slot` (0: oldest) := [v, w] (16 x 3 each). */
+  private writeSent(slot: number, v: Float64Array, w: Float64Array): void {
+    const base = slot * N * 6;
     for (let b = 0; b < N; b++) {
       for (let i = 0; i < 3; i++) {
         this.sent[base + 6 * b + i] = v[3 * b + i];
@@ -242,7 +225,7 @@ export class NetworkController implements FreeBodyController {
   private async infer(obs: FreeObservation, v: Float64Array, w: Float64Array): Promise<void> {
     featureRow(this.info.features, this.bones, obs, this.inflightSteps ? this.sent : null, this.row);
     const window = this.history.push(this.row);
-    const input = new this.ort.Tensor("float32", Float32Array.from(window), [1, this.history.seq, this.history.width]);
+    const input = new this.ort.Tensor("float32", window, [1, this.history.seq, this.history.width]);
     const result = await this.session.run({ [this.session.inputNames[0]]: input });
     const y = result[this.session.outputNames[0]].data as Float32Array;
     if (!y.every(Number.isFinite)) throw new Error(`${this.name}: the network returned a non-finite velocity at step ${obs.step}`);
@@ -258,10 +241,7 @@ export class NetworkController implements FreeBodyController {
       }
     });
     if (this.gapCorrection) {
-      for (let b = 0; b < N; b++) {
-        for (let i = 0; i < 3; i++) this.posBuf[3 * b + i] = obs.qpos[7 * b + i];
-        for (let i = 0; i < 4; i++) this.quatBuf[4 * b + i] = obs.qpos[7 * b + 3 + i];
-      }
+      splitQpos(obs.qpos, this.posBuf, this.quatBuf);
       v.set(chainVelocities(this.posBuf, this.quatBuf, obs.targetPos, obs.targetQuat, v, w, obs.dt, this.gapCorrection));
     }
   }

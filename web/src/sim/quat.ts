@@ -74,3 +74,32 @@ export function fromRotvec(r: ArrayLike<number>, ri: number, k: number, out: Flo
   out[4 * oi + 2] = y * f;
   out[4 * oi + 3] = z * f;
 }
+
+/** Split 16 free-joint states `qpos` (16 x 7) into positions `pos` (16 x 3) and rotations `quat` (16 x 4). */
+export function splitQpos(qpos: ArrayLike<number>, pos: Float64Array, quat: Float64Array): void {
+  for (let b = 0; b < PARENTS.length; b++) {
+    for (let i = 0; i < 3; i++) pos[3 * b + i] = qpos[7 * b + i];
+    for (let i = 0; i < 4; i++) quat[4 * b + i] = qpos[7 * b + 3 + i];
+  }
+}
+
+/** Each joint in its parent's frame (16 x 3, the root's row zero), as the pose `pos`, `quat` shows it. */
+export function parentOffsets(pos: ArrayLike<number>, quat: ArrayLike<number>, out: Float64Array): Float64Array {
+  const rel = new Float64Array(3);
+  for (let b = 1; b < PARENTS.length; b++) {
+    const p = PARENTS[b];
+    for (let i = 0; i < 3; i++) rel[i] = pos[3 * b + i] - pos[3 * p + i];
+    rotate(quat, p, rel, 0, out, b, true);
+  }
+  return out;
+}
+
+/** out = exp(w dt) * quat per bone: the rotations after turning at `w` (16 x 3, rad/s) for `dt` s. */
+export function turnAll(w: ArrayLike<number>, dt: number, quat: ArrayLike<number>, out: Float64Array): Float64Array {
+  const turn = new Float64Array(4);
+  for (let b = 0; b < PARENTS.length; b++) {
+    fromRotvec(w, b, dt, turn, 0);
+    mul(turn, 0, quat, b, out, b);
+  }
+  return out;
+}
