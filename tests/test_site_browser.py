@@ -4,7 +4,10 @@ loop step by step. Needs what the viewer's browser tests need (see test_view_bro
 
 from __future__ import annotations
 
+import base64
 import json
+import re
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -22,7 +25,7 @@ from actnet.sim.loop import run
 from actnet.sim.metrics import compute_metrics
 from actnet.sim.rollout import write_rollout
 from actnet.sim.scene import SceneOptions
-from actnet.view.site import SiteServer, site_scene_options
+from actnet.view.site import SiteServer, clip_document, site_scene_options
 from test_view_browser import Browser, _require_tools, served
 
 ACTNET = str(Path(sys.executable).with_name("actnet"))
@@ -243,15 +246,81 @@ def test_an_opened_rollout_runs_its_groundtruth_in_the_page(browser, site, tmp_p
     assert states.shape == expected.shape and np.abs(states[..., :3] - expected[..., :3]).max() <= 1e-6
 
 
-def test_a_motion_file_opened_on_the_page_says_how_to_run_it(browser, site, tmp_path):
-    bvh = tmp_path / "take.bvh"
-    bvh.write_text("HIERARCHY\n")
+REFERENCE_MOCAP = sorted((Path(__file__).resolve().parents[2] / "shared" / "mocap").glob("*.bvh"))
+
+
+def _decoded(doc: dict) -> tuple[np.ndarray, np.ndarray]:
+    positions = np.frombuffer(base64.b64decode(doc["positions"]), "<f8").reshape(-1, 16, 3)
+    return positions, np.frombuffer(base64.b64decode(doc["rotations"]), "<f8").reshape(-1, 16, 4)
+
+
+def _assert_same_mjcf(got: str, expected: str, label: str) -> None:
+    """The same MJCF text but for the last digits of its numbers (9 significant digits of values
+    that agree to about 1e-15: rounding on either side of a digit, float noise around zero)."""
+    number = re.compile(r"-?\d+(?:\.\d*)?(?:e[+-]\d+)?")
+    assert number.sub("#", got) == number.sub("#", expected), label
+    a, b = (np.array([float(x) for x in number.findall(t)]) for t in (got, expected))
+    assert np.all(np.abs(a - b) <= 1e-9 + 1e-8 * np.abs(b)), label
+
+
+def test_the_page_reads_every_reference_bvh_clip_as_python_does(browser, site):
+    """The page's own BVH reading and retargeting (in its motion worker) against Python's: the
+    same groundtruth at every step (to 1e-9 m), the same rig and the same scene."""
+    assert REFERENCE_MOCAP, "no reference mocap clips beside the repository (../shared/mocap)"
+    folder = site.folder / "test-mocap"
+    folder.mkdir(exist_ok=True)
+    for path in REFERENCE_MOCAP:
+        shutil.copyfile(path, folder / path.name)
     page = browser.open(site.url + "index.html?local=clips/walk.json&speed=5")
     try:
         page.wait("(() => { const l = window.actnetViewer.local; return l.stats && l.stats.steps > 0; })()", 30)
-        page.upload("#localfile", bvh)
-        page.wait("window.actnetViewer.state.messages.length > 0", 10)
-        assert any("actnet site OUT/ --clip take.bvh" in m for m in page.eval("window.actnetViewer.state.messages"))
+        names = json.dumps([p.name for p in REFERENCE_MOCAP])
+        read = page.eval(f"Promise.all({names}.map((n) => window.actnetViewer.local.readMotion('test-mocap/' + n)))", timeout=600)
+    finally:
+        page.close()
+    for path, got in zip(REFERENCE_MOCAP, read):
+        doc = clip_document(load_clip(str(path)), in_place=True)
+        positions, rotations = _decoded(doc)
+        assert (got["name"], got["numFrames"], got["dt"]) == (doc["name"], doc["num_frames"], doc["dt"]), path.name
+        assert np.abs(np.reshape(got["positions"], positions.shape) - positions).max() <= 1e-9, path.name
+        assert np.abs(np.reshape(got["rotations"], rotations.shape) - rotations).max() <= 1e-9, path.name
+        for key in ("offsets", "segment_ends", "radii", "masses"):
+            assert np.abs(np.asarray(got["rig"][key]) - np.asarray(doc["rig"][key])).max() <= 1e-8, (path.name, key)
+        _assert_same_mjcf(got["mjcf"], doc["scene"]["mjcf"], path.name)
+
+
+def test_a_bvh_file_opened_on_the_page_runs_as_actnet_simulate_runs_it(browser, site):
+    mocap = next(p for p in REFERENCE_MOCAP if p.name == "131_03.bvh")
+    page = browser.open(site.url + "index.html?local=clips/walk.json&speed=5")
+    try:
+        page.wait("(() => { const l = window.actnetViewer.local; return l.stats && l.stats.steps > 0; })()", 30)
+        page.upload("#localfile", mocap)
+        page.wait("(() => { const v = window.actnetViewer; const s = v.local.stats; return v.state.messages.length || (s && s.done && s.clip === '131_03'); })()", 120)
+        assert page.eval("window.actnetViewer.state.messages") == []
+        states = np.asarray(page.eval("window.actnetViewer.local.states()")).reshape(-1, 16, 7)
+        assert page.eval("document.getElementById('localclip').selectedOptions[0].textContent") == "131_03"
+    finally:
+        page.close()
+    expected = run(prepare(load_clip(str(mocap)), 0.02), AnalyticController(), options=site_scene_options()).qpos
+    assert states.shape == expected.shape and np.abs(states[..., :3] - expected[..., :3]).max() <= 1e-6
+
+
+@pytest.mark.parametrize(
+    ("name", "text", "message"),
+    [
+        ("take.bvh", "HIERARCHY\nROOT Hips\n{\n  OFFSET 0 0 zero\n", "take.bvh:4: expected OFFSET value of 'Hips', found 'zero'"),
+        ("take.fbx", "not read here", "read FBX and glTF files with actnet site OUT/ --clip take.fbx"),
+    ],
+)
+def test_a_motion_file_the_page_cannot_run_is_named_with_what_to_do(browser, site, tmp_path, name, text, message):
+    path = tmp_path / name
+    path.write_text(text)
+    page = browser.open(site.url + "index.html?local=clips/walk.json&speed=5")
+    try:
+        page.wait("(() => { const l = window.actnetViewer.local; return l.stats && l.stats.steps > 0; })()", 30)
+        page.upload("#localfile", path)
+        page.wait("window.actnetViewer.state.messages.length > 0", 30)
+        assert any(message in m for m in page.eval("window.actnetViewer.state.messages")), page.eval("window.actnetViewer.state.messages")
     finally:
         page.close()
 

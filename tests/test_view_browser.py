@@ -103,8 +103,8 @@ class Page:
     def __init__(self, browser: Browser, pid: int) -> None:
         self.b, self.id = browser, pid
 
-    def eval(self, expr: str):
-        return self.b.call("eval", page=self.id, expr=expr)
+    def eval(self, expr: str, timeout: float = 60):
+        return self.b.call("eval", timeout=timeout, page=self.id, expr=expr)
 
     def wait(self, expr: str, timeout: float = 20):
         return self.b.call("wait", timeout=timeout + 10, page=self.id, expr=expr, timeout_ms=int(timeout * 1000))

@@ -19,9 +19,9 @@ if (tests) {
   const out = join(here, "..", "src", "actnet", "view", "static");
   rmSync(out, { recursive: true, force: true });
   mkdirSync(join(out, "assets"), { recursive: true });
-  // The in-page run (src/sim/) loads MuJoCo's WebAssembly build on demand: a separate chunk,
+  // The in-page run (src/sim/) and the reader of dropped motion files (src/motion/) run in workers; the run loads MuJoCo's WebAssembly build on demand: a separate chunk,
   // its .wasm beside it (the module finds it next to its own URL).
-  await build({ entryPoints: { viewer: join(here, "src", "main.ts"), "sim-worker": join(here, "src", "sim", "worker.ts") }, outdir: join(out, "assets"), bundle: true,
+  await build({ entryPoints: { viewer: join(here, "src", "main.ts"), "sim-worker": join(here, "src", "sim", "worker.ts"), "motion-worker": join(here, "src", "motion", "worker.ts") }, outdir: join(out, "assets"), bundle: true,
     splitting: true, chunkNames: "[name]-[hash]", external: ["module"],
     format: "esm", target: "es2022", minify: true, sourcemap: true, sourcesContent: false, legalComments: "linked", logLevel: "warning" });
   cpSync(join(here, "node_modules", "@mujoco", "mujoco", "mujoco.wasm"), join(out, "assets", "mujoco.wasm"));

@@ -359,7 +359,7 @@ function localOptions(): LocalRunOptions {
   return { controller: el.localctrl.value as LocalRunOptions["controller"], gain, latency, bundle: SITE_BUNDLE, speed: pace, dome: el.localdome.checked };
 }
 
-/** Run a file the user dropped or opened: a rollout's groundtruth, or a clip file. */
+/** Run a file the user dropped or opened: a BVH file (retargeted in the page), a rollout's groundtruth, or a clip file. */
 async function openLocalFile(file: File): Promise<void> {
   const panel = (localPanel ??= makePanel("live", "in-page run", true));
   try {
@@ -378,8 +378,13 @@ async function openLocalFile(file: File): Promise<void> {
       if (!siteScene) throw new Error(`${file.name}: open the site's page (actnet site) to run a rollout: it needs the site's scene settings`);
       const { clipFromRollout } = await import("./sim/dropped");
       clip = clipFromRollout(decodeRollout(bytes, file.name), siteScene);
+    } else if (/\.bvh$/i.test(file.name)) {
+      if (!siteScene) throw new Error(`${file.name}: open the site's page (actnet site) to run a BVH file: it needs the site's scene settings`);
+      panel.tag.textContent = `in-page: reading ${file.name}…`;
+      const { readMotionFile } = await import("./sim/dropped");
+      clip = await readMotionFile(bytes, file.name, siteScene);
     } else {
-      throw new Error(`${file.name}: the page runs rollouts (.rollout) and clip files (.json); retarget motion files with actnet site OUT/ --clip ${file.name}`);
+      throw new Error(`${file.name}: the page runs BVH files (.bvh), rollouts (.rollout) and clip files (.json); read FBX and glTF files with actnet site OUT/ --clip ${file.name}`);
     }
     const key = "opened:" + file.name;
     openedClips.set(key, clip);
@@ -795,6 +800,15 @@ window.actnetViewer = {
       return { x: ((p.x + 1) / 2) * rect.width, y: ((1 - p.y) / 2) * rect.height };
     },
     throwAt,
+    /** The clip the page makes of the BVH file at `url` (as a dropped file): name, frames, rig, groundtruth as plain arrays. */
+    async readMotion(url: string) {
+      if (!siteScene) throw new Error("the site's scene settings are not loaded");
+      const response = await fetch(url);
+      if (!response.ok) throw new Error(`${url}: HTTP ${response.status}`);
+      const { readMotionFile } = await import("./sim/dropped");
+      const clip = await readMotionFile(new Uint8Array(await response.arrayBuffer()), url.split("/").pop() || url, siteScene);
+      return { name: clip.name, dt: clip.dt, numFrames: clip.numFrames, rig: clip.rig, mjcf: clip.scene.mjcf, positions: Array.from(clip.positions), rotations: Array.from(clip.rotations) };
+    },
     /** Switch the running loop to another controller ("analytic", "compensated", "network"). */
     switchTo: (controller: string): Promise<string | null> => {
       el.localctrl.value = controller;
