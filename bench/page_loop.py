@@ -5,7 +5,9 @@ Per clip and controller (analytic; the shipped network through onnxruntime-web):
 run (50 Hz, one avatar) to its end: steps per second kept, the longest tick spent stepping,
 the main thread's long tasks (> 50 ms, PerformanceObserver) and steps the run fell behind by;
 then the page's loop unpaced next to the Python loop (`actnet simulate`'s) with the same
-controller on the same clip, same machine, and their ratio.
+controller on the same clip, same machine, and their ratio. Then reading a BVH file dropped on
+the page (parsing and retargeting in its motion worker) next to Python's reading of the same
+file (`load_clip` and `prepare`: what `actnet simulate FILE.bvh` does before its loop).
 
 Goal (issue: actnet in a browser tab): the page keeps 50 Hz with one avatar.
 
@@ -41,13 +43,49 @@ def python_steps_per_second(spec: str, seconds: float, controller: str, repeats:
     return max(run(clip, make(), options=site_scene_options()).steps_per_second for _ in range(repeats))
 
 
+def python_read_seconds(path: str, repeats: int = 3) -> float:
+    import time
+
+    from actnet.motion.library import load_clip, prepare
+
+    best = float("inf")
+    for _ in range(repeats + 1):  # the first compiles the kinematics kernels (numba)
+        t0 = time.perf_counter()
+        _ = prepare(load_clip(path), 0.02).positions
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def reading_table(browser, server, folder: Path, paths: list[Path]) -> Table:
+    """Seconds to read each BVH file in the page's motion worker and in Python (best of 3)."""
+    import shutil
+
+    table = Table(title="reading a BVH file: the page's motion worker and Python, best of 3")
+    for col in ("file", "frames", "page s", "python s", "page / python"):
+        table.add_column(col, justify="right")
+    (folder / "bench-mocap").mkdir()
+    page = browser.open(f"{server.url}index.html?local=clips/walk.json&speed=5")
+    try:
+        page.wait("(() => { const l = window.actnetViewer.local; return l.stats && l.stats.steps > 0; })()", 60)
+        for path in paths:
+            shutil.copyfile(path, folder / "bench-mocap" / path.name)
+            timed = f"(async () => {{ const t0 = performance.now(); const c = await window.actnetViewer.local.readMotion('bench-mocap/{path.name}'); return [c.numFrames, (performance.now() - t0) / 1000]; }})()"
+            runs = [page.eval(timed, timeout=300) for _ in range(3)]
+            seconds, py = min(r[1] for r in runs), python_read_seconds(str(path))
+            table.add_row(path.name, str(runs[0][0]), f"{seconds:.2f}", f"{py:.2f}", f"{seconds / py:.2f}")
+    finally:
+        page.close()
+    return table
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seconds", type=float, default=10.0, help="seconds of each clip")
     ap.add_argument("--clip", action="append", help="clips (default: walk and a reference mocap clip)")
     ap.add_argument("--controller", action="append", choices=["analytic", "network"], help="controllers (default: both)")
     args = ap.parse_args()
-    specs = args.clip or ["walk", str(REPO.parent / "shared" / "mocap" / "02_01.bvh")]
+    mocap = REPO.parent / "shared" / "mocap"
+    specs = args.clip or ["walk", str(mocap / "02_01.bvh")]
     from actnet.view.site import SiteServer, write_site
     from actnet.cli.site import site_clips
     from test_view_browser import Browser
@@ -57,7 +95,7 @@ def main() -> None:
     for col in ("clip", "controller", "steps", "paced steps/s", "longest tick ms", "long tasks", "dropped", "page unpaced steps/s", "python steps/s", "page / python"):
         table.add_column(col, justify="right")
     with tempfile.TemporaryDirectory() as folder:
-        clips = site_clips(specs)
+        clips = site_clips(specs + (["walk"] if "walk" not in specs else []))
         write_site(folder, clips, seconds=args.seconds)
         browser = Browser()
         try:
@@ -76,9 +114,11 @@ def main() -> None:
                         f"{len(long_tasks)} (max {max(long_tasks, default=0):.0f} ms)", str(stats["droppedSteps"]),
                         f"{fast:,.0f}", f"{py:,.0f}", f"{fast / py:.2f}",
                     )  # fmt: skip
+                reading = reading_table(browser, server, Path(folder), [mocap / "02_01.bvh", mocap / "01_01.bvh"])
         finally:
             browser.close()
     Console(width=200).print(table)
+    Console(width=200).print(reading)
 
 
 if __name__ == "__main__":

@@ -57,6 +57,20 @@ ServoStiffness = Annotated[
 
 #: ``--units`` of the BVH reader, shared by the commands that load clips.
 UNITS_HELP = "BVH units: auto, m, cm, mm, inch, cmu (1/0.45 inch, 0.0564 m) or metres per unit (a number)."
+#: How motion files are read (:class:`actnet.motion.library.BvhOptions`), shared by the commands that load clips.
+MappingOption = Annotated[str, typer.Option(help="Joint mapping of motion files: auto, a preset (mixamo, cmu, cmu131, cc3, humanik) or a JSON file.")]
+UnitsOption = Annotated[str, typer.Option(help=UNITS_HELP)]
+UpOption = Annotated[str, typer.Option(help="Up axis of motion files: auto, y or z.")]
+RootTranslationOption = Annotated[str, typer.Option(help="BVH root position: auto, absolute (channels) or offset (OFFSET + channels).")]
+SkipFirstFrameOption = Annotated[str, typer.Option(help="Drop a BVH's first (T-pose) frame: auto, yes or no.")]
+
+
+def skip_first_frame_option(value: str) -> str | bool:
+    """``--skip-first-frame``'s value as :class:`actnet.motion.library.BvhOptions` takes it."""
+    choices = {"auto": "auto", "yes": True, "no": False}
+    if value not in choices:
+        raise typer.BadParameter("use auto, yes or no", param_hint="--skip-first-frame")
+    return choices[value]
 
 
 def _labelled(label: str, style: str, message: object) -> Text:

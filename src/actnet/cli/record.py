@@ -7,10 +7,10 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
-from .common import SEED_MAX, UNITS_HELP, USER_ERRORS, ServoStiffness, console, fail, out, positive, warn
+from .common import SEED_MAX, MappingOption, RootTranslationOption, SkipFirstFrameOption, UnitsOption, UpOption, skip_first_frame_option, USER_ERRORS, ServoStiffness, console, fail, out, positive, warn
 from ..sim import DEFAULT_SERVO_STIFFNESS
 
-from .simulate import _check_writable, _skip_option
+from .simulate import _check_writable
 def record(
     clip_specs: Annotated[list[str], typer.Argument(metavar="CLIP...", help="Built-in clip names, bundled clips, motion files (.bvh, .fbx, .glb, .gltf) or folders of them.")],
     out_path: Annotated[Path, typer.Option("--out", help="Dataset file to write (Parquet).")],
@@ -37,11 +37,11 @@ def record(
     dt: Annotated[float, typer.Option(min=1e-5, max=1.0, help="Control step, seconds.")] = 0.02,
     keep_root_motion: Annotated[bool, typer.Option("--keep-root-motion", help="Keep horizontal root motion.")] = False,
     workers: Annotated[int, typer.Option(min=1, help="Record runs in this many parallel processes.")] = 1,
-    mapping: Annotated[str, typer.Option(help="Joint mapping of motion files: auto, a preset (mixamo, cmu, cmu131, cc3, humanik) or a JSON file.")] = "auto",
-    units: Annotated[str, typer.Option(help=UNITS_HELP)] = "auto",
-    up: Annotated[str, typer.Option(help="Up axis of motion files: auto, y or z.")] = "auto",
-    root_translation: Annotated[str, typer.Option(help="BVH root position: auto, absolute (channels) or offset (OFFSET + channels).")] = "auto",
-    skip_first_frame: Annotated[str, typer.Option(help="Drop a BVH's first (T-pose) frame: auto, yes or no.")] = "auto",
+    mapping: MappingOption = "auto",
+    units: UnitsOption = "auto",
+    up: UpOption = "auto",
+    root_translation: RootTranslationOption = "auto",
+    skip_first_frame: SkipFirstFrameOption = "auto",
     body: Annotated[str, typer.Option(help="free (the thesis's: analytic controller, velocity labels) or jointed (a reference controller on the jointed body: proprioception features, torque and assist labels; root motion kept).")] = "free",
     controller: Annotated[str, typer.Option(help="Jointed body: the reference controller that labels the rows, inverse-dynamics or pd.")] = "inverse-dynamics",
     assist: Annotated[str, typer.Option(help="Jointed body: the root assist while recording: off, unlimited, or K (multiples of body weight).")] = "off",
@@ -90,7 +90,7 @@ def record(
         perturb_opts = PerturbOptions(perturb_rate, perturb_linear, perturb_angular) if perturb else None
         if body == "free":
             options = RecordOptions(spec=spec, mirror=mirror, dt=dt, dome=dome_opts, perturb=perturb_opts, seed=seed, scene=SceneOptions(servo_stiffness=servo_stiffness))
-        bvh = BvhOptions(mapping=mapping, units=units, up=up, root_translation=root_translation, skip_first_frame=_skip_option(skip_first_frame))
+        bvh = BvhOptions(mapping=mapping, units=units, up=up, root_translation=root_translation, skip_first_frame=skip_first_frame_option(skip_first_frame))
         _check_writable(out_path, 1)
         loaded = load_clips(clip_specs, bvh, warn=warn)
         if body == "jointed":  # root motion kept; the joint-space reference resamples to the physics step

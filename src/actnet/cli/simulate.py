@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
-from .common import SEED_MAX, UNITS_HELP, USER_ERRORS, ServoStiffness, console, fail, note, out, cell, check_latency_fits, positive, report_divergence, run_status, warn, warn_unused_seed
+from .common import SEED_MAX, MappingOption, RootTranslationOption, SkipFirstFrameOption, UnitsOption, UpOption, skip_first_frame_option, USER_ERRORS, ServoStiffness, console, fail, note, out, cell, check_latency_fits, positive, report_divergence, run_status, warn, warn_unused_seed
 from ..sim import DEFAULT_SERVO_STIFFNESS
 from rich.table import Table
 
@@ -40,13 +40,6 @@ def _controller(spec: str, gain: float, deadline_ms: float | None = None, gap_co
     raise typer.BadParameter(f"unknown controller {spec!r}: use 'analytic', 'playback:FILE', 'network', 'network:BUNDLE' or 'remote:ws://HOST:PORT'", param_hint="--controller")
 
 
-def _skip_option(value: str) -> str | bool:
-    mapping = {"auto": "auto", "yes": True, "no": False}
-    if value not in mapping:
-        raise typer.BadParameter("use auto, yes or no", param_hint="--skip-first-frame")
-    return mapping[value]
-
-
 def simulate(
     clip_specs: Annotated[list[str], typer.Argument(metavar="CLIP...", help="Built-in clip name, bundled clip, motion file (.bvh, .fbx, .glb, .gltf) or folder of them.")],
     body: Annotated[str, typer.Option(help="free: 16 free rigid bodies, gravity off (the thesis's setting); jointed: one articulated tree on a floor under gravity, root motion kept (controllers inverse-dynamics and pd).")] = "free",
@@ -69,11 +62,11 @@ def simulate(
     out_path: Annotated[Optional[Path], typer.Option("--out", help="Write a rollout file (a folder when several runs).")] = None,
     save_commands: Annotated[Optional[Path], typer.Option(help="Write the commanded velocities as CSV (a folder when several runs).")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object per run instead of a table.")] = False,
-    mapping: Annotated[str, typer.Option(help="Joint mapping of motion files: auto, a preset (mixamo, cmu, cmu131, cc3, humanik) or a JSON file.")] = "auto",
-    units: Annotated[str, typer.Option(help=UNITS_HELP)] = "auto",
-    up: Annotated[str, typer.Option(help="Up axis of motion files: auto, y or z.")] = "auto",
-    root_translation: Annotated[str, typer.Option(help="BVH root position: auto, absolute (channels) or offset (OFFSET + channels).")] = "auto",
-    skip_first_frame: Annotated[str, typer.Option(help="Drop a BVH's first (T-pose) frame: auto, yes or no.")] = "auto",
+    mapping: MappingOption = "auto",
+    units: UnitsOption = "auto",
+    up: UpOption = "auto",
+    root_translation: RootTranslationOption = "auto",
+    skip_first_frame: SkipFirstFrameOption = "auto",
     body_mass: Annotated[float, typer.Option(min=1.0, max=1000.0, help="Body mass in kg; segment masses follow de Leva (1996).")] = 75.0,
     view: Annotated[bool, typer.Option("--view", help="Stream the runs live to the browser viewer, paced at real time; then keep serving it until Ctrl-C.")] = False,
     no_browser: Annotated[bool, typer.Option("--no-browser", help="With --view: print the viewer's address instead of opening a browser.")] = False,
@@ -88,7 +81,7 @@ def simulate(
     from ..sim.scene import SceneOptions
     from ..sim import kernels
 
-    bvh = BvhOptions(mapping=mapping, units=units, up=up, root_translation=root_translation, skip_first_frame=_skip_option(skip_first_frame), body_mass=body_mass)
+    bvh = BvhOptions(mapping=mapping, units=units, up=up, root_translation=root_translation, skip_first_frame=skip_first_frame_option(skip_first_frame), body_mass=body_mass)
     if body == "jointed":
         from .jointed import refuse_free_body_options, simulate_jointed
 

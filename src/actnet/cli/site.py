@@ -7,31 +7,41 @@ from typing import Annotated, Optional
 
 import typer
 
-from .common import UNITS_HELP, USER_ERRORS, fail, out, positive
+from .common import (
+    USER_ERRORS, MappingOption, RootTranslationOption, SkipFirstFrameOption, UnitsOption, UpOption, fail, out, positive, skip_first_frame_option,
+)
 
 
-def site_clips(specs: list[str] | None, units: str = "auto") -> list:
-    """The clips a site offers: those named, or every built-in clip."""
+def site_clips(specs: list[str] | None, bvh=None) -> list:
+    """The clips a site offers: those named, or every built-in clip (motion files read with
+    ``bvh``, a :class:`actnet.motion.library.BvhOptions`)."""
     from ..motion.library import BvhOptions, builtin_names, load_clips
 
-    return load_clips(specs or builtin_names(), BvhOptions(units=units))
+    return load_clips(specs or builtin_names(), bvh or BvhOptions())
 
 
 def site_command(
     out_dir: Annotated[Path, typer.Argument(metavar="OUT/", help="The folder to write: new, empty, or a site written before (its assets/, clips/ and models/ are replaced).")],
     clip: Annotated[Optional[list[str]], typer.Option("--clip", help="A clip the page offers (a motion file or a built-in name; repeatable). Default: every built-in clip.")] = None,
     seconds: Annotated[Optional[float], typer.Option(callback=positive, help="Cut each clip to its first SECONDS.")] = None,
-    units: Annotated[str, typer.Option(help=UNITS_HELP)] = "auto",
+    mapping: MappingOption = "auto",
+    units: UnitsOption = "auto",
+    up: UpOption = "auto",
+    root_translation: RootTranslationOption = "auto",
+    skip_first_frame: SkipFirstFrameOption = "auto",
 ) -> None:
     """Write the static site: the viewer page that runs the closed loop itself (MuJoCo's
     WebAssembly build; the analytic, compensated and network controllers, the network through
     onnxruntime-web; the collider dome), with its clips and the shipped network bundle. Publish
     the folder on any plain file server (no Python behind it), e.g. `python -m http.server -d
-    OUT/`, then open index.html."""
+    OUT/`, then open index.html. A BVH file dropped on the page is read there with every
+    reading option on auto; files that need these options go in with --clip."""
+    from ..motion.library import BvhOptions
     from ..view.site import write_site
 
     try:
-        clips = site_clips(clip, units)
+        bvh = BvhOptions(mapping=mapping, units=units, up=up, root_translation=root_translation, skip_first_frame=skip_first_frame_option(skip_first_frame))
+        clips = site_clips(clip, bvh)
         write_site(out_dir, clips, seconds=seconds)
     except USER_ERRORS as exc:
         fail(exc)

@@ -133,7 +133,7 @@ function detectPreset(bvh: BvhFile): Preset {
   throw new MappingError(
     `${bvh.source}: cannot map the skeleton onto the rig: no preset (${PRESETS.map((p) => p.name).join(", ")}) finds all 16 bones; ` +
       `the closest, '${best.p.name}', is missing rig bone(s) ${best.missing.join(", ")}. The file's joints are ${JSON.stringify(bvh.names)}. ` +
-      `Retarget it with actnet (actnet site OUT/ --clip FILE --mapping MAPPING.json) to name a joint for each bone.`,
+      `Name a joint for each bone in a JSON mapping and put the file in the site with actnet site OUT/ --clip ${bvh.source} --mapping MAPPING.json.`,
   );
 }
 
@@ -195,7 +195,7 @@ function detectUnits(bvh: BvhFile, rest: Float64Array, j: Joints): [string, numb
     Math.abs(Math.log((Math.max(path, 1e-12) * UNIT_SCALES[b]) / TYPICAL_STATURE_PATH)) < Math.abs(Math.log((Math.max(path, 1e-12) * UNIT_SCALES[a]) / TYPICAL_STATURE_PATH)) ? b : a,
   );
   const metres = path * UNIT_SCALES[label];
-  if (!(metres > 0.7 && metres < 3)) throw new Error(`${bvh.source}: cannot detect units: ankle-to-head path is ${path} file units; retarget it with actnet (--units m, cm or cmu)`);
+  if (!(metres > 0.7 && metres < 3)) throw new Error(`${bvh.source}: cannot detect units: ankle-to-head path is ${path} file units; put the file in the site with actnet site OUT/ --clip ${bvh.source} --units U (m, cm, mm, inch, cmu or metres per unit)`);
   return [label, UNIT_SCALES[label]];
 }
 
@@ -213,7 +213,7 @@ function detectUp(pos: Float64Array, frames: number, J: number, j: Joints, sourc
   const u = mean.map((x) => x / n);
   let axis = 0;
   for (let k = 1; k < 3; k++) if (Math.abs(u[k]) > Math.abs(u[axis])) axis = k;
-  if (axis === 0 || u[axis] < 0.5) throw new Error(`${source}: cannot detect the up axis: feet-to-head direction is [${u.map((x) => x.toFixed(3)).join(", ")}]; retarget it with actnet (--up y or z)`);
+  if (axis === 0 || u[axis] < 0.5) throw new Error(`${source}: cannot detect the up axis: feet-to-head direction is [${u.map((x) => x.toFixed(3)).join(", ")}]; put the file in the site with actnet site OUT/ --clip ${source} --up y (or z)`);
   return axis === 1 ? "y" : "z";
 }
 
