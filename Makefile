@@ -1,12 +1,14 @@
 # actnet: `make demo` runs the main job, `make test` runs the tests.
-# Both install the environment into .venv first (uv, a fast cached installer).
+# Both install the environment into .venv first (uv, a fast cached installer), compiled to
+# bytecode at install: with PYTHONDONTWRITEBYTECODE set, every `actnet` process would otherwise
+# compile each module it imports again (about 4 s per command line here).
 VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 UV     := $(shell command -v uv 2>/dev/null || echo python3 -m uv)
 # The browser viewer (web/, TypeScript + three.js), built into the package (gitignored).
 WEB_OUT  := src/actnet/view/static/index.html
-WEB_SRC  := $(wildcard web/src/*) web/index.html web/build.mjs web/package.json web/tsconfig.json
+WEB_SRC  := $(shell find web/src -type f) web/index.html web/build.mjs web/package.json web/tsconfig.json
 WEB_DEPS := web/node_modules/.package-lock.json
 # A real Ubi Interact master node for `actnet ubii`'s integration test and bench (Node 14).
 UBII_DEPS := tools/ubii-master/node_modules/.package-lock.json
@@ -19,6 +21,9 @@ $(STAMP): pyproject.toml
 	@command -v uv >/dev/null 2>&1 || python3 -m uv --version >/dev/null 2>&1 || python3 -m pip install --quiet uv
 	$(UV) venv --quiet --allow-existing $(VENV)
 	$(UV) pip install --quiet --python $(PY) -e '.[dev]'
+	@# Bytecode for every installed module and actnet's own (the few third-party files that are
+	@# not Python 3.11, such as torch's 3.12 test snippets, are left out: nothing imports them).
+	$(PY) -c 'import compileall, sysconfig; [compileall.compile_dir(d, quiet=2, workers=0) for d in (sysconfig.get_paths()["purelib"], "src")]'
 	@touch $(STAMP)
 
 demo: $(STAMP) $(WEB_OUT)

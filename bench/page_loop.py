@@ -85,6 +85,10 @@ def main() -> None:
     ap.add_argument("--controller", action="append", choices=["analytic", "network"], help="controllers (default: both)")
     args = ap.parse_args()
     mocap = REPO.parent / "shared" / "mocap"
+    read_files = [mocap / "02_01.bvh", mocap / "01_01.bvh"]
+    missing = [str(p) for p in read_files if not p.is_file()]
+    if missing:
+        sys.exit(f"page_loop: the reference mocap clips {missing} are missing (../shared/mocap beside the repository)")
     specs = args.clip or ["walk", str(mocap / "02_01.bvh")]
     from actnet.view.site import SiteServer, write_site
     from actnet.cli.site import site_clips
@@ -114,7 +118,7 @@ def main() -> None:
                         f"{len(long_tasks)} (max {max(long_tasks, default=0):.0f} ms)", str(stats["droppedSteps"]),
                         f"{fast:,.0f}", f"{py:,.0f}", f"{fast / py:.2f}",
                     )  # fmt: skip
-                reading = reading_table(browser, server, Path(folder), [mocap / "02_01.bvh", mocap / "01_01.bvh"])
+                reading = reading_table(browser, server, Path(folder), read_files)
         finally:
             browser.close()
     Console(width=200).print(table)

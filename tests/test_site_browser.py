@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import base64
 import json
+import os
 import re
 import shutil
 import subprocess
@@ -29,6 +30,7 @@ from actnet.view.site import SiteServer, clip_document, site_scene_options
 from test_view_browser import Browser, _require_tools, served
 
 ACTNET = str(Path(sys.executable).with_name("actnet"))
+REPO = Path(__file__).resolve().parents[1]
 MOCAP = Path(__file__).resolve().parents[2] / "shared" / "mocap" / "005_02.bvh"
 SECONDS = 5.0
 CLIPS = {"walk": "walk", "005_02": str(MOCAP)}
@@ -140,7 +142,7 @@ class _SwitchAt(Controller):
 def test_a_switch_under_latency_hands_the_commands_in_flight_over(browser, site):
     """Analytic at 2 steps of latency, then the compensated controller: it predicts with the
     commands the analytic one left in flight, as if it had run alongside."""
-    page = browser.open(site.url + "index.html?local=clips/walk.json&latency=2&speed=2")
+    page = browser.open(site.url + "index.html?local=clips/walk.json&latency=2&speed=1")
     try:
         page.wait("(() => { const l = window.actnetViewer.local; return l.stats && l.stats.steps >= 40; })()", 30)
         assert page.eval("window.actnetViewer.local.switchTo('compensated')") == "compensated(latency=2)"
@@ -154,7 +156,7 @@ def test_a_switch_under_latency_hands_the_commands_in_flight_over(browser, site)
 
 
 def test_a_controller_chosen_mid_run_takes_over_the_run(browser, site):
-    page = browser.open(site.url + "index.html?local=clips/walk.json&speed=2")
+    page = browser.open(site.url + "index.html?local=clips/walk.json&speed=1")
     try:
         page.wait("(() => { const l = window.actnetViewer.local; return l.stats && l.stats.steps >= 50; })()", 30)
         assert page.eval("window.actnetViewer.local.switchTo('network')") == "network:pretrained"
@@ -180,7 +182,8 @@ def _tracking_error(states: np.ndarray) -> np.ndarray:
 
 @pytest.mark.parametrize("controller", ["analytic", "network"])
 def test_a_box_thrown_with_the_mouse_hits_the_follower_and_it_recovers(browser, site, controller):
-    page = browser.open(site.url + f"index.html?local=clips/walk.json&controller={controller}&speed=2")
+    # At real time: the click must land while the run still goes, however loaded the machine.
+    page = browser.open(site.url + f"index.html?local=clips/walk.json&controller={controller}&speed=1")
     try:
         page.wait("(() => { const l = window.actnetViewer.local; return l.stats && l.stats.steps > 40 && window.actnetViewer.state.panels[0].count > 40; })()", 60)
         chest = page.eval("window.actnetViewer.local.screenPoint(2)")
@@ -305,14 +308,31 @@ def test_a_bvh_file_opened_on_the_page_runs_as_actnet_simulate_runs_it(browser, 
     assert states.shape == expected.shape and np.abs(states[..., :3] - expected[..., :3]).max() <= 1e-6
 
 
+def test_the_file_opened_last_runs_even_when_an_earlier_one_is_still_being_read(browser, site):
+    slow, fast = (next(p for p in REFERENCE_MOCAP if p.name == n) for n in ("01_01.bvh", "131_03.bvh"))
+    page = browser.open(site.url + "index.html?local=clips/walk.json&speed=5")
+    try:
+        page.wait("(() => { const l = window.actnetViewer.local; return l.stats && l.stats.steps > 0; })()", 30)
+        page.upload("#localfile", slow)  # about 4 s to read
+        page.upload("#localfile", fast)
+        page.wait("(() => { const s = window.actnetViewer.local.stats; return s && s.clip === '131_03' && s.done; })()", 120)
+        page.eval("new Promise((done) => setTimeout(done, 8000))")  # past the slow file's reading
+        assert page.eval("window.actnetViewer.local.stats.clip") == "131_03"
+        assert page.eval("[...document.getElementById('localclip').options].map((o) => o.textContent)").count("01_01") == 0
+        assert page.eval("window.actnetViewer.state.messages") == []
+    finally:
+        page.close()
+
+
 @pytest.mark.parametrize(
     ("name", "text", "message"),
     [
         ("take.bvh", "HIERARCHY\nROOT Hips\n{\n  OFFSET 0 0 zero\n", "take.bvh:4: expected OFFSET value of 'Hips', found 'zero'"),
-        ("take.fbx", "not read here", "read FBX and glTF files with actnet site OUT/ --clip take.fbx"),
+        ("take.fbx", "not read here", "put FBX and glTF files in the site with actnet site OUT/ --clip take.fbx"),
+        ("take.C3D", "not read here", "the page runs BVH files (.bvh), rollouts (.rollout) and clip files (.json)"),
     ],
 )
-def test_a_motion_file_the_page_cannot_run_is_named_with_what_to_do(browser, site, tmp_path, name, text, message):
+def test_a_file_the_page_cannot_run_is_named_with_what_to_do(browser, site, tmp_path, name, text, message):
     path = tmp_path / name
     path.write_text(text)
     page = browser.open(site.url + "index.html?local=clips/walk.json&speed=5")
@@ -321,8 +341,19 @@ def test_a_motion_file_the_page_cannot_run_is_named_with_what_to_do(browser, sit
         page.upload("#localfile", path)
         page.wait("window.actnetViewer.state.messages.length > 0", 30)
         assert any(message in m for m in page.eval("window.actnetViewer.state.messages")), page.eval("window.actnetViewer.state.messages")
+        # The run that went on before the file was opened goes on.
+        assert page.eval("window.actnetViewer.local.stats.clip") == "walk"
     finally:
         page.close()
+
+
+def test_the_options_the_page_advises_are_options_of_actnet_site():
+    sources = [*(REPO / "web" / "src" / "motion").glob("*.ts"), REPO / "web" / "src" / "main.ts"]
+    advised = {opt for path in sources for cmd in re.findall(r"actnet site OUT/[^`]*", path.read_text()) for opt in re.findall(r"--[a-z][a-z-]+", cmd)}
+    assert {"--clip", "--mapping", "--units", "--up"} <= advised
+    done = subprocess.run([ACTNET, "site", "--help"], capture_output=True, text=True, timeout=60, env={**os.environ, "COLUMNS": "200"})
+    assert done.returncode == 0
+    assert not [opt for opt in advised if opt not in done.stdout], done.stdout
 
 
 def test_a_broken_clip_file_is_named_on_the_page(browser, site):

@@ -359,33 +359,54 @@ function localOptions(): LocalRunOptions {
   return { controller: el.localctrl.value as LocalRunOptions["controller"], gain, latency, bundle: SITE_BUNDLE, speed: pace, dome: el.localdome.checked };
 }
 
-/** Run a file the user dropped or opened: a BVH file (retargeted in the page), a rollout's groundtruth, or a clip file. */
+/** Suffixes of the motion files actnet reads that the page leaves to `actnet site --clip`. */
+const SITE_ONLY_SUFFIXES = [".fbx", ".glb", ".gltf"];
+/** The reading of the latest file opened; a later open, or another clip chosen, aborts it. */
+let openAbort: AbortController | null = null;
+
+/** Say what went wrong with a file: the run going on (if any) is left alone. */
+function failOpen(panel: Panel, message: string): void {
+  if (localRun && !panel.error) {
+    messages.push(`${panel.label}: ${message}`);
+    showMessages();
+    panel.tag.textContent = `in-page: ${localRun.stats?.clip ?? "run"}`;
+  } else fail(panel, message);
+}
+
+/** The clip of a file the user dropped or opened: a BVH file (retargeted in the page, in a worker), a rollout's groundtruth, or a clip file. */
+async function clipOfFile(file: File, bytes: Uint8Array, signal: AbortSignal, panel: Panel): Promise<Clip> {
+  const suffix = file.name.slice(file.name.lastIndexOf(".")).toLowerCase();
+  if (suffix === ".json") {
+    const { parseClip } = await import("./sim/clip");
+    let doc: unknown;
+    try {
+      doc = JSON.parse(new TextDecoder().decode(bytes));
+    } catch (exc) {
+      throw new Error(`${file.name}: not JSON (${(exc as Error).message})`);
+    }
+    return parseClip(doc, file.name);
+  }
+  if (suffix === ".rollout" || suffix === ".bvh") {
+    if (!siteScene) throw new Error(`${file.name}: open the site's page (actnet site) to run this file: it needs the site's scene settings`);
+    if (suffix === ".rollout") return (await import("./sim/dropped")).clipFromRollout(decodeRollout(bytes, file.name), siteScene);
+    panel.tag.textContent = `in-page: reading ${file.name}…`;
+    return (await import("./motion/read")).readBvhFile(bytes, file.name, siteScene, signal);
+  }
+  if (SITE_ONLY_SUFFIXES.includes(suffix)) {
+    throw new Error(`${file.name}: the page reads BVH files; put FBX and glTF files in the site with actnet site OUT/ --clip ${file.name} (and a --clip for every other clip the site should keep)`);
+  }
+  throw new Error(`${file.name}: the page runs BVH files (.bvh), rollouts (.rollout) and clip files (.json)`);
+}
+
+/** Run a file the user dropped or opened; only the latest one opened goes on. */
 async function openLocalFile(file: File): Promise<void> {
   const panel = (localPanel ??= makePanel("live", "in-page run", true));
+  openAbort?.abort();
+  const abort = (openAbort = new AbortController());
   try {
-    const bytes = new Uint8Array(await file.arrayBuffer());
-    const { parseClip } = await import("./sim/clip");
-    let clip: Clip;
-    if (file.name.endsWith(".json")) {
-      let doc: unknown;
-      try {
-        doc = JSON.parse(new TextDecoder().decode(bytes));
-      } catch (exc) {
-        throw new Error(`${file.name}: not JSON (${(exc as Error).message})`);
-      }
-      clip = parseClip(doc, file.name);
-    } else if (file.name.endsWith(".rollout")) {
-      if (!siteScene) throw new Error(`${file.name}: open the site's page (actnet site) to run a rollout: it needs the site's scene settings`);
-      const { clipFromRollout } = await import("./sim/dropped");
-      clip = clipFromRollout(decodeRollout(bytes, file.name), siteScene);
-    } else if (/\.bvh$/i.test(file.name)) {
-      if (!siteScene) throw new Error(`${file.name}: open the site's page (actnet site) to run a BVH file: it needs the site's scene settings`);
-      panel.tag.textContent = `in-page: reading ${file.name}…`;
-      const { readMotionFile } = await import("./sim/dropped");
-      clip = await readMotionFile(bytes, file.name, siteScene);
-    } else {
-      throw new Error(`${file.name}: the page runs BVH files (.bvh), rollouts (.rollout) and clip files (.json); read FBX and glTF files with actnet site OUT/ --clip ${file.name}`);
-    }
+    const clip = await clipOfFile(file, new Uint8Array(await file.arrayBuffer()), abort.signal, panel);
+    if (abort.signal.aborted) return; // a later file, or another clip, was chosen meanwhile
+    openAbort = null;
     const key = "opened:" + file.name;
     openedClips.set(key, clip);
     const existing = [...el.localclip.options].find((o) => o.value === key);
@@ -394,7 +415,7 @@ async function openLocalFile(file: File): Promise<void> {
     el.localclip.value = key;
     await startLocal(key, []);
   } catch (exc) {
-    fail(panel, (exc as Error).message);
+    if (!abort.signal.aborted) failOpen(panel, (exc as Error)?.message ?? String(exc));
   }
 }
 
@@ -456,7 +477,10 @@ async function startLocal(url: string, clips: Array<{ name: string; file: string
   }
 }
 
-el.localrestart.addEventListener("click", () => void startLocal(el.localclip.value, []));
+el.localrestart.addEventListener("click", () => {
+  openAbort?.abort();
+  void startLocal(el.localclip.value, []);
+});
 el.localdome.addEventListener("change", () => localRun?.setDome(el.localdome.checked));
 
 /** Speed of a box the user throws, m/s. */
@@ -506,7 +530,10 @@ el.localctrl.addEventListener("change", () => {
     (exc) => (el.status.textContent = (exc as Error).message), // the run goes on with its controller
   );
 });
-el.localclip.addEventListener("change", () => void startLocal(el.localclip.value, []));
+el.localclip.addEventListener("change", () => {
+  openAbort?.abort();
+  void startLocal(el.localclip.value, []);
+});
 
 // ---------------------------------------------------------------- camera
 function frameCamera(): void {
@@ -805,8 +832,8 @@ window.actnetViewer = {
       if (!siteScene) throw new Error("the site's scene settings are not loaded");
       const response = await fetch(url);
       if (!response.ok) throw new Error(`${url}: HTTP ${response.status}`);
-      const { readMotionFile } = await import("./sim/dropped");
-      const clip = await readMotionFile(new Uint8Array(await response.arrayBuffer()), url.split("/").pop() || url, siteScene);
+      const { readBvhFile } = await import("./motion/read");
+      const clip = await readBvhFile(new Uint8Array(await response.arrayBuffer()), url.split("/").pop() || url, siteScene);
       return { name: clip.name, dt: clip.dt, numFrames: clip.numFrames, rig: clip.rig, mjcf: clip.scene.mjcf, positions: Array.from(clip.positions), rotations: Array.from(clip.rotations) };
     },
     /** Switch the running loop to another controller ("analytic", "compensated", "network"). */

@@ -5,7 +5,7 @@ import assert from "node:assert/strict";
 import { readFileSync } from "node:fs";
 import { describe, it } from "node:test";
 import { fileURLToPath } from "node:url";
-import { BvhParseError, parseBvh } from "../src/motion/bvh";
+import { BvhParseError, decodeBvh, parseBvh } from "../src/motion/bvh";
 import { retargetBvh } from "../src/motion/retarget";
 import { prepareClip } from "../src/motion/prepare";
 
@@ -45,11 +45,23 @@ describe("BVH parsing", () => {
     ["a missing MOTION", TWO_JOINTS.slice(0, TWO_JOINTS.indexOf("MOTION")), "missing MOTION section"],
     ["an unknown channel", TWO_JOINTS.replace("Zrotation Xrotation Yrotation End", "Zrotation Xrotation Wrotation End"), "unknown channel 'Wrotation'"],
     ["a non-finite value", TWO_JOINTS.replace("1 2 3 90", "1 2 3 nan"), "two.bvh:8: non-finite value 'nan' in frame data"],
+    ["a value beyond a double", TWO_JOINTS.replace("1 2 3 90", "1 2 3 1e400"), "two.bvh:8: non-finite value '1e400' in frame data"],
+    ["a frame time beyond a double", TWO_JOINTS.replace("0.04", "1e400"), "two.bvh:6: non-finite value '1e400' for frame time (seconds)"],
   ] as const) {
     it(`names ${label} and where it is`, () => {
       assert.throws(() => parseBvh(text, "two.bvh"), (e: Error) => e instanceof BvhParseError && e.message.includes(message));
     });
   }
+});
+
+describe("BVH bytes", () => {
+  it("are read as Latin-1 byte for byte when they are not UTF-8 (0x85 breaks a line, as in Python)", () => {
+    const text = TWO_JOINTS.replace("JOINT Spine", "JOINT Spin\u00e9").replace("MOTION\n", "MOTION\u0085");
+    const bytes = Uint8Array.from(text, (c) => c.charCodeAt(0));
+    const bvh = decodeBvh(bytes, "latin.bvh");
+    assert.deepEqual(bvh.names, ["Hips", "Spin\u00e9"]);
+    assert.equal(bvh.numFrames, 2);
+  });
 });
 
 describe("retargeting the shipped clips", () => {
@@ -64,6 +76,10 @@ describe("retargeting the shipped clips", () => {
       assert.ok(clip.rig.height > 1.4 && clip.rig.height < 2.1, `height ${clip.rig.height}`);
     });
   }
+
+  it("refuses a file without frames, naming it", () => {
+    assert.throws(() => retargetBvh(parseBvh(readFileSync(CLIPS + "02_01.bvh", "utf8").replace(/Frames:\s*\d+[\s\S]*$/, "Frames: 0\nFrame Time: 0.01\n"), "empty.bvh"), "empty"), /^Error: empty.bvh: the file has no frames/);
+  });
 
   it("names the bones a skeleton lacks", () => {
     assert.throws(() => retargetBvh(parseBvh(TWO_JOINTS, "two.bvh"), "two"), /cannot map the skeleton onto the rig.*missing rig bone\(s\) .*Head/s);

@@ -9,7 +9,7 @@ from typing import Annotated, Optional
 import typer
 from rich.table import Table
 
-from .common import UNITS_HELP, USER_ERRORS, cell, fail, out, report_divergence, run_status
+from .common import USER_ERRORS, UnitsOption, cell, fail, out, report_divergence, run_status
 
 def jointed_controller(spec: str, assist):
     """The reference controller ``spec`` names (see :func:`actnet.control.jointed.reference_controller`)."""
@@ -115,7 +115,7 @@ def export_mjcf_command(
     body: Annotated[str, typer.Option(help="free (16 free rigid bodies, the thesis's) or jointed (one tree on a floor, under gravity).")] = "jointed",
     clip: Annotated[Optional[str], typer.Option(help="Size the body from this clip's skeleton (a motion file or a clip name); default: the default rig.")] = None,
     body_mass: Annotated[float, typer.Option(min=1.0, max=1000.0, help="Body mass in kg (de Leva 1996 segment masses).")] = 75.0,
-    units: Annotated[str, typer.Option(help=UNITS_HELP)] = "auto",
+    units: UnitsOption = "auto",
 ) -> None:
     """Write the avatar's MuJoCo model. The jointed one loads in MuJoCo's own viewer
     (`python -m mujoco.viewer --mjcf OUT.xml`), with a motor on every joint DOF (ctrl in

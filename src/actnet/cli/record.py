@@ -7,7 +7,10 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
-from .common import SEED_MAX, MappingOption, RootTranslationOption, SkipFirstFrameOption, UnitsOption, UpOption, skip_first_frame_option, USER_ERRORS, ServoStiffness, console, fail, out, positive, warn
+from .common import (
+    SEED_MAX, USER_ERRORS, MappingOption, RootTranslationOption, ServoStiffness, SkipFirstFrameOption, UnitsOption, UpOption, console, fail, out, positive,
+    skip_first_frame_option, warn,
+)
 from ..sim import DEFAULT_SERVO_STIFFNESS
 
 from .simulate import _check_writable

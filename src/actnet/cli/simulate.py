@@ -9,7 +9,10 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
-from .common import SEED_MAX, MappingOption, RootTranslationOption, SkipFirstFrameOption, UnitsOption, UpOption, skip_first_frame_option, USER_ERRORS, ServoStiffness, console, fail, note, out, cell, check_latency_fits, positive, report_divergence, run_status, warn, warn_unused_seed
+from .common import (
+    SEED_MAX, USER_ERRORS, MappingOption, RootTranslationOption, ServoStiffness, SkipFirstFrameOption, UnitsOption, UpOption, cell, check_latency_fits, console,
+    fail, note, out, positive, report_divergence, run_status, skip_first_frame_option, warn, warn_unused_seed,
+)
 from ..sim import DEFAULT_SERVO_STIFFNESS
 from rich.table import Table
 

@@ -3,21 +3,24 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import TYPE_CHECKING, Annotated, Optional
 
 import typer
 
 from .common import (
-    USER_ERRORS, MappingOption, RootTranslationOption, SkipFirstFrameOption, UnitsOption, UpOption, fail, out, positive, skip_first_frame_option,
+    USER_ERRORS, MappingOption, RootTranslationOption, SkipFirstFrameOption, UnitsOption, UpOption, fail, out, positive, skip_first_frame_option, warn,
 )
 
+if TYPE_CHECKING:
+    from ..motion.library import BvhOptions
 
-def site_clips(specs: list[str] | None, bvh=None) -> list:
+
+def site_clips(specs: list[str] | None, bvh: "BvhOptions | None" = None) -> list:
     """The clips a site offers: those named, or every built-in clip (motion files read with
     ``bvh``, a :class:`actnet.motion.library.BvhOptions`)."""
     from ..motion.library import BvhOptions, builtin_names, load_clips
 
-    return load_clips(specs or builtin_names(), bvh or BvhOptions())
+    return load_clips(specs or builtin_names(), bvh or BvhOptions(), warn=warn)
 
 
 def site_command(

@@ -101,7 +101,7 @@ export class BvhFile {
     const J = this.numJoints, C = this.numChannels;
     const n = C ? frames.length / C : frames === this.frames ? this.numFrames : 1;
     const pos = new Float64Array(n * J * 3), rot = new Float64Array(n * J * 4);
-    const step = new Float64Array(4), acc = new Float64Array(4);
+    const step = new Float64Array(4), acc = new Float64Array(4), prev = new Float64Array(4);
     for (let f = 0; f < n; f++) {
       for (let j = 0; j < J; j++) {
         const p = 3 * (f * J + j);
@@ -114,7 +114,7 @@ export class BvhFile {
             const half = 0.5 * (value * (Math.PI / 180));
             step.set([Math.cos(half), 0, 0, 0]);
             step[1 + ROTATION[key]] = Math.sin(half);
-            const prev = Float64Array.from(acc);
+            prev.set(acc);
             mul(prev, 0, step, 0, acc, 0);
           } else if (mode === "offset") pos[p + POSITION[key]] += value;
           else pos[p + POSITION[key]] = value;
@@ -150,7 +150,7 @@ export class BvhFile {
 
   /** World transforms with every channel zero (OFFSETs kept): one frame. */
   restPose(): Transforms {
-    return this.worldTransforms(new Float64Array(Math.max(this.numChannels, 0)), "offset");
+    return this.worldTransforms(new Float64Array(this.numChannels), "offset");
   }
 }
 
@@ -198,7 +198,9 @@ class Tokens {
     const tok = this.next(what);
     if (NON_FINITE.test(tok) && !integer) this.fail(`non-finite value '${tok}' for ${what}`, line);
     if (!(integer ? INTEGER : FLOAT).test(tok)) this.fail(`expected ${what}, found '${tok}'`, line);
-    return Number(tok);
+    const value = Number(tok);
+    if (!Number.isFinite(value)) this.fail(`non-finite value '${tok}' for ${what}`, line); // overflows a double, as Python's float() does
+    return value;
   }
 
   /** The unread tokens of the current line and the index of the line after it. */
@@ -217,6 +219,7 @@ interface Skeleton {
   parents: number[];
   offsets: number[][];
   channels: string[][];
+  /** End Site OFFSETs: parsed (and checked) but not kept: retargeting takes tips from joints. */
   ends: Array<number[] | null>;
 }
 
@@ -324,7 +327,8 @@ function parseFrames(toks: Tokens, numFrames: number, numChannels: number, sourc
     for (const t of row) {
       if (NON_FINITE.test(t)) throw new BvhParseError(`${source}:${nextLine + k}: non-finite value '${t}' in frame data`);
       if (!FLOAT.test(t)) throw new BvhParseError(`${source}:${nextLine + k}: non-numeric value '${t}' in frame data`);
-      data[i++] = Number(t);
+      data[i] = Number(t);
+      if (!Number.isFinite(data[i++])) throw new BvhParseError(`${source}:${nextLine + k}: non-finite value '${t}' in frame data`);
     }
   });
   if (numChannels === 0) {
@@ -350,7 +354,10 @@ export function decodeBvh(bytes: Uint8Array, source: string): BvhFile {
   try {
     text = new TextDecoder("utf-8", { fatal: true }).decode(bytes);
   } catch {
-    text = new TextDecoder("latin1").decode(bytes);
+    // Latin-1 byte for byte (TextDecoder's "latin1" is windows-1252, which maps 0x80-0x9f elsewhere).
+    const parts: string[] = [];
+    for (let i = 0; i < bytes.length; i += 8192) parts.push(String.fromCharCode(...bytes.subarray(i, i + 8192)));
+    text = parts.join("");
   }
   return parseBvh(text, source);
 }

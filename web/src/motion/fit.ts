@@ -13,7 +13,7 @@ import { forwardKinematics, NUM_BONES, PARENTS } from "./rig";
 const CARRIERS = [...new Set(PARENTS.filter((p) => p >= 0))].sort((a, b) => a - b);
 const CHILDREN = Array.from({ length: NUM_BONES }, (_, b) => PARENTS.flatMap((p, c) => (p === b ? [c] : [])));
 const subtree = (b: number): number[] => [b, ...CHILDREN[b].flatMap(subtree)];
-export const SUBTREES = Array.from({ length: NUM_BONES }, (_, b) => subtree(b));
+const SUBTREES = Array.from({ length: NUM_BONES }, (_, b) => subtree(b));
 const UNKNOWNS = 3 + 3 * CARRIERS.length;
 const ancestors = (k: number): number[] => (PARENTS[k] < 0 ? [] : [PARENTS[k], ...ancestors(PARENTS[k])]);
 /** Per Jacobian row (joint k, axis i) its non-zero columns, ascending: the root's axis i and every ancestor's rotation. */

@@ -10,14 +10,14 @@ import { forwardKinematics } from "./rig";
 import type { RetargetedClip } from "./retarget";
 
 /** A clip's samples: Hips `root (F, 3)` m and world `rotations (F, 16, 4)` at `fps`. */
-export interface Samples {
+interface Samples {
   fps: number;
   root: Float64Array;
   rotations: Float64Array;
 }
 
 /** Unit quaternions (all divided by their norms if any is off by more than 1e-12), each bone's sign continuous over frames. */
-export function tidyRotations(rot: Float64Array): Float64Array {
+function tidyRotations(rot: Float64Array): Float64Array {
   const out = Float64Array.from(rot);
   let off = false;
   for (let i = 0; i < out.length && !off; i += 4) off = Math.abs(Math.hypot(out[i], out[i + 1], out[i + 2], out[i + 3]) - 1) > 1e-12;
@@ -42,7 +42,7 @@ export function tidyRotations(rot: Float64Array): Float64Array {
 }
 
 /** The samples every `dt` s from the first frame, over `[0, (F - 1) / fps]`. */
-export function resample(s: Samples, dt: number): Samples {
+function resample(s: Samples, dt: number): Samples {
   const frames = s.root.length / 3;
   const n = Math.floor(((frames - 1) / s.fps) / dt + 1e-9) + 1;
   const root = new Float64Array(3 * n), rot = new Float64Array(64 * n);
@@ -80,7 +80,7 @@ function travel(root: Float64Array, window: number): Float64Array {
 }
 
 /** The samples played in place: the root's horizontal travel (`windowSeconds` moving average) removed. */
-export function inPlace(s: Samples, windowSeconds = 1): Samples {
+function inPlace(s: Samples, windowSeconds = 1): Samples {
   const root = Float64Array.from(s.root);
   const avg = travel(s.root, Math.round(windowSeconds * s.fps));
   for (let t = 0; t < root.length / 3; t++) for (let k = 0; k < 2; k++) root[3 * t + k] -= avg[2 * t + k];

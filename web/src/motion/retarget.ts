@@ -35,6 +35,7 @@ export class MappingError extends Error {
 /** A retargeted clip at the file's frame rate (Python's `MotionClip` from `retarget`). */
 export interface RetargetedClip {
   name: string;
+  /** Frames per second of the samples (the file's rate). */
   fps: number;
   /** `(F, 3)` m: the Hips joint, the file's floor at z = 0, world heading kept. */
   root: Float64Array;
@@ -133,7 +134,8 @@ function detectPreset(bvh: BvhFile): Preset {
   throw new MappingError(
     `${bvh.source}: cannot map the skeleton onto the rig: no preset (${PRESETS.map((p) => p.name).join(", ")}) finds all 16 bones; ` +
       `the closest, '${best.p.name}', is missing rig bone(s) ${best.missing.join(", ")}. The file's joints are ${JSON.stringify(bvh.names)}. ` +
-      `Name a joint for each bone in a JSON mapping and put the file in the site with actnet site OUT/ --clip ${bvh.source} --mapping MAPPING.json.`,
+      `Write a JSON mapping {"Hips": "<joint>", ...} naming a joint for each of ${BONES.join(", ")} and put the file in the site with ` +
+      `actnet site OUT/ --clip ${bvh.source} --mapping MAPPING.json (and a --clip for every other clip the site should keep).`,
   );
 }
 
@@ -164,7 +166,7 @@ function autoTip(bvh: BvhFile, rest: Float64Array, bones: Record<string, string>
 }
 
 /** (preset name, bone -> joint for the 16 bones, leaf bone -> tip joint). */
-export function resolveMapping(bvh: BvhFile): { preset: string; bones: Record<string, string>; tips: Record<string, string> } {
+function resolveMapping(bvh: BvhFile): { preset: string; bones: Record<string, string>; tips: Record<string, string> } {
   const p = detectPreset(bvh);
   const [bones] = tryPreset(bvh, p);
   const tips: Record<string, string> = {};
@@ -191,11 +193,12 @@ function staturePath(rest: Float64Array, j: Joints): number {
 
 function detectUnits(bvh: BvhFile, rest: Float64Array, j: Joints): [string, number] {
   const path = staturePath(rest, j);
-  const label = Object.keys(UNIT_SCALES).reduce((a, b) =>
-    Math.abs(Math.log((Math.max(path, 1e-12) * UNIT_SCALES[b]) / TYPICAL_STATURE_PATH)) < Math.abs(Math.log((Math.max(path, 1e-12) * UNIT_SCALES[a]) / TYPICAL_STATURE_PATH)) ? b : a,
-  );
+  const misfit = (unit: string) => Math.abs(Math.log((Math.max(path, 1e-12) * UNIT_SCALES[unit]) / TYPICAL_STATURE_PATH));
+  const label = Object.keys(UNIT_SCALES).reduce((a, b) => (misfit(b) < misfit(a) ? b : a));
   const metres = path * UNIT_SCALES[label];
-  if (!(metres > 0.7 && metres < 3)) throw new Error(`${bvh.source}: cannot detect units: ankle-to-head path is ${path} file units; put the file in the site with actnet site OUT/ --clip ${bvh.source} --units U (m, cm, mm, inch, cmu or metres per unit)`);
+  if (!(metres > 0.7 && metres < 3)) {
+    throw new Error(`${bvh.source}: cannot detect units: ankle-to-head path is ${path.toPrecision(6)} file units; put the file in the site with actnet site OUT/ --clip ${bvh.source} --units U (m, cm, mm, inch, cmu or metres per unit; and a --clip for every other clip the site should keep)`);
+  }
   return [label, UNIT_SCALES[label]];
 }
 
@@ -213,7 +216,12 @@ function detectUp(pos: Float64Array, frames: number, J: number, j: Joints, sourc
   const u = mean.map((x) => x / n);
   let axis = 0;
   for (let k = 1; k < 3; k++) if (Math.abs(u[k]) > Math.abs(u[axis])) axis = k;
-  if (axis === 0 || u[axis] < 0.5) throw new Error(`${source}: cannot detect the up axis: feet-to-head direction is [${u.map((x) => x.toFixed(3)).join(", ")}]; put the file in the site with actnet site OUT/ --clip ${source} --up y (or z)`);
+  if (axis === 0 || u[axis] < 0.5) {
+    const direction = `[${u.map((x) => x.toFixed(3)).join(", ")}]`;
+    // --up names y or z: it helps where the body stands along one of them, not where it lies along x or upside down.
+    const advice = Math.max(u[1], u[2]) > 0.3 ? `; put the file in the site with actnet site OUT/ --clip ${source} --up ${u[1] > u[2] ? "y" : "z"} (and a --clip for every other clip the site should keep)` : ": actnet reads files whose up axis is y or z";
+    throw new Error(`${source}: cannot detect the up axis: feet-to-head direction is ${direction}${advice}`);
+  }
   return axis === 1 ? "y" : "z";
 }
 
@@ -421,7 +429,7 @@ function swingTo(raw: Float64Array, out: Float64Array, i: number, direction: Vec
 }
 
 // ---------------------------------------------------------------------- entry point
-/** A parsed BVH file retargeted onto a rig of its proportions (Python's `retarget` with every option "auto"). */
+/** A parsed BVH file retargeted onto a rig of its proportions (Python's `retarget` with every option "auto"); `bodyMass` kg. */
 export function retargetBvh(bvh: BvhFile, name: string, bodyMass = 75): RetargetedClip {
   if (bvh.numFrames < 1) throw new Error(`${bvh.source}: the file has no frames`);
   const mapping = resolveMapping(bvh);

@@ -32,35 +32,3 @@ export function clipFromRollout(r: Rollout, settings: SceneSettings): Clip {
   };
 }
 
-/** The control step a dropped motion file is resampled to, s (`actnet simulate`'s). */
-export const MOTION_DT = 0.02;
-
-/**
- * The clip of a BVH file dropped on the page: retargeted onto a rig of its proportions, resampled
- * to `MOTION_DT` and played in place, on the scene built from that rig: what
- * `actnet site OUT/ --clip FILE.bvh` writes for it (src/motion/).
- */
-export async function clipFromMotionFile(bytes: Uint8Array, fileName: string, settings: SceneSettings): Promise<Clip> {
-  const { decodeBvh } = await import("../motion/bvh");
-  const { retargetBvh } = await import("../motion/retarget");
-  const { prepareClip } = await import("../motion/prepare");
-  const stem = fileName.replace(/^.*[\\/]/, "").replace(/\.[^.]*$/, "");
-  const motion = retargetBvh(decodeBvh(bytes, fileName), stem);
-  const run = prepareClip(motion, MOTION_DT);
-  if (run.numFrames < 2) throw new ClipError(`${fileName}: ${run.numFrames} frame at ${MOTION_DT} s: too short to run`);
-  return {
-    name: stem, dt: MOTION_DT, numFrames: run.numFrames, rig: motion.rig, positions: run.positions, rotations: run.rotations,
-    scene: { mjcf: freeSceneXml(motion.rig, MOTION_DT, settings.dome), servo_stiffness: settings.servo_stiffness, dome: settings.dome },
-  };
-}
-
-/** {@link clipFromMotionFile} in its own Web Worker (motion-worker.js beside the page's script). */
-export function readMotionFile(bytes: Uint8Array, fileName: string, settings: SceneSettings): Promise<Clip> {
-  const worker = new Worker(new URL("motion-worker.js", import.meta.url), { type: "module" });
-  return new Promise<Clip>((resolve, reject) => {
-    worker.onmessage = (e: MessageEvent) => (e.data.error ? reject(new ClipError(e.data.error)) : resolve(e.data.clip));
-    worker.onerror = (e) => reject(new ClipError(`${fileName}: the motion reader failed: ${e.message}`));
-    const copy = bytes.slice();
-    worker.postMessage({ bytes: copy.buffer, name: fileName, settings }, [copy.buffer]);
-  }).finally(() => worker.terminate());
-}
