@@ -374,7 +374,7 @@ function failOpen(panel: Panel, message: string): void {
 }
 
 /** The clip of a file the user dropped or opened: a BVH file (retargeted in the page, in a worker), a rollout's groundtruth, or a clip file. */
-async function clipOfFile(file: File, bytes: Uint8Array, signal: AbortSignal, panel: Panel): Promise<Clip> {
+async function clipOfFile(file: File, bytes: Uint8Array, signal: AbortSignal, panel?: Panel): Promise<Clip> {
   const suffix = file.name.slice(file.name.lastIndexOf(".")).toLowerCase();
   if (suffix === ".json") {
     const { parseClip } = await import("./sim/clip");
@@ -389,7 +389,7 @@ async function clipOfFile(file: File, bytes: Uint8Array, signal: AbortSignal, pa
   if (suffix === ".rollout" || suffix === ".bvh") {
     if (!siteScene) throw new Error(`${file.name}: open the site's page (actnet site) to run this file: it needs the site's scene settings`);
     if (suffix === ".rollout") return (await import("./sim/dropped")).clipFromRollout(decodeRollout(bytes, file.name), siteScene);
-    panel.tag.textContent = `in-page: reading ${file.name}…`;
+    if (panel) panel.tag.textContent = `in-page: reading ${file.name}…`;
     return (await import("./motion/read")).readBvhFile(bytes, file.name, siteScene, signal);
   }
   if (SITE_ONLY_SUFFIXES.includes(suffix)) {
@@ -457,6 +457,7 @@ async function startLocal(url: string, clips: Array<{ name: string; file: string
     return;
   }
   const generation = ++localGeneration;
+  openAbort?.abort(); // a file still being read would replace this run when it is done
   panel.error = null;
   panel.tag.classList.remove("failed");
   panel.tag.textContent = "in-page: loading MuJoCo and the clip…";
@@ -477,10 +478,7 @@ async function startLocal(url: string, clips: Array<{ name: string; file: string
   }
 }
 
-el.localrestart.addEventListener("click", () => {
-  openAbort?.abort();
-  void startLocal(el.localclip.value, []);
-});
+el.localrestart.addEventListener("click", () => void startLocal(el.localclip.value, []));
 el.localdome.addEventListener("change", () => localRun?.setDome(el.localdome.checked));
 
 /** Speed of a box the user throws, m/s. */
@@ -530,10 +528,7 @@ el.localctrl.addEventListener("change", () => {
     (exc) => (el.status.textContent = (exc as Error).message), // the run goes on with its controller
   );
 });
-el.localclip.addEventListener("change", () => {
-  openAbort?.abort();
-  void startLocal(el.localclip.value, []);
-});
+el.localclip.addEventListener("change", () => void startLocal(el.localclip.value, []));
 
 // ---------------------------------------------------------------- camera
 function frameCamera(): void {
@@ -829,13 +824,15 @@ window.actnetViewer = {
     throwAt,
     /** The clip the page makes of the BVH file at `url` (as a dropped file): name, frames, rig, groundtruth as plain arrays. */
     async readMotion(url: string) {
-      if (!siteScene) throw new Error("the site's scene settings are not loaded");
       const response = await fetch(url);
       if (!response.ok) throw new Error(`${url}: HTTP ${response.status}`);
-      const { readBvhFile } = await import("./motion/read");
-      const clip = await readBvhFile(new Uint8Array(await response.arrayBuffer()), url.split("/").pop() || url, siteScene);
+      const bytes = new Uint8Array(await response.arrayBuffer());
+      const name = url.split("/").pop() || url;
+      const clip = await clipOfFile(new File([bytes], name), bytes, new AbortController().signal);
       return { name: clip.name, dt: clip.dt, numFrames: clip.numFrames, rig: clip.rig, mjcf: clip.scene.mjcf, positions: Array.from(clip.positions), rotations: Array.from(clip.rotations) };
     },
+    /** How many BVH files the page is reading now (their workers alive). */
+    readsInFlight: async (): Promise<number> => (await import("./motion/read")).readsInFlight(),
     /** Switch the running loop to another controller ("analytic", "compensated", "network"). */
     switchTo: (controller: string): Promise<string | null> => {
       el.localctrl.value = controller;

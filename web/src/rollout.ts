@@ -109,7 +109,7 @@ export class FrameLayout {
 
 const LITTLE_ENDIAN = new Uint8Array(new Uint32Array([1]).buffer)[0] === 1;
 
-function isNumberArray(v: unknown, length?: number): v is number[] {
+export function isNumberArray(v: unknown, length?: number): v is number[] {
   return Array.isArray(v) && (length === undefined || v.length === length) && v.every((x) => typeof x === "number" && Number.isFinite(x));
 }
 

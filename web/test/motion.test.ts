@@ -39,6 +39,13 @@ describe("BVH parsing", () => {
     [2 - 10, 4, 6].forEach((v, i) => assert.ok(Math.abs(spine[i] - v) < 1e-12, `${spine}`));
   });
 
+  it("composes the rotation channels in the order listed (Zrotation Xrotation: Rz Rx)", () => {
+    const text = TWO_JOINTS.replace("Frames: 2", "Frames: 1").replace(/0 0 0 0 0 0 0 0 0\n1 2 3 90 0 0 0 0 0$/, "0 0 0 90 90 0 0 0 0");
+    const spine = Array.from(parseBvh(text, "turned.bvh").worldTransforms().positions.subarray(3, 6));
+    // Rx(90) takes the child's (0, 10, 0) to (0, 0, 10), then Rz(90) leaves it there (Rx Rz would give (-10, 0, 0)).
+    [1, 2, 13].forEach((v, i) => assert.ok(Math.abs(spine[i] - v) < 1e-12, `${spine}`));
+  });
+
   for (const [label, text, message] of [
     ["a word for a number", TWO_JOINTS.replace("OFFSET 0 10 0", "OFFSET 0 ten 0"), "two.bvh:3: expected OFFSET value of 'Spine', found 'ten'"],
     ["a short frame row", TWO_JOINTS.replace("1 2 3 90 0 0 0 0 0", "1 2 3 90 0 0 0 0"), "two.bvh:8: frame row has 8 values, expected 9 (one per channel)"],
@@ -70,8 +77,10 @@ describe("retargeting the shipped clips", () => {
       const text = readFileSync(CLIPS + file, "utf8");
       const clip = retargetBvh(parseBvh(text, file), file.replace(".bvh", ""));
       assert.deepEqual(clip.meta, { preset, units: "cmu", metresPerUnit: 0.056444, up: "y", rootTranslation: "offset", skippedFirstFrame: skipped });
+      const bvh = parseBvh(text, file);
       const run = prepareClip(clip, 0.02);
-      assert.equal(run.positions.length, run.numFrames * 48);
+      // 50 Hz samples over the file's frames (the first dropped where it is a T-pose).
+      assert.equal(run.numFrames, Math.floor(((bvh.numFrames - 1 - (skipped ? 1 : 0)) * bvh.frameTime) / 0.02 + 1e-9) + 1);
       assert.ok(run.positions.every(Number.isFinite) && run.rotations.every(Number.isFinite));
       assert.ok(clip.rig.height > 1.4 && clip.rig.height < 2.1, `height ${clip.rig.height}`);
     });

@@ -48,18 +48,19 @@ function solveSpd(a: Float64Array, b: Float64Array, n: number): Float64Array {
   return b;
 }
 
+const v = new Float64Array(3), block = new Float64Array(9);
+
 /** The `48 x UNKNOWNS` Jacobian (row-major) of one frame's joint positions, rows scaled by `sw`. */
 function jacobian(rot: Float64Array, frame: number, offsets: Float64Array, sw: Float64Array, out: Float64Array): void {
   out.fill(0);
   for (let k = 0; k < NUM_BONES; k++) for (let i = 0; i < 3; i++) out[(3 * k + i) * UNKNOWNS + i] = sw[3 * k + i];
-  const v = new Float64Array(3);
   CARRIERS.forEach((b, col) => {
     for (const c of CHILDREN[b]) {
       rotate(rot, 16 * frame + b, offsets, c, v, 0);
-      // d(R_b o_c) = delta x v = -skew(v) delta: every joint below c moves with it.
-      const block = [[0, v[2], -v[1]], [-v[2], 0, v[0]], [v[1], -v[0], 0]];
+      // d(R_b o_c) = delta x v = -skew(v) delta (row-major 3 x 3): every joint below c moves with it.
+      block.set([0, v[2], -v[1], -v[2], 0, v[0], v[1], -v[0], 0]);
       for (const k of SUBTREES[c]) {
-        for (let i = 0; i < 3; i++) for (let j = 0; j < 3; j++) out[(3 * k + i) * UNKNOWNS + 3 + 3 * col + j] = block[i][j] * sw[3 * k + i];
+        for (let i = 0; i < 3; i++) for (let j = 0; j < 3; j++) out[(3 * k + i) * UNKNOWNS + 3 + 3 * col + j] = block[3 * i + j] * sw[3 * k + i];
       }
     }
   });
@@ -83,7 +84,7 @@ export function fitPose(
   const jac = new Float64Array(48 * UNKNOWNS), lhs = new Float64Array(UNKNOWNS * UNKNOWNS), rhs = new Float64Array(UNKNOWNS);
   const err = new Float64Array(48), away = new Float64Array(3 * CARRIERS.length), q = new Float64Array(4), turn = new Float64Array(4);
   for (let it = 0; it < iterations; it++) {
-    const pos = forwardKinematics(root, rot, offsets);
+    const pos = forwardKinematics(root, rot, flat);
     for (let f = 0; f < frames; f++) {
       for (let i = 0; i < 48; i++) err[i] = (pos[48 * f + i] - targets[48 * f + i]) * sw[i];
       jacobian(rot, f, flat, sw, jac);

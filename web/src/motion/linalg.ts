@@ -4,6 +4,7 @@
  * matrices row-major as nested arrays acting on column vectors.
  */
 
+import { mul, rotate } from "../sim/quat";
 import type { Vec3 } from "./rig";
 
 export type Quat = [number, number, number, number];
@@ -11,10 +12,10 @@ export type Mat3 = [Vec3, Vec3, Vec3];
 
 export const sub = (a: ArrayLike<number>, b: ArrayLike<number>): Vec3 => [a[0] - b[0], a[1] - b[1], a[2] - b[2]];
 export const add = (a: ArrayLike<number>, b: ArrayLike<number>): Vec3 => [a[0] + b[0], a[1] + b[1], a[2] + b[2]];
-export const scale = (a: ArrayLike<number>, k: number): Vec3 => [a[0] * k, a[1] * k, a[2] * k];
+const scale = (a: ArrayLike<number>, k: number): Vec3 => [a[0] * k, a[1] * k, a[2] * k];
 export const dot = (a: ArrayLike<number>, b: ArrayLike<number>): number => a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
 export const norm = (a: ArrayLike<number>): number => Math.sqrt(dot(a, a));
-export const cross = (a: ArrayLike<number>, b: ArrayLike<number>): Vec3 => [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]];
+const cross = (a: ArrayLike<number>, b: ArrayLike<number>): Vec3 => [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]];
 
 /** `v / |v|`; throws on a zero-length vector. */
 export function normalize(v: ArrayLike<number>): Vec3 {
@@ -25,26 +26,22 @@ export function normalize(v: ArrayLike<number>): Vec3 {
 
 export const qconj = (q: ArrayLike<number>): Quat => [q[0], -q[1], -q[2], -q[3]];
 
-/** Hamilton product `a * b` (rotation `b`, then `a`). */
+/** Hamilton product `a * b` (rotation `b`, then `a`): src/sim/quat.ts `mul` on one pair. */
 export function qmul(a: ArrayLike<number>, b: ArrayLike<number>): Quat {
-  return [
-    a[0] * b[0] - a[1] * b[1] - a[2] * b[2] - a[3] * b[3],
-    a[0] * b[1] + a[1] * b[0] + a[2] * b[3] - a[3] * b[2],
-    a[0] * b[2] - a[1] * b[3] + a[2] * b[0] + a[3] * b[1],
-    a[0] * b[3] + a[1] * b[2] - a[2] * b[1] + a[3] * b[0],
-  ];
+  const out = new Float64Array(4);
+  mul(a, 0, b, 0, out, 0);
+  return Array.from(out) as Quat;
 }
 
-/** `v` rotated by the unit quaternion `q`. */
+/** `v` rotated by the unit quaternion `q`: src/sim/quat.ts `rotate` on one pair. */
 export function qrotate(q: ArrayLike<number>, v: ArrayLike<number>): Vec3 {
-  const u = [q[1], q[2], q[3]];
-  const t = scale(cross(u, v), 2);
-  const c = cross(u, t);
-  return [v[0] + q[0] * t[0] + c[0], v[1] + q[0] * t[1] + c[1], v[2] + q[0] * t[2] + c[2]];
+  const out = new Float64Array(3);
+  rotate(q, 0, v, 0, out, 0);
+  return Array.from(out) as Vec3;
 }
 
 /** The same rotation with `w >= 0`, normalised. */
-export function qunit(q: ArrayLike<number>): Quat {
+function qunit(q: ArrayLike<number>): Quat {
   const n = Math.hypot(q[0], q[1], q[2], q[3]);
   if (n < 1e-12) throw new Error("cannot normalise a zero-length quaternion");
   const s = q[0] / n < 0 ? -1 / n : 1 / n;

@@ -5,14 +5,14 @@
  * on auto and the body weighs 75 kg (`actnet simulate`'s defaults).
  */
 
-import { checkRig, ClipError, type Clip, type SceneSettings } from "../sim/clip";
-import { freeSceneXml } from "../sim/mjcf";
+import { checkFinite, checkRig, ClipError, type Clip, type SceneSettings } from "../sim/clip";
+import { bareRigScene } from "../sim/mjcf";
 import { BvhParseError, decodeBvh } from "./bvh";
 import { prepareClip } from "./prepare";
 import { MappingError, retargetBvh } from "./retarget";
 
 /** The control step a dropped motion file is resampled to, s (`actnet simulate`'s). */
-export const MOTION_DT = 0.02;
+const MOTION_DT = 0.02;
 
 /** The file name without its folder and suffix (Python's `Path.stem`). */
 function stem(fileName: string): string {
@@ -31,7 +31,7 @@ export function clipFromBvh(bytes: Uint8Array, fileName: string, settings: Scene
     if (run.numFrames < 2) throw new ClipError(`${fileName}: ${run.numFrames} frame at ${MOTION_DT} s: too short to run`);
     clip = {
       name: motion.name, dt: MOTION_DT, numFrames: run.numFrames, rig: motion.rig, positions: run.positions, rotations: run.rotations,
-      scene: { mjcf: freeSceneXml(motion.rig, MOTION_DT, settings.dome), servo_stiffness: settings.servo_stiffness, dome: settings.dome },
+      scene: bareRigScene(motion.rig, MOTION_DT, settings),
     };
   } catch (exc) {
     const message = (exc as Error)?.message ?? String(exc);
@@ -39,11 +39,16 @@ export function clipFromBvh(bytes: Uint8Array, fileName: string, settings: Scene
     throw new ClipError(`${fileName}: cannot retarget it in the page (${message}); actnet simulate ${fileName} reads it with the options --mapping, --units, --up, --root-translation and --skip-first-frame`);
   }
   checkRig(clip.rig, fileName);
-  for (const [name, values] of [["positions", clip.positions], ["rotations", clip.rotations]] as const) {
-    const bad = values.findIndex((x) => !Number.isFinite(x));
-    if (bad >= 0) throw new ClipError(`${fileName}: the retargeted ${name} are not finite at frame ${Math.floor(bad / (name === "positions" ? 48 : 64))}`);
-  }
+  checkFinite(clip.positions, clip.rotations, `${fileName} (retargeted)`);
   return clip;
+}
+
+/** Motion workers started and not yet terminated. */
+let workers = 0;
+
+/** How many BVH files are being read now (their workers alive). */
+export function readsInFlight(): number {
+  return workers;
 }
 
 /**
@@ -53,6 +58,7 @@ export function clipFromBvh(bytes: Uint8Array, fileName: string, settings: Scene
  */
 export function readBvhFile(bytes: Uint8Array, fileName: string, settings: SceneSettings, signal?: AbortSignal): Promise<Clip> {
   const worker = new Worker(new URL("motion-worker.js", import.meta.url), { type: "module" });
+  workers++;
   return new Promise<Clip>((resolve, reject) => {
     const aborted = () => reject(new DOMException(`reading ${fileName} was replaced`, "AbortError"));
     if (signal?.aborted) return aborted();
@@ -66,5 +72,8 @@ export function readBvhFile(bytes: Uint8Array, fileName: string, settings: Scene
     worker.onerror = (e) => reject(new ClipError(`${fileName}: the motion reader failed: ${e.message || "could not load assets/motion-worker.js"}`));
     const copy = bytes.slice();
     worker.postMessage({ bytes: copy.buffer, name: fileName, settings }, [copy.buffer]);
-  }).finally(() => worker.terminate());
+  }).finally(() => {
+    worker.terminate();
+    workers--;
+  });
 }

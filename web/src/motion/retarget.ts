@@ -17,7 +17,7 @@
 
 import type { RigInfo } from "../rollout";
 import { mul, mulConj, rotate } from "../sim/quat";
-import type { BvhFile, TranslationMode } from "./bvh";
+import type { BvhFile, TranslationMode, Transforms } from "./bvh";
 import { fitPose, refitOffsets } from "./fit";
 import {
   add, dot, frameFromAxes, IDENTITY, type Mat3, matMul, matrixToQuat, matVec, median, norm, normalize, percentile, qconj, qmul,
@@ -57,6 +57,8 @@ const NEUTRAL_FOOT_PITCH_DEG = 15;
 const FIT_WEIGHTS = BONES.map((b) => (b === "Spine" || b === "Chest" ? 0.1 : 1));
 const FIT_PRIOR_WEIGHT = 1e-3;
 const FIT_ITERATIONS = [4, 2];
+/** Rounds of the swing prior: the rig its directions come from is rebuilt from the swung rotations. */
+const SWING_PASSES = 2;
 const deg = (x: number) => x * (Math.PI / 180);
 
 // ---------------------------------------------------------------------- presets
@@ -122,14 +124,14 @@ function tryPreset(bvh: BvhFile, p: Preset): [Record<string, string>, string[]] 
   return [found, missing];
 }
 
-/** The preset that maps all 16 bones (most signature joints on ties); throws naming what is missing. */
-function detectPreset(bvh: BvhFile): Preset {
+/** The preset that maps all 16 bones (most signature joints on ties) and its bone -> joint map; throws naming what is missing. */
+function detectPreset(bvh: BvhFile): { p: Preset; bones: Record<string, string> } {
   const rows = PRESETS.map((p, order) => {
-    const [found, missing] = tryPreset(bvh, p);
-    return { p, order, missing, found: Object.keys(found).length, score: p.signature.filter((s) => findJoint(bvh.names, s) !== null).length };
+    const [bones, missing] = tryPreset(bvh, p);
+    return { p, bones, order, missing, found: Object.keys(bones).length, score: p.signature.filter((s) => findJoint(bvh.names, s) !== null).length };
   });
   const complete = rows.filter((r) => !r.missing.length).sort((a, b) => b.score - a.score || a.order - b.order);
-  if (complete.length) return complete[0].p;
+  if (complete.length) return complete[0];
   const best = rows.reduce((a, b) => (b.found > a.found || (b.found === a.found && (b.score > a.score || (b.score === a.score && b.order < a.order))) ? b : a));
   throw new MappingError(
     `${bvh.source}: cannot map the skeleton onto the rig: no preset (${PRESETS.map((p) => p.name).join(", ")}) finds all 16 bones; ` +
@@ -165,12 +167,10 @@ function autoTip(bvh: BvhFile, rest: Float64Array, bones: Record<string, string>
   return null;
 }
 
-/** (preset name, bone -> joint for the 16 bones, leaf bone -> tip joint). */
-function resolveMapping(bvh: BvhFile): { preset: string; bones: Record<string, string>; tips: Record<string, string> } {
-  const p = detectPreset(bvh);
-  const [bones] = tryPreset(bvh, p);
+/** (preset name, bone -> joint for the 16 bones, leaf bone -> tip joint), from the file and its rest pose's positions `rest (J, 3)`. */
+function resolveMapping(bvh: BvhFile, rest: Float64Array): { preset: string; bones: Record<string, string>; tips: Record<string, string> } {
+  const { p, bones } = detectPreset(bvh);
   const tips: Record<string, string> = {};
-  const rest = bvh.restPose().positions;
   for (const leaf of ["LeftHand", "LeftFoot", "RightHand", "RightFoot"]) {
     const tip = firstFound(bvh.names, p.tips[leaf]) ?? autoTip(bvh, rest, bones, leaf);
     if (tip !== null) tips[leaf] = tip;
@@ -191,7 +191,8 @@ function staturePath(rest: Float64Array, j: Joints): number {
   return 0.5 * (legs[0] + legs[1]) + restDistance(rest, j.Hips, j.Head);
 }
 
-function detectUnits(bvh: BvhFile, rest: Float64Array, j: Joints): [string, number] {
+/** (label, metres per file unit, the ankle-to-head path in file units). */
+function detectUnits(bvh: BvhFile, rest: Float64Array, j: Joints): [string, number, number] {
   const path = staturePath(rest, j);
   const misfit = (unit: string) => Math.abs(Math.log((Math.max(path, 1e-12) * UNIT_SCALES[unit]) / TYPICAL_STATURE_PATH));
   const label = Object.keys(UNIT_SCALES).reduce((a, b) => (misfit(b) < misfit(a) ? b : a));
@@ -199,7 +200,7 @@ function detectUnits(bvh: BvhFile, rest: Float64Array, j: Joints): [string, numb
   if (!(metres > 0.7 && metres < 3)) {
     throw new Error(`${bvh.source}: cannot detect units: ankle-to-head path is ${path.toPrecision(6)} file units; put the file in the site with actnet site OUT/ --clip ${bvh.source} --units U (m, cm, mm, inch, cmu or metres per unit; and a --clip for every other clip the site should keep)`);
   }
-  return [label, UNIT_SCALES[label]];
+  return [label, UNIT_SCALES[label], path];
 }
 
 /** "y" or "z": the file axis the feet-to-head direction points along, over the world positions `pos (F, J, 3)`. */
@@ -273,31 +274,35 @@ interface Mapped {
   restTips: Map<number, Vec3>;
 }
 
-function mappedWorld(bvh: BvhFile, j: Joints, tips: Record<string, string>, metres: number, up: "y" | "z", mode: TranslationMode): Mapped {
-  const c: Quat = up === "y" ? Y_UP_TO_Z_UP : [1, 0, 0, 0];
+function mappedWorld(bvh: BvhFile, rest: Transforms, j: Joints, tips: Record<string, string>, metres: number, up: "y" | "z", mode: TranslationMode): Mapped {
+  const c = Float64Array.from(up === "y" ? Y_UP_TO_Z_UP : [1, 0, 0, 0]);
   const idx = BONES.map((b) => j[b]);
   const tipIdx = new Map(Object.entries(tips).map(([b, name]) => [BONE_INDEX[b], bvh.index(name)] as const));
   const J = bvh.numJoints;
   const convert = (w: { frames: number; positions: Float64Array; rotations: Float64Array }) => {
     const pos = new Float64Array(48 * w.frames), rot = new Float64Array(64 * w.frames);
     const t = new Map([...tipIdx.keys()].map((b) => [b, new Float64Array(3 * w.frames)] as const));
-    const point = (f: number, i: number) => qrotate(c, w.positions.subarray(3 * (f * J + i), 3 * (f * J + i) + 3)).map((x) => x * metres);
+    /** out[o] = the file joint i of frame f, turned to actnet's axes and metres. */
+    const point = (f: number, i: number, out: Float64Array, o: number) => {
+      rotate(c, 0, w.positions, f * J + i, out, o);
+      for (let k = 0; k < 3; k++) out[3 * o + k] *= metres;
+    };
     for (let f = 0; f < w.frames; f++) {
       idx.forEach((i, b) => {
-        pos.set(point(f, i), 48 * f + 3 * b);
-        rot.set(qmul(c, w.rotations.subarray(4 * (f * J + i), 4 * (f * J + i) + 4)), 64 * f + 4 * b);
+        point(f, i, pos, 16 * f + b);
+        mul(c, 0, w.rotations, f * J + i, rot, 16 * f + b);
       });
-      for (const [b, i] of tipIdx) t.get(b)!.set(point(f, i), 3 * f);
+      for (const [b, i] of tipIdx) point(f, i, t.get(b)!, f);
     }
     return { frames: w.frames, pos, rot, t };
   };
   const all = convert(bvh.worldTransforms(bvh.frames, mode));
-  const rest = convert(bvh.restPose());
+  const still = convert(rest);
   return {
     frames: all.frames, positions: all.pos, rotations: all.rot, tips: all.t,
-    restPositions: BONES.map((_, b) => Array.from(rest.pos.subarray(3 * b, 3 * b + 3)) as Vec3),
-    restRotations: BONES.map((_, b) => Array.from(rest.rot.subarray(4 * b, 4 * b + 4)) as Quat),
-    restTips: new Map([...rest.t].map(([b, v]) => [b, Array.from(v) as Vec3])),
+    restPositions: BONES.map((_, b) => Array.from(still.pos.subarray(3 * b, 3 * b + 3)) as Vec3),
+    restRotations: BONES.map((_, b) => Array.from(still.rot.subarray(4 * b, 4 * b + 4)) as Quat),
+    restTips: new Map([...still.t].map(([b, v]) => [b, Array.from(v) as Vec3])),
   };
 }
 
@@ -392,7 +397,7 @@ function buildRig(offsets: Vec3[], rot: Float64Array, m: Mapped, bodyMass: numbe
 }
 
 /** `(F, 16, 4)` canonical source rotations, each bone but the Hips swung to point its segment at its child joint or tip. */
-function swungRotations(m: Mapped, bodyMass: number, passes = 2): Float64Array {
+function swungRotations(m: Mapped, bodyMass: number): Float64Array {
   const al = alignments(m);
   const raw = new Float64Array(m.rotations.length), delta = new Float64Array(4), alq = Float64Array.from(al.flat());
   for (let f = 0; f < m.frames; f++) {
@@ -402,18 +407,16 @@ function swungRotations(m: Mapped, bodyMass: number, passes = 2): Float64Array {
     }
   }
   let rot = raw;
-  for (let pass = 0; pass < passes; pass++) {
+  for (let pass = 0; pass < SWING_PASSES; pass++) {
     const rig = buildRig(canonicalOffsets(m, rot), rot, m, bodyMass, true);
     rot = Float64Array.from(raw);
     for (let b = 1; b < NUM_BONES; b++) {
-      const target = CHAIN_CHILD[b] >= 0 ? null : m.tips.get(b);
-      if (CHAIN_CHILD[b] < 0 && !target) continue;
+      // The segment points at its chain child's joint, or at its tip (a leaf without one is not swung).
+      const child = CHAIN_CHILD[b], tip = m.tips.get(b);
+      if (child < 0 && !tip) continue;
+      const goal = (f: number) => (child >= 0 ? m.positions.subarray(48 * f + 3 * child, 48 * f + 3 * child + 3) : tip!.subarray(3 * f, 3 * f + 3));
       const direction = normalize(rig.segment_ends[b]);
-      for (let f = 0; f < m.frames; f++) {
-        const at = 48 * f + 3 * b;
-        const goal = CHAIN_CHILD[b] >= 0 ? m.positions.subarray(48 * f + 3 * CHAIN_CHILD[b], 48 * f + 3 * CHAIN_CHILD[b] + 3) : target!.subarray(3 * f, 3 * f + 3);
-        swingTo(raw, rot, 16 * f + b, direction, sub(goal, m.positions.subarray(at, at + 3)));
-      }
+      for (let f = 0; f < m.frames; f++) swingTo(raw, rot, 16 * f + b, direction, sub(goal(f), m.positions.subarray(48 * f + 3 * b, 48 * f + 3 * b + 3)));
     }
   }
   for (let i = 0; i < rot.length; i += 4) if (rot[i] < 0) for (let k = 0; k < 4; k++) rot[i + k] = -rot[i + k];
@@ -432,15 +435,16 @@ function swingTo(raw: Float64Array, out: Float64Array, i: number, direction: Vec
 /** A parsed BVH file retargeted onto a rig of its proportions (Python's `retarget` with every option "auto"); `bodyMass` kg. */
 export function retargetBvh(bvh: BvhFile, name: string, bodyMass = 75): RetargetedClip {
   if (bvh.numFrames < 1) throw new Error(`${bvh.source}: the file has no frames`);
-  const mapping = resolveMapping(bvh);
+  const restPose = bvh.restPose();
+  const rest = restPose.positions;
+  const mapping = resolveMapping(bvh, rest);
   const j: Joints = Object.fromEntries(Object.entries(mapping.bones).map(([b, n]) => [b, bvh.index(n)]));
-  const rest = bvh.restPose().positions;
-  const [units, metres] = detectUnits(bvh, rest, j);
+  const [units, metres, path] = detectUnits(bvh, rest, j);
   const sample = bvh.worldTransforms(bvh.everyNth(Math.max(1, Math.floor(bvh.numFrames / 100))));
   const up = detectUp(sample.positions, sample.frames, bvh.numJoints, j, bvh.source);
   const mode = detectRootTranslation(bvh, rest, j, up);
-  let m = mappedWorld(bvh, j, mapping.tips, metres, up, mode);
-  const skip = detectSkipFirst(m.positions, m.frames, (staturePath(rest, j) * metres) / 0.8);
+  let m = mappedWorld(bvh, restPose, j, mapping.tips, metres, up, mode);
+  const skip = detectSkipFirst(m.positions, m.frames, (path * metres) / 0.8);
   if (skip) m = dropFirst(m);
   const prior = swungRotations(m, bodyMass);
   let offsets: number[][] = canonicalOffsets(m, prior);

@@ -7,24 +7,17 @@
  */
 
 import type { RigInfo } from "../rollout";
-import { PARENTS, rotate } from "../sim/quat";
+import { BONES, PARENTS, rotate } from "../sim/quat";
 
-export { PARENTS };
+export { BONES, PARENTS };
 export type Vec3 = [number, number, number];
 
-export const BONES = [
-  "Hips", "Spine", "Chest", "Head",
-  "LeftArm", "LeftForeArm", "LeftHand",
-  "RightArm", "RightForeArm", "RightHand",
-  "LeftUpLeg", "LeftLeg", "LeftFoot",
-  "RightUpLeg", "RightLeg", "RightFoot",
-];
-export const NUM_BONES = 16;
+export const NUM_BONES = BONES.length;
 export const BONE_INDEX: Record<string, number> = Object.fromEntries(BONES.map((b, i) => [b, i]));
 /** The bone whose joint ends each bone's segment (-1: a fixed-length leaf segment). */
 export const CHAIN_CHILD = [1, 2, 3, -1, 5, 6, -1, 8, 9, -1, 11, 12, -1, 14, 15, -1];
 /** Each bone's left/right counterpart. */
-export const MIRROR = [0, 1, 2, 3, 7, 8, 9, 4, 5, 6, 13, 14, 15, 10, 11, 12];
+const MIRROR = [0, 1, 2, 3, 7, 8, 9, 4, 5, 6, 13, 14, 15, 10, 11, 12];
 const MASS_FRACTIONS = [0.1117, 0.1633, 0.1596, 0.0694, 0.0271, 0.0162, 0.0061, 0.0271, 0.0162, 0.0061, 0.1416, 0.0433, 0.0137, 0.1416, 0.0433, 0.0137];
 const RADIUS_FRACTIONS = [0.048, 0.043, 0.05, 0.05, 0.024, 0.02, 0.017, 0.024, 0.02, 0.017, 0.034, 0.025, 0.019, 0.034, 0.025, 0.019];
 /** Canonical rest direction of each segment (unit; rest pose = world frame). */
@@ -86,10 +79,10 @@ function segmentEnds(offsets: Vec3[], height: number, footEnds: Vec3[]): Vec3[] 
  * Joint positions, flat `(F, 16, 3)` m, of the rig with joint `offsets (16, 3)` from Hips
  * positions `root (F, 3)` and world rotations `rotations (F, 16, 4)`.
  */
-export function forwardKinematics(root: Float64Array, rotations: Float64Array, offsets: number[][]): Float64Array {
+export function forwardKinematics(root: Float64Array, rotations: Float64Array, offsets: number[][] | Float64Array): Float64Array {
   const frames = root.length / 3;
   const out = new Float64Array(frames * 48);
-  const flat = Float64Array.from(offsets.flat());
+  const flat = offsets instanceof Float64Array ? offsets : Float64Array.from(offsets.flat());
   const moved = new Float64Array(3);
   for (let f = 0; f < frames; f++) {
     for (let k = 0; k < 3; k++) out[48 * f + k] = root[3 * f + k];

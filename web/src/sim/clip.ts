@@ -3,7 +3,7 @@
  * groundtruth as base64 float64 arrays and the scene's MJCF.
  */
 
-import type { RigInfo } from "../rollout";
+import { base64ToBytes, isNumberArray, type RigInfo } from "../rollout";
 
 /** The collider dome's settings (src/actnet/sim/dome.py DomeOptions): m, kg, m/s, s. */
 export interface DomeSettings {
@@ -52,20 +52,26 @@ export class ClipError extends Error {
 }
 
 function base64ToFloat64(text: string, what: string): Float64Array {
-  let raw: string;
+  let bytes: Uint8Array;
   try {
-    raw = atob(typeof text === "string" ? text : "");
+    bytes = base64ToBytes(typeof text === "string" ? text : "");
   } catch {
     throw new ClipError(`${what}: not base64`);
   }
-  if (raw.length % 8) throw new ClipError(`${what}: ${raw.length} bytes is not a whole number of float64 values`);
-  const bytes = new Uint8Array(raw.length);
-  for (let i = 0; i < raw.length; i++) bytes[i] = raw.charCodeAt(i);
+  if (bytes.length % 8) throw new ClipError(`${what}: ${bytes.length} bytes is not a whole number of float64 values`);
   return new Float64Array(bytes.buffer);
 }
 
 const isNumbers = (v: unknown, n: number, width = 0): boolean =>
-  Array.isArray(v) && v.length === n && v.every((x) => (width ? Array.isArray(x) && x.length === width && x.every(Number.isFinite) : Number.isFinite(x)));
+  width ? Array.isArray(v) && v.length === n && v.every((x) => isNumberArray(x, width)) : isNumberArray(v, n);
+
+/** Throw, naming `source`, if the groundtruth `positions (T, 16, 3)` or `rotations (T, 16, 4)` holds a non-finite value. */
+export function checkFinite(positions: Float64Array, rotations: Float64Array, source: string): void {
+  for (const [name, a] of [["positions", positions], ["rotations", rotations]] as const) {
+    const bad = a.findIndex((x) => !Number.isFinite(x));
+    if (bad >= 0) throw new ClipError(`${source}: ${name} has a non-finite value at frame ${Math.floor(bad / (name === "positions" ? 48 : 64))}`);
+  }
+}
 
 /** Check a rig (as rollout and clip files carry it): 16 named bones, their geometry and masses. */
 export function checkRig(rig: any, source: string): void {
@@ -96,10 +102,7 @@ export function parseClip(doc: unknown, source: string): Clip {
   const rotations = base64ToFloat64(d.rotations ?? "", `${source}: rotations`);
   if (positions.length !== n * 48) throw new ClipError(`${source}: positions hold ${positions.length / 48} frames, num_frames says ${n}`);
   if (rotations.length !== n * 64) throw new ClipError(`${source}: rotations hold ${rotations.length / 64} frames, num_frames says ${n}`);
-  for (const [name, a] of [["positions", positions], ["rotations", rotations]] as const) {
-    const bad = a.findIndex((x) => !Number.isFinite(x));
-    if (bad >= 0) throw new ClipError(`${source}: ${name} has a non-finite value at frame ${Math.floor(bad / (name === "positions" ? 48 : 64))}`);
-  }
+  checkFinite(positions, rotations, source);
   return { name: String(d.name ?? source), dt: d.dt, numFrames: n, rig: d.rig, positions, rotations, scene: d.scene };
 }
 

@@ -4,7 +4,7 @@
  */
 
 import { checkRig, ClipError, type Clip, type SceneSettings } from "./clip";
-import { freeSceneXml } from "./mjcf";
+import { bareRigScene } from "./mjcf";
 import type { Rollout } from "../rollout";
 
 /** The clip of a rollout's groundtruth (frames 0 .. T-1; the last frame repeats T-1). */
@@ -14,7 +14,8 @@ export function clipFromRollout(r: Rollout, settings: SceneSettings): Clip {
   const n = r.count - 1;
   if (!r.complete || n < 2) throw new ClipError(`${r.source}: ${r.count} frames: too short to run`);
   const bones = h.rig.bones ?? h.bones;
-  checkRig({ ...h.rig, bones }, r.source);
+  const rig = { ...h.rig, bones };
+  checkRig(rig, r.source);
   const positions = new Float64Array(48 * n), rotations = new Float64Array(64 * n);
   for (let i = 0; i < n; i++) {
     positions.set(r.field("groundtruth_pos", i), 48 * i);
@@ -25,10 +26,9 @@ export function clipFromRollout(r: Rollout, settings: SceneSettings): Clip {
       for (let k = 0; k < 4; k++) rotations[64 * i + 4 * b + k] = q[4 * b + k] / norm;
     }
   }
-  const rig = { ...h.rig, bones };
   return {
     name: `${h.clip ?? r.source} (from ${r.source})`, dt: h.dt, numFrames: n, rig, positions, rotations,
-    scene: { mjcf: freeSceneXml(rig, h.dt, settings.dome), servo_stiffness: settings.servo_stiffness, dome: settings.dome },
+    scene: bareRigScene(rig, h.dt, settings),
   };
 }
 

@@ -107,7 +107,7 @@ export class FreeBodyLoop {
     const damping = this.model.dof_damping;
     const m0 = this.model.dof_M0;
     const given = clip.scene.dof_damping;
-    for (let i = 0; i < NV; i++) damping[i] = given ? given[i] : ((clip.scene.servo_stiffness ?? 0) * m0[i]) / this.dt;
+    for (let i = 0; i < NV; i++) damping[i] = given ? given[i] : ((clip.scene.servo_stiffness as number) * m0[i]) / this.dt;
     this.damping = Float64Array.from(damping.subarray(0, NV));
     this.delta = new Float64Array(this.model.nv);
     this.mDelta = new Float64Array(this.model.nv);
@@ -132,6 +132,9 @@ export class FreeBodyLoop {
     if (Math.abs(m.opt.timestep - clip.dt) > 1e-12) throw new Error(`${clip.name}: the scene's step ${m.opt.timestep} s is not the clip's ${clip.dt} s`);
     if ((clip.rig.bones ?? []).length !== BONES) throw new Error(`${clip.name}: the clip's rig names ${(clip.rig.bones ?? []).length} bones, not ${BONES}`);
     if (this.latency >= clip.numFrames) throw new Error(`a latency of ${this.latency} steps does not fit ${clip.name} (${clip.numFrames} steps): the controller would never see the run`);
+    if (!clip.scene.dof_damping && !(typeof clip.scene.servo_stiffness === "number" && clip.scene.servo_stiffness >= 0)) {
+      throw new Error(`${clip.name}: the scene gives neither the follower's dampings nor its servo stiffness`);
+    }
     for (const name of ["groundtruth/Hips", "dome/box", ...(clip.rig.bones ?? []).map((b) => `follower/${b}`)]) {
       try {
         m.body(name);

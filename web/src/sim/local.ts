@@ -186,14 +186,12 @@ export class PacedRun {
     }
     if (todo <= 0) return;
     const t0 = performance.now();
-    {
-      for (let i = 0; i < todo; i++) {
-        if (this.nextController) this.takeOver();
-        this.dome.beforeStep(this.loop.t, this.loop);
-        await this.loop.step();
-        if (this.loop.contact[this.loop.t - 1]) this.stats.contactSteps.push(this.loop.t - 1);
-        this.appendFrame(this.loop.t);
-      }
+    for (let i = 0; i < todo; i++) {
+      if (this.nextController) this.takeOver();
+      this.dome.beforeStep(this.loop.t, this.loop);
+      await this.loop.step();
+      if (this.loop.contact[this.loop.t - 1]) this.stats.contactSteps.push(this.loop.t - 1);
+      this.appendFrame(this.loop.t);
     }
     const took = performance.now() - t0;
     const s = this.stats;

@@ -5,7 +5,7 @@
  */
 
 import type { RigInfo } from "../rollout";
-import type { DomeSettings } from "./clip";
+import type { ClipScene, DomeSettings, SceneSettings } from "./clip";
 
 const FOLLOWER_RGBA = "1.0 0.55 0.1 1";
 const GROUNDTRUTH_RGBA = "0.2 0.45 1.0 0.5";
@@ -25,6 +25,12 @@ export function g9(x: number): string {
 }
 
 const vec = (values: number[]) => values.map(g9).join(" ");
+
+/** The scene of a clip that arrives without one (a dropped rollout or BVH file): its MJCF from
+ * the rig, its dampings from the site's servo stiffness. */
+export function bareRigScene(rig: RigInfo, dt: number, settings: SceneSettings): ClipScene {
+  return { mjcf: freeSceneXml(rig, dt, settings.dome), servo_stiffness: settings.servo_stiffness, dome: settings.dome };
+}
 
 /** MJCF of the free-body scene for `rig` at step `dt` s, the dome's box parked. */
 export function freeSceneXml(rig: RigInfo, dt: number, dome: Pick<DomeSettings, "box_size" | "box_mass">): string {

@@ -9,10 +9,9 @@ import type * as Ort from "onnxruntime-web";
 import { StatePredictor } from "./compensated";
 import type { FreeBodyController, FreeBodyLoop, FreeObservation } from "./freebody";
 import { analyticCommand } from "./kernels";
-import { mulConj, PARENTS, parentOffsets, rotate, splitQpos, toRotvec, turnAll } from "./quat";
+import { BONES, mulConj, PARENTS, parentOffsets, rotate, splitQpos, toRotvec, turnAll } from "./quat";
 
 const N = 16;
-const RIG_BONES = ["Hips", "Spine", "Chest", "Head", "LeftArm", "LeftForeArm", "LeftHand", "RightArm", "RightForeArm", "RightHand", "LeftUpLeg", "LeftLeg", "LeftFoot", "RightUpLeg", "RightLeg", "RightFoot"];
 
 /** A bundle's feature set (bundle.json "features"). */
 export interface FeatureSpec {
@@ -33,7 +32,7 @@ export interface BundleInfo {
 /** Check that the page can compute this bundle's inputs; returns the bone indices. */
 export function checkSpec(spec: FeatureSpec, source: string): number[] {
   if (spec.name !== "rotvec") throw new Error(`${source}: feature set ${JSON.stringify(spec.name)}: the page computes "rotvec" features only`);
-  const idx = spec.bones.map((b) => RIG_BONES.indexOf(b));
+  const idx = spec.bones.map((b) => BONES.indexOf(b));
   if (idx.some((i) => i < 0)) throw new Error(`${source}: unknown bones in ${JSON.stringify(spec.bones)}`);
   return idx;
 }

@@ -4,6 +4,14 @@
  * `v[3 i .. 3 i + 2]`.
  */
 
+/** The rig's bones in order (src/actnet/rig.py BONES). */
+export const BONES = [
+  "Hips", "Spine", "Chest", "Head",
+  "LeftArm", "LeftForeArm", "LeftHand",
+  "RightArm", "RightForeArm", "RightHand",
+  "LeftUpLeg", "LeftLeg", "LeftFoot",
+  "RightUpLeg", "RightLeg", "RightFoot",
+];
 /** The rig's parents (src/actnet/rig.py PARENTS); parents come before their children. */
 export const PARENTS = [-1, 0, 1, 2, 2, 4, 5, 2, 7, 8, 0, 10, 11, 0, 13, 14];
 const EPS = 1e-12;

@@ -43,10 +43,12 @@ async function makeController(options: LocalRunOptions): Promise<FreeBodyControl
   if (!options.bundle) throw new Error("the network controller needs a bundle (the site's models/pretrained/)");
   const url = options.bundle.endsWith("/") ? options.bundle : options.bundle + "/";
   const ort = await loadOrt();
-  if (!bundles.has(url)) bundles.set(url, loadBundle(ort, url));
-  const loaded = bundles.get(url) as Promise<{ info: BundleInfo; session: Ort.InferenceSession }>;
-  loaded.catch(() => bundles.delete(url)); // a failed load is tried again next time
-  const { info, session } = await loaded;
+  if (!bundles.has(url)) {
+    const loading = loadBundle(ort, url);
+    loading.catch(() => bundles.delete(url)); // a failed load is tried again next time
+    bundles.set(url, loading);
+  }
+  const { info, session } = await (bundles.get(url) as Promise<{ info: BundleInfo; session: Ort.InferenceSession }>);
   return new NetworkController(ort, session, info, url.replace(/\/+$/, "").split("/").pop() || "bundle", options.latency);
 }
 
