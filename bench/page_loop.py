@@ -85,10 +85,7 @@ def main() -> None:
     ap.add_argument("--controller", action="append", choices=["analytic", "network"], help="controllers (default: both)")
     args = ap.parse_args()
     mocap = REPO.parent / "shared" / "mocap"
-    read_files = [mocap / "02_01.bvh", mocap / "01_01.bvh"]
-    missing = [str(p) for p in read_files if not p.is_file()]
-    if missing:
-        sys.exit(f"page_loop: the reference mocap clips {missing} are missing (../shared/mocap beside the repository)")
+    read_files = [p for p in (mocap / "02_01.bvh", mocap / "01_01.bvh") if p.is_file()]
     specs = args.clip or ["walk", str(mocap / "02_01.bvh")]
     from actnet.view.site import SiteServer, write_site
     from actnet.cli.site import site_clips
@@ -99,7 +96,10 @@ def main() -> None:
     for col in ("clip", "controller", "steps", "paced steps/s", "longest tick ms", "long tasks", "dropped", "page unpaced steps/s", "python steps/s", "page / python"):
         table.add_column(col, justify="right")
     with tempfile.TemporaryDirectory() as folder:
-        clips = site_clips(specs + (["walk"] if "walk" not in specs else []))
+        extra = [] if "walk" in specs else ["walk"]  # the reading table's page runs walk
+        clips = site_clips(specs + extra)
+        if len(clips) != len(specs) + len(extra):
+            sys.exit("page_loop: give --clip one clip at a time (a clip name or a motion file, not a folder)")
         write_site(folder, clips, seconds=args.seconds)
         browser = Browser()
         try:
@@ -118,11 +118,14 @@ def main() -> None:
                         f"{len(long_tasks)} (max {max(long_tasks, default=0):.0f} ms)", str(stats["droppedSteps"]),
                         f"{fast:,.0f}", f"{py:,.0f}", f"{fast / py:.2f}",
                     )  # fmt: skip
-                reading = reading_table(browser, server, Path(folder), read_files)
+                reading = reading_table(browser, server, Path(folder), read_files) if read_files else None
         finally:
             browser.close()
     Console(width=200).print(table)
-    Console(width=200).print(reading)
+    if reading is None:
+        print("no BVH reading table: the reference mocap clips 02_01.bvh and 01_01.bvh are not in ../shared/mocap")
+    else:
+        Console(width=200).print(reading)
 
 
 if __name__ == "__main__":

@@ -5,17 +5,19 @@ loop step by step. Needs what the viewer's browser tests need (see test_view_bro
 from __future__ import annotations
 
 import base64
+import contextlib
+import functools
 import json
-import os
 import re
 import shutil
-import subprocess
-import sys
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+import typer
 
+from actnet.cli import app
 from actnet.control.analytic import AnalyticController
 from actnet.control.compensated import CompensatedController
 from actnet.control.network import NetworkController
@@ -26,12 +28,12 @@ from actnet.sim.loop import run
 from actnet.sim.metrics import compute_metrics
 from actnet.sim.rollout import write_rollout
 from actnet.sim.scene import SceneOptions
-from actnet.view.site import SiteServer, clip_document, site_scene_options
+from actnet.view.site import SiteServer, clip_document, site_scene_options, write_site
 from test_view_browser import Browser, _require_tools, served
 
-ACTNET = str(Path(sys.executable).with_name("actnet"))
 REPO = Path(__file__).resolve().parents[1]
-MOCAP = Path(__file__).resolve().parents[2] / "shared" / "mocap" / "005_02.bvh"
+MOCAP_DIR = Path(__file__).resolve().parents[2] / "shared" / "mocap"
+MOCAP = MOCAP_DIR / "005_02.bvh"
 SECONDS = 5.0
 CLIPS = {"walk": "walk", "005_02": str(MOCAP)}
 
@@ -40,9 +42,7 @@ CLIPS = {"walk": "walk", "005_02": str(MOCAP)}
 def site(tmp_path_factory):
     _require_tools()
     folder = tmp_path_factory.mktemp("site")
-    args = [ACTNET, "site", str(folder), "--seconds", str(SECONDS)] + [a for spec in CLIPS.values() for a in ("--clip", spec)]
-    done = subprocess.run(args, capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, done.stderr
+    write_site(folder, [load_clip(spec) for spec in CLIPS.values()], seconds=SECONDS)  # the command line: test_view_local_...
     (folder / "clips" / "broken.json").write_text(json.dumps({"format": "something else"}))
     with SiteServer(folder) as server:
         yield server
@@ -69,10 +69,39 @@ def _run_in_page(browser, site, query: str, timeout: float = 60, paced: bool = F
     return stats, states
 
 
-def _python_states(spec: str, gain: float = 1.0, latency: int = 0, controller=None) -> np.ndarray:
-    """The Python loop on the page's scene (``simulate --dome``'s, the box parked: no throw)."""
-    clip = prepare(load_clip(spec), 0.02, seconds=SECONDS)
-    return run(clip, controller or AnalyticController(gain), latency_steps=latency, options=site_scene_options()).qpos
+#: The page waits for its run to go (the walk the site offers first, by default).
+RUNNING = "(() => { const l = window.actnetViewer.local; return l.stats && l.stats.steps > 0; })()"
+
+
+@contextlib.contextmanager
+def _running(browser, site, query: str = "?local=clips/walk.json&speed=5"):
+    """A page of the site whose in-page run has started."""
+    page = browser.open(site.url + "index.html" + query)
+    try:
+        page.wait(RUNNING, 30)
+        yield page
+    finally:
+        page.close()
+
+
+@functools.cache
+def _clip(spec: str):
+    """The clip as the site offers it (resampled, in place, cut to SECONDS)."""
+    return prepare(load_clip(spec), 0.02, seconds=SECONDS)
+
+
+def _python_run(spec: str, controller: Controller, latency: int = 0) -> np.ndarray:
+    """The Python loop's states on the page's scene (``simulate --dome``'s, the box parked: no throw)."""
+    return run(_clip(spec), controller, latency_steps=latency, options=site_scene_options()).qpos
+
+
+@functools.cache
+def _python_states(spec: str, gain: float = 1.0, latency: int = 0, controller: str = "analytic") -> np.ndarray:
+    """:func:`_python_run` of one of the page's controllers, computed once per test module."""
+    make = {"analytic": lambda: AnalyticController(gain), "compensated": lambda: CompensatedController(latency), "network": lambda: NetworkController(PRETRAINED_BUNDLE)}
+    states = _python_run(spec, make[controller](), latency)
+    states.setflags(write=False)
+    return states
 
 
 @pytest.mark.parametrize("name", list(CLIPS))
@@ -82,8 +111,7 @@ def test_the_page_runs_the_analytic_loop_as_python_does(browser, site, name):
     expected = _python_states(CLIPS[name])
     assert states.shape == expected.shape
     # The page's scene holds the dome's box; parked, it changes nothing: `actnet simulate` too.
-    plain = prepare(load_clip(CLIPS[name]), 0.02, seconds=SECONDS)
-    assert np.abs(states[..., :3] - run(plain, AnalyticController(), options=SceneOptions()).qpos[..., :3]).max() <= 1e-6
+    assert np.abs(states[..., :3] - run(_clip(CLIPS[name]), AnalyticController(), options=SceneOptions()).qpos[..., :3]).max() <= 1e-6
     # Every step's joint positions within 1e-6 m of the Python loop's (same MuJoCo, same scene).
     assert np.abs(states[..., :3] - expected[..., :3]).max() <= 1e-6
     assert np.abs(np.abs(np.sum(states[..., 3:] * expected[..., 3:], axis=-1)) - 1).max() <= 1e-9
@@ -101,7 +129,7 @@ def test_latency_and_gain_from_the_page_match_python(browser, site):
 
 def test_the_compensated_controller_in_the_page_predicts_as_python_does(browser, site):
     stats, states = _run_in_page(browser, site, "?local=clips/walk.json&controller=compensated&latency=2")
-    expected = _python_states("walk", latency=2, controller=CompensatedController(2))
+    expected = _python_states("walk", latency=2, controller="compensated")
     assert stats["controller"] == "compensated(latency=2)"
     assert np.abs(states[..., :3] - expected[..., :3]).max() <= 1e-6
 
@@ -109,9 +137,9 @@ def test_the_compensated_controller_in_the_page_predicts_as_python_does(browser,
 @pytest.mark.parametrize(("name", "latency"), [("walk", 0), ("005_02", 0), ("walk", 2)])
 def test_the_shipped_network_in_the_page_drives_as_it_does_in_process(browser, site, name, latency):
     """onnxruntime-web in the page's worker, the same feature rows, windows, prediction and
-    gap correction as the Python controller: within 1e-4 m over 5 s (measured: about 1e-8 m)."""
+    gap correction as the Python controller: within 1e-4 m over 5 s (measured: about 2e-8 m)."""
     stats, states = _run_in_page(browser, site, f"?local=clips/{name}.json&controller=network&latency={latency}", timeout=90)
-    expected = _python_states(CLIPS[name], latency=latency, controller=NetworkController(PRETRAINED_BUNDLE))
+    expected = _python_states(CLIPS[name], latency=latency, controller="network")
     assert stats["controller"] == "network:pretrained" and stats["latency"] == latency
     assert states.shape == expected.shape
     assert np.abs(states[..., :3] - expected[..., :3]).max() <= 1e-4
@@ -151,7 +179,7 @@ def test_a_switch_under_latency_hands_the_commands_in_flight_over(browser, site)
         states = np.asarray(page.eval("window.actnetViewer.local.states()")).reshape(-1, 16, 7)
     finally:
         page.close()
-    expected = _python_states("walk", latency=2, controller=_SwitchAt(switch["step"], AnalyticController(), CompensatedController(2)))
+    expected = _python_run("walk", _SwitchAt(switch["step"], AnalyticController(), CompensatedController(2)), latency=2)
     assert np.abs(states[..., :3] - expected[..., :3]).max() <= 1e-6
 
 
@@ -169,14 +197,14 @@ def test_a_controller_chosen_mid_run_takes_over_the_run(browser, site):
     assert switch["controller"] == "network:pretrained" and 50 <= switch["step"] < stats["steps"]
     assert stats["controller"] == "network:pretrained" and len(states) == stats["steps"] + 1
     # The network tracks from where the analytic controller left: still on the groundtruth.
-    clip = prepare(load_clip("walk"), 0.02, seconds=SECONDS)
+    clip = _clip("walk")
     error = np.linalg.norm(states[1:, :, :3] - clip.positions[: len(states) - 1], axis=-1)
     assert error[: switch["step"]].max() < 1e-9 and 0 < error[switch["step"] :].max() < 0.05
 
 
 def _tracking_error(states: np.ndarray) -> np.ndarray:
     """``(T,)`` m: the largest joint position error of each state s_1..s_T against the frame it was commanded toward."""
-    clip = prepare(load_clip("walk"), 0.02, seconds=SECONDS)
+    clip = _clip("walk")
     return np.linalg.norm(states[1:, :, :3] - clip.positions[: len(states) - 1], axis=-1).max(axis=1)
 
 
@@ -199,7 +227,7 @@ def test_a_box_thrown_with_the_mouse_hits_the_follower_and_it_recovers(browser, 
     contacts = [t for t in stats["contactSteps"] if t >= launch["step"]]
     assert contacts and contacts[0] - launch["step"] < 25  # it flew 1.2 m at 5 m/s and hit
     # Until the throw the page's run is the Python loop's; the box pushes it off that run.
-    unhit = _python_states("walk", controller=NetworkController(PRETRAINED_BUNDLE) if controller == "network" else None)
+    unhit = _python_states("walk", controller=controller)
     pushed = np.abs(states[1:, :, :3] - unhit[1:, :, :3]).max(axis=(1, 2))
     assert pushed[: launch["step"]].max() <= 1e-6 and pushed[contacts[0] : contacts[-1] + 5].max() > 5e-4
     error = _tracking_error(states)
@@ -232,24 +260,20 @@ def test_the_site_alone_runs_its_first_clip_and_lists_the_others(browser, site):
 
 
 def test_an_opened_rollout_runs_its_groundtruth_in_the_page(browser, site, tmp_path):
-    clip = prepare(load_clip("walk"), 0.02, seconds=SECONDS)
+    clip = _clip("walk")
     traj = run(clip, AnalyticController())
     rollout = write_rollout(tmp_path / "walk.rollout", traj, compute_metrics(traj, clip.rig), clip.rig)  # as simulate --out writes it
-    page = browser.open(site.url + "index.html?local=clips/005_02.json&speed=5")
-    try:
-        page.wait("(() => { const l = window.actnetViewer.local; return l.stats && l.stats.steps > 0; })()", 30)
+    with _running(browser, site, "?local=clips/005_02.json&speed=5") as page:
         page.upload("#localfile", rollout)
         page.wait("(() => { const s = window.actnetViewer.local.stats; return s && s.done && s.clip.startsWith('walk'); })()", 60)
         states = np.asarray(page.eval("window.actnetViewer.local.states()")).reshape(-1, 16, 7)
         assert page.eval("document.getElementById('localclip').selectedOptions[0].textContent") == "walk (from walk.rollout)"
-    finally:
-        page.close()
     # The rollout's float32 groundtruth on the scene rebuilt from its rig: the Python run of the clip.
     expected = _python_states("walk")
     assert states.shape == expected.shape and np.abs(states[..., :3] - expected[..., :3]).max() <= 1e-6
 
 
-REFERENCE_MOCAP = sorted((Path(__file__).resolve().parents[2] / "shared" / "mocap").glob("*.bvh"))
+REFERENCE_MOCAP = sorted(MOCAP_DIR.glob("*.bvh"))
 
 
 def _decoded(doc: dict) -> tuple[np.ndarray, np.ndarray]:
@@ -274,15 +298,13 @@ def test_the_page_reads_every_reference_bvh_clip_as_python_does(browser, site):
     folder.mkdir(exist_ok=True)
     for path in REFERENCE_MOCAP:
         shutil.copyfile(path, folder / path.name)
-    page = browser.open(site.url + "index.html?local=clips/walk.json&speed=5")
-    try:
-        page.wait("(() => { const l = window.actnetViewer.local; return l.stats && l.stats.steps > 0; })()", 30)
+    with _running(browser, site) as page:
         names = json.dumps([p.name for p in REFERENCE_MOCAP])
-        read = page.eval(f"Promise.all({names}.map((n) => window.actnetViewer.local.readMotion('test-mocap/' + n)))", timeout=600)
-    finally:
-        page.close()
-    for path, got in zip(REFERENCE_MOCAP, read):
-        doc = clip_document(load_clip(str(path)), in_place=True)
+        # The page reads while Python does (the page's work is in its workers).
+        page.eval(f"window.__reads = Promise.all({names}.map((n) => window.actnetViewer.local.readMotion('test-mocap/' + n))); true")
+        docs = [clip_document(load_clip(str(path))) for path in REFERENCE_MOCAP]
+        read = page.eval("window.__reads", timeout=600)
+    for path, got, doc in zip(REFERENCE_MOCAP, read, docs):
         positions, rotations = _decoded(doc)
         assert (got["name"], got["numFrames"], got["dt"]) == (doc["name"], doc["num_frames"], doc["dt"]), path.name
         assert np.abs(np.reshape(got["positions"], positions.shape) - positions).max() <= 1e-9, path.name
@@ -294,34 +316,29 @@ def test_the_page_reads_every_reference_bvh_clip_as_python_does(browser, site):
 
 def test_a_bvh_file_opened_on_the_page_runs_as_actnet_simulate_runs_it(browser, site):
     mocap = next(p for p in REFERENCE_MOCAP if p.name == "131_03.bvh")
-    page = browser.open(site.url + "index.html?local=clips/walk.json&speed=5")
-    try:
-        page.wait("(() => { const l = window.actnetViewer.local; return l.stats && l.stats.steps > 0; })()", 30)
+    with _running(browser, site) as page:
         page.upload("#localfile", mocap)
         page.wait("(() => { const v = window.actnetViewer; const s = v.local.stats; return v.state.messages.length || (s && s.done && s.clip === '131_03'); })()", 120)
         assert page.eval("window.actnetViewer.state.messages") == []
         states = np.asarray(page.eval("window.actnetViewer.local.states()")).reshape(-1, 16, 7)
         assert page.eval("document.getElementById('localclip').selectedOptions[0].textContent") == "131_03"
-    finally:
-        page.close()
     expected = run(prepare(load_clip(str(mocap)), 0.02), AnalyticController(), options=site_scene_options()).qpos
     assert states.shape == expected.shape and np.abs(states[..., :3] - expected[..., :3]).max() <= 1e-6
 
 
 def test_the_file_opened_last_runs_even_when_an_earlier_one_is_still_being_read(browser, site):
     slow, fast = (next(p for p in REFERENCE_MOCAP if p.name == n) for n in ("01_01.bvh", "131_03.bvh"))
-    page = browser.open(site.url + "index.html?local=clips/walk.json&speed=5")
-    try:
-        page.wait("(() => { const l = window.actnetViewer.local; return l.stats && l.stats.steps > 0; })()", 30)
+    with _running(browser, site) as page:
         page.upload("#localfile", slow)  # about 4 s to read
         page.upload("#localfile", fast)
         page.wait("(() => { const s = window.actnetViewer.local.stats; return s && s.clip === '131_03' && s.done; })()", 120)
-        page.eval("new Promise((done) => setTimeout(done, 8000))")  # past the slow file's reading
+        deadline = time.monotonic() + 30
+        while page.eval("window.actnetViewer.local.readsInFlight()") and time.monotonic() < deadline:  # the slow file's worker: terminated
+            time.sleep(0.1)
+        assert page.eval("window.actnetViewer.local.readsInFlight()") == 0
         assert page.eval("window.actnetViewer.local.stats.clip") == "131_03"
         assert page.eval("[...document.getElementById('localclip').options].map((o) => o.textContent)").count("01_01") == 0
         assert page.eval("window.actnetViewer.state.messages") == []
-    finally:
-        page.close()
 
 
 @pytest.mark.parametrize(
@@ -335,25 +352,21 @@ def test_the_file_opened_last_runs_even_when_an_earlier_one_is_still_being_read(
 def test_a_file_the_page_cannot_run_is_named_with_what_to_do(browser, site, tmp_path, name, text, message):
     path = tmp_path / name
     path.write_text(text)
-    page = browser.open(site.url + "index.html?local=clips/walk.json&speed=5")
-    try:
-        page.wait("(() => { const l = window.actnetViewer.local; return l.stats && l.stats.steps > 0; })()", 30)
+    with _running(browser, site) as page:
         page.upload("#localfile", path)
         page.wait("window.actnetViewer.state.messages.length > 0", 30)
         assert any(message in m for m in page.eval("window.actnetViewer.state.messages")), page.eval("window.actnetViewer.state.messages")
-        # The run that went on before the file was opened goes on.
+        # The run that went on before the file was opened goes on: not failed, not replaced.
+        assert page.eval("window.actnetViewer.state.panels.map((p) => p.error)") == [None]
         assert page.eval("window.actnetViewer.local.stats.clip") == "walk"
-    finally:
-        page.close()
 
 
 def test_the_options_the_page_advises_are_options_of_actnet_site():
     sources = [*(REPO / "web" / "src" / "motion").glob("*.ts"), REPO / "web" / "src" / "main.ts"]
     advised = {opt for path in sources for cmd in re.findall(r"actnet site OUT/[^`]*", path.read_text()) for opt in re.findall(r"--[a-z][a-z-]+", cmd)}
     assert {"--clip", "--mapping", "--units", "--up"} <= advised
-    done = subprocess.run([ACTNET, "site", "--help"], capture_output=True, text=True, timeout=60, env={**os.environ, "COLUMNS": "200"})
-    assert done.returncode == 0
-    assert not [opt for opt in advised if opt not in done.stdout], done.stdout
+    options = {opt for param in typer.main.get_command(app).commands["site"].params for opt in param.opts}
+    assert advised <= options, advised - options
 
 
 def test_a_broken_clip_file_is_named_on_the_page(browser, site):

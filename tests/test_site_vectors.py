@@ -72,12 +72,10 @@ def _scene(rig) -> dict:
     """A rig as a rollout carries it, and the scene Python builds for it (the page rebuilds it
     for a dropped rollout)."""
     from actnet.rig import Rig
-    from actnet.sim.scene import build_scene, scene_xml
-    from actnet.view.site import scene_settings, site_scene_options
+    from actnet.view.site import scene_document, scene_settings
 
-    carried = Rig.from_dict(rig.to_dict())
-    options = site_scene_options()
-    return {"rig": rig.to_dict(), "dt": options.dt, "mjcf": scene_xml(carried, options), "dof_damping": build_scene(carried, options).model.dof_damping[:96].tolist(), **scene_settings()}
+    scene = scene_document(Rig.from_dict(rig.to_dict()), 0.02)
+    return {"rig": rig.to_dict(), "dt": 0.02, "mjcf": scene["mjcf"], "dof_damping": scene["dof_damping"], **scene_settings()}
 
 
 def test_the_committed_vectors_are_what_python_computes_now():

@@ -65,12 +65,15 @@ RootTranslationOption = Annotated[str, typer.Option(help="BVH root position: aut
 SkipFirstFrameOption = Annotated[str, typer.Option(help="Drop a BVH's first (T-pose) frame: auto, yes or no.")]
 
 
-def skip_first_frame_option(value: str) -> str | bool:
-    """``--skip-first-frame``'s value as :class:`actnet.motion.library.BvhOptions` takes it."""
+def bvh_options(mapping: str, units: str, up: str, root_translation: str, skip_first_frame: str, **extra):
+    """The :class:`actnet.motion.library.BvhOptions` of the reading options given on the command
+    line (``skip_first_frame``: auto, yes or no); ``extra``: its other fields (``body_mass``)."""
+    from ..motion.library import BvhOptions
+
     choices = {"auto": "auto", "yes": True, "no": False}
-    if value not in choices:
+    if skip_first_frame not in choices:
         raise typer.BadParameter("use auto, yes or no", param_hint="--skip-first-frame")
-    return choices[value]
+    return BvhOptions(mapping=mapping, units=units, up=up, root_translation=root_translation, skip_first_frame=choices[skip_first_frame], **extra)
 
 
 def _labelled(label: str, style: str, message: object) -> Text:

@@ -9,7 +9,7 @@ from typing import Annotated, Optional
 import typer
 from .common import (
     SEED_MAX, USER_ERRORS, MappingOption, RootTranslationOption, ServoStiffness, SkipFirstFrameOption, UnitsOption, UpOption, console, fail, out, positive,
-    skip_first_frame_option, warn,
+    bvh_options, warn,
 )
 from ..sim import DEFAULT_SERVO_STIFFNESS
 
@@ -58,7 +58,7 @@ def record(
     from ..data.features import FeatureSpec
     from ..data.recorder import RecordOptions, record as record_runs
     from ..data.store import save_dataset
-    from ..motion.library import BvhOptions, load_clips, prepare
+    from ..motion.library import load_clips, prepare
     from ..rig import BONES
     from ..sim import kernels
     from ..sim.dome import DomeOptions
@@ -93,7 +93,7 @@ def record(
         perturb_opts = PerturbOptions(perturb_rate, perturb_linear, perturb_angular) if perturb else None
         if body == "free":
             options = RecordOptions(spec=spec, mirror=mirror, dt=dt, dome=dome_opts, perturb=perturb_opts, seed=seed, scene=SceneOptions(servo_stiffness=servo_stiffness))
-        bvh = BvhOptions(mapping=mapping, units=units, up=up, root_translation=root_translation, skip_first_frame=skip_first_frame_option(skip_first_frame))
+        bvh = bvh_options(mapping, units, up, root_translation, skip_first_frame)
         _check_writable(out_path, 1)
         loaded = load_clips(clip_specs, bvh, warn=warn)
         if body == "jointed":  # root motion kept; the joint-space reference resamples to the physics step

@@ -11,7 +11,7 @@ from typing import Annotated, Optional
 import typer
 from .common import (
     SEED_MAX, USER_ERRORS, MappingOption, RootTranslationOption, ServoStiffness, SkipFirstFrameOption, UnitsOption, UpOption, cell, check_latency_fits, console,
-    fail, note, out, positive, report_divergence, run_status, skip_first_frame_option, warn, warn_unused_seed,
+    fail, note, out, positive, report_divergence, run_status, bvh_options, warn, warn_unused_seed,
 )
 from ..sim import DEFAULT_SERVO_STIFFNESS
 from rich.table import Table
@@ -80,11 +80,11 @@ def simulate(
     current pose (m), rotation error (degrees), the largest joint gap (m), whether and when the
     body broke apart, and throughput (steps/s).
     """
-    from ..motion.library import BvhOptions, load_clips, prepare
+    from ..motion.library import load_clips, prepare
     from ..sim.scene import SceneOptions
     from ..sim import kernels
 
-    bvh = BvhOptions(mapping=mapping, units=units, up=up, root_translation=root_translation, skip_first_frame=skip_first_frame_option(skip_first_frame), body_mass=body_mass)
+    bvh = bvh_options(mapping, units, up, root_translation, skip_first_frame, body_mass=body_mass)
     if body == "jointed":
         from .jointed import refuse_free_body_options, simulate_jointed
 

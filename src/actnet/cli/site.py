@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING, Annotated, Optional
 import typer
 
 from .common import (
-    USER_ERRORS, MappingOption, RootTranslationOption, SkipFirstFrameOption, UnitsOption, UpOption, fail, out, positive, skip_first_frame_option, warn,
+    USER_ERRORS, MappingOption, RootTranslationOption, SkipFirstFrameOption, UnitsOption, UpOption, fail, out, positive, bvh_options, warn,
 )
 
 if TYPE_CHECKING:
@@ -39,11 +39,10 @@ def site_command(
     the folder on any plain file server (no Python behind it), e.g. `python -m http.server -d
     OUT/`, then open index.html. A BVH file dropped on the page is read there with every
     reading option on auto; files that need these options go in with --clip."""
-    from ..motion.library import BvhOptions
     from ..view.site import write_site
 
     try:
-        bvh = BvhOptions(mapping=mapping, units=units, up=up, root_translation=root_translation, skip_first_frame=skip_first_frame_option(skip_first_frame))
+        bvh = bvh_options(mapping, units, up, root_translation, skip_first_frame)
         clips = site_clips(clip, bvh)
         write_site(out_dir, clips, seconds=seconds)
     except USER_ERRORS as exc:

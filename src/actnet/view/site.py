@@ -55,11 +55,8 @@ def _f64(values: np.ndarray) -> str:
 def clip_document(clip: MotionClip, dt: float = 0.02, in_place: bool = True, seconds: float | None = None) -> dict:
     """The clip file's content for ``clip`` as ``actnet simulate [--seconds S]`` would run it."""
     from ..motion.library import prepare
-    from ..sim.scene import build_scene, scene_xml
 
     run = prepare(clip, dt, in_place=in_place, seconds=seconds)
-    options = site_scene_options(dt)
-    scene = build_scene(run.rig, options)
     return {
         "format": CLIP_FORMAT,
         "version": CLIP_VERSION,
@@ -69,12 +66,17 @@ def clip_document(clip: MotionClip, dt: float = 0.02, in_place: bool = True, sec
         "rig": run.rig.to_dict(),
         "positions": _f64(run.positions),
         "rotations": _f64(run.rotations),
-        "scene": {
-            "mjcf": scene_xml(run.rig, options),
-            "dof_damping": scene.model.dof_damping[: 16 * 6].tolist(),
-            "dome": scene_settings()["dome"],
-        },
+        "scene": scene_document(run.rig, dt),
     }
+
+
+def scene_document(rig, dt: float = 0.02) -> dict:
+    """The ``scene`` of a clip file for ``rig`` (a :class:`actnet.rig.Rig`) at step ``dt`` s: the
+    MJCF text, the follower's 96 DOF dampings as the compiled scene sets them, the dome's settings."""
+    from ..sim.scene import build_scene, scene_xml
+
+    options = site_scene_options(dt)
+    return {"mjcf": scene_xml(rig, options), "dof_damping": build_scene(rig, options).model.dof_damping[: 16 * 6].tolist(), "dome": scene_settings()["dome"]}
 
 
 def scene_settings() -> dict:
