@@ -8,7 +8,8 @@ The jointed body (issue: jointed avatar): its inverse-dynamics and stable-PD loo
 steps of 5 ms per 50 Hz control step) next to bare ``mj_step`` of the same model at the same
 physics step on the states that run visited (from each control step's recorded state, with
 its recorded torques and assist: the contacts and the constraint solver's work are that
-run's). Goals: >= 0.4x bare and >= 100x real time.
+run's). Goals: >= 0.4x bare and >= 100x real time. Contact-aware inverse dynamics (no assist)
+is measured beside them: a planner, its ratio to real time is reported, not a goal.
 
     .venv/bin/python bench/sim_speed.py [--repeats 5] [--clip NAME ...]
 """
@@ -99,6 +100,7 @@ def main() -> None:
 
 def jointed_table(names: list[str], repeats: int) -> Table:
     """The jointed body's reference loops next to bare stepping (see the module docstring)."""
+    from actnet.control.contact import ContactInverseDynamicsController
     from actnet.control.jointed import InverseDynamicsController, StablePDController
     from actnet.motion import concatenate
     from actnet.motion.library import load_clip
@@ -110,7 +112,8 @@ def jointed_table(names: list[str], repeats: int) -> Table:
     body = build_jointed(clip.rig)
     ref = joint_reference(clip, body)
     substeps = round(0.02 / body.model.opt.timestep)
-    cases = {"inverse-dynamics, unlimited assist": (InverseDynamicsController, Assist(None)), "pd, unlimited assist": (lambda: StablePDController(root=True), Assist(None))}
+    cases = {"inverse-dynamics, unlimited assist": (InverseDynamicsController, Assist(None)), "pd, unlimited assist": (lambda: StablePDController(root=True), Assist(None)),
+             CONTACT_CASE: (ContactInverseDynamicsController, Assist(0.0))}  # fmt: skip
     run_jointed(body, joint_reference(clip.first_seconds(1.0), body), InverseDynamicsController(), assist=Assist(None))  # warm up
     table = Table(title=f"sim_speed, jointed body: {ref.num_frames - 1} physics steps of {body.model.opt.timestep * 1e3:.0f} ms ({ref.num_frames * ref.dt:.0f} s of motion), median of {repeats}")
     for col in ("case", "physics steps/s", "x real time (50 Hz control)", "ratio to bare", "goal", "met"):
@@ -123,8 +126,14 @@ def jointed_table(names: list[str], repeats: int) -> Table:
             bare.append(_bare_jointed(body, traj, substeps))
         r, b = float(np.median(loop)), float(np.median(bare))
         table.add_row(f"  bare mj_step on its states and torques", f"{b:,.0f}", f"{b / substeps / 50:,.0f}", "1.00", "", "")
+        if name == CONTACT_CASE:  # a planner: its ratio to real time is measured, not a goal
+            table.add_row(f"{name} (until it falls: {traj.num_steps * traj.dt:.1f} s)", f"{r:,.0f}", f"{r / substeps / 50:,.1f}", f"{r / b:.2f}", "", "")
+            continue
         table.add_row(name, f"{r:,.0f}", f"{r / substeps / 50:,.0f}", f"{r / b:.2f}", ">= 100x, >= 0.40", _met(r / substeps / 50 >= 100 and r / b >= 0.4))
     return table
+
+
+CONTACT_CASE = "contact-inverse-dynamics, no assist"
 
 
 def _bare_jointed(body, traj, substeps: int) -> float:

@@ -29,7 +29,7 @@ def refuse_free_body_options(**given: bool) -> None:
 
 
 #: The reference runs ``actnet evaluate --body jointed`` puts side by side: (controller, assist).
-REFERENCE_RUNS = (("inverse-dynamics", "unlimited"), ("inverse-dynamics", "off"), ("pd", "unlimited"), ("pd", "off"))
+REFERENCE_RUNS = (("inverse-dynamics", "unlimited"), ("inverse-dynamics", "off"), ("pd", "unlimited"), ("pd", "off"), ("contact-inverse-dynamics", "off"))
 
 
 def simulate_jointed(clips: list, controller_spec: str, assist_text: str, latency_steps: int, dt: float, as_json: bool, dome_seed: int | None = None, rollouts: list | None = None) -> None:

@@ -46,7 +46,7 @@ def record(
     root_translation: RootTranslationOption = "auto",
     skip_first_frame: SkipFirstFrameOption = "auto",
     body: Annotated[str, typer.Option(help="free (the thesis's: analytic controller, velocity labels) or jointed (a reference controller on the jointed body: proprioception features, torque and assist labels; root motion kept).")] = "free",
-    controller: Annotated[str, typer.Option(help="Jointed body: the reference controller that labels the rows, inverse-dynamics or pd.")] = "inverse-dynamics",
+    controller: Annotated[str, typer.Option(help="Jointed body: the reference controller that labels the rows: inverse-dynamics, pd or contact-inverse-dynamics (assist off).")] = "inverse-dynamics",
     assist: Annotated[str, typer.Option(help="Jointed body: the root assist while recording: off, unlimited, or K (multiples of body weight).")] = "off",
 ) -> None:
     """Record a dataset: every control step of a closed-loop run becomes a row.

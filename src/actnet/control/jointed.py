@@ -244,18 +244,25 @@ class StablePDController:
 
 
 #: The reference controllers of the jointed body, by name (``--controller``).
-REFERENCE_CONTROLLERS = ("inverse-dynamics", "pd")
+REFERENCE_CONTROLLERS = ("inverse-dynamics", "pd", "contact-inverse-dynamics")
 
 
-def reference_controller(name: str, assist) -> "InverseDynamicsController | StablePDController":
+def reference_controller(name: str, assist):
     """The reference controller ``name`` for the ``assist`` setting
     (:class:`~actnet.sim.jointed_loop.Assist`): with the assist off, inverse dynamics lets the
-    root follow the joints and PD leaves the root's rows free."""
+    root follow the joints and PD leaves the root's rows free; contact-aware inverse dynamics
+    (:mod:`actnet.control.contact`) takes the assist off only."""
     if name == "inverse-dynamics":
         return InverseDynamicsController(free_root=assist.limit == 0)
     if name == "pd":
         return StablePDController(root=assist.limit != 0)
-    raise ValueError(f"{name!r} does not drive the jointed body: use {' or '.join(REFERENCE_CONTROLLERS)}")
+    if name == "contact-inverse-dynamics":
+        if assist.limit != 0:
+            raise ValueError(f"contact-inverse-dynamics carries the body by its floor contacts alone: give --assist off, not {assist.label}")
+        from .contact import ContactInverseDynamicsController
+
+        return ContactInverseDynamicsController()
+    raise ValueError(f"{name!r} does not drive the jointed body: use {', '.join(REFERENCE_CONTROLLERS)}")
 
 
 def free_fall(body: JointedBody) -> np.ndarray:

@@ -44,12 +44,12 @@ class JointedRecordOptions:
     spec: JointedFeatureSpec = field(default_factory=JointedFeatureSpec)
 
     def __post_init__(self) -> None:
-        from ..control.jointed import REFERENCE_CONTROLLERS
+        from ..control.jointed import REFERENCE_CONTROLLERS, reference_controller
         from ..sim.jointed_loop import Assist
 
         if self.controller not in REFERENCE_CONTROLLERS:
-            raise ValueError(f"controller {self.controller!r} does not label the jointed body: use {' or '.join(REFERENCE_CONTROLLERS)}")
-        Assist.parse(self.assist)
+            raise ValueError(f"controller {self.controller!r} does not label the jointed body: use {', '.join(REFERENCE_CONTROLLERS)}")
+        reference_controller(self.controller, Assist.parse(self.assist))  # the pair is one it takes
 
     def to_dict(self) -> dict:
         return {"body": "jointed", "controller": self.controller, "assist": self.assist, "mirror": self.mirror, "dome": self.dome, "seed": self.seed, "dt": self.dt}

@@ -107,7 +107,7 @@ def joint_reference(clip: MotionClip, body: JointedBody, smoothing_s: float = 0.
         report["smoothing"] = {"sigma_s": smoothing_s, "moved_mean_mm": round(float(moved.mean() * 1e3), 4), "moved_max_mm": round(float(moved.max() * 1e3), 4)}
     rotations = world_rotations(local)
     positions = clip.rig.forward_kinematics(root, rotations)
-    lowest = _lowest_foot_points(body, positions, rotations)
+    lowest = lowest_foot_points(body, positions, rotations)
     shift = -float(lowest.min())
     positions[..., 2] += shift
     report["ground_shift_m"] = round(shift, 6)
@@ -202,11 +202,12 @@ def _fit_joint(q: np.ndarray, name: str) -> tuple[np.ndarray, np.ndarray | None,
     return tf.rotvec_to_quat(rotvec * scale[:, None]), None, clamped
 
 
-def _lowest_foot_points(body: JointedBody, positions: np.ndarray, rotations: np.ndarray) -> np.ndarray:
-    """``(K,)`` m: per frame, the lowest z of the foot boxes' corners."""
+def lowest_foot_points(body: JointedBody, positions: np.ndarray, rotations: np.ndarray, feet: tuple[str, ...] = FOOT_BONES) -> np.ndarray:
+    """``(K,)`` m: per frame, the lowest z of the corners of the ``feet``'s boxes, for bones at
+    ``positions (K, 16, 3)`` m and ``rotations (K, 16, 4)`` (world)."""
     corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=np.float64)
     lowest = np.full(len(positions), np.inf)
-    for name in FOOT_BONES:
+    for name in feet:
         b = BONES.index(name)
         centre, half = foot_box(body.rig, b)
         local = centre + corners * half  # (8, 3) in the foot's frame
