@@ -3,6 +3,7 @@ floor with no assist, carried by the contact forces the controller plans."""
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -13,6 +14,7 @@ import pytest
 
 from actnet.control.contact import ContactInverseDynamicsController, reference_stance
 from actnet.control.jointed import StablePDController, reference_controller
+from actnet.control.predicted import PredictedStateController
 from actnet.data.jointed_recorder import JointedRecordOptions
 from actnet.motion.library import load_clip
 from actnet.sim.dome import ColliderDome, DomeOptions
@@ -107,3 +109,38 @@ def test_it_takes_the_assist_off_only():
         ContactInverseDynamicsController(friction=0.0)
     proc = subprocess.run(ACTNET + ["simulate", "squat", "--body", "jointed", "--controller", "contact-inverse-dynamics", "--assist", "unlimited", "--seconds", "1"], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "--assist off" in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
+
+
+def test_late_it_plans_on_the_predicted_present_which_is_exact():
+    """Two control steps late: the predictor's state (the late observation stepped on with the
+    torques sent since) is the body's true state when nothing else acts; the squat stays up."""
+    body, ref = reference_of("squat", 4.0)
+    predicted, truth = {}, {}
+
+    class Recorded(PredictedStateController):
+        def act(self, obs, torque, assist):
+            super().act(obs, torque, assist)
+            predicted[obs.step] = self.scratch.qpos[: body.nq].copy()
+
+    class Truth:
+        def reset(self, steps, body):
+            pass
+
+        def before_step(self, t, body):
+            truth[4 * t] = body.data.qpos[: body.nq].copy()
+
+    traj = run_jointed(body, ref, Recorded(ContactInverseDynamicsController(), 8), assist=Assist(0.0), latency_steps=2, hooks=[Truth()])
+    s = summarize_jointed(traj)
+    assert not s["fell"] and s["seconds"] > 3.9 and s["mpjpe_m"] < 0.03, s
+    steps = sorted(set(predicted) & set(truth))
+    assert len(steps) > 100
+    assert max(np.abs(predicted[k] - truth[k]).max() for k in steps) < 1e-9
+    unpredicted = summarize_jointed(run_jointed(body, ref, ContactInverseDynamicsController(), assist=Assist(0.0), latency_steps=2))
+    assert unpredicted["fell"], unpredicted  # planning on the late state instead
+
+
+def test_simulate_runs_it_late_through_the_predictor():
+    proc = subprocess.run(ACTNET + ["simulate", "squat", "--body", "jointed", "--controller", "contact-inverse-dynamics", "--assist", "off", "--latency-steps", "1", "--seconds", "3", "--json"], capture_output=True, text=True, timeout=180)
+    assert proc.returncode == 0, proc.stderr
+    row = json.loads(proc.stdout)
+    assert row["latency_steps"] == 1 and not row["fell"] and row["assist_ratio"] == 0.0, row

@@ -4,7 +4,7 @@ For every clip and seed, the jointed body tracks the clip with a reference contr
 the dome throws its boxes (``DomeOptions(seed=s)``, one box per second at a random bone);
 prints per clip the runs that fell or diverged and when, and a total line.
 
-    .venv/bin/python tools/jointed_dome.py [--controller inverse-dynamics|pd] [--assist unlimited|off|K]
+    .venv/bin/python tools/jointed_dome.py [--controller inverse-dynamics|pd|contact-inverse-dynamics] [--assist unlimited|off|K]
         [--seeds 20] [--clips walk run dance kick squat]
 """
 

@@ -11,12 +11,13 @@ from rich.table import Table
 
 from .common import USER_ERRORS, UnitsOption, cell, fail, out, report_divergence, run_status
 
-def jointed_controller(spec: str, assist):
-    """The reference controller ``spec`` names (see :func:`actnet.control.jointed.reference_controller`)."""
+def jointed_controller(spec: str, assist, delay_steps: int = 0):
+    """The reference controller ``spec`` names, ``delay_steps`` physics steps late (see
+    :func:`actnet.control.jointed.reference_controller`)."""
     from ..control.jointed import reference_controller
 
     try:
-        return reference_controller(spec, assist)
+        return reference_controller(spec, assist, delay_steps)
     except ValueError as exc:
         raise typer.BadParameter(str(exc), param_hint="'--controller'") from None
 
@@ -77,7 +78,8 @@ def _run_all(clips: list, runs, latency_steps: int, dt: float, as_json: bool, do
             reference = joint_reference(clip, body)
             for (spec, _), assist in zip(runs, assists):
                 hooks = [ColliderDome(dome)] if dome else []
-                traj = run_jointed(body, reference, jointed_controller(spec, assist), dt=dt, latency_steps=latency_steps, assist=assist, hooks=hooks)
+                delay = latency_steps * round(dt / body.model.opt.timestep)
+                traj = run_jointed(body, reference, jointed_controller(spec, assist, delay), dt=dt, latency_steps=latency_steps, assist=assist, hooks=hooks)
                 summaries.append(summarize_jointed(traj) | {"reference": reference.report, "retarget": clip_fidelity(clip)})
                 path = rollouts[len(summaries) - 1] if rollouts else None
                 if path is not None:

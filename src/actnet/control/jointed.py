@@ -247,11 +247,12 @@ class StablePDController:
 REFERENCE_CONTROLLERS = ("inverse-dynamics", "pd", "contact-inverse-dynamics")
 
 
-def reference_controller(name: str, assist):
+def reference_controller(name: str, assist, delay_steps: int = 0):
     """The reference controller ``name`` for the ``assist`` setting
     (:class:`~actnet.sim.jointed_loop.Assist`): with the assist off, inverse dynamics lets the
     root follow the joints and PD leaves the root's rows free; contact-aware inverse dynamics
-    (:mod:`actnet.control.contact`) takes the assist off only."""
+    (:mod:`actnet.control.contact`) takes the assist off only and, ``delay_steps`` physics
+    steps late, plans on the predicted present (:mod:`actnet.control.predicted`)."""
     if name == "inverse-dynamics":
         return InverseDynamicsController(free_root=assist.limit == 0)
     if name == "pd":
@@ -260,8 +261,10 @@ def reference_controller(name: str, assist):
         if assist.limit != 0:
             raise ValueError(f"contact-inverse-dynamics carries the body by its floor contacts alone: give --assist off, not {assist.label}")
         from .contact import ContactInverseDynamicsController
+        from .predicted import PredictedStateController
 
-        return ContactInverseDynamicsController()
+        planner = ContactInverseDynamicsController()
+        return PredictedStateController(planner, delay_steps) if delay_steps else planner
     raise ValueError(f"{name!r} does not drive the jointed body: use {', '.join(REFERENCE_CONTROLLERS)}")
 
 
