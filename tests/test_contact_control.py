@@ -46,10 +46,11 @@ def test_it_keeps_the_body_up_without_assist_where_pd_falls(spec):
     assert pd["fell"], pd  # the same clip without a balancing plan
 
 
-def test_its_plan_gives_the_root_only_what_the_floor_gives():
-    """One physics step from the reference's state: the joint torques it returns, applied,
-    give the root the acceleration the plan's contact forces give it (Newton-Euler of the
-    floating base with no assist), to within the soft contacts' give."""
+def test_its_plan_is_what_the_floor_does():
+    """One physics step from a settled stance: the plan's contact forces carry the body's
+    weight, and the joint torques it returns, applied, give the root about the acceleration
+    the plan expects of those forces (no assist; a plan counting on forces the floor does not
+    give would be off by the order of g, 9.8 m/s^2)."""
     body, ref = reference_of("squat", 2.0)
     controller = ContactInverseDynamicsController()
     controller.reset(body, ref)
@@ -59,9 +60,8 @@ def test_its_plan_gives_the_root_only_what_the_floor_gives():
     mujoco.mj_forward(m, d)
     for step in range(k, k + 20):  # let the contacts settle under the controller
         mujoco.mj_step1(m, d)
-        obs = _observation(step, d, ref)
         torque, assist = np.zeros(body.nv - 6), np.ones(6)
-        controller.act(obs, torque, assist)
+        controller.act(_observation(step, d, ref), torque, assist)
         assert np.all(assist == 0.0)
         d.qfrc_applied[6 : body.nv] = np.clip(torque, -body.torque_limit, body.torque_limit)
         mujoco.mj_step2(m, d)
@@ -69,14 +69,14 @@ def test_its_plan_gives_the_root_only_what_the_floor_gives():
     mujoco.mj_step1(m, d)
     planned = {}
     original = controller._plan
-    controller._plan = lambda *a: planned.setdefault("acc", original(*a))
+    controller._plan = lambda *a: planned.setdefault("plan", original(*a))
     torque = np.zeros(body.nv - 6)
     controller.act(_observation(k + 20, d, ref), torque, np.zeros(6))
     d.qfrc_applied[6 : body.nv] = torque
     mujoco.mj_step2(m, d)
-    acc, contact = planned["acc"]
-    assert np.linalg.norm(contact[:3]) > 0.9 * body.weight_n  # the floor carries the body
-    assert np.abs(d.qacc[:3]).max() < 0.5 and np.abs(acc[:3]).max() < 0.5  # it stands: no fall, no jump
+    acc, contact = planned["plan"]
+    assert abs(contact[2] - body.weight_n) < 0.1 * body.weight_n, contact[:3]  # the floor carries the body
+    assert np.abs(d.qacc[:6] - acc[:6]).max() < 0.6, (d.qacc[:6], acc[:6])
 
 
 def _observation(step: int, d: mujoco.MjData, ref) -> JointObservation:
