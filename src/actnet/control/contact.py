@@ -198,6 +198,9 @@ class ContactInverseDynamicsController:
         return self._point_rows(d, qvel, points)
 
     def _point_rows(self, d: mujoco.MjData, qvel: np.ndarray, points):
+        """:meth:`_contacts`'s three arrays for ``points``, ``(body id, world point (3,) m,
+        whether it is a sole corner)``: a corner is asked to reach the floor and rest (a PD at
+        ``sole_hz``), any other point to keep still."""
         nv = self.nv
         w, kd = self.sole_w, 2 * self.damping_ratio * self.sole_w
         jacs, wanted = [], []
