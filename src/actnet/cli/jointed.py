@@ -76,9 +76,9 @@ def _run_all(clips: list, runs, latency_steps: int, dt: float, as_json: bool, do
             dome = None if dome_seed is None else DomeOptions(seed=dome_seed + i)
             body = build_jointed(clip.rig, JointedOptions(control_dt=dt), extra_worldbody=dome.xml() if dome else "")
             reference = joint_reference(clip, body)
+            delay = latency_steps * round(dt / body.model.opt.timestep)  # physics steps
             for (spec, _), assist in zip(runs, assists):
                 hooks = [ColliderDome(dome)] if dome else []
-                delay = latency_steps * round(dt / body.model.opt.timestep)
                 traj = run_jointed(body, reference, jointed_controller(spec, assist, delay), dt=dt, latency_steps=latency_steps, assist=assist, hooks=hooks)
                 summaries.append(summarize_jointed(traj) | {"reference": reference.report, "retarget": clip_fidelity(clip)})
                 path = rollouts[len(summaries) - 1] if rollouts else None

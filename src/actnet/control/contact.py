@@ -51,6 +51,7 @@ import math
 
 import mujoco
 import numpy as np
+from scipy.linalg import solve_triangular
 from scipy.optimize import nnls
 
 from ..rig import BONE_INDEX
@@ -58,7 +59,7 @@ from ..sim import kernels
 from ..sim.joint_space import JointReference, lowest_foot_points
 from ..sim.jointed_body import FOOT_BONES, GRAVITY, JointedBody
 from ..sim.jointed_loop import JointObservation
-from .jointed import body_joints, mass_matrix_function
+from .jointed import body_alone_data, body_joints, mass_matrix_function
 
 
 #: The bottom corners of a foot box in units of its half sizes (its sole).
@@ -123,7 +124,6 @@ class ContactInverseDynamicsController:
         self._kp[:2] = self._kd[:2] = 0.0  # the Hips' horizontal position: the balance task's
         mu = self.friction
         self._edges = np.array([[mu, 0, 1], [-mu, 0, 1], [0, mu, 1], [0, -mu, 1]]) / math.sqrt(1 + mu * mu)  # (4, 3) unit
-        self._others = m.nv > nv
 
     def act(self, obs: JointObservation, torque: np.ndarray, assist: np.ndarray) -> None:
         d = self._data_for(obs)
@@ -227,30 +227,21 @@ class ContactInverseDynamicsController:
             rows.append(r * jac)
             rhs.append(r * point_acc)
         a_cols, b = np.vstack(rows), np.concatenate(rhs)
+        q, upper = np.linalg.qr(a_cols)  # full column rank: the tracking rows are diagonal
         if forces is None:
-            return np.linalg.lstsq(a_cols, b, rcond=None)[0], np.zeros(nv)
+            return solve_triangular(upper, q.T @ b), np.zeros(nv)
         n = forces.shape[1]
         f_cols = np.zeros((len(b), n))
         f_cols[nv : nv + 6] = -r * forces[:6]
-        q, _ = np.linalg.qr(a_cols)
         reduced = f_cols - q @ (q.T @ f_cols)
         target = b - q @ (q.T @ b)
         lam = nnls(np.vstack([reduced, math.sqrt(self.eps) * np.eye(n)]), np.concatenate([target, np.zeros(n)]), maxiter=20 * n)[0]
-        acc = np.linalg.lstsq(a_cols, b - f_cols @ lam, rcond=None)[0]
+        acc = solve_triangular(upper, q.T @ (b - f_cols @ lam))
         return acc, forces @ lam
 
     def _data_for(self, obs: JointObservation) -> mujoco.MjData:
-        """The body's own data after ``mj_step1``, or a scratch copy of a late state (or of a
-        model holding anything else, parked where the model puts it: a thrown box's push
-        is a disturbance to correct, not a force to plan with)."""
-        if obs.live is not None and not self._others:
-            return obs.live
-        d, nq, nv = self.scratch, self.body.nq, self.nv
-        d.qpos[:nq], d.qvel[:nv] = obs.qpos[:nq], obs.qvel[:nv]
-        d.qpos[nq:], d.qvel[nv:] = self.model.qpos0[nq:], 0.0
-        mujoco.mj_fwdPosition(self.model, d)
-        mujoco.mj_fwdVelocity(self.model, d)
-        return d
+        """The data to plan on (:func:`~actnet.control.jointed.body_alone_data`)."""
+        return body_alone_data(obs, self.model, self.scratch, self.body.nq, self.nv)
 
 
 def reference_com(body: JointedBody, reference: JointReference) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -161,21 +161,8 @@ class InverseDynamicsController:
         assist[:] = m[:6, :6] @ root_acc + m[:6, 6:] @ joint_acc + c[:6]
 
     def _data_for(self, obs: JointObservation) -> mujoco.MjData:
-        """The data to compute the inverse on, its positions and velocities computed: the
-        body's own after ``mj_step1``, or the scratch copy for a late observation or when the
-        model holds anything else (a thrown box). There the others are parked where the model
-        puts them, so the inverse plans for the body and the floor alone: a box's push is a
-        disturbance the next steps correct, not a force to predict."""
-        if obs.live is not None and len(self._others) == 0:
-            return obs.live
-        d = self.scratch
-        d.qpos[: self.nq] = obs.qpos[: self.nq]
-        d.qvel[: self.nv] = obs.qvel[: self.nv]
-        d.qpos[self.nq :] = self.model.qpos0[self.nq :]
-        d.qvel[self.nv :] = 0.0
-        mujoco.mj_fwdPosition(self.model, d)
-        mujoco.mj_fwdVelocity(self.model, d)
-        return d
+        """The data to compute the inverse on (:func:`body_alone_data`)."""
+        return body_alone_data(obs, self.model, self.scratch, self.nq, self.nv)
 
     def _root_follows_joints(self, d: mujoco.MjData, qacc: np.ndarray) -> None:
         """Replace the root's rows of ``qacc`` by what the joints' accelerations make of it."""
@@ -278,6 +265,21 @@ def free_fall(body: JointedBody) -> np.ndarray:
             start = m.jnt_dofadr[j] - body.nv
             acc[start : start + 3] = m.opt.gravity
     return acc
+
+
+def body_alone_data(obs: JointObservation, model: mujoco.MjModel, scratch: mujoco.MjData, nq: int, nv: int) -> mujoco.MjData:
+    """The data to plan on for the body's first ``nq`` / ``nv`` coordinates, positions and
+    velocities computed: the body's own after ``mj_step1``, or ``scratch`` for a late
+    observation or when the model holds anything else (a thrown box). There the others are
+    parked where the model puts them, so the plan is for the body and the floor alone: a
+    box's push is a disturbance the next steps correct, not a force to predict."""
+    if obs.live is not None and model.nv == nv:
+        return obs.live
+    scratch.qpos[:nq], scratch.qvel[:nv] = obs.qpos[:nq], obs.qvel[:nv]
+    scratch.qpos[nq:], scratch.qvel[nv:] = model.qpos0[nq:], 0.0
+    mujoco.mj_fwdPosition(model, scratch)
+    mujoco.mj_fwdVelocity(model, scratch)
+    return scratch
 
 
 def state_data(obs: JointObservation, scratch: mujoco.MjData) -> mujoco.MjData:
