@@ -21,19 +21,25 @@ $(STAMP): pyproject.toml
 	@command -v uv >/dev/null 2>&1 || python3 -m uv --version >/dev/null 2>&1 || python3 -m pip install --quiet uv
 	$(UV) venv --quiet --allow-existing $(VENV)
 	$(UV) pip install --quiet --python $(PY) -e '.[dev]'
-	@# Bytecode for every installed module and actnet's own (the few third-party files that are
-	@# not Python 3.11, such as torch's 3.12 test snippets, are left out: nothing imports them).
-	$(PY) -c 'import compileall, sysconfig; [compileall.compile_dir(d, quiet=2, workers=0) for d in (sysconfig.get_paths()["purelib"], "src")]'
+	@# Bytecode for every installed module (the few third-party files that are not Python 3.11,
+	@# such as torch's 3.12 test snippets, are left out: nothing imports them).
+	$(PY) -c 'import compileall, sysconfig; compileall.compile_dir(sysconfig.get_paths()["purelib"], quiet=2, workers=0)'
 	@touch $(STAMP)
 
+# actnet's own bytecode, before every run: only files changed since the last one compile again.
+SRC_BYTECODE := $(PY) -m compileall -q src
+
 demo: $(STAMP) $(WEB_OUT)
+	$(SRC_BYTECODE)
 	$(VENV)/bin/actnet demo --out out/demo --config configs/demo.toml
 
 test: $(STAMP) $(WEB_OUT) $(UBII_DEPS)
+	$(SRC_BYTECODE)
 	cd web && npm test --silent
 	$(PY) -m pytest -q
 
 bench: $(STAMP) $(UBII_DEPS)
+	$(SRC_BYTECODE)
 	$(PY) bench/sim_speed.py
 	$(PY) bench/record_speed.py
 	$(PY) bench/train_speed.py
