@@ -29,15 +29,16 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tests"))  # the headless-Chromium driver the browser tests use
 
 
-def python_steps_per_second(spec: str, seconds: float, controller: str, repeats: int = 3) -> float:
+def python_steps_per_second(loaded, seconds: float, controller: str, repeats: int = 3) -> float:
+    """Best steps/s of the Python loop on the clip ``loaded`` (read once by the caller)."""
     from actnet.control.analytic import AnalyticController
     from actnet.control.network import NetworkController
-    from actnet.motion.library import load_clip, prepare
+    from actnet.motion.library import prepare
     from actnet.nn.bundle import PRETRAINED_BUNDLE
     from actnet.sim.loop import run
     from actnet.view.site import site_scene_options
 
-    clip = prepare(load_clip(spec), 0.02, seconds=seconds)
+    clip = prepare(loaded, 0.02, seconds=seconds)
     make = (lambda: NetworkController(PRETRAINED_BUNDLE)) if controller == "network" else AnalyticController
     run(clip, make(), options=site_scene_options())  # compile and warm up
     return max(run(clip, make(), options=site_scene_options()).steps_per_second for _ in range(repeats))
@@ -105,14 +106,14 @@ def main() -> None:
         try:
             with SiteServer(folder) as server:
                 index = json.loads(Path(folder, "clips", "index.json").read_text())["clips"]
-                for (spec, clip, entry), controller in ((c, k) for c in zip(specs, clips, index) for k in controllers):
+                for (clip, entry), controller in ((c, k) for c in zip(clips, index) for k in controllers):
                     page = browser.open(f"{server.url}index.html?local={entry['file']}&controller={controller}")
                     page.wait("(() => { const l = window.actnetViewer && window.actnetViewer.local; return l && l.stats && l.stats.done; })()", args.seconds * 4 + 60)
                     stats = page.eval("window.actnetViewer.local.stats")
                     long_tasks = page.eval("window.__longtasks.slice()")
                     fast = page.eval(f"window.actnetViewer.local.throughput({3000 if controller == 'analytic' else 500})")
                     page.close()
-                    py = python_steps_per_second(spec, args.seconds, controller)
+                    py = python_steps_per_second(clip, args.seconds, controller)
                     table.add_row(
                         clip.label, controller, str(stats["steps"]), f"{stats['stepsPerSecond']:.1f}", f"{stats['longestTickMs']:.2f}",
                         f"{len(long_tasks)} (max {max(long_tasks, default=0):.0f} ms)", str(stats["droppedSteps"]),
