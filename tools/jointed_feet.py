@@ -1,0 +1,51 @@
+"""How the jointed references' feet meet the floor, per clip: the hover of the lower foot
+(the median over frames of its box's lowest corner height, after grounding), the ankle's
+height where the foot is still (horizontal speed under 0.1 m/s), the foot box's depth below
+the ankle, and the foot's pitch at the frame that sets the grounding (the clip's lowest
+corner).
+
+    .venv/bin/python tools/jointed_feet.py CLIP... (built-in names or motion files)
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from actnet import transforms as tf
+from actnet.motion.library import load_clip
+from actnet.rig import BONE_INDEX
+from actnet.sim.joint_space import joint_reference, lowest_foot_points
+from actnet.sim.jointed_body import FOOT_BONES, build_jointed, foot_box
+
+STILL_M_S = 0.1
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("clips", nargs="+")
+    args = ap.parse_args()
+    print("| clip | lower foot's hover, median cm | still ankle height cm | box depth cm | pitch at the grounding frame, deg |")
+    print("|---|---|---|---|---|")
+    for spec in args.clips:
+        clip = load_clip(spec)
+        body = build_jointed(clip.rig)
+        ref = joint_reference(clip, body)
+        lowest = np.stack([lowest_foot_points(body, ref.positions, ref.rotations, (f,)) for f in FOOT_BONES], axis=1)  # (K, 2)
+        bones = [BONE_INDEX[f] for f in FOOT_BONES]
+        ankle = ref.positions[:, bones]  # (K, 2, 3)
+        speed = np.linalg.norm(np.diff(ankle[..., :2], axis=0), axis=-1) / ref.dt
+        still = ankle[1:, :, 2][speed < STILL_M_S]
+        depth = -2 * foot_box(clip.rig, bones[0])[0][2]
+        k, f = np.unravel_index(np.argmin(lowest), lowest.shape)
+        forward = tf.quat_rotate(ref.rotations[k, bones[f]], np.array([1.0, 0.0, 0.0]))
+        pitch = np.degrees(np.arcsin(np.clip(-forward[2], -1.0, 1.0)))
+        still_cm = f"{np.median(still) * 100:.1f}" if len(still) else "never still"
+        name = Path(spec).name if Path(spec).suffix else spec
+        print(f"| {name} | {np.median(lowest.min(axis=1)) * 100:.1f} | {still_cm} | {depth * 100:.1f} | {pitch:.0f} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
