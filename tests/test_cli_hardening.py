@@ -142,10 +142,16 @@ def test_config_values_of_the_wrong_type_name_the_key(tmp_path, dataset):
         "": "no training options",
         "[data]\nseed = 1\n": "no training options",
     }
+    from actnet.nn.config import load_config
+
     for i, (text, needle) in enumerate(cases.items()):
         config = tmp_path / f"c{i}.toml"
         config.write_text(text)
-        one_error_line(actnet("train", config, "--data", dataset, "--out", tmp_path / "o"), f"c{i}.toml", needle)
+        with pytest.raises(ValueError, match=re.escape(needle)) as info:
+            load_config(config)
+        assert f"c{i}.toml" in str(info.value)
+    # `actnet train` prints such a message as one line (one process: each costs seconds).
+    one_error_line(actnet("train", tmp_path / "c0.toml", "--data", dataset, "--out", tmp_path / "o"), "c0.toml", cases['threads = "one"\n[fixed]\niterations = 2\n'])
 
 
 def test_data_section_values_are_checked(tmp_path):

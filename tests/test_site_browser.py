@@ -353,8 +353,11 @@ def test_a_file_the_page_cannot_run_is_named_with_what_to_do(browser, site, tmp_
     path = tmp_path / name
     path.write_text(text)
     with _running(browser, site) as page:
+        tag = "document.querySelector('#tags .tag').textContent"
+        page.wait(f"{tag}.includes(' · ')", 30)  # the run's clip and controller
         page.upload("#localfile", path)
         page.wait("window.actnetViewer.state.messages.length > 0", 30)
+        assert page.eval(tag).startswith("in-page: walk · "), page.eval(tag)  # still says what the run is
         assert any(message in m for m in page.eval("window.actnetViewer.state.messages")), page.eval("window.actnetViewer.state.messages")
         # The run that went on before the file was opened goes on: not failed, not replaced.
         assert page.eval("window.actnetViewer.state.panels.map((p) => p.error)") == [None]

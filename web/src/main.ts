@@ -24,6 +24,8 @@ interface Panel {
   total?: number;
   live: boolean;
   tag: HTMLElement;
+  /** What the tag says of the run the panel shows, for when a message about something else is done with. */
+  runText?: string;
 }
 
 const $ = <T extends HTMLElement>(id: string) => document.getElementById(id) as T;
@@ -296,13 +298,18 @@ function plotLines(): PlotLine[] {
   });
 }
 
+/** Write what the panel's tag says of its run. */
+function setRunText(panel: Panel, text: string): void {
+  panel.runText = panel.tag.textContent = text;
+}
+
 /** What a live run (streamed, or in the page) does to its panel as it goes. */
 function liveCallbacks(panel: Panel, prefix: string) {
   const title = (r: Rollout) => `${prefix}: ${r.header.clip ?? "run"}`;
   return {
     onRun(r: Rollout) {
       attach(panel, r);
-      panel.tag.textContent = `${title(r)} · ${r.header.controller ?? "?"}${r.header.latency_steps ? `, latency ${r.header.latency_steps}` : ""}`;
+      setRunText(panel, `${title(r)} · ${r.header.controller ?? "?"}${r.header.latency_steps ? `, latency ${r.header.latency_steps}` : ""}`);
       framed = false;
       liveFollow = true;
       playing = false;
@@ -312,7 +319,7 @@ function liveCallbacks(panel: Panel, prefix: string) {
       dirty = true;
     },
     onEnd(r: Rollout, summary: Record<string, unknown>) {
-      panel.tag.textContent = `${title(r)} · finished (${r.count} frames)`;
+      setRunText(panel, `${title(r)} · finished (${r.count} frames)`);
       r.header.summary = summary;
       updateInfo();
       setPlotLines();
@@ -369,7 +376,7 @@ function failOpen(panel: Panel, message: string): void {
   if (localRun && !panel.error) {
     messages.push(`${panel.label}: ${message}`);
     showMessages();
-    panel.tag.textContent = `in-page: ${localRun.stats?.clip ?? "run"}`;
+    panel.tag.textContent = panel.runText ?? `in-page: ${localRun.stats?.clip ?? "run"}`;
   } else fail(panel, message);
 }
 
@@ -460,6 +467,7 @@ async function startLocal(url: string, clips: Array<{ name: string; file: string
   openAbort?.abort(); // a file still being read would replace this run when it is done
   panel.error = null;
   panel.tag.classList.remove("failed");
+  panel.runText = undefined;
   panel.tag.textContent = "in-page: loading MuJoCo and the clip…";
   localRun?.dispose();
   localRun = null;

@@ -36,7 +36,7 @@ export function clipFromBvh(bytes: Uint8Array, fileName: string, settings: Scene
   } catch (exc) {
     const message = (exc as Error)?.message ?? String(exc);
     if (exc instanceof BvhParseError || exc instanceof MappingError || message.startsWith(fileName)) throw exc;
-    throw new ClipError(`${fileName}: cannot retarget it in the page (${message}); actnet simulate ${fileName} reads it with the options --mapping, --units, --up, --root-translation and --skip-first-frame`);
+    throw new ClipError(`${fileName}: cannot retarget it in the page (${message}); put it in the site with actnet site OUT/ --clip ${fileName} and the options it needs of --mapping, --units, --up, --root-translation and --skip-first-frame (and a --clip for every other clip the site should keep)`);
   }
   checkRig(clip.rig, fileName);
   checkFinite(clip.positions, clip.rotations, `${fileName} (retargeted)`);
