@@ -1,8 +1,12 @@
 """The Gymnasium environments: Gymnasium's own checker, the task semantics (the analytic
 controller is perfect on Track-v0; the reference state scores 1 on JointedTrack-v0; an idle
-jointed body falls and the episode ends), vector environments, and a PPO smoke run."""
+jointed body falls and the episode ends; the PD action space's servos hold a standing clip),
+vector environments, and a PPO smoke run."""
 
 from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -15,13 +19,13 @@ from actnet.envs.jointed_track import REWARD_WEIGHTS, tracking_reward
 CLIPS = ["walk", "squat"]
 
 
-@pytest.mark.parametrize("env_id", ["actnet/Track-v0", "actnet/JointedTrack-v0"])
-def test_gymnasium_checker_passes(env_id):
-    env = gym.make(env_id, clips=CLIPS)
+@pytest.mark.parametrize(("env_id", "options"), [("actnet/Track-v0", {}), ("actnet/JointedTrack-v0", {}), ("actnet/JointedTrack-v0", {"action": "pd"})])
+def test_gymnasium_checker_passes(env_id, options):
+    env = gym.make(env_id, clips=CLIPS, **options)
     check_env(env.unwrapped, skip_render_check=True)
     obs, info = env.reset(seed=3)
     assert obs in env.observation_space and info["clip"] in CLIPS
-    again, _ = gym.make(env_id, clips=CLIPS).reset(seed=3)
+    again, _ = gym.make(env_id, clips=CLIPS, **options).reset(seed=3)
     assert np.array_equal(obs, again)  # the seed decides the clip and the start
 
 
@@ -70,6 +74,53 @@ def test_jointed_reference_state_scores_one_and_an_idle_body_falls():
         if terminated or truncated:
             break
     assert terminated and step < 100  # no torque: it falls within 2 s
+
+
+def test_pd_actions_hold_a_standing_clip_where_torques_let_it_fall():
+    """The zero PD action is the servo on the reference: it keeps idle up to the episode's
+    end, near reward 1; the zero torque action falls within a second (the tool behind
+    docs/RESULTS.md's table)."""
+    spec = importlib.util.spec_from_file_location("jointed_env_baseline", Path(__file__).resolve().parents[1] / "tools" / "jointed_env_baseline.py")
+    baseline = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(baseline)
+    seconds, fell, reward = baseline.zero_action_episode("idle", "pd", 4.0)
+    assert not fell and seconds == pytest.approx(4.0) and reward > 0.95, (seconds, fell, reward)
+    seconds, fell, reward = baseline.zero_action_episode("idle", "torque", 4.0)
+    assert fell and seconds < 1.0, (seconds, fell, reward)
+
+
+def test_pd_targets_are_the_servos_coordinates_and_offsets_turn_them():
+    """A target at the present pose with no velocity gives no servo force; an offset of +a on
+    one DOF moves that servo's target by a x PD_ACTION_RAD and nothing else; the servos stay
+    within the torque limits; an unknown action kind is refused."""
+    import mujoco
+
+    from actnet.envs.jointed_track import PD_ACTION_RAD
+
+    env = gym.make("actnet/JointedTrack-v0", clips=["squat"], action="pd").unwrapped
+    env.reset(seed=1)
+    body, d = env.body, env.body.data
+    from actnet.sim.servo import servo_targets
+
+    servo_targets(body, d.qpos[: body.nq], np.zeros(body.nv), d.ctrl)
+    saved = d.qvel.copy()
+    d.qvel[:] = 0.0
+    mujoco.mj_forward(body.model, d)
+    assert np.abs(d.actuator_force).max() < 1e-9
+    d.qvel[:] = saved
+    offsets = np.zeros(body.nv - 6)
+    env._servo_targets(offsets)
+    base = d.ctrl.copy()
+    hinge = list(body.model.actuator_trnid[:, 0]).index(body.model.joint("LeftLeg").id)
+    offsets[hinge] = 0.4
+    env._servo_targets(offsets)
+    moved = d.ctrl - base
+    assert moved[hinge] == pytest.approx(0.4 * PD_ACTION_RAD) and np.abs(np.delete(moved, hinge)).max() < 1e-12
+    for _ in range(20):
+        env.step(env.action_space.sample())
+        assert np.all(np.abs(d.actuator_force) <= body.torque_limit + 1e-9)
+    with pytest.raises(ValueError, match="torque, pd"):
+        gym.make("actnet/JointedTrack-v0", clips=["walk"], action="target")
 
 
 def test_jointed_assist_adds_six_actions_and_unlimited_is_refused():

@@ -60,6 +60,14 @@ def test_export_mjcf_writes_a_model_mujoco_loads(tmp_path):
         assert proc.returncode == 0, proc.stderr
         model = mujoco.MjModel.from_xml_path(str(path))
         assert model.nbody == (17 if body == "jointed" else 33)
+    path = tmp_path / "servo.xml"
+    proc = subprocess.run(ACTNET + ["export-mjcf", str(path), "--servo"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    model = mujoco.MjModel.from_xml_path(str(path))
+    assert model.nu == 37 and model.opt.integrator == mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    assert np.all(model.actuator_biastype == mujoco.mjtBias.mjBIAS_AFFINE) and np.all(model.actuator_forcelimited)
+    proc = subprocess.run(ACTNET + ["export-mjcf", str(path), "--body", "free", "--servo"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "--body jointed" in proc.stderr
 
 
 @pytest.mark.parametrize("spec", REFERENCE_CLIPS, ids=[Path(s).stem for s in REFERENCE_CLIPS])

@@ -118,24 +118,30 @@ def export_mjcf_command(
     clip: Annotated[Optional[str], typer.Option(help="Size the body from this clip's skeleton (a motion file or a clip name); default: the default rig.")] = None,
     body_mass: Annotated[float, typer.Option(min=1.0, max=1000.0, help="Body mass in kg (de Leva 1996 segment masses).")] = 75.0,
     units: UnitsOption = "auto",
+    servo: Annotated[bool, typer.Option("--servo", help="Jointed body: position servos on the joints (ctrl: target angles, rad; JointedTrack-v0's action='pd') instead of torque motors.")] = False,
 ) -> None:
     """Write the avatar's MuJoCo model. The jointed one loads in MuJoCo's own viewer
     (`python -m mujoco.viewer --mjcf OUT.xml`), with a motor on every joint DOF (ctrl in
-    [-1, 1] times the joint's torque limit)."""
+    [-1, 1] times the joint's torque limit), or with --servo a position servo (ctrl: the
+    DOF's target coordinate, rad)."""
     from ..io import atomic_path
     from ..motion.library import BvhOptions, load_clip
     from ..rig import Rig
     from ..sim.jointed_body import JointedOptions, build_jointed, jointed_xml
     from ..sim.scene import SceneOptions, build_scene, scene_xml
+    from ..sim.servo import ServoGains
 
     if body not in ("free", "jointed"):
         raise typer.BadParameter(f"use free or jointed, got {body!r}", param_hint="'--body'")
+    if servo and body != "jointed":
+        raise typer.BadParameter("servos drive the jointed body's joints: give --body jointed", param_hint="'--servo'")
+    gains = ServoGains() if servo else None
     try:
         rig = load_clip(clip, BvhOptions(units=units, body_mass=body_mass)).rig if clip else Rig.default(body_mass=body_mass)
-        xml = jointed_xml(rig, JointedOptions()) if body == "jointed" else scene_xml(rig, SceneOptions())
-        (build_jointed if body == "jointed" else build_scene)(rig)  # it compiles
+        xml = jointed_xml(rig, JointedOptions(), servo=gains) if body == "jointed" else scene_xml(rig, SceneOptions())
+        build_jointed(rig, servo=gains) if body == "jointed" else build_scene(rig)  # it compiles
         with atomic_path(out_path) as tmp:
             tmp.write_text(xml)
     except USER_ERRORS as exc:
         fail(exc)
-    out.print(f"wrote {out_path}: the {body} body ({rig.height:.2f} m, {float(rig.masses.sum()):.1f} kg); view it with: python -m mujoco.viewer --mjcf {out_path}")
+    out.print(f"wrote {out_path}: the {body} body{' with servos' if servo else ''} ({rig.height:.2f} m, {float(rig.masses.sum()):.1f} kg); view it with: python -m mujoco.viewer --mjcf {out_path}")

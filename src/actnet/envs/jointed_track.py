@@ -5,9 +5,20 @@ in it (4 of 5 ms). An episode starts at a random frame of a random clip, on the 
 state there, and ends when the body falls (terminated) or the clip or ``episode_seconds`` ends
 (truncated).
 
-Action: ``(nv - 6,)`` normalised joint torques in [-1, 1] (times each DOF's limit, N·m), plus,
-with ``assist = K > 0``, 6 more for the root assist (force: times K x body weight; torque:
-times K x body weight x half the height).
+Action (``action=``):
+
+- ``"torque"`` (default): ``(nv - 6,)`` normalised joint torques in [-1, 1] (times each
+  DOF's limit, N·m), held over the step.
+- ``"pd"``: ``(nv - 6,)`` PD targets as offsets from the reference's pose at the end of the
+  step, in [-1, 1] times ``PD_ACTION_RAD`` per joint DOF (a ball joint's target is the
+  reference's rotation turned by that rotation vector, in the bone's frame); the joints
+  carry position servos (:mod:`actnet.sim.servo`: gains from the torque limits, damping
+  integrated implicitly, torques within the limits) that track the target, with the
+  reference's velocity, every physics step. The zero action is the servo on the reference:
+  the DeepMimic / PHC / MoCapAct action space, where a policy learns corrections.
+
+Either way, with ``assist = K > 0``, 6 more for the root assist (force: times K x body weight;
+torque: times K x body weight x half the height).
 
 Observation ``(151,)`` float32: the body's proprioception and its next target in the heading
 frame (the root's yaw removed), as :mod:`actnet.data.proprio` defines them (the columns of a
@@ -41,9 +52,13 @@ from ..sim.dome import ColliderDome, DomeOptions
 from ..sim.joint_space import JointReference, joint_reference
 from ..sim.jointed_body import JointedBody, build_jointed
 from ..sim.jointed_loop import Assist, has_fallen
+from ..sim.servo import ServoGains, servo_targets
 
 END_EFFECTORS = tuple(BONE_INDEX[b] for b in ("Head", "LeftHand", "RightHand", "LeftFoot", "RightFoot"))
 REWARD_WEIGHTS = {"pose": 0.65, "velocity": 0.1, "end_effectors": 0.15, "root": 0.1}
+#: A PD action of 1 turns a joint DOF's target this far from the reference, rad.
+PD_ACTION_RAD = 0.5
+ACTIONS = ("torque", "pd")
 
 
 class JointedTrackEnv(gym.Env):
@@ -56,11 +71,15 @@ class JointedTrackEnv(gym.Env):
         assist: ``"off"`` or K (multiples of body weight); an unlimited assist has no scale
             for a normalised action.
         episode_seconds: longest episode, s.
+        action: ``"torque"`` or ``"pd"`` (see the module docstring).
     """
 
     metadata = {"render_modes": []}
 
-    def __init__(self, clips=None, latency_steps: int = 0, dome: bool = False, assist: str | float = "off", episode_seconds: float = 10.0) -> None:
+    def __init__(self, clips=None, latency_steps: int = 0, dome: bool = False, assist: str | float = "off", episode_seconds: float = 10.0, action: str = "torque") -> None:
+        if action not in ACTIONS:
+            raise ValueError(f"JointedTrack-v0's action is one of {', '.join(ACTIONS)}, got {action!r}")
+        self.action_kind = action
         self.assist = Assist.parse(str(assist))
         if self.assist.limit is None:
             raise ValueError("JointedTrack-v0 takes assist 'off' or a number K: an unlimited assist has no scale for a normalised action")
@@ -78,7 +97,7 @@ class JointedTrackEnv(gym.Env):
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (size,), np.float32)
 
     def _prepare(self, clip: MotionClip) -> tuple[JointedBody, JointReference]:
-        body = build_jointed(clip.rig, extra_worldbody=self._dome.xml() if self._dome else "")
+        body = build_jointed(clip.rig, extra_worldbody=self._dome.xml() if self._dome else "", servo=ServoGains() if self.action_kind == "pd" else None)
         return body, joint_reference(clip, body)
 
     # ---------------------------------------------------------------- Gymnasium API
@@ -112,7 +131,10 @@ class JointedTrackEnv(gym.Env):
         action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
         body, m, d = self.body, self.body.model, self.body.data
         n = body.nv - 6
-        self._torque[:] = action[:n] * body.torque_limit
+        if self.action_kind == "pd":
+            self._servo_targets(action[:n])
+        else:
+            self._torque[:] = action[:n] * body.torque_limit
         self._wrench[:] = 0.0
         if self.assist.limit:
             force = self.assist.limit * body.weight_n
@@ -135,6 +157,17 @@ class JointedTrackEnv(gym.Env):
         return self._history[0].copy(), reward, fell, truncated, {"reward_terms": terms, "diverged": diverged}
 
     # ---------------------------------------------------------------- parts
+    def _servo_targets(self, offsets: np.ndarray) -> None:
+        """Set the servos' ``ctrl``: the reference's pose at the end of the step turned by
+        ``offsets (nv - 6,)`` times :data:`PD_ACTION_RAD`, with the reference's velocity."""
+        body, reference = self.body, self.reference
+        k = min(self._frame() + self._substeps, reference.num_frames - 1)
+        target = body.full_qpos(reference.qpos[k])
+        turn = np.zeros(body.model.nv)
+        turn[6 : body.nv] = offsets * PD_ACTION_RAD
+        mujoco.mj_integratePos(body.model, target, turn, 1.0)
+        servo_targets(body, target[: body.nq], reference.qvel[k], body.data.ctrl)
+
     def _frame(self) -> int:
         """The reference frame (physics step) of the current state."""
         return (self.start + self.t) * self._substeps

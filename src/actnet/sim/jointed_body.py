@@ -34,6 +34,7 @@ import mujoco
 import numpy as np
 
 from ..rig import BONES, PARENTS, Rig
+from .servo import ServoGains, servo_xml
 from .scene import EXTERNAL_CONAFFINITY, EXTERNAL_CONTYPE, FOLLOWER_CONAFFINITY, FOLLOWER_CONTYPE, FOLLOWER_RGBA, _vec
 
 GRAVITY = 9.81  # m/s^2
@@ -123,9 +124,11 @@ def torque_limits(rig: Rig) -> np.ndarray:
     return np.concatenate([np.full(3 if JOINTS[b].kind == "ball" else 1, JOINTS[b].torque_nm * scale) for b in BONES[1:]])
 
 
-def jointed_xml(rig: Rig, options: JointedOptions = JointedOptions(), extra_worldbody: str = "") -> str:
+def jointed_xml(rig: Rig, options: JointedOptions = JointedOptions(), extra_worldbody: str = "", servo: ServoGains | None = None) -> str:
     """MJCF text of the jointed body on its floor; motors (ctrl in [-1, 1], gear = the torque
-    limit) on every joint DOF, in tree order, so the model also runs in MuJoCo's own viewer."""
+    limit) on every joint DOF, in tree order, so the model also runs in MuJoCo's own viewer;
+    with ``servo``, position servos instead (ctrl: target coordinates, :mod:`actnet.sim.servo`)
+    and the ``implicitfast`` integrator their damping needs."""
     children = {b: [c for c, p in enumerate(PARENTS) if p == b] for b in range(len(BONES))}
 
     def body(b: int) -> str:
@@ -138,10 +141,11 @@ def jointed_xml(rig: Rig, options: JointedOptions = JointedOptions(), extra_worl
         f'<geom name="floor" type="plane" size="50 50 0.1" friction="{options.friction:.9g} 0.005 0.0001" '
         f'contype="{EXTERNAL_CONTYPE}" conaffinity="{EXTERNAL_CONAFFINITY}" rgba="0.8 0.8 0.8 1"/>'
     )
-    motors = "".join(_motor_xml(rig, b) for b in range(1, len(BONES)))
+    motors = "".join(_motor_xml(rig, b, servo) for b in range(1, len(BONES)))
+    integrator = "Euler" if servo is None else "implicitfast"
     return (
         '<mujoco model="actnet jointed">'
-        f'<option timestep="{options.physics_dt:.9g}" gravity="0 0 {-GRAVITY}" integrator="Euler"/>'
+        f'<option timestep="{options.physics_dt:.9g}" gravity="0 0 {-GRAVITY}" integrator="{integrator}"/>'
         f'<default><joint armature="{options.armature:.9g}" damping="{options.damping:.9g}"/>'
         f'<geom friction="{options.friction:.9g} 0.005 0.0001" contype="{FOLLOWER_CONTYPE}" conaffinity="{FOLLOWER_CONAFFINITY}"/></default>'
         '<visual><headlight ambient="0.4 0.4 0.4"/></visual>'
@@ -167,10 +171,12 @@ def _geom_xml(rig: Rig, b: int) -> str:
     return f'<geom name="{name}" type="capsule" fromto="0 0 0 {_vec(rig.segment_ends[b])}" size="{rig.radii[b]:.9g}" {mass}/>'
 
 
-def _motor_xml(rig: Rig, b: int) -> str:
+def _motor_xml(rig: Rig, b: int, servo: ServoGains | None = None) -> str:
     name, spec = BONES[b], JOINTS[BONES[b]]
     limit = spec.torque_nm * float(np.sum(rig.masses)) / REFERENCE_MASS_KG
     axes = ("x", "y", "z") if spec.kind == "ball" else ("",)
+    if servo is not None:
+        return "".join(servo_xml(f"{name}{'/' + axis if axis else ''}", name, i if axis else None, limit, servo) for i, axis in enumerate(axes))
     out = []
     for i, axis in enumerate(axes):
         gear = np.zeros(3)
@@ -194,6 +200,10 @@ class JointedBody:
         floor_geom: the floor's geom id.
         torque_limit: ``(nv - 6,)`` N·m per joint DOF (tree order, as ``qvel[6:]``).
         weight_n: body weight, N.
+        servo: the servos' gains when the joints carry position servos (``ctrl``: targets,
+            :mod:`actnet.sim.servo`), None for motors.
+        actuator_dofs: ``(nu,)`` the DOF each actuator drives (``qvel`` index).
+        servo_scratch: data for computing servo targets (None for motors).
     """
 
     model: mujoco.MjModel
@@ -205,6 +215,9 @@ class JointedBody:
     floor_geom: int
     torque_limit: np.ndarray
     weight_n: float
+    servo: ServoGains | None = None
+    actuator_dofs: np.ndarray | None = None
+    servo_scratch: mujoco.MjData | None = None
 
     @property
     def control_dt(self) -> float:
@@ -241,12 +254,16 @@ class JointedBody:
         return int(self.body_ids[bone])
 
 
-def build_jointed(rig: Rig, options: JointedOptions = JointedOptions(), extra_worldbody: str = "") -> JointedBody:
-    """Compile the jointed body for ``rig`` on its floor."""
-    model = mujoco.MjModel.from_xml_string(jointed_xml(rig, options, extra_worldbody))
+def build_jointed(rig: Rig, options: JointedOptions = JointedOptions(), extra_worldbody: str = "", servo: ServoGains | None = None) -> JointedBody:
+    """Compile the jointed body for ``rig`` on its floor (with ``servo``: position servos on
+    its joints instead of motors)."""
+    model = mujoco.MjModel.from_xml_string(jointed_xml(rig, options, extra_worldbody, servo))
     model.opt.enableflags |= mujoco.mjtEnableBit.mjENBL_INVDISCRETE  # mj_inverse matches mj_step exactly
     data = mujoco.MjData(model)
     ids = np.array([model.body(n).id for n in BONES])
     feet = np.array([model.geom(n).id for n in FOOT_BONES])
     weight = float(np.sum(rig.masses)) * GRAVITY
-    return JointedBody(model, data, rig, options, ids, feet, model.geom("floor").id, torque_limits(rig), weight)
+    axis = np.abs(model.actuator_gear[:, :3]).argmax(axis=1) * (model.jnt_type[model.actuator_trnid[:, 0]] == mujoco.mjtJoint.mjJNT_BALL)
+    dofs = model.jnt_dofadr[model.actuator_trnid[:, 0]] + axis
+    scratch = mujoco.MjData(model) if servo is not None else None
+    return JointedBody(model, data, rig, options, ids, feet, model.geom("floor").id, torque_limits(rig), weight, servo, dofs, scratch)

@@ -1,0 +1,79 @@
+"""Position servos on the jointed body's joints: the actuation a PD-target policy drives.
+
+A torque policy must hold the body up through every 20 ms control step with a torque fixed
+for the whole step; a PD target lets each physics step's feedback do that. With servos, each
+joint DOF carries one of MuJoCo's affine position actuators instead of a motor:
+
+``force = Kp (ctrl - length) - Kv velocity``, clipped to the DOF's torque limit,
+
+where ``length`` is the DOF's coordinate (a hinge's angle; for a ball joint, one component
+of its rotation vector from the T-pose, MuJoCo's ball-joint transmission), ``velocity`` its
+``qvel``. The model's integrator is ``implicitfast``, which integrates ``Kv`` implicitly
+(with the floor's contacts in the same step), so a damping stiff enough to hold a stance leg
+does not ring on a light foot. The force MuJoCo computes is clipped to the limit, and a
+servo at its limit gets no implicit damping (MuJoCo leaves clamped actuators out of the
+velocity derivative); one just below its limit can pass it within a step by the implicit
+damping's share (its linearisation), which is small next to the limit. ``ctrl`` is set by :func:`servo_targets`: the target pose's coordinates plus
+``Kv / Kp`` times the target velocity, so the force is ``Kp (q* - q) + Kv (v* - v)``.
+
+Gains from the torque limits (a stance ankle carries the whole body while its foot weighs
+little, so gains from the joint's own inertia leave it limp): ``Kp = limit / stiffness_rad``
+(a joint reaches its limit at ``stiffness_rad`` of error) and ``Kv = damping_s Kp``
+(DeepMimic's ``kd = kp / 10``, Peng et al. 2018). Ball joints' rotation vectors turn over
+at 180 degrees from the T-pose; only the shoulders' 170-degree cones come near it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import mujoco
+import numpy as np
+
+if TYPE_CHECKING:
+    from .jointed_body import JointedBody
+
+
+@dataclass(frozen=True)
+class ServoGains:
+    """The servos' gains.
+
+    Attributes:
+        stiffness_rad: error at which a joint reaches its torque limit, rad (``Kp = limit /
+            stiffness_rad``).
+        damping_s: ``Kv / Kp``, s.
+    """
+
+    stiffness_rad: float = 0.1
+    damping_s: float = 0.1
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.stiffness_rad) and self.stiffness_rad > 0 and math.isfinite(self.damping_s) and self.damping_s > 0):
+            raise ValueError(f"servo gains need stiffness_rad > 0 and damping_s > 0, got {self.stiffness_rad}, {self.damping_s}")
+
+
+def servo_xml(name: str, joint: str, axis: int | None, limit: float, gains: ServoGains) -> str:
+    """One servo's MJCF: on hinge ``joint``, or on component ``axis`` (0-2) of ball ``joint``;
+    ``limit`` its torque limit, N·m."""
+    kp = limit / gains.stiffness_rad
+    gear = "1" if axis is None else " ".join("1" if i == axis else "0" for i in range(3)) + " 0 0 0"
+    return (
+        f'<general name="{name}" joint="{joint}" gear="{gear}" gainprm="{kp:.9g}" biastype="affine" '
+        f'biasprm="0 {-kp:.9g} {-gains.damping_s * kp:.9g}" forcelimited="true" forcerange="{-limit:.9g} {limit:.9g}"/>'
+    )
+
+
+def servo_targets(body: "JointedBody", qpos: np.ndarray, qvel: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """Write into ``out (nu,)`` the servos' ``ctrl`` for the target pose ``qpos (nq,)`` and
+    velocity ``qvel (nv,)`` (the body's coordinates; the root's are not used): each servo's
+    length at that pose (MuJoCo's own transmission, so the two agree exactly) plus
+    ``damping_s`` times its target velocity."""
+    if body.servo is None:
+        raise ValueError("the body has motors, not servos: build it with build_jointed(..., servo=ServoGains())")
+    m, d = body.model, body.servo_scratch
+    d.qpos[: body.nq] = qpos
+    mujoco.mj_transmission(m, d)  # a joint's transmission reads qpos alone
+    out[:] = d.actuator_length + body.servo.damping_s * qvel[body.actuator_dofs]
+    return out
