@@ -90,37 +90,68 @@ def test_pd_actions_hold_a_standing_clip_where_torques_let_it_fall():
 
 
 def test_pd_targets_are_the_servos_coordinates_and_offsets_turn_them():
-    """A target at the present pose with no velocity gives no servo force; an offset of +a on
-    one DOF moves that servo's target by a x PD_ACTION_RAD and nothing else; the servos stay
-    within the torque limits; an unknown action kind is refused."""
+    """A target at the present pose with no velocity gives no servo force; an offset on a
+    hinge moves that servo's target by offset x PD_ACTION_RAD and nothing else; an offset on
+    a ball joint turns its target rotation by that rotation vector in the bone's frame; a
+    target past a limit is brought to it; an unknown action kind is refused."""
     import mujoco
 
+    from actnet import transforms as tf
     from actnet.envs.jointed_track import PD_ACTION_RAD
+    from actnet.sim.servo import servo_targets
 
     env = gym.make("actnet/JointedTrack-v0", clips=["squat"], action="pd").unwrapped
     env.reset(seed=1)
-    body, d = env.body, env.body.data
-    from actnet.sim.servo import servo_targets
-
+    body, d, m = env.body, env.body.data, env.body.model
     servo_targets(body, d.qpos[: body.nq], np.zeros(body.nv), d.ctrl)
     saved = d.qvel.copy()
     d.qvel[:] = 0.0
-    mujoco.mj_forward(body.model, d)
+    mujoco.mj_forward(m, d)
     assert np.abs(d.actuator_force).max() < 1e-9
     d.qvel[:] = saved
     offsets = np.zeros(body.nv - 6)
     env._servo_targets(offsets)
     base = d.ctrl.copy()
-    hinge = list(body.model.actuator_trnid[:, 0]).index(body.model.joint("LeftLeg").id)
-    offsets[hinge] = 0.4
+    knee = list(m.actuator_trnid[:, 0]).index(m.joint("LeftLeg").id)
+    offsets[knee] = -0.4  # extends the knee, away from its limits
     env._servo_targets(offsets)
     moved = d.ctrl - base
-    assert moved[hinge] == pytest.approx(0.4 * PD_ACTION_RAD) and np.abs(np.delete(moved, hinge)).max() < 1e-12
-    for _ in range(20):
-        env.step(env.action_space.sample())
-        assert np.all(np.abs(d.actuator_force) <= body.torque_limit + 1e-9)
+    assert moved[knee] == pytest.approx(-0.4 * PD_ACTION_RAD) and np.abs(np.delete(moved, knee)).max() < 1e-12
+    offsets[:] = 0.0
+    hip = list(m.actuator_trnid[:, 0]).index(m.joint("LeftUpLeg").id)  # its x component
+    offsets[hip : hip + 3] = (0.3, -0.2, 0.1)
+    env._servo_targets(offsets)
+    k = min(env._frame() + env._substeps, env.reference.num_frames - 1)
+    adr = m.jnt_qposadr[m.joint("LeftUpLeg").id]
+    expected = tf.quat_mul(env.reference.qpos[k, adr : adr + 4], tf.rotvec_to_quat(np.array([0.3, -0.2, 0.1]) * PD_ACTION_RAD))
+    got = tf.rotvec_to_quat(d.ctrl[hip : hip + 3] - body.servo.damping_s * env.reference.qvel[k, body.actuator_dofs[hip : hip + 3]])
+    assert tf.quat_angle(tf.quat_mul(tf.quat_conj(expected), got)) < 1e-9
+    from actnet.sim.servo import within_limits
+
+    far = body.full_qpos(env.reference.qpos[k])
+    far[m.jnt_qposadr[m.joint("LeftLeg").id]] = 3.0  # past the knee's 150 degrees
+    far[adr : adr + 4] = -tf.rotvec_to_quat(np.array([0.0, 3.0, 0.0]))  # 172 degrees, sign flipped
+    within_limits(m, far, body.joint_ids)
+    assert far[m.jnt_qposadr[m.joint("LeftLeg").id]] == pytest.approx(m.jnt_range[m.joint("LeftLeg").id, 1])
+    assert tf.quat_angle(far[adr : adr + 4]) == pytest.approx(m.jnt_range[m.joint("LeftUpLeg").id, 1])
+    assert tf.quat_angle(tf.quat_mul(tf.quat_conj(far[adr : adr + 4]), tf.rotvec_to_quat(np.array([0.0, 1.0, 0.0]) * m.jnt_range[m.joint("LeftUpLeg").id, 1]))) < 1e-9
     with pytest.raises(ValueError, match="torque, pd"):
         gym.make("actnet/JointedTrack-v0", clips=["walk"], action="target")
+
+
+def test_pd_actions_with_the_dome_an_assist_and_latency():
+    """The thrown boxes add free bodies to the model, the assist six actions, the latency a
+    late observation: all three together run, and info reports the servos' torques."""
+    env = gym.make("actnet/JointedTrack-v0", clips=["walk"], action="pd", dome=True, assist=0.5, latency_steps=1)
+    assert env.action_space.shape == (43,)
+    obs, _ = env.reset(seed=2)
+    assert env.unwrapped.body.model.nv > env.unwrapped.body.nv  # the dome's boxes
+    for _ in range(10):
+        obs, reward, terminated, truncated, info = env.step(env.action_space.sample() * 0.2)
+        assert obs in env.observation_space and 0.0 <= reward <= 1.0
+        assert info["torque"].shape == (37,) and np.all(np.abs(info["torque"]) <= env.unwrapped.body.torque_limit + 1e-9)
+        if terminated or truncated:
+            break
 
 
 def test_jointed_assist_adds_six_actions_and_unlimited_is_refused():

@@ -66,6 +66,8 @@ def test_export_mjcf_writes_a_model_mujoco_loads(tmp_path):
     model = mujoco.MjModel.from_xml_path(str(path))
     assert model.nu == 37 and model.opt.integrator == mujoco.mjtIntegrator.mjINT_IMPLICITFAST
     assert np.all(model.actuator_biastype == mujoco.mjtBias.mjBIAS_AFFINE) and np.all(model.actuator_forcelimited)
+    knee = model.actuator("LeftLeg")
+    assert knee.ctrllimited and knee.ctrlrange[1] == pytest.approx(np.radians(150.0))  # the viewer's slider spans the joint
     proc = subprocess.run(ACTNET + ["export-mjcf", str(path), "--body", "free", "--servo"], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "--body jointed" in proc.stderr
 

@@ -532,7 +532,7 @@ el.localctrl.addEventListener("change", () => {
     return;
   }
   localRun.switchTo(options).then(
-    (name) => name && localPanel && (localPanel.tag.textContent = `in-page: ${localRun?.stats?.clip ?? "run"} · ${name} (from step ${localRun?.stats?.steps ?? "?"})`),
+    (name) => name && localPanel && setRunText(localPanel, `in-page: ${localRun?.stats?.clip ?? "run"} · ${name} (from step ${localRun?.stats?.steps ?? "?"})`),
     (exc) => (el.status.textContent = (exc as Error).message), // the run goes on with its controller
   );
 });

@@ -118,7 +118,7 @@ def export_mjcf_command(
     clip: Annotated[Optional[str], typer.Option(help="Size the body from this clip's skeleton (a motion file or a clip name); default: the default rig.")] = None,
     body_mass: Annotated[float, typer.Option(min=1.0, max=1000.0, help="Body mass in kg (de Leva 1996 segment masses).")] = 75.0,
     units: UnitsOption = "auto",
-    servo: Annotated[bool, typer.Option("--servo", help="Jointed body: position servos on the joints (ctrl: target angles, rad; JointedTrack-v0's action='pd') instead of torque motors.")] = False,
+    servo: Annotated[bool, typer.Option("--servo", help="Jointed body: position servos on the joints (ctrl: target angles, rad, within each joint's range; JointedTrack-v0's action='pd') instead of torque motors.")] = False,
 ) -> None:
     """Write the avatar's MuJoCo model. The jointed one loads in MuJoCo's own viewer
     (`python -m mujoco.viewer --mjcf OUT.xml`), with a motor on every joint DOF (ctrl in
@@ -138,7 +138,7 @@ def export_mjcf_command(
     gains = ServoGains() if servo else None
     try:
         rig = load_clip(clip, BvhOptions(units=units, body_mass=body_mass)).rig if clip else Rig.default(body_mass=body_mass)
-        xml = jointed_xml(rig, JointedOptions(), servo=gains) if body == "jointed" else scene_xml(rig, SceneOptions())
+        xml = jointed_xml(rig, JointedOptions(), servo=gains, servo_ctrl_limited=True) if body == "jointed" else scene_xml(rig, SceneOptions())
         build_jointed(rig, servo=gains) if body == "jointed" else build_scene(rig)  # it compiles
         with atomic_path(out_path) as tmp:
             tmp.write_text(xml)

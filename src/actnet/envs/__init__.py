@@ -3,7 +3,7 @@
 - ``actnet/Track-v0``: the free body (the thesis's task): commanded velocities from the
   feature window (:mod:`actnet.envs.track`);
 - ``actnet/JointedTrack-v0``: the jointed body tracks a clip under gravity by joint torques
-  (:mod:`actnet.envs.jointed_track`).
+  or PD targets (:mod:`actnet.envs.jointed_track`).
 """
 
 from gymnasium.envs.registration import register

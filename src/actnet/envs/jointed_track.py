@@ -1,4 +1,5 @@
-"""``actnet/JointedTrack-v0``: track a clip with the jointed body under gravity, by joint torques.
+"""``actnet/JointedTrack-v0``: track a clip with the jointed body under gravity, by joint
+torques or by PD targets.
 
 One environment step is one 20 ms control step: the action is held over the physics steps
 in it (4 of 5 ms). An episode starts at a random frame of a random clip, on the reference's
@@ -9,13 +10,19 @@ Action (``action=``):
 
 - ``"torque"`` (default): ``(nv - 6,)`` normalised joint torques in [-1, 1] (times each
   DOF's limit, N·m), held over the step.
-- ``"pd"``: ``(nv - 6,)`` PD targets as offsets from the reference's pose at the end of the
-  step, in [-1, 1] times ``PD_ACTION_RAD`` per joint DOF (a ball joint's target is the
-  reference's rotation turned by that rotation vector, in the bone's frame); the joints
-  carry position servos (:mod:`actnet.sim.servo`: gains from the torque limits, damping
-  integrated implicitly, torques within the limits) that track the target, with the
-  reference's velocity, every physics step. The zero action is the servo on the reference:
-  the DeepMimic / PHC / MoCapAct action space, where a policy learns corrections.
+- ``"pd"``: ``(nv - 6,)`` PD targets as residuals on the reference: offsets from its pose at
+  the end of the step, in [-1, 1] times ``PD_ACTION_RAD`` per joint DOF (a ball joint's
+  target is the reference's rotation turned by that rotation vector, in the bone's frame),
+  brought inside the joint limits; the joints carry position servos (:mod:`actnet.sim.servo`:
+  gains from the torque limits, damping integrated implicitly, forces clipped to the limits)
+  that track the target, with the reference's velocity, every physics step. The zero action
+  is the servo on the reference, so a policy learns corrections to it. (DeepMimic and
+  MoCapAct act through PD targets too, as absolute targets with no velocity term.) With
+  ``latency_steps`` the observation is late but the servos' base is the reference at the
+  present step: the motion to track is known ahead, only the body's state arrives late.
+
+``info["torque"]`` is the step's mean joint torque ``(nv - 6,)`` N·m (the servos' forces with
+``"pd"``), for effort penalties.
 
 Either way, with ``assist = K > 0``, 6 more for the root assist (force: times K x body weight;
 torque: times K x body weight x half the height).
@@ -142,10 +149,12 @@ class JointedTrackEnv(gym.Env):
             self._wrench[3:] = action[n + 3 :] * force * 0.5 * body.rig.height
         if self._hook is not None:
             self._hook.before_step(self.t, body)
+        applied = np.zeros(n)
         for _ in range(self._substeps):
             mujoco.mj_step1(m, d)
             kernels.apply_torques(self._torque, self._wrench, body.torque_limit, d.qfrc_applied, *self._sums)
             mujoco.mj_step2(m, d)
+            applied += d.actuator_force if self.action_kind == "pd" else self._torque
         self.t += 1
         frame = self._frame()
         diverged = bool(d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number)
@@ -154,7 +163,8 @@ class JointedTrackEnv(gym.Env):
         self._history = self._history[1:] + [self._observe_now(body, self.reference, frame)]
         reward = 0.0 if diverged else float(sum(REWARD_WEIGHTS[k] * v for k, v in terms.items()))
         truncated = self.t >= self.limit_steps and not fell
-        return self._history[0].copy(), reward, fell, truncated, {"reward_terms": terms, "diverged": diverged}
+        info = {"reward_terms": terms, "diverged": diverged, "torque": applied / self._substeps}
+        return self._history[0].copy(), reward, fell, truncated, info
 
     # ---------------------------------------------------------------- parts
     def _servo_targets(self, offsets: np.ndarray) -> None:

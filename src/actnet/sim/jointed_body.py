@@ -124,11 +124,12 @@ def torque_limits(rig: Rig) -> np.ndarray:
     return np.concatenate([np.full(3 if JOINTS[b].kind == "ball" else 1, JOINTS[b].torque_nm * scale) for b in BONES[1:]])
 
 
-def jointed_xml(rig: Rig, options: JointedOptions = JointedOptions(), extra_worldbody: str = "", servo: ServoGains | None = None) -> str:
+def jointed_xml(rig: Rig, options: JointedOptions = JointedOptions(), extra_worldbody: str = "", servo: ServoGains | None = None, servo_ctrl_limited: bool = False) -> str:
     """MJCF text of the jointed body on its floor; motors (ctrl in [-1, 1], gear = the torque
     limit) on every joint DOF, in tree order, so the model also runs in MuJoCo's own viewer;
     with ``servo``, position servos instead (ctrl: target coordinates, :mod:`actnet.sim.servo`)
-    and the ``implicitfast`` integrator their damping needs."""
+    and the ``implicitfast`` integrator their damping needs (``servo_ctrl_limited``: each
+    target limited to its joint's range, for MuJoCo's viewer)."""
     children = {b: [c for c, p in enumerate(PARENTS) if p == b] for b in range(len(BONES))}
 
     def body(b: int) -> str:
@@ -141,7 +142,7 @@ def jointed_xml(rig: Rig, options: JointedOptions = JointedOptions(), extra_worl
         f'<geom name="floor" type="plane" size="50 50 0.1" friction="{options.friction:.9g} 0.005 0.0001" '
         f'contype="{EXTERNAL_CONTYPE}" conaffinity="{EXTERNAL_CONAFFINITY}" rgba="0.8 0.8 0.8 1"/>'
     )
-    motors = "".join(_motor_xml(rig, b, servo) for b in range(1, len(BONES)))
+    motors = "".join(_motor_xml(rig, b, servo, servo_ctrl_limited) for b in range(1, len(BONES)))
     integrator = "Euler" if servo is None else "implicitfast"
     return (
         '<mujoco model="actnet jointed">'
@@ -171,12 +172,14 @@ def _geom_xml(rig: Rig, b: int) -> str:
     return f'<geom name="{name}" type="capsule" fromto="0 0 0 {_vec(rig.segment_ends[b])}" size="{rig.radii[b]:.9g}" {mass}/>'
 
 
-def _motor_xml(rig: Rig, b: int, servo: ServoGains | None = None) -> str:
+def _motor_xml(rig: Rig, b: int, servo: ServoGains | None = None, ctrl_limited: bool = False) -> str:
     name, spec = BONES[b], JOINTS[BONES[b]]
     limit = spec.torque_nm * float(np.sum(rig.masses)) / REFERENCE_MASS_KG
     axes = ("x", "y", "z") if spec.kind == "ball" else ("",)
     if servo is not None:
-        return "".join(servo_xml(f"{name}{'/' + axis if axis else ''}", name, i if axis else None, limit, servo) for i, axis in enumerate(axes))
+        span = np.radians((-spec.range_deg, spec.range_deg) if spec.kind == "ball" else spec.range_deg)
+        ctrl_range = tuple(span) if ctrl_limited else None
+        return "".join(servo_xml(f"{name}{'/' + axis if axis else ''}", name, i if axis else None, limit, servo, ctrl_range) for i, axis in enumerate(axes))
     out = []
     for i, axis in enumerate(axes):
         gear = np.zeros(3)
@@ -191,7 +194,8 @@ class JointedBody:
     """A compiled jointed body and its index maps (rig order).
 
     Attributes:
-        model, data: MuJoCo model and data (``data.ctrl``: normalised joint torques). The body
+        model, data: MuJoCo model and data (``data.ctrl``: normalised joint torques, or the
+            servos' targets with ``servo``). The body
             comes first in the model: ``qpos[:nq]``, ``qvel[:nv]``.
         rig: the body's geometry and masses.
         options: its physics settings.
@@ -204,6 +208,7 @@ class JointedBody:
             :mod:`actnet.sim.servo`), None for motors.
         actuator_dofs: ``(nu,)`` the DOF each actuator drives (``qvel`` index).
         servo_scratch: data for computing servo targets (None for motors).
+        joint_ids: ``(15,)`` MuJoCo joint ids of the body's joints (tree order, root excluded).
     """
 
     model: mujoco.MjModel
@@ -218,6 +223,7 @@ class JointedBody:
     servo: ServoGains | None = None
     actuator_dofs: np.ndarray | None = None
     servo_scratch: mujoco.MjData | None = None
+    joint_ids: np.ndarray | None = None
 
     @property
     def control_dt(self) -> float:
@@ -266,4 +272,5 @@ def build_jointed(rig: Rig, options: JointedOptions = JointedOptions(), extra_wo
     axis = np.abs(model.actuator_gear[:, :3]).argmax(axis=1) * (model.jnt_type[model.actuator_trnid[:, 0]] == mujoco.mjtJoint.mjJNT_BALL)
     dofs = model.jnt_dofadr[model.actuator_trnid[:, 0]] + axis
     scratch = mujoco.MjData(model) if servo is not None else None
-    return JointedBody(model, data, rig, options, ids, feet, model.geom("floor").id, torque_limits(rig), weight, servo, dofs, scratch)
+    joints = np.array([model.joint(n).id for n in BONES[1:]])
+    return JointedBody(model, data, rig, options, ids, feet, model.geom("floor").id, torque_limits(rig), weight, servo, dofs, scratch, joints)

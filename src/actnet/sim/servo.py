@@ -13,14 +13,20 @@ of its rotation vector from the T-pose, MuJoCo's ball-joint transmission), ``vel
 does not ring on a light foot. The force MuJoCo computes is clipped to the limit, and a
 servo at its limit gets no implicit damping (MuJoCo leaves clamped actuators out of the
 velocity derivative); one just below its limit can pass it within a step by the implicit
-damping's share (its linearisation), which is small next to the limit. ``ctrl`` is set by :func:`servo_targets`: the target pose's coordinates plus
-``Kv / Kp`` times the target velocity, so the force is ``Kp (q* - q) + Kv (v* - v)``.
+damping's share (its linearisation), which is small next to the limit. ``ctrl`` is set by :func:`servo_targets`: the target pose's coordinates (the pose first
+brought inside the joint limits) plus ``Kv / Kp`` times the target velocity, so the force is
+``Kp (c* - c) + Kv (v* - v)`` in those coordinates ``c``. For a hinge that is PD on its angle.
+For a ball joint it is PD on the rotation vector's components, which equals PD on the
+rotation error near the T-pose; far from it (an arm hanging down is 90 degrees away) the
+same rotation error moves the components by less and not along one axis, so the servo is
+softer there and its pull not exactly along the error. The limits keep every target inside
+its cone (at most 170 degrees), below the 180 at which a rotation vector turns over.
 
 Gains from the torque limits (a stance ankle carries the whole body while its foot weighs
 little, so gains from the joint's own inertia leave it limp): ``Kp = limit / stiffness_rad``
 (a joint reaches its limit at ``stiffness_rad`` of error) and ``Kv = damping_s Kp``
-(DeepMimic's ``kd = kp / 10``, Peng et al. 2018). Ball joints' rotation vectors turn over
-at 180 degrees from the T-pose; only the shoulders' 170-degree cones come near it.
+(DeepMimic's ``kd = kp / 10``, Peng et al. 2018). ``Kp`` is integrated explicitly; gains
+stiffer than the default (``stiffness_rad`` below 0.1) were not measured.
 """
 
 from __future__ import annotations
@@ -54,14 +60,17 @@ class ServoGains:
             raise ValueError(f"servo gains need stiffness_rad > 0 and damping_s > 0, got {self.stiffness_rad}, {self.damping_s}")
 
 
-def servo_xml(name: str, joint: str, axis: int | None, limit: float, gains: ServoGains) -> str:
+def servo_xml(name: str, joint: str, axis: int | None, limit: float, gains: ServoGains, ctrl_range: tuple[float, float] | None = None) -> str:
     """One servo's MJCF: on hinge ``joint``, or on component ``axis`` (0-2) of ball ``joint``;
-    ``limit`` its torque limit, N·m."""
+    ``limit`` its torque limit, N·m; ``ctrl_range`` (rad) limits its target (for MuJoCo's
+    viewer, whose sliders span a limited ctrl's range; unlimited, a target's velocity term
+    may take it past the joint's range)."""
     kp = limit / gains.stiffness_rad
     gear = "1" if axis is None else " ".join("1" if i == axis else "0" for i in range(3)) + " 0 0 0"
+    ctrl = f' ctrllimited="true" ctrlrange="{ctrl_range[0]:.9g} {ctrl_range[1]:.9g}"' if ctrl_range else ""
     return (
         f'<general name="{name}" joint="{joint}" gear="{gear}" gainprm="{kp:.9g}" biastype="affine" '
-        f'biasprm="0 {-kp:.9g} {-gains.damping_s * kp:.9g}" forcelimited="true" forcerange="{-limit:.9g} {limit:.9g}"/>'
+        f'biasprm="0 {-kp:.9g} {-gains.damping_s * kp:.9g}" forcelimited="true" forcerange="{-limit:.9g} {limit:.9g}"{ctrl}/>'
     )
 
 
@@ -74,6 +83,24 @@ def servo_targets(body: "JointedBody", qpos: np.ndarray, qvel: np.ndarray, out: 
         raise ValueError("the body has motors, not servos: build it with build_jointed(..., servo=ServoGains())")
     m, d = body.model, body.servo_scratch
     d.qpos[: body.nq] = qpos
+    within_limits(m, d.qpos, body.joint_ids)
     mujoco.mj_transmission(m, d)  # a joint's transmission reads qpos alone
     out[:] = d.actuator_length + body.servo.damping_s * qvel[body.actuator_dofs]
     return out
+
+
+def within_limits(model: mujoco.MjModel, qpos: np.ndarray, joints: np.ndarray) -> np.ndarray:
+    """Bring ``qpos (model.nq,)`` inside the limits of ``joints`` (ids), in place: a ball
+    joint's rotation shortened to its cone (``jnt_range[1]``, rad), a hinge's angle clipped."""
+    for j in joints:
+        adr, low, high = model.jnt_qposadr[j], *model.jnt_range[j]
+        if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE:
+            qpos[adr] = min(max(qpos[adr], low), high)
+            continue
+        q = qpos[adr : adr + 4]
+        if q[0] < 0:
+            q *= -1.0  # the same rotation, the short way
+        sine = math.sqrt(q[1] ** 2 + q[2] ** 2 + q[3] ** 2)
+        if 2.0 * math.atan2(sine, q[0]) > high:
+            q[0], q[1:] = math.cos(high / 2), q[1:] * (math.sin(high / 2) / sine)
+    return qpos
