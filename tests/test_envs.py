@@ -126,12 +126,10 @@ def test_pd_targets_are_the_servos_coordinates_and_offsets_turn_them():
     expected = tf.quat_mul(env.reference.qpos[k, adr : adr + 4], tf.rotvec_to_quat(np.array([0.3, -0.2, 0.1]) * PD_ACTION_RAD))
     got = tf.rotvec_to_quat(d.ctrl[hip : hip + 3] - body.servo.damping_s * env.reference.qvel[k, body.actuator_dofs[hip : hip + 3]])
     assert tf.quat_angle(tf.quat_mul(tf.quat_conj(expected), got)) < 1e-9
-    from actnet.sim.servo import within_limits
-
     far = body.full_qpos(env.reference.qpos[k])
     far[m.jnt_qposadr[m.joint("LeftLeg").id]] = 3.0  # past the knee's 150 degrees
     far[adr : adr + 4] = -tf.rotvec_to_quat(np.array([0.0, 3.0, 0.0]))  # 172 degrees, sign flipped
-    within_limits(m, far, body.joint_ids)
+    body.servo_limits.apply(far)
     assert far[m.jnt_qposadr[m.joint("LeftLeg").id]] == pytest.approx(m.jnt_range[m.joint("LeftLeg").id, 1])
     assert tf.quat_angle(far[adr : adr + 4]) == pytest.approx(m.jnt_range[m.joint("LeftUpLeg").id, 1])
     assert tf.quat_angle(tf.quat_mul(tf.quat_conj(far[adr : adr + 4]), tf.rotvec_to_quat(np.array([0.0, 1.0, 0.0]) * m.jnt_range[m.joint("LeftUpLeg").id, 1]))) < 1e-9
@@ -150,6 +148,7 @@ def test_pd_actions_with_the_dome_an_assist_and_latency():
         obs, reward, terminated, truncated, info = env.step(env.action_space.sample() * 0.2)
         assert obs in env.observation_space and 0.0 <= reward <= 1.0
         assert info["torque"].shape == (37,) and np.all(np.abs(info["torque"]) <= env.unwrapped.body.torque_limit + 1e-9)
+        assert np.abs(info["torque"]).max() > 1.0  # the servos' forces, N·m, not the unused motor torques
         if terminated or truncated:
             break
 

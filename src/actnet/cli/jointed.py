@@ -127,8 +127,10 @@ def export_mjcf_command(
     from ..io import atomic_path
     from ..motion.library import BvhOptions, load_clip
     from ..rig import Rig
-    from ..sim.jointed_body import JointedOptions, build_jointed, jointed_xml
-    from ..sim.scene import SceneOptions, build_scene, scene_xml
+    import mujoco
+
+    from ..sim.jointed_body import JointedOptions, jointed_xml
+    from ..sim.scene import SceneOptions, scene_xml
     from ..sim.servo import ServoGains
 
     if body not in ("free", "jointed"):
@@ -139,7 +141,7 @@ def export_mjcf_command(
     try:
         rig = load_clip(clip, BvhOptions(units=units, body_mass=body_mass)).rig if clip else Rig.default(body_mass=body_mass)
         xml = jointed_xml(rig, JointedOptions(), servo=gains, servo_ctrl_limited=True) if body == "jointed" else scene_xml(rig, SceneOptions())
-        build_jointed(rig, servo=gains) if body == "jointed" else build_scene(rig)  # it compiles
+        mujoco.MjModel.from_xml_string(xml)  # what is written compiles
         with atomic_path(out_path) as tmp:
             tmp.write_text(xml)
     except USER_ERRORS as exc:

@@ -34,7 +34,7 @@ import mujoco
 import numpy as np
 
 from ..rig import BONES, PARENTS, Rig
-from .servo import ServoGains, servo_xml
+from .servo import JointLimits, ServoGains, servo_xml
 from .scene import EXTERNAL_CONAFFINITY, EXTERNAL_CONTYPE, FOLLOWER_CONAFFINITY, FOLLOWER_CONTYPE, FOLLOWER_RGBA, _vec
 
 GRAVITY = 9.81  # m/s^2
@@ -208,7 +208,8 @@ class JointedBody:
             :mod:`actnet.sim.servo`), None for motors.
         actuator_dofs: ``(nu,)`` the DOF each actuator drives (``qvel`` index).
         servo_scratch: data for computing servo targets (None for motors).
-        joint_ids: ``(15,)`` MuJoCo joint ids of the body's joints (tree order, root excluded).
+        servo_limits: the joints' limits, for bringing servo targets inside them (None for
+            motors).
     """
 
     model: mujoco.MjModel
@@ -223,7 +224,7 @@ class JointedBody:
     servo: ServoGains | None = None
     actuator_dofs: np.ndarray | None = None
     servo_scratch: mujoco.MjData | None = None
-    joint_ids: np.ndarray | None = None
+    servo_limits: JointLimits | None = None
 
     @property
     def control_dt(self) -> float:
@@ -271,6 +272,7 @@ def build_jointed(rig: Rig, options: JointedOptions = JointedOptions(), extra_wo
     weight = float(np.sum(rig.masses)) * GRAVITY
     axis = np.abs(model.actuator_gear[:, :3]).argmax(axis=1) * (model.jnt_type[model.actuator_trnid[:, 0]] == mujoco.mjtJoint.mjJNT_BALL)
     dofs = model.jnt_dofadr[model.actuator_trnid[:, 0]] + axis
-    scratch = mujoco.MjData(model) if servo is not None else None
-    joints = np.array([model.joint(n).id for n in BONES[1:]])
-    return JointedBody(model, data, rig, options, ids, feet, model.geom("floor").id, torque_limits(rig), weight, servo, dofs, scratch, joints)
+    scratch = limits = None
+    if servo is not None:
+        scratch, limits = mujoco.MjData(model), JointLimits.of(model, np.array([model.joint(n).id for n in BONES[1:]]))
+    return JointedBody(model, data, rig, options, ids, feet, model.geom("floor").id, torque_limits(rig), weight, servo, dofs, scratch, limits)

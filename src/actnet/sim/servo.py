@@ -13,7 +13,9 @@ of its rotation vector from the T-pose, MuJoCo's ball-joint transmission), ``vel
 does not ring on a light foot. The force MuJoCo computes is clipped to the limit, and a
 servo at its limit gets no implicit damping (MuJoCo leaves clamped actuators out of the
 velocity derivative); one just below its limit can pass it within a step by the implicit
-damping's share (its linearisation), which is small next to the limit. ``ctrl`` is set by :func:`servo_targets`: the target pose's coordinates (the pose first
+damping's share (its linearisation).
+
+``ctrl`` is set by :func:`servo_targets`: the target pose's coordinates (the pose first
 brought inside the joint limits) plus ``Kv / Kp`` times the target velocity, so the force is
 ``Kp (c* - c) + Kv (v* - v)`` in those coordinates ``c``. For a hinge that is PD on its angle.
 For a ball joint it is PD on the rotation vector's components, which equals PD on the
@@ -83,24 +85,48 @@ def servo_targets(body: "JointedBody", qpos: np.ndarray, qvel: np.ndarray, out: 
         raise ValueError("the body has motors, not servos: build it with build_jointed(..., servo=ServoGains())")
     m, d = body.model, body.servo_scratch
     d.qpos[: body.nq] = qpos
-    within_limits(m, d.qpos, body.joint_ids)
+    body.servo_limits.apply(d.qpos)
     mujoco.mj_transmission(m, d)  # a joint's transmission reads qpos alone
     out[:] = d.actuator_length + body.servo.damping_s * qvel[body.actuator_dofs]
     return out
 
 
-def within_limits(model: mujoco.MjModel, qpos: np.ndarray, joints: np.ndarray) -> np.ndarray:
-    """Bring ``qpos (model.nq,)`` inside the limits of ``joints`` (ids), in place: a ball
-    joint's rotation shortened to its cone (``jnt_range[1]``, rad), a hinge's angle clipped."""
-    for j in joints:
-        adr, low, high = model.jnt_qposadr[j], *model.jnt_range[j]
-        if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE:
-            qpos[adr] = min(max(qpos[adr], low), high)
-            continue
-        q = qpos[adr : adr + 4]
-        if q[0] < 0:
-            q *= -1.0  # the same rotation, the short way
-        sine = math.sqrt(q[1] ** 2 + q[2] ** 2 + q[3] ** 2)
-        if 2.0 * math.atan2(sine, q[0]) > high:
-            q[0], q[1:] = math.cos(high / 2), q[1:] * (math.sin(high / 2) / sine)
-    return qpos
+@dataclass(frozen=True)
+class JointLimits:
+    """The limits of a set of joints, indexed once for :meth:`apply` (which runs every
+    control step).
+
+    Attributes:
+        hinge_adr: ``(h,)`` the hinges' ``qpos`` addresses; hinge_low, hinge_high ``(h,)`` rad.
+        ball_rows: ``(b, 4)`` the ball joints' quaternion addresses; ball_high ``(b,)`` their
+            cones, rad.
+    """
+
+    hinge_adr: np.ndarray
+    hinge_low: np.ndarray
+    hinge_high: np.ndarray
+    ball_rows: np.ndarray
+    ball_high: np.ndarray
+
+    @classmethod
+    def of(cls, model: mujoco.MjModel, joints: np.ndarray) -> "JointLimits":
+        """The limits of ``joints`` (ids) in ``model``."""
+        kind = model.jnt_type[joints]
+        hinge, ball = joints[kind == mujoco.mjtJoint.mjJNT_HINGE], joints[kind == mujoco.mjtJoint.mjJNT_BALL]
+        rows = model.jnt_qposadr[ball][:, None] + np.arange(4)
+        return cls(model.jnt_qposadr[hinge], model.jnt_range[hinge, 0].copy(), model.jnt_range[hinge, 1].copy(), rows, model.jnt_range[ball, 1].copy())
+
+    def apply(self, qpos: np.ndarray) -> np.ndarray:
+        """Bring ``qpos (model.nq,)`` inside the limits, in place: a ball joint's rotation
+        shortened to its cone, a hinge's angle clipped."""
+        qpos[self.hinge_adr] = np.clip(qpos[self.hinge_adr], self.hinge_low, self.hinge_high)
+        q = qpos[self.ball_rows]  # (b, 4)
+        q *= np.where(q[:, :1] < 0, -1.0, 1.0)  # the same rotations, the short way
+        sine = np.linalg.norm(q[:, 1:], axis=1)
+        over = 2.0 * np.arctan2(sine, q[:, 0]) > self.ball_high
+        if over.any():
+            high = self.ball_high[over]
+            q[over, 0] = np.cos(high / 2)
+            q[over, 1:] *= (np.sin(high / 2) / sine[over])[:, None]
+        qpos[self.ball_rows] = q
+        return qpos
