@@ -210,8 +210,9 @@ def _tracking_error(states: np.ndarray) -> np.ndarray:
 
 @pytest.mark.parametrize("controller", ["analytic", "network"])
 def test_a_box_thrown_with_the_mouse_hits_the_follower_and_it_recovers(browser, site, controller):
-    # At real time: the click must land while the run still goes, however loaded the machine.
-    page = browser.open(site.url + f"index.html?local=clips/walk.json&controller={controller}&speed=1")
+    # At half real time: the click, and half a second after the box's last contact, must land
+    # within the run's 5 s however loaded the machine (at speed 1 a 3 s stall of the browser was enough to miss).
+    page = browser.open(site.url + f"index.html?local=clips/walk.json&controller={controller}&speed=0.5")
     try:
         page.wait("(() => { const l = window.actnetViewer.local; return l.stats && l.stats.steps > 40 && window.actnetViewer.state.panels[0].count > 40; })()", 60)
         chest = page.eval("window.actnetViewer.local.screenPoint(2)")
@@ -233,7 +234,8 @@ def test_a_box_thrown_with_the_mouse_hits_the_follower_and_it_recovers(browser, 
     error = _tracking_error(states)
     before = error[: launch["step"]].max()
     after = error[contacts[-1] + 25 :]  # half a second after the last contact: back on its track
-    assert len(after) and after.max() < max(2 * before, 1e-3), (before, after.max())
+    assert len(after), f"the run ended {len(error) - contacts[-1]} steps after the last contact (launch at step {launch['step']}, contacts {contacts[0]}..{contacts[-1]})"
+    assert after.max() < max(2 * before, 1e-3), (before, after.max())
 
 
 def test_the_dome_throws_boxes_the_follower_recovers_from_each(browser, site):
