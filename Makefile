@@ -41,6 +41,7 @@ test: $(STAMP) $(WEB_OUT) $(UBII_DEPS)
 bench: $(STAMP) $(UBII_DEPS)
 	$(SRC_BYTECODE)
 	$(PY) bench/sim_speed.py
+	$(PY) bench/policy_speed.py
 	$(PY) bench/record_speed.py
 	$(PY) bench/train_speed.py
 	$(PY) bench/serve_latency.py

@@ -16,7 +16,7 @@ from rich.table import Table
 
 def evaluate_command(
     args: Annotated[list[str], typer.Argument(metavar="[BUNDLE] CLIP...", help="A model bundle folder (or 'pretrained', the default when the first argument is not a bundle), then built-in clips, bundled clips, motion files (.bvh, .fbx, .glb, .gltf) or folders.")],
-    body: Annotated[str, typer.Option(help="free (the network against the analytic references) or jointed (no bundle: the jointed body's references side by side: inverse dynamics and stable PD, each with the root assist unlimited and off).")] = "free",
+    body: Annotated[str, typer.Option(help="free (the network against the analytic references) or jointed (the jointed body's references side by side: inverse dynamics and stable PD, each with the root assist unlimited and off, contact-aware inverse dynamics; with a policy bundle first, its policy too, no assist).")] = "free",
     latency_steps: Annotated[int, typer.Option(min=0, help="Observation latency in control steps, for every controller.")] = 0,
     dome: Annotated[bool, typer.Option("--dome", help="Throw boxes at the follower (same boxes for every controller).")] = False,
     mirror: Annotated[bool, typer.Option("--mirror/--no-mirror", help="Also evaluate the mirrored copy of every clip.")] = True,
@@ -81,14 +81,23 @@ def evaluate_command(
 
 
 def _evaluate_jointed(clip_specs: list[str], mirror: bool, seconds: float | None, latency_steps: int, as_json: bool, dome_seed: int | None) -> None:
+    """``[POLICY_BUNDLE] CLIP...``: the references side by side, and the policy where a bundle
+    comes first."""
     from .jointed import evaluate_jointed
     from ..motion.library import load_clips
 
+    policy = None
+    if not _names_clips(clip_specs[0]):
+        if not Path(clip_specs[0]).is_dir():
+            fail(ValueError(f"{clip_specs[0]!r} is neither a clip (built-in, bundled, motion file or folder) nor a policy bundle folder"))
+        if len(clip_specs) < 2:
+            fail(ValueError(f"name at least one clip after the policy bundle {clip_specs[0]}"))
+        policy, clip_specs = f"network:{clip_specs[0]}", clip_specs[1:]
     try:
         clips = [c.first_seconds(seconds) if seconds else c for c in load_clips(clip_specs)]
     except USER_ERRORS as exc:
         fail(exc)
-    evaluate_jointed([r for c in clips for r in ((c, c.mirror()) if mirror else (c,))], latency_steps, as_json, dome_seed)
+    evaluate_jointed([r for c in clips for r in ((c, c.mirror()) if mirror else (c,))], latency_steps, as_json, dome_seed, policy)
     raise typer.Exit(0)
 
 

@@ -12,14 +12,28 @@ from rich.table import Table
 from .common import USER_ERRORS, UnitsOption, cell, fail, out, report_divergence, run_status
 
 def jointed_controller(spec: str, assist, delay_steps: int = 0):
-    """The reference controller ``spec`` names, ``delay_steps`` physics steps late (see
-    :func:`actnet.control.jointed.reference_controller`)."""
+    """The controller ``spec`` names: a reference controller, ``delay_steps`` physics steps
+    late (see :func:`actnet.control.jointed.reference_controller`), or ``network:BUNDLE``, a
+    policy bundle on servos (:mod:`actnet.control.jointed_network`; no assist)."""
     from ..control.jointed import reference_controller
 
     try:
+        if spec == "network" or spec.startswith("network:"):
+            return _policy_controller(spec, assist)
         return reference_controller(spec, assist, delay_steps)
-    except ValueError as exc:
+    except ValueError as exc:  # BundleError included
         raise typer.BadParameter(str(exc), param_hint="'--controller'") from None
+
+
+def _policy_controller(spec: str, assist):
+    from ..control.jointed_network import JointedPolicyController
+
+    path = spec.partition(":")[2]
+    if not path:
+        raise ValueError("no pretrained jointed policy ships yet: give network:BUNDLE, a policy bundle (`actnet train-jointed` writes one)")
+    if assist.limit != 0:
+        raise ValueError(f"a policy bundle drives the body through its servos alone: give --assist off, not {assist.label}")
+    return JointedPolicyController(path)
 
 
 def refuse_free_body_options(**given: bool) -> None:
@@ -43,11 +57,13 @@ def simulate_jointed(clips: list, controller_spec: str, assist_text: str, latenc
     raise typer.Exit(report_divergence(summaries))
 
 
-def evaluate_jointed(clips: list, latency_steps: int, as_json: bool, dome_seed: int | None = None) -> None:
+def evaluate_jointed(clips: list, latency_steps: int, as_json: bool, dome_seed: int | None = None, policy: str | None = None) -> None:
     """The jointed body's references side by side on every clip (:data:`REFERENCE_RUNS`): the
-    gap a learned controller must close. A reference that falls or diverges is a result, not
-    a failure of the command."""
-    summaries = _run_all(clips, REFERENCE_RUNS, latency_steps, 0.02, as_json, dome_seed)
+    gap a learned controller must close; with ``policy`` (``network:BUNDLE``) that policy
+    first, with no assist. A run that falls or diverges is a result, not a failure of the
+    command."""
+    runs = ([(policy, "off")] if policy else []) + list(REFERENCE_RUNS)
+    summaries = _run_all(clips, runs, latency_steps, 0.02, as_json, dome_seed)
     if not as_json:
         out.print(jointed_table(summaries, title="jointed body: the references side by side"))
 
@@ -74,12 +90,18 @@ def _run_all(clips: list, runs, latency_steps: int, dt: float, as_json: bool, do
     for i, clip in enumerate(clips):
         try:
             dome = None if dome_seed is None else DomeOptions(seed=dome_seed + i)
-            body = build_jointed(clip.rig, JointedOptions(control_dt=dt), extra_worldbody=dome.xml() if dome else "")
-            reference = joint_reference(clip, body)
-            delay = latency_steps * round(dt / body.model.opt.timestep)  # physics steps
+            options = JointedOptions(control_dt=dt)
+            delay = latency_steps * round(dt / options.physics_dt)  # physics steps
+            bodies: dict = {}  # servo gains (None: motors) -> (body, reference)
             for (spec, _), assist in zip(runs, assists):
                 hooks = [ColliderDome(dome)] if dome else []
-                traj = run_jointed(body, reference, jointed_controller(spec, assist, delay), dt=dt, latency_steps=latency_steps, assist=assist, hooks=hooks)
+                controller = jointed_controller(spec, assist, delay)
+                servo = getattr(controller, "gains", None)
+                if servo not in bodies:
+                    body = build_jointed(clip.rig, options, extra_worldbody=dome.xml() if dome else "", servo=servo)
+                    bodies[servo] = (body, joint_reference(clip, body))
+                body, reference = bodies[servo]
+                traj = run_jointed(body, reference, controller, dt=dt, latency_steps=latency_steps, assist=assist, hooks=hooks)
                 summaries.append(summarize_jointed(traj) | {"reference": reference.report, "retarget": clip_fidelity(clip)})
                 path = rollouts[len(summaries) - 1] if rollouts else None
                 if path is not None:

@@ -117,7 +117,6 @@ def serve(
 ) -> None:
     """Serve a bundle to many avatars over WebSocket (docs/PROTOCOL.md); GET /health, /stats.
     Stops cleanly on Ctrl-C or SIGTERM."""
-    import asyncio
 
     from ..nn.bundle import resolve_bundle
     from ..serve.server import ServerOptions, run_event_loop, serve_forever
@@ -284,6 +283,7 @@ from .crossval import crossval_command  # noqa: E402
 from .train import bundle_app, dagger_command, train_command, unroll_command  # noqa: E402
 from .ubii import ubii_command  # noqa: E402
 from .jointed import export_mjcf_command  # noqa: E402
+from .train_jointed import train_jointed_command  # noqa: E402
 from .site import site_command  # noqa: E402
 
 app.command()(clips)
@@ -294,6 +294,7 @@ app.command("serve-ray")(serve_ray)
 app.command()(view)
 app.add_typer(data_app, name="data")
 app.command("train")(train_command)
+app.command("train-jointed")(train_jointed_command)
 app.command("dagger")(dagger_command)
 app.command("unroll")(unroll_command)
 app.command("demo")(demo_command)

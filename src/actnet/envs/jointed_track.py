@@ -59,7 +59,7 @@ from ..sim.dome import ColliderDome, DomeOptions
 from ..sim.joint_space import JointReference, joint_reference
 from ..sim.jointed_body import JointedBody, build_jointed
 from ..sim.jointed_loop import Assist, has_fallen
-from ..sim.servo import ServoGains, servo_targets
+from ..sim.servo import ServoGains, residual_targets
 
 END_EFFECTORS = tuple(BONE_INDEX[b] for b in ("Head", "LeftHand", "RightHand", "LeftFoot", "RightFoot"))
 REWARD_WEIGHTS = {"pose": 0.65, "velocity": 0.1, "end_effectors": 0.15, "root": 0.1}
@@ -170,13 +170,8 @@ class JointedTrackEnv(gym.Env):
     def _servo_targets(self, offsets: np.ndarray) -> None:
         """Set the servos' ``ctrl``: the reference's pose at the end of the step turned by
         ``offsets (nv - 6,)`` times :data:`PD_ACTION_RAD`, with the reference's velocity."""
-        body, reference = self.body, self.reference
-        k = min(self._frame() + self._substeps, reference.num_frames - 1)
-        target = body.full_qpos(reference.qpos[k])
-        turn = np.zeros(body.model.nv)
-        turn[6 : body.nv] = offsets * PD_ACTION_RAD
-        mujoco.mj_integratePos(body.model, target, turn, 1.0)
-        servo_targets(body, target[: body.nq], reference.qvel[k], body.data.ctrl)
+        k = min(self._frame() + self._substeps, self.reference.num_frames - 1)
+        residual_targets(self.body, self.reference.qpos[k], self.reference.qvel[k], offsets, PD_ACTION_RAD, self.body.data.ctrl)
 
     def _frame(self) -> int:
         """The reference frame (physics step) of the current state."""

@@ -133,6 +133,13 @@ class MotionClip:
             mirrored=not self.mirrored,
         )
 
+    def time_warped(self, factor: float) -> "MotionClip":
+        """The same frames played ``factor`` times as fast (``factor > 1``: faster), named
+        ``<name>@<factor>x``."""
+        if not (np.isfinite(factor) and factor > 0):
+            raise ValueError(f"a time-warp factor must be a positive number, got {factor}")
+        return self._replace(fps=self.fps * factor, name=f"{self.name}@{factor:g}x")
+
     def renamed(self, name: str) -> "MotionClip":
         return self._replace(name=name)
 

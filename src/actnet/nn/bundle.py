@@ -181,14 +181,7 @@ def load_bundle(path: str | Path) -> Bundle:
     if not path.is_dir():
         raise BundleError(f"{path}: not a bundle directory (not found or not a directory)")
     meta_path = path / META_FILE
-    if not meta_path.is_file():
-        raise BundleError(f"{meta_path}: missing ({path} is not an actnet bundle)")
-    try:
-        meta = json.loads(meta_path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise BundleError(f"{meta_path}: not valid JSON ({exc})") from None
-    if not isinstance(meta, dict):
-        raise BundleError(f"{meta_path}: top level must be a JSON object")
+    meta = read_meta(meta_path, "an actnet bundle")
 
     def bad(fieldname: str, why: str) -> BundleError:
         return BundleError(f"{meta_path}: field '{fieldname}': {why}")
@@ -240,7 +233,27 @@ def load_bundle(path: str | Path) -> Bundle:
     if not isinstance(meta["onnx_opset"], int) or meta["onnx_opset"] > OPSET:
         raise bad("onnx_opset", f"must be an integer <= {OPSET}, got {meta['onnx_opset']!r}")
 
-    # Files and their hashes.
+    check_files(path, meta, bad)
+    return Bundle(path=path, meta=meta, config=config, spec=spec, x_scaler=scalers["x"], y_scaler=scalers["y"])
+
+
+def read_meta(meta_path: Path, what: str) -> dict:
+    """The JSON object of a bundle's ``bundle.json`` at ``meta_path`` (``what``: the kind of
+    bundle, for the message when it is missing)."""
+    if not meta_path.is_file():
+        raise BundleError(f"{meta_path}: missing ({meta_path.parent} is not {what})")
+    try:
+        meta = json.loads(meta_path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise BundleError(f"{meta_path}: not valid JSON ({exc})") from None
+    if not isinstance(meta, dict):
+        raise BundleError(f"{meta_path}: top level must be a JSON object")
+    return meta
+
+
+def check_files(path: Path, meta: dict, bad) -> None:
+    """The weights and ONNX files ``meta`` names are plain files in ``path`` whose sha256s are
+    those ``meta`` records (``bad(field, why)`` makes the error of a field)."""
     files, hashes = meta["files"], meta["sha256"]
     if not isinstance(files, dict) or not isinstance(hashes, dict):
         raise bad("files", "'files' and 'sha256' must be objects")
@@ -257,7 +270,22 @@ def load_bundle(path: str | Path) -> Bundle:
         got = sha256_file(file)
         if got != want.lower():
             raise BundleError(f"{file}: sha256 mismatch: the file has {got}, {META_FILE} field 'sha256.{key}' records {want} (file changed or truncated)")
-    return Bundle(path=path, meta=meta, config=config, spec=spec, x_scaler=scalers["x"], y_scaler=scalers["y"])
+
+
+def onnx_session(onnx_path: Path, threads: int = 1):
+    """An ONNX Runtime CPU session on ``onnx_path``, sequential, ``threads`` intra-op threads."""
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = int(threads)
+    opts.inter_op_num_threads = 1
+    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    opts.log_severity_level = 3
+    try:
+        return ort.InferenceSession(str(onnx_path), sess_options=opts, providers=["CPUExecutionProvider"])
+    except Exception as exc:  # onnxruntime raises its own exception types
+        raise BundleError(f"{onnx_path}: ONNX Runtime cannot load it ({exc})") from None
 
 
 def _expect_io(meta: dict, key: str, name: str, shape: list, bad) -> None:
@@ -306,19 +334,8 @@ class OnnxRunner:
     """
 
     def __init__(self, bundle_or_path: Bundle | str | Path, threads: int = 1) -> None:
-        import onnxruntime as ort
-
         self.bundle = bundle_or_path if isinstance(bundle_or_path, Bundle) else load_bundle(bundle_or_path)
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = int(threads)
-        opts.inter_op_num_threads = 1
-        opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        opts.log_severity_level = 3
-        try:
-            self.session = ort.InferenceSession(str(self.bundle.onnx_path), sess_options=opts, providers=["CPUExecutionProvider"])
-        except Exception as exc:  # onnxruntime raises its own exception types
-            raise BundleError(f"{self.bundle.onnx_path}: ONNX Runtime cannot load it ({exc})") from None
+        self.session = onnx_session(self.bundle.onnx_path, threads)
         inputs, outputs = self.session.get_inputs(), self.session.get_outputs()
         if len(inputs) != 1 or len(outputs) != 1:
             raise BundleError(f"{self.bundle.onnx_path}: expected one input and one output, got {len(inputs)} and {len(outputs)}")

@@ -107,9 +107,7 @@ def save_bundle(
     }
     fresh = _fresh_model(model, model_config)
 
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".tmp", dir=out_dir.parent))
-    try:
+    def build(tmp: Path) -> None:
         _write_weights(fresh, tmp / WEIGHTS_FILE)
         ops, opset = _export_onnx(fresh, x_scaler, y_scaler, model_config, tmp / ONNX_FILE)
         meta = _metadata(model_config, spec, x_scaler, y_scaler, dt, ops, opset, count_parameters(fresh), meta_common)
@@ -117,12 +115,25 @@ def save_bundle(
         (tmp / META_FILE).write_text(json.dumps(meta, indent=2, allow_nan=False) + "\n", encoding="utf-8")
         if verify:
             check_bundle(tmp)
+
+    return write_bundle_dir(out_dir, build, "the bundle")
+
+
+def write_bundle_dir(out_dir: Path, build, what: str) -> Path:
+    """Build a bundle directory with ``build(tmp)`` in a temporary directory beside
+    ``out_dir``, then move it into place (:func:`_publish`); on any failure the temporary
+    directory goes and ``out_dir`` is as it was. Errors other than :class:`BundleError` are
+    wrapped in one that names ``out_dir`` and ``what``."""
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".tmp", dir=out_dir.parent))
+    try:
+        build(tmp)
         _publish(tmp, out_dir)
     except BaseException as exc:
         shutil.rmtree(tmp, ignore_errors=True)
         if isinstance(exc, BundleError) or not isinstance(exc, Exception):
             raise
-        raise BundleError(f"{out_dir}: saving the bundle failed: {type(exc).__name__}: {exc}") from exc
+        raise BundleError(f"{out_dir}: saving {what} failed: {type(exc).__name__}: {exc}") from exc
     return out_dir
 
 

@@ -94,7 +94,12 @@ class JointObservation:
 
 
 class TorqueController(Protocol):
-    """Joint torques and a root wrench for the jointed body, once per physics step."""
+    """Joint torques and a root wrench for the jointed body, once per physics step.
+
+    A controller of a body with servos (``build_jointed(..., servo=...)``) says so with
+    ``drives_servos = True``: it writes the servos' targets into the body's ``data.ctrl``
+    instead of ``torque`` (left zero), and the run records the servos' forces as the joints'
+    torques."""
 
     name: str
 
@@ -190,6 +195,9 @@ def run_jointed(
         raise ValueError(f"{reference.name}: too short for one control step")
     if latency_steps >= steps:
         raise ValueError(f"a latency of {latency_steps} steps does not fit {reference.name} ({steps} steps)")
+    if (body.servo is not None) != bool(getattr(controller, "drives_servos", False)):
+        have, need = ("servos", "a servo controller (a PD-target policy)") if body.servo is not None else ("motors", "a torque controller")
+        raise ValueError(f"{controller.name} cannot drive this body: its joints carry {have}, which take {need}")
     model, data = body.model, body.data
     mujoco.mj_resetData(model, data)
     data.qpos[: body.nq] = reference.qpos[0]
@@ -251,6 +259,8 @@ def _step_all(body, reference, controller, traj, substeps, delay, assist, hooks,
     bodies_outside = model.nbody > 17  # anything but the world and the 16 bones (a thrown box)
     unlimited = assist.limit is None
     nq = body.nq
+    servos = data.actuator_force if body.servo is not None else None  # a view
+    servo_cap = limit * (1 - 1e-9)
     qpos_now, qvel_now = data.qpos[:nq], data.qvel[:nv]  # views: they follow the state
     traj.qpos[0], traj.qvel[0] = qpos_now, qvel_now
     deepest, traj.foot_contact[0] = _floor_contacts(body)
@@ -269,9 +279,13 @@ def _step_all(body, reference, controller, traj, substeps, delay, assist, hooks,
             if not unlimited:
                 assist.clip(wrench, body)
             at_limit, force = kernels.apply_torques(torque, wrench, limit, qfrc, torque_sum, wrench_sum)
-            saturated += at_limit
             force_sum += force
             mujoco.mj_step2(model, data)
+            if servos is None:
+                saturated += at_limit
+            else:  # the joints' torques are the servos' forces (computed in mj_step2)
+                torque_sum += servos
+                saturated += int(np.count_nonzero(np.abs(servos) >= servo_cap))
             if bodies_outside and data.ncon:
                 traj.external_contact[t] |= _external_contact(body)
         traj.torque[t] = torque_sum / substeps

@@ -91,6 +91,19 @@ def servo_targets(body: "JointedBody", qpos: np.ndarray, qvel: np.ndarray, out: 
     return out
 
 
+def residual_targets(body: "JointedBody", qpos: np.ndarray, qvel: np.ndarray, offsets: np.ndarray, scale_rad: float, out: np.ndarray) -> np.ndarray:
+    """Write into ``out (nu,)`` the servos' ``ctrl`` for a residual PD action: the reference
+    pose ``qpos (nq,)`` turned by ``offsets (nv - 6,)`` times ``scale_rad`` per joint DOF (a
+    hinge's angle moves; a ball joint's rotation turns by that rotation vector, in the bone's
+    frame: MuJoCo's ``mj_integratePos``), tracked with the reference velocity ``qvel (nv,)``
+    (see :func:`servo_targets`)."""
+    target = body.full_qpos(qpos)
+    turn = np.zeros(body.model.nv)
+    turn[6 : body.nv] = offsets * scale_rad
+    mujoco.mj_integratePos(body.model, target, turn, 1.0)
+    return servo_targets(body, target[: body.nq], qvel, out)
+
+
 @dataclass(frozen=True)
 class JointLimits:
     """The limits of a set of joints, indexed once for :meth:`apply` (which runs every

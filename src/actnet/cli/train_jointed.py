@@ -1,0 +1,62 @@
+"""``actnet train-jointed``: PPO on ``actnet/JointedTrack-v0`` (PD targets), written as a policy bundle."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from .common import SEED_MAX, USER_ERRORS, fail, out
+
+
+def train_jointed_command(
+    out_dir: Annotated[Path, typer.Argument(metavar="OUT", help="The policy bundle folder to write (replaced if it holds one).")],
+    clip: Annotated[Optional[list[str]], typer.Option("--clip", help="A training clip (built-in, bundled, motion file or folder); repeat it. Default: the built-in clips.", show_default=False)] = None,
+    steps: Annotated[int, typer.Option(min=1, help="Environment steps in all (20 ms control steps over all environments).")] = 2_000_000,
+    envs: Annotated[int, typer.Option(min=1, max=64, help="Environments stepped side by side (one process each when more than one).")] = 2,
+    hidden: Annotated[str, typer.Option(help="Hidden layer widths of the policy and the value function, comma-separated.")] = "256,256",
+    n_steps: Annotated[int, typer.Option(min=8, help="Steps per environment per PPO update.")] = 1024,
+    batch_size: Annotated[int, typer.Option(min=8, help="PPO minibatch size.")] = 256,
+    epochs: Annotated[int, typer.Option(min=1, help="PPO epochs per update.")] = 5,
+    log_std: Annotated[float, typer.Option(min=-5.0, max=1.0, help="Initial log standard deviation of the exploration noise, in action units (1 = PD_ACTION_RAD); the servos are stiff, and noise of 0.05 (-3.0) already halves the zero action's episodes.")] = -3.0,
+    mirrors: Annotated[bool, typer.Option("--mirrors/--no-mirrors", help="Also train on each clip's mirror image.")] = True,
+    warps: Annotated[str, typer.Option(help="Time-warp factors each clip is also played at, comma-separated ('' for none).")] = "0.8,1.25",
+    latency_steps: Annotated[int, typer.Option(min=0, help="Observation latency in control steps.")] = 0,
+    dome: Annotated[bool, typer.Option("--dome", help="Throw the collider dome's boxes at the body during training.")] = False,
+    episode_seconds: Annotated[float, typer.Option(min=0.1, help="Longest episode, s.")] = 10.0,
+    seed: Annotated[int, typer.Option(min=0, max=SEED_MAX, help="Seeds the networks and the environments.")] = 0,
+    checkpoint_steps: Annotated[Optional[int], typer.Option(min=1, help="Also write the bundle every this many steps (a run stopped early keeps its last one).", show_default=False)] = None,
+) -> None:
+    """Train a policy for the jointed body with PPO (stable-baselines3) on the DeepMimic reward
+    of actnet/JointedTrack-v0, acting through PD targets with no assist; write it as a policy
+    bundle (bundle.json + weights.safetensors + model.onnx) that `simulate --body jointed
+    --controller network:OUT` and `evaluate --body jointed OUT CLIP...` run."""
+    from ..nn.jointed_ppo import PPOConfig, TaskConfig, train_ppo
+
+    try:
+        task = TaskConfig(clips=tuple(clip or ()), mirrors=mirrors, warps=_floats(warps, "--warps"), latency_steps=latency_steps, dome=dome, episode_seconds=episode_seconds)
+        ppo = PPOConfig(steps=steps, envs=envs, hidden=tuple(int(h) for h in _floats(hidden, "--hidden")), n_steps=n_steps, batch_size=batch_size, epochs=epochs, log_std_init=log_std, seed=seed)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc)) from None
+
+    def progress(done: int, seconds: float | None, reward: float | None) -> None:
+        length = "-" if seconds is None else f"{seconds:.2f} s"
+        per_step = "-" if reward is None else f"{reward:.3f}"
+        out.print(f"{done:>10,} steps  episode {length}  reward/step {per_step}")
+
+    try:
+        result = train_ppo(out_dir, task, ppo, progress, checkpoint_steps)
+    except USER_ERRORS as exc:
+        fail(exc)
+    out.print(f"wrote {result.bundle}: {result.steps:,} steps in {result.wall_seconds:.0f} s ({result.steps / result.wall_seconds:,.0f} steps/s)")
+
+
+def _floats(text: str, option: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise ValueError(f"{option}: comma-separated numbers, got {text!r}") from None
+    if any(not v > 0 for v in values):
+        raise ValueError(f"{option}: every value must be positive, got {text!r}")
+    return values

@@ -1,0 +1,190 @@
+"""Policy bundles: a jointed-body policy as a directory that other programs can run.
+
+The free body's bundles (:mod:`actnet.nn.bundle`) map tracking errors to velocities; a policy
+of the jointed body maps its observation to an action, and the bundle says for which body,
+which observation and which action, so an engine needs nothing else::
+
+    bundle.json           format "actnet-policy": the body (kind, joints and their DOFs, the
+                          servo gains, control and physics steps), the observation's and the
+                          action's layouts (names, shapes, units, column names), the
+                          architecture, the observation normaliser, metrics, provenance, sha256s
+    weights.safetensors   the network's ``state_dict`` (float32; no pickle)
+    model.onnx            ONNX opset 15, standard ops only, normaliser folded in
+
+``model.onnx`` takes ``observation (batch, O)`` float32, the raw observation of
+``actnet/JointedTrack-v0`` (:mod:`actnet.data.proprio`, ``O = 151``), and returns
+``action (batch, A)`` float32 in [-1, 1], the deterministic (mean) action: with
+``action.kind = "pd"``, residual PD targets in units of ``action.scale_rad`` per joint DOF
+(``A = 37``, see :func:`actnet.sim.servo.residual_targets`). The graph computes::
+
+    action = clip(net(clip((observation - mean) / sqrt(var + eps), -clip_obs, clip_obs)), -1, 1)
+
+Writing (:mod:`actnet.nn.jointed_ppo`) is atomic: built and verified (ONNX Runtime against
+PyTorch) in a temporary directory, then renamed into place. Reading checks every file against
+its sha256 and the layouts against this actnet's body and observation; it needs numpy and
+ONNX Runtime alone.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .bundle import BundleError, check_files, onnx_session, read_meta
+
+FORMAT = "actnet-policy"
+SCHEMA_VERSION = 1
+META_FILE = "bundle.json"
+WEIGHTS_FILE = "weights.safetensors"
+ONNX_FILE = "model.onnx"
+INPUT_NAME = "observation"
+OUTPUT_NAME = "action"
+BATCH_DIM = "batch"
+OPSET = 15
+ACTION_KINDS = ("pd",)
+
+REQUIRED_FIELDS = (
+    "schema_version", "format", "body", "observation", "action", "architecture", "normalizer",
+    "metrics", "training", "actnet_version", "files", "sha256", "onnx_opset", "onnx_ops",
+)  # fmt: skip
+
+
+@dataclass
+class PolicyBundle:
+    """A loaded, verified policy bundle.
+
+    Attributes:
+        path: the bundle directory.
+        meta: the parsed ``bundle.json``.
+    """
+
+    path: Path
+    meta: dict
+
+    @property
+    def onnx_path(self) -> Path:
+        return self.path / self.meta["files"]["onnx"]
+
+    @property
+    def weights_path(self) -> Path:
+        return self.path / self.meta["files"]["weights"]
+
+    @property
+    def num_observations(self) -> int:
+        return int(self.meta["observation"]["shape"][1])
+
+    @property
+    def num_actions(self) -> int:
+        return int(self.meta["action"]["shape"][1])
+
+    @property
+    def action_scale_rad(self) -> float:
+        return float(self.meta["action"]["scale_rad"])
+
+    @property
+    def dt(self) -> float:
+        return float(self.meta["body"]["control_dt"])
+
+    @property
+    def servo(self) -> dict:
+        return dict(self.meta["body"]["servo"])
+
+
+def load_policy_bundle(path: str | Path) -> PolicyBundle:
+    """Read and validate the policy bundle directory ``path`` (files present, sha256s match,
+    schema version, layouts those of this actnet's jointed body and observation). Raises
+    :class:`~actnet.nn.bundle.BundleError` naming the file and field."""
+    path = Path(path)
+    if not path.is_dir():
+        raise BundleError(f"{path}: not a policy bundle directory (not found or not a directory)")
+    meta_path = path / META_FILE
+    meta = read_meta(meta_path, "an actnet policy bundle")
+
+    def bad(fieldname: str, why: str) -> BundleError:
+        return BundleError(f"{meta_path}: field '{fieldname}': {why}")
+
+    if meta.get("format") != FORMAT:
+        hint = " (a free-body bundle: it drives --body free)" if meta.get("format") == "actnet-bundle" else ""
+        raise bad("format", f"expected {FORMAT!r}, got {meta.get('format')!r}{hint}")
+    if meta.get("schema_version") != SCHEMA_VERSION or isinstance(meta.get("schema_version"), bool):
+        raise bad("schema_version", f"version {meta.get('schema_version')!r} is not supported (this actnet reads {SCHEMA_VERSION})")
+    missing = [k for k in REQUIRED_FIELDS if k not in meta]
+    if missing:
+        raise BundleError(f"{meta_path}: missing field(s) {', '.join(repr(m) for m in missing)}")
+    _check_layouts(meta, bad)
+    check_files(path, meta, bad)
+    return PolicyBundle(path=path, meta=meta)
+
+
+def expected_layouts() -> tuple[dict, list[str], list[str]]:
+    """This actnet's jointed body and its layouts: (``body`` without servo and steps, the
+    observation's column names, the action's column names)."""
+    from ..data.proprio import JointedFeatureSpec, VERSION
+    from ..sim.jointed_body import JOINTS
+    from ..rig import BONES
+
+    spec = JointedFeatureSpec()
+    dofs = [c.replace("tau.", "offset.", 1) for c in spec.label_columns() if c.startswith("tau.")]
+    joints = {bone: JOINTS[bone].kind for bone in BONES[1:]}
+    return {"kind": "jointed", "root": BONES[0], "joints": joints, "observation_set": f"{spec.name}/{VERSION}"}, spec.feature_columns(), dofs
+
+
+def _check_layouts(meta: dict, bad) -> None:
+    body, obs_columns, act_columns = expected_layouts()
+    got = meta["body"]
+    if not isinstance(got, dict):
+        raise bad("body", "must be an object")
+    for key, want in body.items():
+        if got.get(key) != want:
+            raise bad(f"body.{key}", f"{got.get(key)!r} is not this actnet's jointed body ({want!r})")
+    for key in ("control_dt", "physics_dt"):
+        value = got.get(key)
+        if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value) or value <= 0:
+            raise bad(f"body.{key}", f"must be a positive number of seconds, got {value!r}")
+    servo = got.get("servo")
+    if not isinstance(servo, dict) or not all(isinstance(servo.get(k), (int, float)) and servo[k] > 0 for k in ("stiffness_rad", "damping_s")):
+        raise bad("body.servo", f"must hold positive stiffness_rad and damping_s, got {servo!r}")
+    for key, name, columns in (("observation", INPUT_NAME, obs_columns), ("action", OUTPUT_NAME, act_columns)):
+        io = meta[key]
+        if not isinstance(io, dict):
+            raise bad(key, "must be an object")
+        if io.get("name") != name or io.get("dtype") != "float32":
+            raise bad(key, f"expected name {name!r} and dtype 'float32', got {io.get('name')!r} and {io.get('dtype')!r}")
+        if io.get("shape") != [BATCH_DIM, len(columns)] or io.get("columns") != columns:
+            raise bad(f"{key}.columns", f"not this actnet's layout ({len(columns)} columns, shape {[BATCH_DIM, len(columns)]}); got shape {io.get('shape')}")
+    action = meta["action"]
+    if action.get("kind") not in ACTION_KINDS:
+        raise bad("action.kind", f"one of {ACTION_KINDS}, got {action.get('kind')!r}")
+    scale = action.get("scale_rad")
+    if not isinstance(scale, (int, float)) or isinstance(scale, bool) or not (math.isfinite(scale) and scale > 0):
+        raise bad("action.scale_rad", f"must be a positive number of radians, got {scale!r}")
+
+
+class PolicyRunner:
+    """ONNX Runtime inference of a policy bundle (CPU): raw observations in, actions out.
+
+    Args:
+        bundle_or_path: a :class:`PolicyBundle` or its directory (loaded and verified).
+        threads: ONNX Runtime intra-op threads (1: no thread pool, best for one small batch
+            per control step).
+    """
+
+    def __init__(self, bundle_or_path: PolicyBundle | str | Path, threads: int = 1) -> None:
+        self.bundle = bundle_or_path if isinstance(bundle_or_path, PolicyBundle) else load_policy_bundle(bundle_or_path)
+        self.session = onnx_session(self.bundle.onnx_path, threads)
+        self.num_observations, self.num_actions = self.bundle.num_observations, self.bundle.num_actions
+
+    def predict(self, observation: np.ndarray) -> np.ndarray:
+        """Actions ``(batch, A)`` float32 in [-1, 1] for raw observations ``(batch, O)``."""
+        x = np.ascontiguousarray(observation, dtype=np.float32)
+        if x.ndim != 2 or x.shape[1] != self.num_observations or x.shape[0] < 1:
+            raise ValueError(f"observation must have shape (batch, {self.num_observations}) with batch >= 1, got {x.shape}")
+        if not np.isfinite(x).all():
+            bad = np.argwhere(~np.isfinite(x))[0]
+            raise ValueError(f"observation holds non-finite values (first at index {tuple(int(i) for i in bad)})")
+        return self.session.run([OUTPUT_NAME], {INPUT_NAME: x})[0]
+
+    __call__ = predict

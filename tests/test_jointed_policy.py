@@ -1,0 +1,158 @@
+"""Policies of the jointed body: PPO on JointedTrack-v0 (PD targets), the policy bundle it
+writes (ONNX against PyTorch against stable-baselines3, checked on load), and the policy in
+closed loop (``run_jointed`` takes the environment's own steps; the CLI's simulate and
+evaluate)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import actnet.envs  # noqa: F401  (registers the environments)
+from actnet.control.jointed import StablePDController
+from actnet.control.jointed_network import JointedPolicyController
+from actnet.motion.library import load_clip
+from actnet.nn.bundle import BundleError
+from actnet.nn.jointed_ppo import PPOConfig, TaskConfig, augmented_clips, check_policy_bundle, load_policy_net, policy_from_sb3, train_ppo
+from actnet.nn.policy_bundle import PolicyRunner, load_policy_bundle
+from actnet.sim.joint_space import joint_reference
+from actnet.sim.jointed_body import build_jointed
+from actnet.sim.jointed_loop import run_jointed
+from actnet.sim.servo import ServoGains
+
+ACTNET = [str(Path(sys.executable).with_name("actnet"))]
+TINY = PPOConfig(steps=256, envs=1, hidden=(16, 16), n_steps=128, batch_size=64, epochs=1)
+
+
+@pytest.fixture(scope="module")
+def policy(tmp_path_factory) -> Path:
+    """A policy bundle from two PPO updates on two clips (untrained in effect: a real bundle)."""
+    out = tmp_path_factory.mktemp("policy") / "policy"
+    result = train_ppo(out, TaskConfig(clips=("idle", "squat"), warps=(), episode_seconds=2.0), TINY)
+    assert result.steps == 256 and result.bundle == out
+    return out
+
+
+def test_the_bundle_states_its_body_and_layouts_and_onnx_matches_pytorch(policy):
+    bundle = load_policy_bundle(policy)
+    meta = bundle.meta
+    assert meta["body"]["kind"] == "jointed" and meta["body"]["servo"] == {"stiffness_rad": 0.1, "damping_s": 0.1}
+    assert meta["observation"]["shape"] == ["batch", 151] and len(meta["observation"]["columns"]) == 151
+    assert meta["action"]["shape"] == ["batch", 37] and meta["action"]["kind"] == "pd" and meta["action"]["scale_rad"] == 0.5
+    assert meta["action"]["columns"][0] == "offset.Spine.x" and meta["training"]["steps"] == 256
+    assert check_policy_bundle(policy) <= 1e-5
+    actions = PolicyRunner(bundle).predict(np.zeros((3, 151), np.float32))
+    assert actions.shape == (3, 37) and np.abs(actions).max() <= 1.0
+
+
+def test_the_exported_net_is_the_sb3_policys_mean_action_on_normalised_observations():
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    venv = VecNormalize(DummyVecEnv([lambda: gym.make("actnet/JointedTrack-v0", clips=["squat"], action="pd")]))
+    model = PPO("MlpPolicy", venv, n_steps=64, batch_size=32, n_epochs=1, policy_kwargs={"net_arch": [32], "activation_fn": torch.nn.Tanh}, device="cpu", seed=0)
+    model.learn(64)  # moves the weights and the normaliser's statistics away from their start
+    obs = venv.get_original_obs()
+    net = policy_from_sb3(model, venv)
+    want, _ = model.predict(venv.normalize_obs(obs), deterministic=True)
+    with torch.no_grad():
+        got = net(torch.as_tensor(obs, dtype=torch.float32)).numpy()
+    assert np.abs(got - np.clip(want, -1, 1)).max() < 1e-5 and np.abs(got).max() > 0
+
+
+def test_a_tampered_or_foreign_bundle_is_refused_naming_what(policy, tmp_path):
+    copy = tmp_path / "copy"
+    shutil.copytree(policy, copy)
+    with open(copy / "model.onnx", "ab") as f:
+        f.write(b"0")
+    with pytest.raises(BundleError, match="model.onnx: sha256 mismatch"):
+        load_policy_bundle(copy)
+    shutil.copy(policy / "model.onnx", copy / "model.onnx")
+    meta = json.loads((copy / "bundle.json").read_text())
+    meta["observation"]["columns"][0] = "q.Spine.v"
+    (copy / "bundle.json").write_text(json.dumps(meta))
+    with pytest.raises(BundleError, match="observation.columns"):
+        load_policy_bundle(copy)
+    meta["format"] = "actnet-bundle"
+    (copy / "bundle.json").write_text(json.dumps(meta))
+    with pytest.raises(BundleError, match="free-body bundle"):
+        load_policy_bundle(copy)
+    with pytest.raises(BundleError, match="not a policy bundle directory"):
+        load_policy_bundle(tmp_path / "none")
+
+
+@pytest.mark.parametrize("latency", [0, 2])
+def test_the_closed_loop_takes_the_environments_steps(policy, latency):
+    clip = load_clip("squat")
+    body = build_jointed(clip.rig, servo=ServoGains())
+    controller = JointedPolicyController(policy)
+    traj = run_jointed(body, joint_reference(clip, body), controller, latency_steps=latency)
+    env = gym.make("actnet/JointedTrack-v0", clips=[clip], action="pd", latency_steps=latency, episode_seconds=1e9).unwrapped
+    observation, _ = env.reset(seed=0, options={"from_start": True})
+    states, torques = [env.body.data.qpos[: env.body.nq].copy()], []
+    for _ in range(traj.num_steps):
+        observation, _, terminated, truncated, info = env.step(controller.runner.predict(observation[None])[0])
+        states.append(env.body.data.qpos[: env.body.nq].copy())
+        torques.append(info["torque"])
+        if terminated or truncated:
+            break
+    assert len(states) == len(traj.qpos) and terminated == (traj.fell_step is not None)
+    assert np.abs(np.array(states) - traj.qpos).max() == 0.0
+    assert np.abs(np.array(torques) - traj.torque).max() < 1e-9 and np.abs(traj.torque).max() > 1.0
+
+
+def test_a_body_and_a_controller_that_do_not_match_are_refused(policy):
+    clip = load_clip("idle").first_seconds(0.5)
+    motors = build_jointed(clip.rig)
+    with pytest.raises(ValueError, match="carry motors"):
+        run_jointed(motors, joint_reference(clip, motors), JointedPolicyController(policy))
+    servos = build_jointed(clip.rig, servo=ServoGains())
+    with pytest.raises(ValueError, match="carry servos"):
+        run_jointed(servos, joint_reference(clip, servos), StablePDController(root=False))
+    softer = build_jointed(clip.rig, servo=ServoGains(stiffness_rad=0.2))
+    with pytest.raises(ValueError, match="trained on servos"):
+        run_jointed(softer, joint_reference(clip, softer), JointedPolicyController(policy))
+
+
+def test_simulate_and_evaluate_run_a_policy_bundle(policy):
+    proc = subprocess.run(ACTNET + ["simulate", "idle", "--body", "jointed", "--controller", f"network:{policy}", "--seconds", "1", "--json"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    (summary,) = [json.loads(line) for line in proc.stdout.splitlines() if line.startswith("{")]
+    assert summary["controller"] == "network:policy" and summary["assist"] == "off" and summary["mpjpe_m"] < 0.1
+    proc = subprocess.run(ACTNET + ["evaluate", "--body", "jointed", str(policy), "idle", "--seconds", "1", "--no-mirror", "--json"], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    runs = [json.loads(line) for line in proc.stdout.splitlines() if line.startswith("{")]
+    assert [r["controller"] for r in runs][:2] == ["network:policy", "inverse-dynamics"] and len(runs) == 6
+    for args, says in ((["--controller", f"network:{policy}", "--assist", "1"], "--assist off"), (["--controller", "network"], "no pretrained jointed policy")):
+        bad = subprocess.run(ACTNET + ["simulate", "idle", "--body", "jointed", "--seconds", "1", *args], capture_output=True, text=True, timeout=120)
+        assert bad.returncode == 2 and says in bad.stderr, bad.stderr
+
+
+def test_training_clips_come_with_mirrors_and_time_warps():
+    clips = augmented_clips(TaskConfig(clips=("squat",), warps=(0.5, 2.0)))
+    assert [c.name for c in clips] == ["squat", "squat~mirror", "squat@0.5x", "squat@2x", "squat~mirror@0.5x", "squat~mirror@2x"]
+    assert clips[2].duration == pytest.approx(2 * clips[0].duration, rel=0.01) and clips[1].mirrored
+    np.testing.assert_array_equal(clips[3].rotations, clips[0].rotations)
+
+
+def test_train_jointed_writes_a_bundle_and_checkpoints(tmp_path):
+    out = tmp_path / "p"
+    proc = subprocess.run(
+        ACTNET + ["train-jointed", str(out), "--clip", "idle", "--steps", "128", "--envs", "1", "--hidden", "8", "--n-steps", "64", "--batch-size", "32", "--epochs", "1", "--checkpoint-steps", "64", "--warps", ""],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert "wrote" in proc.stdout and proc.stdout.count("steps  episode") == 2
+    meta = load_policy_bundle(out).meta
+    assert meta["architecture"]["hidden"] == [8] and meta["training"]["task"]["clips"] == ["idle", "idle~mirror"] and meta["training"]["checkpoint"] is False
+    assert load_policy_net(load_policy_bundle(out)).net[0].in_features == 151
+    bad = subprocess.run(ACTNET + ["train-jointed", str(out), "--warps", "fast"], capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "--warps" in bad.stderr
