@@ -18,7 +18,7 @@ import torch
 
 import actnet.envs  # noqa: F401  (registers the environments)
 from actnet.control.jointed import StablePDController
-from actnet.control.jointed_network import JointedPolicyController
+from actnet.control.jointed_network import JointedPolicyController, ServoReferenceController
 from actnet.motion.library import load_clip
 from actnet.nn.bundle import BundleError
 from actnet.nn.jointed_ppo import PPOConfig, TaskConfig, augmented_clips, check_policy_bundle, load_policy_net, policy_from_sb3, train_ppo
@@ -109,6 +109,18 @@ def test_the_closed_loop_takes_the_environments_steps(policy, latency):
     assert np.abs(np.array(torques) - traj.torque).max() < 1e-9 and np.abs(traj.torque).max() > 1.0
 
 
+def test_the_servos_on_the_reference_are_the_zero_action_and_keep_idle_up():
+    clip = load_clip("idle")
+    body = build_jointed(clip.rig, servo=ServoGains())
+    traj = run_jointed(body, joint_reference(clip, body), ServoReferenceController())
+    env = gym.make("actnet/JointedTrack-v0", clips=[clip], action="pd", episode_seconds=1e9).unwrapped
+    env.reset(seed=0, options={"from_start": True})
+    for t in range(traj.num_steps):
+        env.step(np.zeros(env.action_space.shape))
+    assert traj.fell_step is None and traj.num_steps * traj.dt > 4.0
+    assert np.abs(env.body.data.qpos[: env.body.nq] - traj.qpos[-1]).max() == 0.0
+
+
 def test_a_body_and_a_controller_that_do_not_match_are_refused(policy):
     clip = load_clip("idle").first_seconds(0.5)
     motors = build_jointed(clip.rig)
@@ -130,7 +142,7 @@ def test_simulate_and_evaluate_run_a_policy_bundle(policy):
     proc = subprocess.run(ACTNET + ["evaluate", "--body", "jointed", str(policy), "idle", "--seconds", "1", "--no-mirror", "--json"], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     runs = [json.loads(line) for line in proc.stdout.splitlines() if line.startswith("{")]
-    assert [r["controller"] for r in runs][:2] == ["network:policy", "inverse-dynamics"] and len(runs) == 6
+    assert [r["controller"] for r in runs][:2] == ["network:policy", "inverse-dynamics"] and len(runs) == 7 and "servo" in [r["controller"] for r in runs]
     for args, says in ((["--controller", f"network:{policy}", "--assist", "1"], "--assist off"), (["--controller", "network"], "no pretrained jointed policy")):
         bad = subprocess.run(ACTNET + ["simulate", "idle", "--body", "jointed", "--seconds", "1", *args], capture_output=True, text=True, timeout=120)
         assert bad.returncode == 2 and says in bad.stderr, bad.stderr

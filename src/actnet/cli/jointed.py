@@ -20,9 +20,20 @@ def jointed_controller(spec: str, assist, delay_steps: int = 0):
     try:
         if spec == "network" or spec.startswith("network:"):
             return _policy_controller(spec, assist)
+        if spec == "servo":
+            return _servo_controller(assist)
         return reference_controller(spec, assist, delay_steps)
     except ValueError as exc:  # BundleError included
         raise typer.BadParameter(str(exc), param_hint="'--controller'") from None
+
+
+def _servo_controller(assist):
+    from ..control.jointed_network import ServoReferenceController
+    from ..envs.jointed_track import PD_ACTION_RAD
+
+    if assist.limit != 0:
+        raise ValueError(f"servo tracks the reference through the joints' servos alone: give --assist off, not {assist.label}")
+    return ServoReferenceController(scale_rad=PD_ACTION_RAD)
 
 
 def _policy_controller(spec: str, assist):
@@ -44,7 +55,7 @@ def refuse_free_body_options(**given: bool) -> None:
 
 
 #: The reference runs ``actnet evaluate --body jointed`` puts side by side: (controller, assist).
-REFERENCE_RUNS = (("inverse-dynamics", "unlimited"), ("inverse-dynamics", "off"), ("pd", "unlimited"), ("pd", "off"), ("contact-inverse-dynamics", "off"))
+REFERENCE_RUNS = (("inverse-dynamics", "unlimited"), ("inverse-dynamics", "off"), ("pd", "unlimited"), ("pd", "off"), ("servo", "off"), ("contact-inverse-dynamics", "off"))
 
 
 def simulate_jointed(clips: list, controller_spec: str, assist_text: str, latency_steps: int, dt: float, as_json: bool, dome_seed: int | None = None, rollouts: list | None = None) -> None:

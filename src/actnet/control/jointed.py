@@ -252,7 +252,7 @@ def reference_controller(name: str, assist, delay_steps: int = 0):
 
         planner = ContactInverseDynamicsController()
         return PredictedStateController(planner, delay_steps) if delay_steps else planner
-    raise ValueError(f"{name!r} does not drive the jointed body: use {', '.join(REFERENCE_CONTROLLERS)}")
+    raise ValueError(f"{name!r} does not drive the jointed body: use {', '.join(REFERENCE_CONTROLLERS)}, servo or network:BUNDLE")
 
 
 def free_fall(body: JointedBody) -> np.ndarray:

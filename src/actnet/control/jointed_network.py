@@ -22,38 +22,66 @@ from ..sim.jointed_loop import JointObservation
 from ..sim.servo import ServoGains, residual_targets
 
 
-class JointedPolicyController:
+class ServoReferenceController:
+    """The servos on the reference itself (the zero residual action): the jointed body's PD
+    baseline without assist, the one a policy must beat (``--controller servo``).
+
+    Args:
+        gains: the servos' gains (default: those ``actnet train-jointed`` trains with).
+        scale_rad: what an action of 1 turns a target by, rad.
+    """
+
+    drives_servos = True
+    name = "servo"
+
+    def __init__(self, gains: ServoGains = ServoGains(), scale_rad: float = 0.5) -> None:
+        self.gains, self.scale_rad = gains, scale_rad
+        self.action: np.ndarray | None = None
+
+    def reset(self, body: JointedBody, reference: JointReference) -> None:
+        if body.servo != self.gains:
+            raise ValueError(f"{self.name} drives servos {self.gains}; the body has {body.servo} (build it with those servo gains)")
+        self.body, self.reference = body, reference
+        self.substeps = round(body.control_dt / float(body.model.opt.timestep))
+        self.last = reference.num_frames - 1
+        self.action = np.zeros(body.nv - 6)
+
+    def act(self, obs: JointObservation, torque: np.ndarray, assist: np.ndarray) -> None:
+        if obs.step % self.substeps:
+            return  # the targets hold over the control step
+        self.decide(obs)
+        body, ref = self.body, self.reference
+        k = min(obs.step + self.substeps, self.last)
+        residual_targets(body, ref.qpos[k], ref.qvel[k], self.action, self.scale_rad, body.data.ctrl)
+
+    def decide(self, obs: JointObservation) -> None:
+        """Set ``self.action`` for this control step (here: none, the reference itself)."""
+
+
+class JointedPolicyController(ServoReferenceController):
     """The policy of a bundle (:mod:`actnet.nn.policy_bundle`) as a servo controller.
 
     Args:
         bundle_or_path: a :class:`PolicyBundle` or its directory.
     """
 
-    drives_servos = True
-
     def __init__(self, bundle_or_path: PolicyBundle | str | Path) -> None:
         bundle = bundle_or_path if isinstance(bundle_or_path, PolicyBundle) else load_policy_bundle(bundle_or_path)
+        super().__init__(ServoGains(**bundle.servo), bundle.action_scale_rad)
         self.runner = PolicyRunner(bundle)
         self.bundle = bundle
         self.name = f"network:{bundle.path.name}"
-        self.gains = ServoGains(**bundle.servo)
-        self.action = np.zeros(bundle.num_actions)
 
     def reset(self, body: JointedBody, reference: JointReference) -> None:
+        meta = self.bundle.meta["body"]
+        if abs(body.control_dt - meta["control_dt"]) > 1e-12 or abs(float(body.model.opt.timestep) - meta["physics_dt"]) > 1e-12:
+            raise ValueError(f"{self.name} acts every {meta['control_dt']} s on physics steps of {meta['physics_dt']} s; the body's are {body.control_dt} and {body.model.opt.timestep}")
         if body.servo != self.gains:
             raise ValueError(f"{self.name} was trained on servos {self.gains}; the body has {body.servo} (build it with the bundle's servo gains)")
-        if abs(body.control_dt - self.bundle.dt) > 1e-12 or abs(float(body.model.opt.timestep) - self.bundle.meta["body"]["physics_dt"]) > 1e-12:
-            raise ValueError(f"{self.name} acts every {self.bundle.dt} s on physics steps of {self.bundle.meta['body']['physics_dt']} s; the body's are {body.control_dt} and {body.model.opt.timestep}")
-        self.body, self.reference = body, reference
-        self.substeps = round(body.control_dt / float(body.model.opt.timestep))
-        self.last = reference.num_frames - 1
+        super().reset(body, reference)
 
-    def act(self, obs: JointObservation, torque: np.ndarray, assist: np.ndarray) -> None:
-        if obs.step % self.substeps:
-            return  # the targets hold over the control step
-        body, ref = self.body, self.reference
-        target = ref.qpos[min(obs.observed_step + self.substeps, self.last)]
+    def decide(self, obs: JointObservation) -> None:
+        body = self.body
+        target = self.reference.qpos[min(obs.observed_step + self.substeps, self.last)]
         x = proprio.observe(obs.qpos[None, : body.nq], obs.qvel[None, : body.nv], target[None]).astype(np.float32)
         self.action[:] = self.runner.predict(x)[0]
-        k = min(obs.step + self.substeps, self.last)
-        residual_targets(body, ref.qpos[k], ref.qvel[k], self.action, self.bundle.action_scale_rad, body.data.ctrl)

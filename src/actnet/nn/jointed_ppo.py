@@ -49,10 +49,10 @@ class PPOConfig:
     steps: int = 2_000_000
     envs: int = 2
     hidden: tuple[int, ...] = (256, 256)
-    n_steps: int = 1024
+    n_steps: int = 2048
     batch_size: int = 256
     epochs: int = 5
-    learning_rate: float = 3e-4
+    learning_rate: float = 5e-5
     gamma: float = 0.95
     gae_lambda: float = 0.95
     clip_range: float = 0.2
