@@ -168,3 +168,38 @@ def test_train_jointed_writes_a_bundle_and_checkpoints(tmp_path):
     assert load_policy_net(load_policy_bundle(out)).net[0].in_features == 151
     bad = subprocess.run(ACTNET + ["train-jointed", str(out), "--warps", "fast"], capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "--warps" in bad.stderr
+
+
+def test_ray_actors_step_the_environments_as_sb3_does_here():
+    import ray
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from actnet.nn.jointed_ppo import _EnvFactory
+    from actnet.nn.ray_vec_env import RayVecEnv
+
+    clips = augmented_clips(TaskConfig(clips=("squat",), warps=()))
+    make = [_EnvFactory(clips, TaskConfig(episode_seconds=0.3)) for _ in range(2)]
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    try:
+        remote, here = RayVecEnv(make), DummyVecEnv(make)
+        assert remote.num_envs == 2 and remote.observation_space == here.observation_space and remote.get_attr("action_kind") == ["pd", "pd"]
+        remote.seed(3), here.seed(3)
+        a, b = remote.reset(), here.reset()
+        np.testing.assert_array_equal(a, b)
+        rng = np.random.default_rng(0)
+        resets = 0
+        for _ in range(40):  # episodes of 15 steps: each environment ends and resets twice
+            actions = rng.uniform(-0.1, 0.1, (2, 37)).astype(np.float32)
+            (oa, ra, da, ia), (ob, rb, db, ib) = remote.step(actions), here.step(actions)
+            np.testing.assert_array_equal(oa, ob)
+            np.testing.assert_array_equal(ra, rb)
+            np.testing.assert_array_equal(da, db)
+            for x, y in zip(ia, ib):
+                assert x["TimeLimit.truncated"] == y["TimeLimit.truncated"] and ("terminal_observation" in x) == ("terminal_observation" in y)
+            resets += int(da.sum())
+        from stable_baselines3.common.monitor import Monitor
+
+        assert resets >= 4 and remote.env_is_wrapped(Monitor) == [True, True] and remote.env_is_wrapped(gym.wrappers.TimeLimit) == [False, False]
+        remote.close()
+    finally:
+        ray.shutdown()

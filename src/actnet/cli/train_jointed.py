@@ -27,6 +27,7 @@ def train_jointed_command(
     dome: Annotated[bool, typer.Option("--dome", help="Throw the collider dome's boxes at the body during training.")] = False,
     episode_seconds: Annotated[float, typer.Option(min=0.1, help="Longest episode, s.")] = 10.0,
     seed: Annotated[int, typer.Option(min=0, max=SEED_MAX, help="Seeds the networks and the environments.")] = 0,
+    ray: Annotated[Optional[str], typer.Option(help="Step the environments in Ray actors: 'local' (start Ray here), 'auto' or a cluster ADDRESS; PPO's updates stay here.")] = None,
     checkpoint_steps: Annotated[Optional[int], typer.Option(min=1, help="Also write the bundle every this many steps (a run stopped early keeps its last one).", show_default=False)] = None,
 ) -> None:
     """Train a policy for the jointed body with PPO (stable-baselines3) on the DeepMimic reward
@@ -47,7 +48,7 @@ def train_jointed_command(
         out.print(f"{done:>10,} steps  episode {length}  reward/step {per_step}")
 
     try:
-        result = train_ppo(out_dir, task, ppo, progress, checkpoint_steps)
+        result = train_ppo(out_dir, task, ppo, progress, checkpoint_steps, ray)
     except USER_ERRORS as exc:
         fail(exc)
     out.print(f"wrote {result.bundle}: {result.steps:,} steps in {result.wall_seconds:.0f} s ({result.steps / result.wall_seconds:,.0f} steps/s)")

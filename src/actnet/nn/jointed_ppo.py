@@ -229,11 +229,14 @@ class TrainResult:
     history: list = field(default_factory=list)
 
 
-def train_ppo(out_dir: str | Path, task: TaskConfig = TaskConfig(), ppo: PPOConfig = PPOConfig(), progress=None, checkpoint_steps: int | None = None) -> TrainResult:
+def train_ppo(out_dir: str | Path, task: TaskConfig = TaskConfig(), ppo: PPOConfig = PPOConfig(), progress=None, checkpoint_steps: int | None = None, ray: str | None = None) -> TrainResult:
     """Train a PD-target policy with PPO on ``task`` and write its bundle to ``out_dir``, at
     the end and, with ``checkpoint_steps``, every that many steps on the way (each write
     atomic: a long run stopped early leaves its last bundle). ``progress(steps,
-    episode_seconds, reward_per_step)`` is called after every update."""
+    episode_seconds, reward_per_step)`` is called after every update. With ``ray`` (``local``,
+    ``auto`` or a cluster address) the environments step in Ray actors
+    (:class:`~actnet.nn.ray_vec_env.RayVecEnv`), else in processes here (one environment:
+    in this one)."""
     from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecNormalize
@@ -242,14 +245,19 @@ def train_ppo(out_dir: str | Path, task: TaskConfig = TaskConfig(), ppo: PPOConf
 
     clips = augmented_clips(task)
     make = [_EnvFactory(clips, task) for _ in range(ppo.envs)]  # PPO seeds them seed, seed + 1, ...
-    venv = SubprocVecEnv(make, start_method="spawn") if ppo.envs > 1 else DummyVecEnv(make)
+    if ray:
+        from .ray_vec_env import RayVecEnv
+
+        venv = RayVecEnv(make, ray)
+    else:
+        venv = SubprocVecEnv(make, start_method="spawn") if ppo.envs > 1 else DummyVecEnv(make)
     venv = VecNormalize(venv, norm_obs=True, norm_reward=True, gamma=ppo.gamma)
     history: list = []
     body = _body_of(clips[0])
     saved = [0]
 
     def save(model, metrics: dict, extra: dict) -> None:
-        training = {"algorithm": "PPO (stable-baselines3)", "ppo": asdict(ppo), "task": asdict(task) | {"clips": [c.name for c in clips]}, "steps": int(model.num_timesteps), "history": history} | extra
+        training = {"algorithm": "PPO (stable-baselines3)", "ppo": asdict(ppo), "task": asdict(task) | {"clips": [c.name for c in clips]}, "steps": int(model.num_timesteps), "history": history, "backend": f"ray ({ray})" if ray else "local"} | extra
         net = policy_from_sb3(model, venv)
         save_policy_bundle(net, out_dir, gains=body.servo, control_dt=body.control_dt, physics_dt=float(body.model.opt.timestep), scale_rad=PD_ACTION_RAD, metrics=metrics, training=training)
 
