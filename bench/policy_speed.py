@@ -31,12 +31,14 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=2000)
     args = parser.parse_args()
+    if args.repeats < 8:
+        parser.error("--repeats must be at least 8")
     core = pin_to_one_core()
     import torch
 
     torch.set_num_threads(1)
     from actnet.control.jointed_network import JointedPolicyController
-    from actnet.envs.jointed_track import PD_ACTION_RAD
+    from actnet.sim.servo import PD_ACTION_RAD
     from actnet.motion.library import load_clip
     from actnet.nn.jointed_ppo import PolicyNet, save_policy_bundle
     from actnet.nn.policy_bundle import PolicyRunner
@@ -101,6 +103,8 @@ def _controller_step(controller, body, reference, obs, repeats: int) -> float:
 def _physics_step(body, reference, repeats: int) -> float:
     """Median seconds of one control step's physics (its substeps of ``mj_step``) from
     reference states, the servos on the reference."""
+    from actnet.sim.servo import servo_targets
+
     m, d = body.model, body.data
     substeps = round(body.control_dt / m.opt.timestep)
     steps = (reference.num_frames - 1) // substeps
@@ -108,6 +112,7 @@ def _physics_step(body, reference, repeats: int) -> float:
     for i in range(len(times)):
         k = (i % steps) * substeps
         d.qpos[: body.nq], d.qvel[: body.nv] = reference.qpos[k], reference.qvel[k]
+        servo_targets(body, reference.qpos[k + substeps], reference.qvel[k + substeps], d.ctrl)
         t0 = time.perf_counter()
         for _ in range(substeps):
             mujoco.mj_step(m, d)

@@ -79,7 +79,7 @@ def test_a_tampered_or_foreign_bundle_is_refused_naming_what(policy, tmp_path):
     meta = json.loads((copy / "bundle.json").read_text())
     meta["observation"]["columns"][0] = "q.Spine.v"
     (copy / "bundle.json").write_text(json.dumps(meta))
-    with pytest.raises(BundleError, match="observation.columns"):
+    with pytest.raises(BundleError, match="observation.columns.*column 0 is 'q.Spine.v'"):
         load_policy_bundle(copy)
     meta["format"] = "actnet-bundle"
     (copy / "bundle.json").write_text(json.dumps(meta))
@@ -130,7 +130,7 @@ def test_a_body_and_a_controller_that_do_not_match_are_refused(policy):
     with pytest.raises(ValueError, match="carry servos"):
         run_jointed(servos, joint_reference(clip, servos), StablePDController(root=False))
     softer = build_jointed(clip.rig, servo=ServoGains(stiffness_rad=0.2))
-    with pytest.raises(ValueError, match="trained on servos"):
+    with pytest.raises(ValueError, match="drives servos"):
         run_jointed(softer, joint_reference(clip, softer), JointedPolicyController(policy))
 
 
@@ -143,7 +143,7 @@ def test_simulate_and_evaluate_run_a_policy_bundle(policy):
     assert proc.returncode == 0, proc.stderr
     runs = [json.loads(line) for line in proc.stdout.splitlines() if line.startswith("{")]
     assert [r["controller"] for r in runs][:2] == ["network:policy", "inverse-dynamics"] and len(runs) == 7 and "servo" in [r["controller"] for r in runs]
-    for args, says in ((["--controller", f"network:{policy}", "--assist", "1"], "--assist off"), (["--controller", "network"], "no pretrained jointed policy")):
+    for args, says in ((["--controller", f"network:{policy}", "--assist", "1"], "--assist off"), (["--controller", "servo", "--assist", "unlimited"], "--assist off"), (["--controller", "network"], "no pretrained jointed policy")):
         bad = subprocess.run(ACTNET + ["simulate", "idle", "--body", "jointed", "--seconds", "1", *args], capture_output=True, text=True, timeout=120)
         assert bad.returncode == 2 and says in bad.stderr, bad.stderr
 
@@ -166,8 +166,15 @@ def test_train_jointed_writes_a_bundle_and_checkpoints(tmp_path):
     meta = load_policy_bundle(out).meta
     assert meta["architecture"]["hidden"] == [8] and meta["training"]["task"]["clips"] == ["idle", "idle~mirror"] and meta["training"]["checkpoint"] is False
     assert load_policy_net(load_policy_bundle(out)).net[0].in_features == 151
-    bad = subprocess.run(ACTNET + ["train-jointed", str(out), "--warps", "fast"], capture_output=True, text=True, timeout=120)
-    assert bad.returncode == 2 and "--warps" in bad.stderr
+    for args, says in ((["--warps", "fast"], "--warps"), (["--warps", "inf"], "--warps"), (["--hidden", "256.5"], "--hidden"), (["--hidden", "0"], "--hidden"), (["--hidden", ""], "--hidden")):
+        bad = subprocess.run(ACTNET + ["train-jointed", str(out), *args], capture_output=True, text=True, timeout=120)
+        assert bad.returncode == 2 and says in bad.stderr, (args, bad.stderr)
+    assert meta["observation"]["latency_steps"] == 0
+    free = tmp_path / "free"
+    free.mkdir()
+    (free / "bundle.json").write_text(json.dumps({"format": "actnet-bundle"}))
+    kept = subprocess.run(ACTNET + ["train-jointed", str(free), "--steps", "8"], capture_output=True, text=True, timeout=120)
+    assert kept.returncode == 2 and "not a policy bundle" in kept.stderr and json.loads((free / "bundle.json").read_text()) == {"format": "actnet-bundle"}
 
 
 def test_ray_actors_step_the_environments_as_sb3_does_here():
@@ -181,6 +188,8 @@ def test_ray_actors_step_the_environments_as_sb3_does_here():
     make = [_EnvFactory(clips, TaskConfig(episode_seconds=0.3)) for _ in range(2)]
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
     try:
+        with pytest.raises(ValueError, match="3 environments need as many CPUs"):
+            RayVecEnv(make + make[:1])
         remote, here = RayVecEnv(make), DummyVecEnv(make)
         assert remote.num_envs == 2 and remote.observation_space == here.observation_space and remote.get_attr("action_kind") == ["pd", "pd"]
         remote.seed(3), here.seed(3)

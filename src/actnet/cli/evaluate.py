@@ -92,6 +92,12 @@ def _evaluate_jointed(clip_specs: list[str], mirror: bool, seconds: float | None
             fail(ValueError(f"{clip_specs[0]!r} is neither a clip (built-in, bundled, motion file or folder) nor a policy bundle folder"))
         if len(clip_specs) < 2:
             fail(ValueError(f"name at least one clip after the policy bundle {clip_specs[0]}"))
+        from ..nn.policy_bundle import load_policy_bundle
+
+        try:
+            load_policy_bundle(clip_specs[0])
+        except USER_ERRORS as exc:
+            fail(exc)
         policy, clip_specs = f"network:{clip_specs[0]}", clip_specs[1:]
     try:
         clips = [c.first_seconds(seconds) if seconds else c for c in load_clips(clip_specs)]

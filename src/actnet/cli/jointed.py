@@ -18,32 +18,24 @@ def jointed_controller(spec: str, assist, delay_steps: int = 0):
     from ..control.jointed import reference_controller
 
     try:
-        if spec == "network" or spec.startswith("network:"):
-            return _policy_controller(spec, assist)
-        if spec == "servo":
-            return _servo_controller(assist)
+        if spec == "servo" or spec == "network" or spec.startswith("network:"):
+            if assist.limit != 0:
+                raise ValueError(f"{spec.partition(':')[0]} drives the body through the joints' servos alone: give --assist off, not {assist.label}")
+            return _servo_controller(spec)
         return reference_controller(spec, assist, delay_steps)
     except ValueError as exc:  # BundleError included
         raise typer.BadParameter(str(exc), param_hint="'--controller'") from None
 
 
-def _servo_controller(assist):
-    from ..control.jointed_network import ServoReferenceController
-    from ..envs.jointed_track import PD_ACTION_RAD
+def _servo_controller(spec: str):
+    """``servo`` (the servos on the reference) or ``network:BUNDLE`` (a policy on them)."""
+    from ..control.jointed_network import JointedPolicyController, ServoReferenceController
 
-    if assist.limit != 0:
-        raise ValueError(f"servo tracks the reference through the joints' servos alone: give --assist off, not {assist.label}")
-    return ServoReferenceController(scale_rad=PD_ACTION_RAD)
-
-
-def _policy_controller(spec: str, assist):
-    from ..control.jointed_network import JointedPolicyController
-
+    if spec == "servo":
+        return ServoReferenceController()
     path = spec.partition(":")[2]
     if not path:
         raise ValueError("no pretrained jointed policy ships yet: give network:BUNDLE, a policy bundle (`actnet train-jointed` writes one)")
-    if assist.limit != 0:
-        raise ValueError(f"a policy bundle drives the body through its servos alone: give --assist off, not {assist.label}")
     return JointedPolicyController(path)
 
 
@@ -76,7 +68,7 @@ def evaluate_jointed(clips: list, latency_steps: int, as_json: bool, dome_seed: 
     runs = ([(policy, "off")] if policy else []) + list(REFERENCE_RUNS)
     summaries = _run_all(clips, runs, latency_steps, 0.02, as_json, dome_seed)
     if not as_json:
-        out.print(jointed_table(summaries, title="jointed body: the references side by side"))
+        out.print(jointed_table(summaries, title=f"jointed body: {'the policy beside ' if policy else ''}the references"))
 
 
 def _run_all(clips: list, runs, latency_steps: int, dt: float, as_json: bool, dome_seed: int | None = None, rollouts: list | None = None) -> list[dict]:

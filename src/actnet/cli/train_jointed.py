@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -38,7 +39,7 @@ def train_jointed_command(
 
     try:
         task = TaskConfig(clips=tuple(clip or ()), mirrors=mirrors, warps=_floats(warps, "--warps"), latency_steps=latency_steps, dome=dome, episode_seconds=episode_seconds)
-        ppo = PPOConfig(steps=steps, envs=envs, hidden=tuple(int(h) for h in _floats(hidden, "--hidden")), n_steps=n_steps, batch_size=batch_size, epochs=epochs, learning_rate=learning_rate, log_std_init=log_std, seed=seed)
+        ppo = PPOConfig(steps=steps, envs=envs, hidden=_widths(hidden), n_steps=n_steps, batch_size=batch_size, epochs=epochs, learning_rate=learning_rate, log_std_init=log_std, seed=seed)
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from None
 
@@ -59,6 +60,21 @@ def _floats(text: str, option: str) -> tuple[float, ...]:
         values = tuple(float(v) for v in text.split(",") if v.strip())
     except ValueError:
         raise ValueError(f"{option}: comma-separated numbers, got {text!r}") from None
-    if any(not v > 0 for v in values):
-        raise ValueError(f"{option}: every value must be positive, got {text!r}")
+    if any(not (math.isfinite(v) and v > 0) for v in values):
+        raise ValueError(f"{option}: every value must be a finite positive number, got {text!r}")
     return values
+
+
+#: The widest hidden layer ``--hidden`` takes.
+MAX_WIDTH = 4096
+
+
+def _widths(text: str) -> tuple[int, ...]:
+    """``--hidden``: one or more whole layer widths in [1, MAX_WIDTH]."""
+    try:
+        widths = tuple(int(v) for v in text.split(","))
+    except ValueError:
+        raise ValueError(f"--hidden: comma-separated whole numbers (layer widths), got {text!r}") from None
+    if not all(1 <= w <= MAX_WIDTH for w in widths):
+        raise ValueError(f"--hidden: every width must be in [1, {MAX_WIDTH}], got {text!r}")
+    return widths

@@ -19,7 +19,7 @@ from ..nn.policy_bundle import PolicyBundle, PolicyRunner, load_policy_bundle
 from ..sim.joint_space import JointReference
 from ..sim.jointed_body import JointedBody
 from ..sim.jointed_loop import JointObservation
-from ..sim.servo import ServoGains, residual_targets
+from ..sim.servo import PD_ACTION_RAD, ServoGains, residual_targets
 
 
 class ServoReferenceController:
@@ -34,13 +34,13 @@ class ServoReferenceController:
     drives_servos = True
     name = "servo"
 
-    def __init__(self, gains: ServoGains = ServoGains(), scale_rad: float = 0.5) -> None:
+    def __init__(self, gains: ServoGains = ServoGains(), scale_rad: float = PD_ACTION_RAD) -> None:
         self.gains, self.scale_rad = gains, scale_rad
         self.action: np.ndarray | None = None
 
     def reset(self, body: JointedBody, reference: JointReference) -> None:
         if body.servo != self.gains:
-            raise ValueError(f"{self.name} drives servos {self.gains}; the body has {body.servo} (build it with those servo gains)")
+            raise ValueError(f"{self.name} drives servos {self.gains}; the body has {body.servo} (build it with those gains)")
         self.body, self.reference = body, reference
         self.substeps = round(body.control_dt / float(body.model.opt.timestep))
         self.last = reference.num_frames - 1
@@ -76,8 +76,6 @@ class JointedPolicyController(ServoReferenceController):
         meta = self.bundle.meta["body"]
         if abs(body.control_dt - meta["control_dt"]) > 1e-12 or abs(float(body.model.opt.timestep) - meta["physics_dt"]) > 1e-12:
             raise ValueError(f"{self.name} acts every {meta['control_dt']} s on physics steps of {meta['physics_dt']} s; the body's are {body.control_dt} and {body.model.opt.timestep}")
-        if body.servo != self.gains:
-            raise ValueError(f"{self.name} was trained on servos {self.gains}; the body has {body.servo} (build it with the bundle's servo gains)")
         super().reset(body, reference)
 
     def decide(self, obs: JointObservation) -> None:

@@ -59,12 +59,10 @@ from ..sim.dome import ColliderDome, DomeOptions
 from ..sim.joint_space import JointReference, joint_reference
 from ..sim.jointed_body import JointedBody, build_jointed
 from ..sim.jointed_loop import Assist, has_fallen
-from ..sim.servo import ServoGains, residual_targets
+from ..sim.servo import PD_ACTION_RAD, ServoGains, residual_targets
 
 END_EFFECTORS = tuple(BONE_INDEX[b] for b in ("Head", "LeftHand", "RightHand", "LeftFoot", "RightFoot"))
 REWARD_WEIGHTS = {"pose": 0.65, "velocity": 0.1, "end_effectors": 0.15, "root": 0.1}
-#: A PD action of 1 turns a joint DOF's target this far from the reference, rad.
-PD_ACTION_RAD = 0.5
 ACTIONS = ("torque", "pd")
 
 

@@ -121,7 +121,10 @@ class PolicyNet(nn.Module):
 def policy_from_sb3(model, normalizer) -> PolicyNet:
     """:class:`PolicyNet` of a trained SB3 ``PPO`` (MLP policy, tanh) and its ``VecNormalize``."""
     policy = model.policy
-    linears = [m for m in policy.mlp_extractor.policy_net if isinstance(m, nn.Linear)]
+    layers = list(policy.mlp_extractor.policy_net)
+    linears = [m for m in layers if isinstance(m, nn.Linear)]
+    if [type(m) for m in layers] != [nn.Linear, nn.Tanh] * len(linears):
+        raise ValueError(f"the policy's network must be Linear and Tanh layers in turn, got {[type(m).__name__ for m in layers]}")
     hidden = tuple(m.out_features for m in linears)
     num_obs, num_act = policy.observation_space.shape[0], policy.action_space.shape[0]
     rms = normalizer.obs_rms
@@ -132,13 +135,13 @@ def policy_from_sb3(model, normalizer) -> PolicyNet:
     return net.eval()
 
 
-def save_policy_bundle(net: PolicyNet, out_dir: str | Path, *, gains, control_dt: float, physics_dt: float, scale_rad: float, metrics: dict | None = None, training: dict | None = None) -> Path:
+def save_policy_bundle(net: PolicyNet, out_dir: str | Path, *, gains, control_dt: float, physics_dt: float, scale_rad: float, latency_steps: int = 0, metrics: dict | None = None, training: dict | None = None) -> Path:
     """Write ``net`` as a policy bundle at ``out_dir`` (atomically: built and verified beside
     it, then renamed; an existing bundle there is replaced). ``gains``: the body's
-    :class:`~actnet.sim.servo.ServoGains`. Returns ``out_dir``."""
+    :class:`~actnet.sim.servo.ServoGains`; ``latency_steps``: how late (control steps) the
+    observations it trained on were. Returns ``out_dir``."""
     out_dir = Path(out_dir)
-    if out_dir.exists() and (not out_dir.is_dir() or (any(out_dir.iterdir()) and not (out_dir / META_FILE).is_file())):
-        raise BundleError(f"{out_dir}: exists and is not a policy bundle; refusing to replace it")
+    check_replaceable(out_dir)
     body, obs_columns, act_columns = expected_layouts()
     if net.net[0].in_features != len(obs_columns) or net.net[-1].out_features != len(act_columns):
         raise BundleError(f"{out_dir}: the network maps {net.net[0].in_features} to {net.net[-1].out_features}, the jointed body's layouts are {len(obs_columns)} to {len(act_columns)}")
@@ -147,12 +150,31 @@ def save_policy_bundle(net: PolicyNet, out_dir: str | Path, *, gains, control_dt
         _write_weights(net, tmp / WEIGHTS_FILE)
         ops, opset = _export_onnx(net, len(obs_columns), tmp / ONNX_FILE)
         meta = _metadata(net, body | {"servo": asdict(gains), "control_dt": float(control_dt), "physics_dt": float(physics_dt)}, obs_columns, act_columns, scale_rad, ops, opset)
+        meta["observation"]["latency_steps"] = int(latency_steps)
         meta |= {"metrics": _jsonable(metrics or {}, "metrics"), "training": _jsonable(training or {}, "training")}
         meta["sha256"] = {"weights": sha256_file(tmp / WEIGHTS_FILE), "onnx": sha256_file(tmp / ONNX_FILE)}
         (tmp / META_FILE).write_text(json.dumps(meta, indent=2, allow_nan=False) + "\n", encoding="utf-8")
         check_policy_bundle(tmp, net)
 
     return write_bundle_dir(out_dir, build, "the policy bundle")
+
+
+def check_replaceable(out_dir: Path) -> None:
+    """Refuse to write a policy bundle over anything but nothing, an empty folder or a policy
+    bundle (a free-body bundle, or any other folder, is kept)."""
+    if not out_dir.exists():
+        return
+    if not out_dir.is_dir():
+        raise BundleError(f"{out_dir}: exists and is not a directory; refusing to replace it with a policy bundle")
+    if not any(out_dir.iterdir()):
+        return
+    meta = out_dir / META_FILE
+    try:
+        kind = json.loads(meta.read_text(encoding="utf-8")).get("format") if meta.is_file() else None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, AttributeError):
+        kind = None
+    if kind != FORMAT:
+        raise BundleError(f"{out_dir}: a non-empty directory that is not a policy bundle ({'format ' + repr(kind) if kind else 'no readable ' + META_FILE}); refusing to replace it")
 
 
 def _metadata(net: PolicyNet, body: dict, obs_columns: list, act_columns: list, scale_rad: float, ops: list, opset: int) -> dict:
@@ -241,8 +263,9 @@ def train_ppo(out_dir: str | Path, task: TaskConfig = TaskConfig(), ppo: PPOConf
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecNormalize
 
-    from ..envs.jointed_track import PD_ACTION_RAD
+    from ..sim.servo import PD_ACTION_RAD
 
+    check_replaceable(Path(out_dir))  # before the hours of training, not after
     clips = augmented_clips(task)
     make = [_EnvFactory(clips, task) for _ in range(ppo.envs)]  # PPO seeds them seed, seed + 1, ...
     if ray:
@@ -259,7 +282,7 @@ def train_ppo(out_dir: str | Path, task: TaskConfig = TaskConfig(), ppo: PPOConf
     def save(model, metrics: dict, extra: dict) -> None:
         training = {"algorithm": "PPO (stable-baselines3)", "ppo": asdict(ppo), "task": asdict(task) | {"clips": [c.name for c in clips]}, "steps": int(model.num_timesteps), "history": history, "backend": f"ray ({ray})" if ray else "local"} | extra
         net = policy_from_sb3(model, venv)
-        save_policy_bundle(net, out_dir, gains=body.servo, control_dt=body.control_dt, physics_dt=float(body.model.opt.timestep), scale_rad=PD_ACTION_RAD, metrics=metrics, training=training)
+        save_policy_bundle(net, out_dir, gains=body.servo, control_dt=body.control_dt, physics_dt=float(body.model.opt.timestep), scale_rad=PD_ACTION_RAD, latency_steps=task.latency_steps, metrics=metrics, training=training)
 
     class Report(BaseCallback):
         def _on_step(self) -> bool:
@@ -267,7 +290,7 @@ def train_ppo(out_dir: str | Path, task: TaskConfig = TaskConfig(), ppo: PPOConf
 
         def _on_rollout_end(self) -> None:
             buf = self.model.ep_info_buffer
-            length = float(np.mean([e["l"] for e in buf])) * 0.02 if buf else None
+            length = float(np.mean([e["l"] for e in buf])) * body.control_dt if buf else None
             reward = float(np.mean([e["r"] / max(e["l"], 1) for e in buf])) if buf else None
             history.append({"steps": int(self.num_timesteps), "episode_seconds": length, "reward_per_step": reward})
             if progress:

@@ -17,12 +17,14 @@ which observation and which action, so an engine needs nothing else::
 ``action.kind = "pd"``, residual PD targets in units of ``action.scale_rad`` per joint DOF
 (``A = 37``, see :func:`actnet.sim.servo.residual_targets`). The graph computes::
 
-    action = clip(net(clip((observation - mean) / sqrt(var + eps), -clip_obs, clip_obs)), -1, 1)
+    action = clip(net(clip((observation - mean) * inv_std, -clip_obs, clip_obs)), -1, 1)
+
+(``inv_std = 1 / sqrt(var + eps)`` of the running statistics PPO normalised with).
 
 Writing (:mod:`actnet.nn.jointed_ppo`) is atomic: built and verified (ONNX Runtime against
 PyTorch) in a temporary directory, then renamed into place. Reading checks every file against
-its sha256 and the layouts against this actnet's body and observation; it needs numpy and
-ONNX Runtime alone.
+its sha256 and the layouts against this actnet's body and observation; running one needs
+numpy and ONNX Runtime (and MuJoCo, whose body definition the layouts are checked against).
 """
 
 from __future__ import annotations
@@ -141,26 +143,36 @@ def _check_layouts(meta: dict, bad) -> None:
         if got.get(key) != want:
             raise bad(f"body.{key}", f"{got.get(key)!r} is not this actnet's jointed body ({want!r})")
     for key in ("control_dt", "physics_dt"):
-        value = got.get(key)
-        if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value) or value <= 0:
-            raise bad(f"body.{key}", f"must be a positive number of seconds, got {value!r}")
+        if not _positive(got.get(key)):
+            raise bad(f"body.{key}", f"must be a positive number of seconds, got {got.get(key)!r}")
     servo = got.get("servo")
-    if not isinstance(servo, dict) or not all(isinstance(servo.get(k), (int, float)) and servo[k] > 0 for k in ("stiffness_rad", "damping_s")):
-        raise bad("body.servo", f"must hold positive stiffness_rad and damping_s, got {servo!r}")
+    keys = ("stiffness_rad", "damping_s")
+    if not isinstance(servo, dict) or sorted(servo) != sorted(keys) or not all(_positive(servo[k]) for k in keys):
+        raise bad("body.servo", f"must hold positive numbers stiffness_rad and damping_s and nothing else, got {servo!r}")
     for key, name, columns in (("observation", INPUT_NAME, obs_columns), ("action", OUTPUT_NAME, act_columns)):
         io = meta[key]
         if not isinstance(io, dict):
             raise bad(key, "must be an object")
         if io.get("name") != name or io.get("dtype") != "float32":
             raise bad(key, f"expected name {name!r} and dtype 'float32', got {io.get('name')!r} and {io.get('dtype')!r}")
-        if io.get("shape") != [BATCH_DIM, len(columns)] or io.get("columns") != columns:
-            raise bad(f"{key}.columns", f"not this actnet's layout ({len(columns)} columns, shape {[BATCH_DIM, len(columns)]}); got shape {io.get('shape')}")
+        if io.get("shape") != [BATCH_DIM, len(columns)]:
+            raise bad(f"{key}.shape", f"{io.get('shape')} is not this actnet's layout {[BATCH_DIM, len(columns)]}")
+        got_columns = io.get("columns")
+        if got_columns != columns:
+            at = next((i for i, (a, b) in enumerate(zip(got_columns or [], columns)) if a != b), min(len(got_columns or []), len(columns)))
+            mine = columns[at] if at < len(columns) else "(none)"
+            theirs = got_columns[at] if isinstance(got_columns, list) and at < len(got_columns) else "(none)"
+            raise bad(f"{key}.columns", f"column {at} is {theirs!r}, this actnet's layout has {mine!r} there")
     action = meta["action"]
     if action.get("kind") not in ACTION_KINDS:
         raise bad("action.kind", f"one of {ACTION_KINDS}, got {action.get('kind')!r}")
-    scale = action.get("scale_rad")
-    if not isinstance(scale, (int, float)) or isinstance(scale, bool) or not (math.isfinite(scale) and scale > 0):
-        raise bad("action.scale_rad", f"must be a positive number of radians, got {scale!r}")
+    if not _positive(action.get("scale_rad")):
+        raise bad("action.scale_rad", f"must be a positive number of radians, got {action.get('scale_rad')!r}")
+
+
+def _positive(value) -> bool:
+    """A finite positive JSON number (not a boolean)."""
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) and value > 0
 
 
 class PolicyRunner:

@@ -75,10 +75,18 @@ class RayVecEnv(VecEnv):
         import ray
 
         self._started = init_ray(address)
-        remote = ray.remote(num_cpus=1)(_EnvWorker)
-        self.workers = [remote.remote(fn) for fn in env_fns]
-        observation_space, action_space = ray.get(self.workers[0].spaces.remote())
-        super().__init__(len(env_fns), observation_space, action_space)
+        self.workers: list = []
+        try:
+            cpus = ray.cluster_resources().get("CPU", 0)
+            if len(env_fns) > cpus:
+                raise ValueError(f"{len(env_fns)} environments need as many CPUs (one actor each); the Ray cluster at {address!r} has {cpus:g}")
+            remote = ray.remote(num_cpus=1)(_EnvWorker)
+            self.workers = [remote.remote(fn) for fn in env_fns]
+            observation_space, action_space = ray.get(self.workers[0].spaces.remote())
+            super().__init__(len(env_fns), observation_space, action_space)
+        except BaseException:
+            self.close()
+            raise
         self._pending: list | None = None
 
     def reset(self):
@@ -112,6 +120,7 @@ class RayVecEnv(VecEnv):
         self.workers = []
         if self._started:
             ray.shutdown()
+            self._started = False
 
     def _workers(self, indices) -> list:
         return [self.workers[i] for i in self._get_indices(indices)]

@@ -198,6 +198,8 @@ def run_jointed(
     if (body.servo is not None) != bool(getattr(controller, "drives_servos", False)):
         have, need = ("servos", "a servo controller (a PD-target policy)") if body.servo is not None else ("motors", "a torque controller")
         raise ValueError(f"{controller.name} cannot drive this body: its joints carry {have}, which take {need}")
+    if body.servo is not None and abs(dt - body.control_dt) > 1e-12:
+        raise ValueError(f"{controller.name} sets the servos once per control step of the body ({body.control_dt} s): run it at that dt, not {dt}")
     model, data = body.model, body.data
     mujoco.mj_resetData(model, data)
     data.qpos[: body.nq] = reference.qpos[0]

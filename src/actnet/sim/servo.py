@@ -91,6 +91,11 @@ def servo_targets(body: "JointedBody", qpos: np.ndarray, qvel: np.ndarray, out: 
     return out
 
 
+#: A residual PD action of 1 turns a joint DOF's target this far from the reference, rad
+#: (``actnet/JointedTrack-v0``'s ``action="pd"`` and the policies trained on it).
+PD_ACTION_RAD = 0.5
+
+
 def residual_targets(body: "JointedBody", qpos: np.ndarray, qvel: np.ndarray, offsets: np.ndarray, scale_rad: float, out: np.ndarray) -> np.ndarray:
     """Write into ``out (nu,)`` the servos' ``ctrl`` for a residual PD action: the reference
     pose ``qpos (nq,)`` turned by ``offsets (nv - 6,)`` times ``scale_rad`` per joint DOF (a
