@@ -125,7 +125,7 @@ def jointed_table(names: list[str], repeats: int) -> Table:
             loop.append(traj.steps_per_second * substeps)  # physics steps/s
             bare.append(_bare_jointed(body, traj, substeps))
         r, b = float(np.median(loop)), float(np.median(bare))
-        table.add_row(f"  bare mj_step on its states and torques", f"{b:,.0f}", f"{b / substeps / 50:,.0f}", "1.00", "", "")
+        table.add_row("  bare mj_step on its states and torques", f"{b:,.0f}", f"{b / substeps / 50:,.0f}", "1.00", "", "")
         if name == CONTACT_CASE:  # a planner: its ratio to real time is measured, not a goal
             table.add_row(f"{name} (until it falls: {traj.num_steps * traj.dt:.1f} s)", f"{r:,.0f}", f"{r / substeps / 50:,.1f}", f"{r / b:.2f}", "", "")
             continue

@@ -36,8 +36,6 @@ def reserve_port(host: str, port: int) -> tuple[socket.socket, int]:
 
 
 def _worker(bundle: str, options: ServerOptions, ready) -> None:  # pragma: no cover - runs in a child process
-    import asyncio
-
     from .server import run_event_loop, serve_forever
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent passes SIGTERM on; Ctrl-C goes to it
