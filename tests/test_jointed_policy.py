@@ -166,15 +166,22 @@ def test_train_jointed_writes_a_bundle_and_checkpoints(tmp_path):
     meta = load_policy_bundle(out).meta
     assert meta["architecture"]["hidden"] == [8] and meta["training"]["task"]["clips"] == ["idle", "idle~mirror"] and meta["training"]["checkpoint"] is False
     assert load_policy_net(load_policy_bundle(out)).net[0].in_features == 151
-    for args, says in ((["--warps", "fast"], "--warps"), (["--warps", "inf"], "--warps"), (["--hidden", "256.5"], "--hidden"), (["--hidden", "0"], "--hidden"), (["--hidden", ""], "--hidden")):
-        bad = subprocess.run(ACTNET + ["train-jointed", str(out), *args], capture_output=True, text=True, timeout=120)
-        assert bad.returncode == 2 and says in bad.stderr, (args, bad.stderr)
     assert meta["observation"]["latency_steps"] == 0
+
+
+def test_train_jointed_refuses_bad_options_and_keeps_what_it_must_not_replace(tmp_path):
+    from typer.testing import CliRunner
+
+    from actnet.cli.main import app
+
+    for args, says in ((["--warps", "fast"], "--warps"), (["--warps", "inf"], "--warps"), (["--hidden", "256.5"], "--hidden"), (["--hidden", "0"], "--hidden"), (["--hidden", ""], "--hidden")):
+        bad = CliRunner().invoke(app, ["train-jointed", str(tmp_path / "p"), *args])
+        assert bad.exit_code == 2 and says in bad.output, (args, bad.output)
     free = tmp_path / "free"
     free.mkdir()
     (free / "bundle.json").write_text(json.dumps({"format": "actnet-bundle"}))
-    kept = subprocess.run(ACTNET + ["train-jointed", str(free), "--steps", "8"], capture_output=True, text=True, timeout=120)
-    assert kept.returncode == 2 and "not a policy bundle" in kept.stderr and json.loads((free / "bundle.json").read_text()) == {"format": "actnet-bundle"}
+    kept = CliRunner().invoke(app, ["train-jointed", str(free), "--steps", "8"])
+    assert kept.exit_code == 2 and "not a policy bundle" in kept.output and json.loads((free / "bundle.json").read_text()) == {"format": "actnet-bundle"}
 
 
 def test_ray_actors_step_the_environments_as_sb3_does_here():
