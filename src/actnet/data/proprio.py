@@ -130,11 +130,20 @@ def observe(qpos: np.ndarray, qvel: np.ndarray, target_qpos: np.ndarray) -> np.n
 
 def _joints_positive(joints: np.ndarray) -> np.ndarray:
     """``joints (T, 48)`` (``qpos[7:]``) with every ball joint's quaternion on the ``w >= 0``
-    half (``q`` and ``-q`` are one rotation: the features see one of them)."""
-    out = joints.copy()
-    for start in _ball_starts():
-        out[:, start : start + 4] = tf.quat_positive(joints[:, start : start + 4])
+    half (``q`` and ``-q`` are one rotation: the features see one of them), as
+    :func:`~actnet.transforms.quat_positive` does for each, in one gather."""
+    w, blocks = _ball_columns()
+    out = np.array(joints, dtype=np.float64)
+    flip = np.repeat(out[:, w] < 0.0, 4, axis=1)  # (T, 4 per ball joint)
+    out[:, blocks] = np.where(flip, -out[:, blocks], out[:, blocks])
     return out
+
+
+@functools.cache
+def _ball_columns() -> tuple[np.ndarray, np.ndarray]:
+    """Columns of ``qpos[7:]``: each ball joint's ``w``, and its four quaternion columns."""
+    starts = np.array(_ball_starts())
+    return starts, (starts[:, None] + np.arange(4)).ravel()
 
 
 @functools.cache
