@@ -20,6 +20,7 @@ def train_jointed_command(
     n_steps: Annotated[int, typer.Option(min=8, help="Steps per environment per PPO update.")] = 2048,
     batch_size: Annotated[int, typer.Option(min=8, help="PPO minibatch size.")] = 256,
     epochs: Annotated[int, typer.Option(min=1, help="PPO epochs per update.")] = 5,
+    gamma: Annotated[float, typer.Option(min=0.5, max=0.9999, help="Discount per 20 ms control step (0.99: a horizon of about 2 s).")] = 0.95,
     learning_rate: Annotated[float, typer.Option(min=1e-7, max=1e-2, help="Adam's learning rate.")] = 5e-5,
     log_std: Annotated[float, typer.Option(min=-5.0, max=1.0, help="Initial log standard deviation of the exploration noise, in action units (1 = PD_ACTION_RAD); the servos are stiff, and noise of 0.05 (-3.0) already halves the zero action's episodes.")] = -3.0,
     mirrors: Annotated[bool, typer.Option("--mirrors/--no-mirrors", help="Also train on each clip's mirror image.")] = True,
@@ -39,7 +40,7 @@ def train_jointed_command(
 
     try:
         task = TaskConfig(clips=tuple(clip or ()), mirrors=mirrors, warps=_floats(warps, "--warps"), latency_steps=latency_steps, dome=dome, episode_seconds=episode_seconds)
-        ppo = PPOConfig(steps=steps, envs=envs, hidden=_widths(hidden), n_steps=n_steps, batch_size=batch_size, epochs=epochs, learning_rate=learning_rate, log_std_init=log_std, seed=seed)
+        ppo = PPOConfig(steps=steps, envs=envs, hidden=_widths(hidden), n_steps=n_steps, batch_size=batch_size, epochs=epochs, gamma=gamma, learning_rate=learning_rate, log_std_init=log_std, seed=seed)
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from None
 
