@@ -90,6 +90,7 @@ def _run_all(clips: list, runs, latency_steps: int, dt: float, as_json: bool, do
         raise typer.BadParameter(str(exc), param_hint="'--assist'") from None
     kernels.warm_up()
     summaries = []
+    policies: dict = {}
     for i, clip in enumerate(clips):
         try:
             dome = None if dome_seed is None else DomeOptions(seed=dome_seed + i)
@@ -98,7 +99,9 @@ def _run_all(clips: list, runs, latency_steps: int, dt: float, as_json: bool, do
             bodies: dict = {}  # servo gains (None: motors) -> (body, reference)
             for (spec, _), assist in zip(runs, assists):
                 hooks = [ColliderDome(dome)] if dome else []
-                controller = jointed_controller(spec, assist, delay)
+                controller = policies.get(spec) or jointed_controller(spec, assist, delay)
+                if spec.startswith("network:"):
+                    policies[spec] = controller  # loaded and verified once for all clips
                 servo = getattr(controller, "gains", None)
                 if servo not in bodies:
                     body = build_jointed(clip.rig, options, extra_worldbody=dome.xml() if dome else "", servo=servo)
