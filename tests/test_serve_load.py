@@ -283,20 +283,26 @@ def settle(served, base: float, seconds: float = 5.0) -> float:
         time.sleep(0.1)
 
 
+#: Bursts the overload test sends on one connection: their STATEs stay within max_pending.
+BURSTS = 2
+
+
 def test_overload_is_shed_in_time_and_the_server_recovers(lstm_bundle):
-    """Default options (deadline: two control steps). One connection sends 6 000 STATEs at once,
-    about 1.2 s of inference: far more than can be answered within 40 ms. Every STATE gets
+    """Default options (deadline: two control steps). One connection sends 4 000 STATEs at once
+    (within max_pending, 4 096: more in flight may rightly be refused OVERLOADED, depending on
+    how many the server has answered when they arrive), about 0.8 s of inference: far more
+    than can be answered within 40 ms. Every STATE gets
     exactly one reply: an ACTION for what could be answered in time, EXPIRED for the rest (no
     other error, nothing lost). Right after, a client at 50 Hz is served as usual: from its
     second second on, its steps are answered (ACTIONs), not shed."""
     server = ServeProcess(lstm_bundle)
     try:
         ws = raw_client(server.url)
-        for b in range(3):
+        for b in range(BURSTS):
             ws.send(burst(2 * b))
         actions = expired = other = 0
         deadline = time.monotonic() + 60
-        while actions + expired + other < 3 * 2 * SESSIONS:
+        while actions + expired + other < BURSTS * 2 * SESSIONS:
             for item in P.decode_message(ws.recv(timeout=max(deadline - time.monotonic(), 0.01))):
                 if isinstance(item, P.Action):
                     actions += 1
@@ -314,7 +320,7 @@ def test_overload_is_shed_in_time_and_the_server_recovers(lstm_bundle):
                 sent = time.perf_counter()
                 replies.append(c.request(0, t, ROW, timeout=10))
                 rtts.append((time.perf_counter() - sent) * 1e3)
-        print(f"\noverload: {actions} ACTIONs, {expired} EXPIRED of {3 * 2 * SESSIONS} STATEs (deadline {stats['deadline_ms']} ms); "
+        print(f"\noverload: {actions} ACTIONs, {expired} EXPIRED of {BURSTS * 2 * SESSIONS} STATEs (deadline {stats['deadline_ms']} ms); "
               f"then 50 Hz: p50 {np.median(rtts):.2f} ms, p99 {np.percentile(rtts, 99):.2f} ms")  # fmt: skip
         assert other == 0 and expired > 0 and actions > 0
         assert stats["expired"] == expired and stats["deadline_ms"] == 40.0

@@ -231,7 +231,7 @@ EXTRAS = {
     "onnxruntime": "serve", "websockets": "serve", "zmq": "serve", "google": "serve",
     "mujoco": "sim", "numba": "sim", "pyarrow": "sim", "matplotlib": "sim", "gymnasium": "sim",
     "ufbx": "sim", "pygltflib": "sim",
-    "torch": "train", "onnx": "train", "safetensors": "train", "ray": "train", "tensorboard": "train",
+    "torch": "train", "onnx": "train", "safetensors": "train", "ray": "train", "tensorboard": "train", "stable_baselines3": "train",
     "fastapi": "cluster", "starlette": "cluster",
 }  # fmt: skip
 
