@@ -89,7 +89,29 @@ class BundleError(ValueError):
 
 
 @dataclass
-class Bundle:
+class BundleFiles:
+    """A bundle directory and its parsed ``bundle.json`` (both bundle kinds: this one's and
+    :class:`~actnet.nn.policy_bundle.PolicyBundle`).
+
+    Attributes:
+        path: the bundle directory.
+        meta: the parsed ``bundle.json``.
+    """
+
+    path: Path
+    meta: dict
+
+    @property
+    def onnx_path(self) -> Path:
+        return self.path / self.meta["files"]["onnx"]
+
+    @property
+    def weights_path(self) -> Path:
+        return self.path / self.meta["files"]["weights"]
+
+
+@dataclass
+class Bundle(BundleFiles):
     """A loaded, verified bundle.
 
     Attributes:
@@ -101,20 +123,10 @@ class Bundle:
         y_scaler: raw velocities ``(L,)`` columns → network outputs.
     """
 
-    path: Path
-    meta: dict
     config: ModelConfig
     spec: FeatureSpec
     x_scaler: Scaler
     y_scaler: Scaler
-
-    @property
-    def onnx_path(self) -> Path:
-        return self.path / self.meta["files"]["onnx"]
-
-    @property
-    def weights_path(self) -> Path:
-        return self.path / self.meta["files"]["weights"]
 
     @property
     def dt(self) -> float:

@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .bundle import BundleError, check_files, onnx_session, read_meta
+from .bundle import BundleError, BundleFiles, check_files, onnx_session, read_meta
 
 FORMAT = "actnet-policy"
 SCHEMA_VERSION = 1
@@ -55,24 +55,8 @@ REQUIRED_FIELDS = (
 
 
 @dataclass
-class PolicyBundle:
-    """A loaded, verified policy bundle.
-
-    Attributes:
-        path: the bundle directory.
-        meta: the parsed ``bundle.json``.
-    """
-
-    path: Path
-    meta: dict
-
-    @property
-    def onnx_path(self) -> Path:
-        return self.path / self.meta["files"]["onnx"]
-
-    @property
-    def weights_path(self) -> Path:
-        return self.path / self.meta["files"]["weights"]
+class PolicyBundle(BundleFiles):
+    """A loaded, verified policy bundle (``path``, ``meta``: see :class:`BundleFiles`)."""
 
     @property
     def num_observations(self) -> int:
