@@ -1,5 +1,6 @@
 """The wire protocol: golden vectors (bytes on disk, shared with web/test/protocol.test.ts)
-pin the format; encode and decode agree with them; malformed bytes give the right codes.
+pin the format of both versions; encode and decode agree with them; malformed bytes give the
+right codes.
 
 Regenerate the vectors (only on a deliberate format change, with a version bump):
 ``ACTNET_REGEN_PROTOCOL=1 python -m pytest tests/test_serve_protocol.py``."""
@@ -23,46 +24,66 @@ VELOCITIES = [((i * 37) % 97 - 48) / 32 for i in range(96)]
 HELLO = {"protocol": 1, "bundle": "8649c5a0", "features": "rotvec", "frame": "unity", "token": "s3cret"}
 WELCOME = {"protocol": 1, "bundle": {"name": "bundle", "sha256": "ab" * 32}, "features": {"name": "rotvec"}, "frame": "world",
            "bones": ["Hips", "Spine"], "dt": 0.02, "seq_length": 5, "num_features": 12, "num_outputs": 12}  # fmt: skip
+# Version 2: the body and the layouts (a jointed policy's, cut to a few columns).
+OBSERVATION = [(i - 6) / 8 for i in range(12)]
+ACTION = [((i * 5) % 7 - 3) / 4 for i in range(4)]
+HELLO_V2 = {"protocol": 2, "bundle": "squat_policy", "body": {"kind": "jointed", "root": "Hips"}, "observation": ["root.height", "root.up.x"],
+            "action": ["offset.Spine.x", "offset.Spine.y", "offset.Spine.z", "offset.LeftUpLeg.x"], "token": "s3cret"}  # fmt: skip
+WELCOME_V2 = {"protocol": 2, "bundle": {"name": "squat_policy", "sha256": "cd" * 32, "kind": "mlp", "format": "actnet-policy"}, "features": None,
+              "frame": "world", "bones": ["Hips", "Spine"], "dt": 0.02, "seq_length": 1, "num_features": 12, "num_outputs": 4,
+              "body": {"kind": "jointed", "root": "Hips", "joints": {"Spine": "ball"}, "control_dt": 0.02, "physics_dt": 0.005},
+              "observation": {"name": "observation", "dtype": "float32", "shape": [12], "columns": [f"c{i}" for i in range(12)]},
+              "action": {"name": "action", "dtype": "float32", "shape": [4], "columns": [f"a{i}" for i in range(4)], "kind": "pd", "scale_rad": 0.5}}  # fmt: skip
 
 
-def _good() -> dict[str, tuple[bytes, list[dict]]]:
-    """name -> (bytes, expected decoded frames)."""
-    state = P.encode_state(7, 123456, FEATURES)
-    return {
-        "hello": (P.encode_hello(HELLO), [{"type": "HELLO", "json": HELLO}]),
-        "welcome": (P.encode_welcome(WELCOME), [{"type": "WELCOME", "json": WELCOME}]),
-        "state": (state, [{"type": "STATE", "session": 7, "step": 123456, "values": FEATURES}]),
-        "action": (P.encode_action(7, 123456, VELOCITIES), [{"type": "ACTION", "session": 7, "step": 123456, "values": VELOCITIES}]),
-        "error": (P.encode_error(3, 9, P.ErrorCode.NON_FINITE, "NaN or Inf in the features"),
+def _good() -> dict[str, tuple[bytes, list[dict], int]]:
+    """name -> (bytes, expected decoded frames, protocol version)."""
+    v1 = {
+        "hello": (P.encode_hello(HELLO, 1), [{"type": "HELLO", "json": HELLO}]),
+        "welcome": (P.encode_welcome(WELCOME, 1), [{"type": "WELCOME", "json": WELCOME}]),
+        "state": (P.encode_state(7, 123456, FEATURES, 1), [{"type": "STATE", "session": 7, "step": 123456, "values": FEATURES}]),
+        "action": (P.encode_action(7, 123456, VELOCITIES, 1), [{"type": "ACTION", "session": 7, "step": 123456, "values": VELOCITIES}]),
+        "error": (P.encode_error(3, 9, P.ErrorCode.NON_FINITE, "NaN or Inf in the features", 1),
                   [{"type": "ERROR", "session": 3, "step": 9, "code": 6, "message": "NaN or Inf in the features"}]),
-        "error_connection": (P.encode_error(P.NO_SESSION, 0, P.ErrorCode.UNAUTHORIZED, "token wrong"),
+        "error_connection": (P.encode_error(P.NO_SESSION, 0, P.ErrorCode.UNAUTHORIZED, "token wrong", 1),
                              [{"type": "ERROR", "session": 4294967295, "step": 0, "code": 10, "message": "token wrong"}]),
-        "reset": (P.encode_reset(42), [{"type": "RESET", "session": 42}]),
-        "multi_state": (P.encode_states([(0, 1, FEATURES), (4294967294, 4294967295, FEATURES[::-1])]),
+        "reset": (P.encode_reset(42, 1), [{"type": "RESET", "session": 42}]),
+        "multi_state": (P.encode_states([(0, 1, FEATURES), (4294967294, 4294967295, FEATURES[::-1])], 1),
                         [{"type": "STATE", "session": 0, "step": 1, "values": FEATURES},
                          {"type": "STATE", "session": 4294967294, "step": 4294967295, "values": FEATURES[::-1]}]),
     }  # fmt: skip
+    v2 = {
+        "hello_v2": (P.encode_hello(HELLO_V2, 2), [{"type": "HELLO", "json": HELLO_V2}]),
+        "welcome_v2": (P.encode_welcome(WELCOME_V2, 2), [{"type": "WELCOME", "json": WELCOME_V2}]),
+        "state_v2": (P.encode_state(3, 77, OBSERVATION, 2), [{"type": "STATE", "session": 3, "step": 77, "values": OBSERVATION}]),
+        "action_v2": (P.encode_action(3, 77, ACTION, 2), [{"type": "ACTION", "session": 3, "step": 77, "values": ACTION}]),
+        "error_layout_v2": (P.encode_error(P.NO_SESSION, 0, P.ErrorCode.LAYOUT_MISMATCH, "this server drives the jointed body, not 'free'", 2),
+                            [{"type": "ERROR", "session": 4294967295, "step": 0, "code": 20, "message": "this server drives the jointed body, not 'free'"}]),
+        "reset_v2": (P.encode_reset(3, 2), [{"type": "RESET", "session": 3}]),
+    }  # fmt: skip
+    return {name: (*entry, 1) for name, entry in v1.items()} | {name: (*entry, 2) for name, entry in v2.items()}
 
 
 def _bad() -> dict[str, tuple[bytes, int]]:
-    state = P.encode_state(1, 2, FEATURES[:6])
+    state = P.encode_state(1, 2, FEATURES[:6], 1)
     return {
         "bad_magic": (b"ACTX" + state[4:], P.ErrorCode.BAD_MAGIC),
-        "bad_version": (state[:4] + b"\x02" + state[5:], P.ErrorCode.BAD_VERSION),
+        "bad_version": (state[:4] + b"\x03" + state[5:], P.ErrorCode.BAD_VERSION),
+        "version_zero": (state[:4] + b"\x00" + state[5:], P.ErrorCode.BAD_VERSION),
         "truncated_header": (state[:7], P.ErrorCode.TRUNCATED),
         "truncated_payload": (state[:-1], P.ErrorCode.TRUNCATED),
         "nonzero_flags": (state[:6] + b"\x01\x00" + state[8:], P.ErrorCode.TRUNCATED),
-        "unknown_type": (P.header(99, 0), P.ErrorCode.UNKNOWN_TYPE),
+        "unknown_type": (P.header(99, 0, 1), P.ErrorCode.UNKNOWN_TYPE),
     }
 
 
 def _write_vectors() -> None:
     DATA.mkdir(parents=True, exist_ok=True)
-    manifest = {"version": P.VERSION, "header_size": P.HEADER_SIZE, "types": {t.name: int(t) for t in P.FrameType},
+    manifest = {"version": P.VERSION, "versions": list(P.VERSIONS), "header_size": P.HEADER_SIZE, "types": {t.name: int(t) for t in P.FrameType},
                 "error_codes": {c.name: int(c) for c in P.ErrorCode}, "good": {}, "bad": {}}  # fmt: skip
-    for name, (data, frames) in _good().items():
+    for name, (data, frames, version) in _good().items():
         (DATA / f"{name}.bin").write_bytes(data)
-        manifest["good"][name] = {"file": f"{name}.bin", "size": len(data), "frames": frames}
+        manifest["good"][name] = {"file": f"{name}.bin", "version": version, "size": len(data), "frames": frames}
     for name, (data, code) in _bad().items():
         (DATA / f"{name}.bin").write_bytes(data)
         manifest["bad"][name] = {"file": f"{name}.bin", "code": int(code), "name": P.ErrorCode(code).name}
@@ -89,9 +110,9 @@ def _as_dict(item) -> dict:
 
 @pytest.mark.parametrize("name", sorted(_good()))
 def test_encoding_matches_golden_bytes(name):
-    data, frames = _good()[name]
+    data, frames, version = _good()[name]
     assert (DATA / f"{name}.bin").read_bytes() == data, f"{name}: the encoder changed the wire format"
-    assert MANIFEST["good"][name]["frames"] == frames
+    assert MANIFEST["good"][name]["frames"] == frames and MANIFEST["good"][name]["version"] == version
 
 
 @pytest.mark.parametrize("name", sorted(MANIFEST["good"]))
@@ -100,6 +121,7 @@ def test_golden_bytes_decode(name):
     data = (DATA / entry["file"]).read_bytes()
     assert len(data) == entry["size"]
     assert [_as_dict(x) for x in P.decode_message(data)] == entry["frames"]
+    assert {f.version for f in P.split_frames(data)} == {entry["version"]} and data[4] == entry["version"]
 
 
 @pytest.mark.parametrize("name", sorted(MANIFEST["bad"]))
@@ -113,7 +135,7 @@ def test_bad_vectors_give_their_codes(name):
 def test_manifest_lists_every_type_and_code():
     assert MANIFEST["types"] == {t.name: int(t) for t in P.FrameType}
     assert MANIFEST["error_codes"] == {c.name: int(c) for c in P.ErrorCode}
-    assert MANIFEST["version"] == P.VERSION == 1
+    assert MANIFEST["version"] == P.VERSION == 2 and MANIFEST["versions"] == list(P.VERSIONS) == [1, 2]
 
 
 def test_header_layout_field_by_field():
@@ -140,7 +162,7 @@ def test_vector_length_checks():
 
 def test_random_bytes_never_raise_anything_but_protocol_errors():
     rng = np.random.default_rng(0)
-    good = [d for d, _ in _good().values()]
+    good = [d for d, _, _ in _good().values()]
     for i in range(3000):
         base = bytearray(good[i % len(good)])
         kind = i % 3

@@ -98,11 +98,33 @@ def raw(server, hello: dict | None = None):
 def test_welcome_describes_the_bundle(server, bundles):
     with Client(server.url, bundle="thesis", features="thesis") as c:
         w = c.welcome
-        assert w["protocol"] == 1 and w["frame"] == "world" and w["dt"] == 0.02 and w["seq_length"] == 3
+        assert w["protocol"] == 2 and w["frame"] == "world" and w["dt"] == 0.02 and w["seq_length"] == 3
         assert w["num_features"] == 96 and w["num_outputs"] == 96 and len(w["bones"]) == 16
         assert w["features"]["name"] == "thesis" and len(w["bundle"]["sha256"]) == 64
         with Client(server.url, bundle=w["bundle"]["sha256"][:10]) as c2:
             assert c2.welcome["bundle"] == w["bundle"]
+
+
+def test_protocol_2_declares_the_free_body_and_its_layouts_protocol_1_does_not(server, runner):
+    row = rows(np.random.default_rng(4), 1)[0]
+    with Client(server.url, protocol=2, body="free", observation=runner.bundle.spec.feature_columns()) as c2, Client(server.url, protocol=1) as c1:
+        w2, w1 = c2.welcome, c1.welcome
+        assert w2["body"] == {"kind": "free", "bones": w2["bones"], "control_dt": 0.02}
+        assert w2["observation"]["columns"] == runner.bundle.spec.feature_columns() and w2["observation"]["shape"] == [96]
+        assert w2["action"]["columns"] == runner.bundle.spec.label_columns() and w2["action"]["shape"] == [96]
+        assert w1["protocol"] == 1 and not {"body", "observation", "action"} & set(w1)
+        assert {k: v for k, v in w2.items() if k not in ("protocol", "body", "observation", "action")} == {k: v for k, v in w1.items() if k != "protocol"}
+        a2, a1 = c2.request(0, 0, row), c1.request(0, 0, row)
+        np.testing.assert_array_equal(a2.velocities, a1.velocities)  # the same answer in either version
+    ws = raw(server)
+    ws.send(P.encode_hello({"protocol": 1}, 1))
+    assert P.split_frames(ws.recv(timeout=TIMEOUT))[0].version == 1  # replies in the connection's version
+    ws.send(P.encode_state(0, 0, row, 1))
+    assert P.split_frames(ws.recv(timeout=TIMEOUT))[0].version == 1
+    ws.send(P.encode_state(0, 1, row, 2))  # another version on the same connection
+    expect_fatal(ws, P.ErrorCode.BAD_VERSION)
+    with pytest.raises(ValueError, match="not part of protocol 1"):
+        Client(server.url, protocol=1, body="free")
 
 
 def test_many_sessions_many_connections_match_in_process_windows(server, runner):
@@ -182,14 +204,14 @@ def test_rejected_frames_keep_the_connection(server):
         (P.encode_action(0, 0, np.zeros(96)), P.ErrorCode.UNKNOWN_TYPE),
         (P.encode_state(0, 0, np.zeros(96))[:-3], P.ErrorCode.TRUNCATED),
         (b"\x01\x02", P.ErrorCode.TRUNCATED),
-        (P.encode_hello({"protocol": 1}), P.ErrorCode.BAD_HELLO),  # a second HELLO
+        (P.encode_hello({"protocol": P.VERSION}), P.ErrorCode.BAD_HELLO),  # a second HELLO
         (b"\0" * (P.MAX_MESSAGE_BYTES + 1), P.ErrorCode.TOO_LARGE),
         ("text", P.ErrorCode.TEXT_MESSAGE),
     ],
     ids=["magic", "version", "type", "server-type", "truncated", "short", "hello-twice", "too-large", "text"],
 )
 def test_protocol_violations_close_the_connection(server, data, code):
-    with raw(server, {"protocol": 1}) as ws:
+    with raw(server, {"protocol": P.VERSION}) as ws:
         ws.send(data)
         expect_fatal(ws, code)
     with Client(server.url) as c:  # the server is fine
@@ -203,7 +225,15 @@ def test_protocol_violations_close_the_connection(server, data, code):
         (P.header(P.FrameType.HELLO, 3) + b"{x}", P.ErrorCode.BAD_HELLO),
         (P.encode_hello({"frame": "blender"}), P.ErrorCode.BAD_HELLO),
         (P.encode_hello({"bundle": 5}), P.ErrorCode.BAD_HELLO),
-        (P.encode_hello({"protocol": 2}), P.ErrorCode.BAD_VERSION),
+        (P.encode_hello({"protocol": 3}), P.ErrorCode.BAD_VERSION),
+        (P.encode_hello({"protocol": 1}), P.ErrorCode.BAD_VERSION),  # in a version-2 header
+        (P.encode_hello({"protocol": 2}, 1), P.ErrorCode.BAD_VERSION),  # in a version-1 header
+        (P.encode_hello({"body": "jointed"}), P.ErrorCode.LAYOUT_MISMATCH),
+        (P.encode_hello({"body": {"kind": "free", "bones": ["Hips"]}}), P.ErrorCode.LAYOUT_MISMATCH),
+        (P.encode_hello({"observation": ["Hips.err_pos.x"]}), P.ErrorCode.LAYOUT_MISMATCH),
+        (P.encode_hello({"action": {"name": "action"}}), P.ErrorCode.LAYOUT_MISMATCH),
+        (P.encode_hello({"body": 5}), P.ErrorCode.BAD_HELLO),
+        (P.encode_hello({"observation": "features"}), P.ErrorCode.BAD_HELLO),
         (P.encode_hello({"bundle": "0123456789abcdef"}), P.ErrorCode.BUNDLE_MISMATCH),
         (P.encode_hello({"features": "rotvec"}), P.ErrorCode.FEATURES_MISMATCH),
         (P.encode_hello({"features": {"heading_frame": True}}), P.ErrorCode.FEATURES_MISMATCH),
@@ -219,7 +249,8 @@ def test_protocol_violations_close_the_connection(server, data, code):
         (P.header(P.FrameType.HELLO, 19) + b'{"bundle":"\\ud800"}', P.ErrorCode.BUNDLE_MISMATCH),
         (None, P.ErrorCode.HELLO_TIMEOUT),
     ],
-    ids=["state-first", "json", "frame", "bundle-type", "version", "bundle", "features", "features-dict", "features-int",
+    ids=["state-first", "json", "frame", "bundle-type", "version", "version-1-in-2", "version-2-in-1", "body-kind", "body-fields", "observation-columns",
+         "action-fields", "body-int", "observation-string", "bundle", "features", "features-dict", "features-int",
          "features-list", "protocol-string", "protocol-bool", "protocol-float", "frame-int", "bundle-empty", "token-int", "json-deep", "bundle-surrogate", "timeout"],
 )
 def test_bad_hellos(server, first, code):
@@ -316,12 +347,12 @@ def test_batches_are_capped_by_the_latency_budget(bundles):
 
 def test_inference_failure_is_reported_not_fatal(bundles):
     with ServerThread(bundles["thesis"], ServerOptions(port=0)) as s:
-        real = s.server.runner.predict
-        s.server.runner.predict = lambda x, check=True: (_ for _ in ()).throw(RuntimeError("boom"))
+        real = s.server.model.runner.predict
+        s.server.model.runner.predict = lambda x, check=True: (_ for _ in ()).throw(RuntimeError("boom"))
         with Client(s.url) as c:
             e = c.request(0, 0, np.zeros(96, np.float32))
             assert isinstance(e, P.Error) and e.code == P.ErrorCode.INTERNAL and "boom" in e.message
-            s.server.runner.predict = real
+            s.server.model.runner.predict = real
             assert isinstance(c.request(0, 1, np.zeros(96, np.float32)), P.Action)
 
 
@@ -350,7 +381,7 @@ def test_reconnect_and_disconnect_mid_frame_leak_nothing(server):
             assert server.stats()["sessions"] >= 5
     wait_for(lambda: server.stats()["sessions"] == 0 and server.stats()["connections"] == 0)
     # A client that sends half a WebSocket frame and vanishes.
-    ws = raw(server, {"protocol": 1})
+    ws = raw(server, {"protocol": P.VERSION})
     ws.send(P.encode_state(9, 0, np.zeros(96)))
     P.decode_message(ws.recv(timeout=TIMEOUT))
     frame = b"\x82\xfe\x01\x00" + b"\x00" * 4 + b"ACTN"  # masked binary frame of 256 bytes, 8 sent
@@ -364,10 +395,10 @@ def test_reconnect_and_disconnect_mid_frame_leak_nothing(server):
 
 def test_fuzz_then_well_formed_clients_are_answered_correctly(server, runner):
     rng = np.random.default_rng(6)
-    good = [P.encode_state(1, 3, np.zeros(96)), P.encode_hello({"protocol": 1}), P.encode_reset(1),
+    good = [P.encode_state(1, 3, np.zeros(96)), P.encode_hello({"protocol": P.VERSION}), P.encode_reset(1),
             P.encode_states([(0, 1, np.ones(96)), (2, 2, np.ones(96))]), P.encode_action(0, 0, np.zeros(96))]  # fmt: skip
     sent = reconnects = 0
-    ws = raw(server, {"protocol": 1})
+    ws = raw(server, {"protocol": P.VERSION})
     for i in range(3000):
         kind = i % 4
         if kind == 0:
@@ -387,7 +418,7 @@ def test_fuzz_then_well_formed_clients_are_answered_correctly(server, runner):
             ws.send(data)
             sent += 1
         except ConnectionClosed:
-            ws = raw(server, {"protocol": 1})  # a fatal error closed it: reconnect and go on
+            ws = raw(server, {"protocol": P.VERSION})  # a fatal error closed it: reconnect and go on
             reconnects += 1
         try:  # drain replies (the fuzzer must not stall) and notice a close
             while True:
@@ -395,7 +426,7 @@ def test_fuzz_then_well_formed_clients_are_answered_correctly(server, runner):
         except TimeoutError:
             pass
         except ConnectionClosed:
-            ws = raw(server, {"protocol": 1})
+            ws = raw(server, {"protocol": P.VERSION})
             reconnects += 1
     ws.close()
     assert sent > 2000

@@ -1,5 +1,7 @@
 /**
- * The actnet wire protocol, version 1 (docs/PROTOCOL.md; golden vectors in tests/data/protocol).
+ * The actnet wire protocol, versions 1 and 2 (docs/PROTOCOL.md; golden vectors in
+ * tests/data/protocol). A connection speaks the version of its HELLO's header; version 2's
+ * HELLO and WELCOME also declare the body and the observation and action layouts.
  *
  * A WebSocket message is binary and holds one or more frames back to back; a frame is a
  * 12-byte little-endian header — magic "ACTN", version u8, type u8, flags u16 (0), payload
@@ -11,7 +13,9 @@
  */
 
 export const MAGIC = [0x41, 0x43, 0x54, 0x4e]; // "ACTN"
-export const VERSION = 1;
+/** The newest version (what this client speaks); every version in VERSIONS is decoded. */
+export const VERSION = 2;
+export const VERSIONS = [1, 2];
 export const HEADER_SIZE = 12;
 export const NO_SESSION = 0xffffffff;
 
@@ -21,7 +25,7 @@ export enum ErrorCode {
   BAD_MAGIC = 1, BAD_VERSION = 2, UNKNOWN_TYPE = 3, TRUNCATED = 4, BAD_LENGTH = 5, NON_FINITE = 6,
   TOO_LARGE = 7, NOT_READY = 8, BAD_HELLO = 9, UNAUTHORIZED = 10, BUNDLE_MISMATCH = 11,
   FEATURES_MISMATCH = 12, SESSION_LIMIT = 13, OVERLOADED = 14, TEXT_MESSAGE = 15, INTERNAL = 16,
-  HELLO_TIMEOUT = 17, BAD_SESSION = 18, EXPIRED = 19,
+  HELLO_TIMEOUT = 17, BAD_SESSION = 18, EXPIRED = 19, LAYOUT_MISMATCH = 20,
 }
 
 export type Frame =
@@ -39,11 +43,11 @@ export class ProtocolError extends Error {
 const utf8 = new TextEncoder();
 const fromUtf8 = new TextDecoder("utf-8", { fatal: true });
 
-function frame(type: FrameType, payloadLength: number): { bytes: Uint8Array; view: DataView } {
+function frame(type: FrameType, payloadLength: number, version: number): { bytes: Uint8Array; view: DataView } {
   const bytes = new Uint8Array(HEADER_SIZE + payloadLength);
   const view = new DataView(bytes.buffer);
   bytes.set(MAGIC, 0);
-  view.setUint8(4, VERSION);
+  view.setUint8(4, version);
   view.setUint8(5, type);
   view.setUint16(6, 0, true);
   view.setUint32(8, payloadLength, true);
@@ -51,29 +55,29 @@ function frame(type: FrameType, payloadLength: number): { bytes: Uint8Array; vie
 }
 
 /** HELLO / WELCOME: compact JSON (JSON.stringify, key order kept). */
-export function encodeJson(type: FrameType.HELLO | FrameType.WELCOME, data: object): Uint8Array {
+export function encodeJson(type: FrameType.HELLO | FrameType.WELCOME, data: object, version = VERSION): Uint8Array {
   const body = utf8.encode(JSON.stringify(data));
-  const { bytes } = frame(type, body.length);
+  const { bytes } = frame(type, body.length, version);
   bytes.set(body, HEADER_SIZE);
   return bytes;
 }
 
-export const encodeHello = (data: object) => encodeJson(FrameType.HELLO, data);
+export const encodeHello = (data: object, version = VERSION) => encodeJson(FrameType.HELLO, data, version);
 
-function vectorFrame(type: FrameType, session: number, step: number, values: ArrayLike<number>): Uint8Array {
-  const { bytes, view } = frame(type, 8 + 4 * values.length);
+function vectorFrame(type: FrameType, session: number, step: number, values: ArrayLike<number>, version: number): Uint8Array {
+  const { bytes, view } = frame(type, 8 + 4 * values.length, version);
   view.setUint32(12, session, true);
   view.setUint32(16, step, true);
   for (let i = 0; i < values.length; i++) view.setFloat32(20 + 4 * i, values[i], true);
   return bytes;
 }
 
-export const encodeState = (session: number, step: number, features: ArrayLike<number>) => vectorFrame(FrameType.STATE, session, step, features);
-export const encodeAction = (session: number, step: number, velocities: ArrayLike<number>) => vectorFrame(FrameType.ACTION, session, step, velocities);
+export const encodeState = (session: number, step: number, features: ArrayLike<number>, version = VERSION) => vectorFrame(FrameType.STATE, session, step, features, version);
+export const encodeAction = (session: number, step: number, velocities: ArrayLike<number>, version = VERSION) => vectorFrame(FrameType.ACTION, session, step, velocities, version);
 
-export function encodeError(session: number, step: number, code: number, message = ""): Uint8Array {
+export function encodeError(session: number, step: number, code: number, message = "", version = VERSION): Uint8Array {
   const text = utf8.encode(message);
-  const { bytes, view } = frame(FrameType.ERROR, 12 + text.length);
+  const { bytes, view } = frame(FrameType.ERROR, 12 + text.length, version);
   view.setUint32(12, session, true);
   view.setUint32(16, step, true);
   view.setUint16(20, code, true);
@@ -82,8 +86,8 @@ export function encodeError(session: number, step: number, code: number, message
   return bytes;
 }
 
-export function encodeReset(session: number): Uint8Array {
-  const { bytes, view } = frame(FrameType.RESET, 4);
+export function encodeReset(session: number, version = VERSION): Uint8Array {
+  const { bytes, view } = frame(FrameType.RESET, 4, version);
   view.setUint32(12, session, true);
   return bytes;
 }
@@ -108,7 +112,7 @@ export function decodeMessage(message: ArrayBuffer | Uint8Array): Frame[] {
     for (let i = 0; i < 4; i++) if (bytes[off + i] !== MAGIC[i]) throw new ProtocolError(ErrorCode.BAD_MAGIC, `bad magic at offset ${off}`);
     const version = view.getUint8(off + 4), type = view.getUint8(off + 5), flags = view.getUint16(off + 6, true);
     const length = view.getUint32(off + 8, true);
-    if (version !== VERSION) throw new ProtocolError(ErrorCode.BAD_VERSION, `protocol version ${version} not supported`);
+    if (!VERSIONS.includes(version)) throw new ProtocolError(ErrorCode.BAD_VERSION, `protocol version ${version} not supported`);
     if (flags !== 0) throw new ProtocolError(ErrorCode.TRUNCATED, `flags must be 0, got ${flags}`);
     off += HEADER_SIZE;
     if (length > bytes.length - off) throw new ProtocolError(ErrorCode.TRUNCATED, `frame length ${length} runs past the message end`);
@@ -148,12 +152,21 @@ export function decodeMessage(message: ArrayBuffer | Uint8Array): Frame[] {
   return out;
 }
 
+/** A row's layout (protocol 2): what each value of a STATE or an ACTION is. */
+export interface Layout { name: string; dtype: "float32"; shape: number[]; columns: string[]; [field: string]: unknown }
+
 export interface Welcome {
-  protocol: number; bundle: { name: string; sha256: string; kind: string }; features: Record<string, unknown>; frame: "world" | "unity";
+  protocol: number; bundle: { name: string; sha256: string; kind: string }; features: Record<string, unknown> | null; frame: "world" | "unity";
   bones: string[]; dt: number; seq_length: number; num_features: number; num_outputs: number;
+  /** Protocol 2: the body the bundle drives (kind "free" or "jointed") and its layouts. */
+  body?: { kind: string; [field: string]: unknown }; observation?: Layout; action?: Layout;
 }
 
-export interface ClientOptions { frame?: "world" | "unity"; bundle?: string; features?: string | object; token?: string; timeoutMs?: number }
+/** `body`, `observation` and `action` (protocol 2): what the client expects; another is LAYOUT_MISMATCH. */
+export interface ClientOptions {
+  frame?: "world" | "unity"; bundle?: string; features?: string | object; token?: string; timeoutMs?: number;
+  protocol?: number; body?: string | object; observation?: string[] | object; action?: string[] | object;
+}
 
 type WebSocketLike = {
   binaryType: string; readyState: number; send(data: Uint8Array): void; close(code?: number, reason?: string): void;
@@ -171,7 +184,7 @@ export class ActnetClient {
   onError: (session: number, step: number, code: number, message: string) => void = () => {};
   onClose: (code: number, reason: string) => void = () => {};
 
-  private constructor(private ws: WebSocketLike, readonly welcome: Welcome) {
+  private constructor(private ws: WebSocketLike, readonly welcome: Welcome, readonly version: number) {
     ws.onmessage = (ev) => {
       for (const f of decodeMessage(new Uint8Array(ev.data as ArrayBuffer))) {
         if (f.type === "ACTION") this.onAction(f.session, f.step, f.values);
@@ -185,20 +198,21 @@ export class ActnetClient {
     const Impl = WebSocketImpl ?? (globalThis as unknown as { WebSocket: new (url: string) => WebSocketLike }).WebSocket;
     const ws = new Impl(url);
     ws.binaryType = "arraybuffer";
-    const hello: Record<string, unknown> = { protocol: VERSION, frame: options.frame ?? "world" };
-    if (options.bundle !== undefined) hello.bundle = options.bundle;
-    if (options.features !== undefined) hello.features = options.features;
-    if (options.token !== undefined) hello.token = options.token;
+    const version = options.protocol ?? VERSION;
+    if (!VERSIONS.includes(version)) throw new Error(`protocol ${version} not supported (${VERSIONS.join(", ")})`);
+    const hello: Record<string, unknown> = { protocol: version, frame: options.frame ?? "world" };
+    const keys: (keyof ClientOptions)[] = ["bundle", "features", "token", ...(version >= 2 ? (["body", "observation", "action"] as const) : [])];
+    for (const key of keys) if (options[key] !== undefined) hello[key] = options[key];
     return new Promise((resolve, reject) => {
       const timer = setTimeout(() => { ws.close(); reject(new Error("no WELCOME in time")); }, options.timeoutMs ?? 5000);
-      ws.onopen = () => ws.send(encodeHello(hello));
+      ws.onopen = () => ws.send(encodeHello(hello, version));
       ws.onerror = () => { clearTimeout(timer); reject(new Error(`cannot connect to ${url}`)); };
       ws.onclose = (ev) => { clearTimeout(timer); reject(new Error(`closed before WELCOME (${ev.code} ${ev.reason})`)); };
       ws.onmessage = (ev) => {
         clearTimeout(timer);
         try {
           const [first] = decodeMessage(new Uint8Array(ev.data as ArrayBuffer));
-          if (first.type === "WELCOME") resolve(new ActnetClient(ws, first.json as unknown as Welcome));
+          if (first.type === "WELCOME") resolve(new ActnetClient(ws, first.json as unknown as Welcome, version));
           else if (first.type === "ERROR") reject(new ProtocolError(first.code, first.message));
           else reject(new Error(`expected WELCOME, got ${first.type}`));
         } catch (e) { reject(e); }
@@ -208,9 +222,9 @@ export class ActnetClient {
 
   /** One message with a STATE per avatar. */
   send(states: { session: number; step: number; features: ArrayLike<number> }[]): void {
-    this.ws.send(concat(states.map((s) => encodeState(s.session, s.step, s.features))));
+    this.ws.send(concat(states.map((s) => encodeState(s.session, s.step, s.features, this.version))));
   }
 
-  reset(session: number): void { this.ws.send(encodeReset(session)); }
+  reset(session: number): void { this.ws.send(encodeReset(session, this.version)); }
   close(): void { this.ws.close(1000, "bye"); }
 }

@@ -1,7 +1,7 @@
 import assert from "node:assert/strict";
 import { readFileSync } from "node:fs";
 import { describe, it } from "node:test";
-import { concat, decodeMessage, encodeAction, encodeError, encodeHello, encodeJson, encodeReset, encodeState, ErrorCode, FrameType, ProtocolError } from "../src/protocol";
+import { concat, decodeMessage, encodeAction, encodeError, encodeHello, encodeJson, encodeReset, encodeState, ErrorCode, FrameType, ProtocolError, VERSION, VERSIONS } from "../src/protocol";
 import { DATA } from "./vectors";
 
 const DIR = DATA + "protocol/";
@@ -10,28 +10,29 @@ const bytesOf = (file: string) => new Uint8Array(readFileSync(DIR + file));
 
 type Expected = { type: string; session?: number; step?: number; values?: number[]; code?: number; message?: string; json?: object };
 
-function encode(f: Expected): Uint8Array {
+function encode(f: Expected, v: number): Uint8Array {
   switch (f.type) {
-    case "HELLO": return encodeHello(f.json!);
-    case "WELCOME": return encodeJson(FrameType.WELCOME, f.json!);
-    case "STATE": return encodeState(f.session!, f.step!, f.values!);
-    case "ACTION": return encodeAction(f.session!, f.step!, f.values!);
-    case "ERROR": return encodeError(f.session!, f.step!, f.code!, f.message);
-    case "RESET": return encodeReset(f.session!);
+    case "HELLO": return encodeHello(f.json!, v);
+    case "WELCOME": return encodeJson(FrameType.WELCOME, f.json!, v);
+    case "STATE": return encodeState(f.session!, f.step!, f.values!, v);
+    case "ACTION": return encodeAction(f.session!, f.step!, f.values!, v);
+    case "ERROR": return encodeError(f.session!, f.step!, f.code!, f.message, v);
+    case "RESET": return encodeReset(f.session!, v);
   }
   throw new Error(f.type);
 }
 
 describe("protocol golden vectors (tests/data/protocol)", () => {
   it("has the same types and codes as the Python implementation", () => {
-    assert.equal(manifest.version, 1);
+    assert.equal(manifest.version, VERSION);
+    assert.deepEqual(manifest.versions, VERSIONS);
     for (const [name, value] of Object.entries(manifest.types)) assert.equal((FrameType as any)[name], value, name);
     for (const [name, value] of Object.entries(manifest.error_codes)) assert.equal((ErrorCode as any)[name], value, name);
   });
 
   for (const [name, entry] of Object.entries<any>(manifest.good)) {
     it(`encodes ${name} to the same bytes`, () => {
-      const got = concat((entry.frames as Expected[]).map(encode));
+      const got = concat((entry.frames as Expected[]).map((f) => encode(f, entry.version)));
       assert.deepEqual(Array.from(got), Array.from(bytesOf(entry.file)));
     });
     it(`decodes ${name}`, () => {

@@ -11,28 +11,36 @@ from rich.table import Table
 
 from .common import USER_ERRORS, UnitsOption, cell, fail, out, report_divergence, run_status
 
-def jointed_controller(spec: str, assist, delay_steps: int = 0):
+def jointed_controller(spec: str, assist, delay_steps: int = 0, deadline_s: float | None = None):
     """The controller ``spec`` names: a reference controller, ``delay_steps`` physics steps
-    late (see :func:`actnet.control.jointed.reference_controller`), or ``network:BUNDLE``, a
-    policy bundle on servos (:mod:`actnet.control.jointed_network`; no assist)."""
+    late (see :func:`actnet.control.jointed.reference_controller`), ``network:BUNDLE``, a
+    policy bundle on servos (:mod:`actnet.control.jointed_network`; no assist), or
+    ``remote:URL``, a policy served by ``actnet serve`` (waiting ``deadline_s`` per step)."""
     from ..control.jointed import reference_controller
 
     try:
-        if spec == "servo" or spec == "network" or spec.startswith("network:"):
+        if spec == "servo" or spec == "network" or spec.startswith(("network:", "remote:")):
             if assist.limit != 0:
                 raise ValueError(f"{spec.partition(':')[0]} drives the body through the joints' servos alone: give --assist off, not {assist.label}")
-            return _servo_controller(spec)
+            return _servo_controller(spec, deadline_s)
         return reference_controller(spec, assist, delay_steps)
     except ValueError as exc:  # BundleError included
         raise typer.BadParameter(str(exc), param_hint="'--controller'") from None
 
 
-def _servo_controller(spec: str):
-    """``servo`` (the servos on the reference) or ``network:BUNDLE`` (a policy on them)."""
+def _servo_controller(spec: str, deadline_s: float | None = None):
+    """``servo`` (the servos on the reference), ``network:BUNDLE`` (a policy on them) or
+    ``remote:URL`` (a served policy on them)."""
     from ..control.jointed_network import JointedPolicyController, ServoReferenceController
 
     if spec == "servo":
         return ServoReferenceController()
+    if spec.startswith("remote:"):
+        from .simulate import remote_token
+        from ..serve.remote_jointed import RemoteJointedController
+
+        url = spec.partition(":")[2]
+        return remote_token(lambda token: RemoteJointedController(url, token=token, deadline=deadline_s))
     path = spec.partition(":")[2]
     if not path:
         raise ValueError("no pretrained jointed policy ships yet: give network:BUNDLE, a policy bundle (`actnet train-jointed` writes one)")
@@ -50,11 +58,13 @@ def refuse_free_body_options(**given: bool) -> None:
 REFERENCE_RUNS = (("inverse-dynamics", "unlimited"), ("inverse-dynamics", "off"), ("pd", "unlimited"), ("pd", "off"), ("servo", "off"), ("contact-inverse-dynamics", "off"))
 
 
-def simulate_jointed(clips: list, controller_spec: str, assist_text: str, latency_steps: int, dt: float, as_json: bool, dome_seed: int | None = None, rollouts: list | None = None) -> None:
+def simulate_jointed(clips: list, controller_spec: str, assist_text: str, latency_steps: int, dt: float, as_json: bool, dome_seed: int | None = None, rollouts: list | None = None,
+                     deadline_s: float | None = None) -> None:  # fmt: skip
     """Run every clip (root motion kept, grounded) on the jointed body, with the collider dome
     when ``dome_seed`` is given, writing a rollout per run where ``rollouts`` names one;
-    print the summaries; exit 1 if a run diverged."""
-    summaries = _run_all(clips, [(controller_spec, assist_text)], latency_steps, dt, as_json, dome_seed, rollouts)
+    print the summaries; exit 1 if a run diverged. ``deadline_s``: how long a remote
+    controller waits for each step's action."""
+    summaries = _run_all(clips, [(controller_spec, assist_text)], latency_steps, dt, as_json, dome_seed, rollouts, deadline_s)
     if not as_json:
         out.print(jointed_table(summaries))
     raise typer.Exit(report_divergence(summaries))
@@ -71,18 +81,12 @@ def evaluate_jointed(clips: list, latency_steps: int, as_json: bool, dome_seed: 
         out.print(jointed_table(summaries, title=f"jointed body: {'the policy beside ' if policy else ''}the references"))
 
 
-def _run_all(clips: list, runs, latency_steps: int, dt: float, as_json: bool, dome_seed: int | None = None, rollouts: list | None = None) -> list[dict]:
+def _run_all(clips: list, runs, latency_steps: int, dt: float, as_json: bool, dome_seed: int | None = None, rollouts: list | None = None, deadline_s: float | None = None) -> list[dict]:
     """Each clip with each ``(controller, assist)``; one JSON line per run with ``as_json``.
     With ``dome_seed`` the collider dome throws the same boxes at every run of a clip (seed
     ``dome_seed + clip index``); ``rollouts``: a rollout path (or None) per run, in order."""
     from ..sim import kernels
-    from ..sim.rollout import write_jointed_rollout
-    from ..motion.fidelity import clip_fidelity
-    from ..sim.dome import ColliderDome, DomeOptions
-    from ..sim.joint_space import joint_reference
-    from ..sim.jointed_body import JointedOptions, build_jointed
-    from ..sim.jointed_loop import Assist, run_jointed
-    from ..sim.jointed_metrics import summarize_jointed
+    from ..sim.jointed_loop import Assist
 
     try:
         assists = [Assist.parse(a) for _, a in runs]
@@ -90,7 +94,25 @@ def _run_all(clips: list, runs, latency_steps: int, dt: float, as_json: bool, do
         raise typer.BadParameter(str(exc), param_hint="'--assist'") from None
     kernels.warm_up()
     summaries = []
-    policies: dict = {}
+    policies: dict = {}  # network:BUNDLE and remote:URL controllers, loaded or connected once
+    try:
+        _run_clips(clips, runs, assists, latency_steps, dt, as_json, dome_seed, rollouts, deadline_s, policies, summaries)
+    finally:
+        for controller in policies.values():
+            getattr(controller, "close", lambda: None)()
+    return summaries
+
+
+def _run_clips(clips, runs, assists, latency_steps, dt, as_json, dome_seed, rollouts, deadline_s, policies: dict, summaries: list) -> None:
+    """:func:`_run_all`'s loop: append each run's summary to ``summaries``."""
+    from ..motion.fidelity import clip_fidelity
+    from ..sim.dome import ColliderDome, DomeOptions
+    from ..sim.joint_space import joint_reference
+    from ..sim.jointed_body import JointedOptions, build_jointed
+    from ..sim.jointed_loop import run_jointed
+    from ..sim.jointed_metrics import summarize_jointed
+    from ..sim.rollout import write_jointed_rollout
+
     for i, clip in enumerate(clips):
         try:
             dome = None if dome_seed is None else DomeOptions(seed=dome_seed + i)
@@ -99,9 +121,9 @@ def _run_all(clips: list, runs, latency_steps: int, dt: float, as_json: bool, do
             bodies: dict = {}  # servo gains (None: motors) -> (body, reference)
             for (spec, _), assist in zip(runs, assists):
                 hooks = [ColliderDome(dome)] if dome else []
-                controller = policies.get(spec) or jointed_controller(spec, assist, delay)
-                if spec.startswith("network:"):
-                    policies[spec] = controller  # loaded and verified once for all clips
+                controller = policies.get(spec) or jointed_controller(spec, assist, delay, deadline_s)
+                if spec.startswith(("network:", "remote:")):
+                    policies[spec] = controller
                 servo = getattr(controller, "gains", None)
                 if servo not in bodies:
                     body = build_jointed(clip.rig, options, extra_worldbody=dome.xml() if dome else "", servo=servo)
@@ -109,6 +131,8 @@ def _run_all(clips: list, runs, latency_steps: int, dt: float, as_json: bool, do
                 body, reference = bodies[servo]
                 traj = run_jointed(body, reference, controller, dt=dt, latency_steps=latency_steps, assist=assist, hooks=hooks)
                 summaries.append(summarize_jointed(traj) | {"reference": reference.report, "retarget": clip_fidelity(clip)})
+                if hasattr(controller, "summary"):  # a remote policy: round trips, missed deadlines
+                    summaries[-1]["remote"] = controller.summary()
                 path = rollouts[len(summaries) - 1] if rollouts else None
                 if path is not None:
                     write_jointed_rollout(path, traj, clip.rig, summaries[-1], dome=hooks[0] if hooks else None)

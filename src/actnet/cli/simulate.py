@@ -16,6 +16,21 @@ from .common import (
 from ..sim import DEFAULT_SERVO_STIFFNESS
 from rich.table import Table
 
+def remote_token(connect):
+    """``connect(token)`` with the token from ``$ACTNET_TOKEN`` (None when unset); a server
+    that refuses it says how to give the right one."""
+    from ..serve.client import ServerError
+    from ..serve.protocol import ErrorCode
+
+    token = os.environ.get("ACTNET_TOKEN")
+    try:
+        return connect(token)
+    except ServerError as exc:
+        if exc.code == ErrorCode.UNAUTHORIZED:
+            raise ServerError(exc.error, f"{exc}: the server wants a token; set $ACTNET_TOKEN to it{' (it is set, to another token)' if token else ''}") from None
+        raise
+
+
 def _controller(spec: str, gain: float, deadline_ms: float | None = None, gap_correction: float = 1.0):
     from ..control.analytic import AnalyticController, PlaybackController
 
@@ -29,17 +44,11 @@ def _controller(spec: str, gain: float, deadline_ms: float | None = None, gap_co
 
         return NetworkController(resolve_bundle(spec.partition(":")[2]), gap_correction=gap_correction)
     if spec.startswith("remote:"):
-        from ..serve.client import RemoteController, ServerError
-        from ..serve.protocol import ErrorCode
+        from ..serve.client import RemoteController
 
         deadline = None if deadline_ms is None else deadline_ms / 1e3
-        url, token = spec.split(":", 1)[1], os.environ.get("ACTNET_TOKEN")
-        try:
-            return RemoteController(url, token=token, deadline=deadline, gap_correction=gap_correction)
-        except ServerError as exc:
-            if exc.code == ErrorCode.UNAUTHORIZED:
-                raise ServerError(exc.error, f"{exc}: the server wants a token; set $ACTNET_TOKEN to it{' (it is set, to another token)' if token else ''}") from None
-            raise
+        url = spec.split(":", 1)[1]
+        return remote_token(lambda token: RemoteController(url, token=token, deadline=deadline, gap_correction=gap_correction))
     raise typer.BadParameter(f"unknown controller {spec!r}: use 'analytic', 'playback:FILE', 'network', 'network:BUNDLE' or 'remote:ws://HOST:PORT'", param_hint="--controller")
 
 
@@ -48,9 +57,9 @@ def simulate(
     body: Annotated[str, typer.Option(help="free: 16 free rigid bodies, gravity off (the thesis's setting); jointed: one articulated tree on a floor under gravity, root motion kept (controllers inverse-dynamics, pd and contact-inverse-dynamics).")] = "free",
     assist: Annotated[str, typer.Option(help="Jointed body: the root assist wrench on the Hips: off, unlimited, or K (force limit in multiples of body weight).")] = "off",
     mirror: Annotated[bool, typer.Option("--mirror", help="Also run the left/right mirrored copy of every clip.")] = False,
-    controller: Annotated[Optional[str], typer.Option(help="Free body: 'analytic' (default), 'playback:FILE' (commands CSV/.npy, see --save-commands), 'network' (the pretrained bundle, in-process), 'network:BUNDLE' or 'remote:ws://HOST:PORT' (an `actnet serve` server, real time; token from $ACTNET_TOKEN). Jointed body: 'inverse-dynamics' (default), 'pd', 'contact-inverse-dynamics' (no assist: the floor's contact forces carry the body), 'servo' (position servos on the joints, targets the reference itself: a policy's zero action, no assist) or 'network:BUNDLE' (a policy bundle from `actnet train-jointed` on the joints' servos, no assist).", show_default=False)] = None,
+    controller: Annotated[Optional[str], typer.Option(help="Free body: 'analytic' (default), 'playback:FILE' (commands CSV/.npy, see --save-commands), 'network' (the pretrained bundle, in-process), 'network:BUNDLE' or 'remote:ws://HOST:PORT' (an `actnet serve` server, real time; token from $ACTNET_TOKEN). Jointed body: 'inverse-dynamics' (default), 'pd', 'contact-inverse-dynamics' (no assist: the floor's contact forces carry the body), 'servo' (position servos on the joints, targets the reference itself: a policy's zero action, no assist), 'network:BUNDLE' (a policy bundle from `actnet train-jointed` on the joints' servos, no assist) or 'remote:ws://HOST:PORT' (a policy bundle served by `actnet serve`, real time).", show_default=False)] = None,
     gain: Annotated[float, typer.Option(max=2.0, callback=positive, help="Analytic controller gain k, in (0, 2] (1 = deadbeat, the thesis; 2 oscillates without decay).")] = 1.0,
-    deadline_ms: Annotated[Optional[float], typer.Option(min=0.0, help="With remote: how long each step waits for its ACTION before holding the previous command, ms (default: one step, dt).")] = None,
+    deadline_ms: Annotated[Optional[float], typer.Option(min=0.0, help="With remote: how long each step waits for its ACTION before holding the previous command (free body) or action (jointed body), ms (default: one control step).")] = None,
     gap_correction: Annotated[float, typer.Option(min=0.0, max=1.0, help="With network or remote: how much of each bone's linear velocity (all but the Hips) is replaced by the one that keeps its joint on its parent's segment; 0: the network's velocities as they are.")] = 1.0,
     latency_steps: Annotated[int, typer.Option(min=0, help="Observation latency in control steps (the controller acts on N-step-old state).")] = 0,
     seconds: Annotated[Optional[float], typer.Option(callback=positive, help="Simulate at most this many seconds of each clip (default: whole clip).")] = None,
@@ -89,7 +98,8 @@ def simulate(
         from .jointed import refuse_free_body_options, simulate_jointed
 
         refuse_free_body_options(gain=gain != 1.0, gravity=gravity, self_collision=self_collision, keep_root_motion=keep_root_motion,
-                                 save_commands=save_commands is not None, view=view, no_browser=no_browser, deadline_ms=deadline_ms is not None,
+                                 save_commands=save_commands is not None, view=view, no_browser=no_browser,
+                                 deadline_ms=deadline_ms is not None and not (controller or "").startswith("remote:"),
                                  servo_stiffness=servo_stiffness != DEFAULT_SERVO_STIFFNESS, break_threshold=break_threshold != 0.05,
                                  gap_correction=gap_correction != 1.0)  # fmt: skip
         try:
@@ -101,7 +111,8 @@ def simulate(
             fail(exc)
         rollouts = _targets(out_path, runs, ".rollout")
         dome_seed = warn_unused_seed(seed, dome)
-        simulate_jointed(runs, controller or "inverse-dynamics", assist, latency_steps, dt, as_json, dome_seed if dome else None, rollouts)
+        deadline_s = None if deadline_ms is None else deadline_ms / 1e3
+        simulate_jointed(runs, controller or "inverse-dynamics", assist, latency_steps, dt, as_json, dome_seed if dome else None, rollouts, deadline_s)
     if body != "free":
         raise typer.BadParameter(f"use free or jointed, got {body!r}", param_hint="'--body'")
     if assist != "off":

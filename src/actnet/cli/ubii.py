@@ -15,11 +15,11 @@ from .common import USER_ERRORS, console, error, fail
 
 
 def ubii_command(
-    bundle: Annotated[Optional[Path], typer.Argument(help="Model bundle folder (default: the pretrained bundle).", show_default=False)] = None,
+    bundle: Annotated[Optional[Path], typer.Argument(help="Model bundle folder: a free-body bundle or a jointed policy bundle (answers \\[time step, action] to \\[time step, observation]); default: the pretrained free-body bundle.", show_default=False)] = None,
     master: Annotated[str, typer.Option(help="The master's service endpoint, HOST[:PORT] (ZeroMQ; port 8101 unless given).")] = "127.0.0.1:8101",
     input_topic: Annotated[str, typer.Option(help="Topic of \\[time step, features] float lists; '*' matches one path segment (one avatar each).")] = "/actnet/state",
     output_topic: Annotated[str, typer.Option(help="Topic the \\[time step, velocities] answers go to ('*' as in --input-topic).")] = "/actnet/action",
-    frame: Annotated[str, typer.Option(help="'unity' (the thesis's client: Unity axes; the bundle's features, Euler degrees for a thesis bundle, rotation vectors for a rotvec one) or 'world' (actnet's frame).")] = "unity",
+    frame: Annotated[Optional[str], typer.Option(help="'unity' (the thesis's client: Unity axes; the bundle's features, Euler degrees for a thesis bundle, rotation vectors for a rotvec one) or 'world' (actnet's frame). Default: unity for a free-body bundle, world for a jointed policy bundle (served in actnet's frame only).", show_default=False)] = None,
     name: Annotated[str, typer.Option(help="Client name shown by the master.")] = "actnet",
     threads: Annotated[int, typer.Option(min=0, help="ONNX Runtime intra-op threads.")] = 1,
     timeout: Annotated[float, typer.Option(min=0.01, help="Seconds to wait for each of the master's service replies.")] = 3.0,

@@ -57,6 +57,19 @@ class ServoReferenceController:
     def decide(self, obs: JointObservation) -> None:
         """Set ``self.action`` for this control step (here: none, the reference itself)."""
 
+    def policy_observation(self, obs: JointObservation) -> np.ndarray:
+        """``(1, O)`` float32: what ``actnet/JointedTrack-v0`` observes of ``obs`` (the state
+        seen, against the reference one control step after it)."""
+        body = self.body
+        target = self.reference.qpos[min(obs.observed_step + self.substeps, self.last)]
+        return proprio.observe(obs.qpos[None, : body.nq], obs.qvel[None, : body.nv], target[None]).astype(np.float32)
+
+
+def check_steps(name: str, control_dt: float, physics_dt: float, body: JointedBody) -> None:
+    """Refuse a body whose control or physics step is not the policy's (s)."""
+    if abs(body.control_dt - control_dt) > 1e-12 or abs(float(body.model.opt.timestep) - physics_dt) > 1e-12:
+        raise ValueError(f"{name} acts every {control_dt} s on physics steps of {physics_dt} s; the body's are {body.control_dt} and {body.model.opt.timestep}")
+
 
 class JointedPolicyController(ServoReferenceController):
     """The policy of a bundle (:mod:`actnet.nn.policy_bundle`) as a servo controller.
@@ -74,12 +87,8 @@ class JointedPolicyController(ServoReferenceController):
 
     def reset(self, body: JointedBody, reference: JointReference) -> None:
         meta = self.bundle.meta["body"]
-        if abs(body.control_dt - meta["control_dt"]) > 1e-12 or abs(float(body.model.opt.timestep) - meta["physics_dt"]) > 1e-12:
-            raise ValueError(f"{self.name} acts every {meta['control_dt']} s on physics steps of {meta['physics_dt']} s; the body's are {body.control_dt} and {body.model.opt.timestep}")
+        check_steps(self.name, meta["control_dt"], meta["physics_dt"], body)
         super().reset(body, reference)
 
     def decide(self, obs: JointObservation) -> None:
-        body = self.body
-        target = self.reference.qpos[min(obs.observed_step + self.substeps, self.last)]
-        x = proprio.observe(obs.qpos[None, : body.nq], obs.qvel[None, : body.nv], target[None]).astype(np.float32)
-        self.action[:] = self.runner.predict(x)[0]
+        self.action[:] = self.runner.predict(self.policy_observation(obs))[0]

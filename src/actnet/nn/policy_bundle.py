@@ -173,12 +173,13 @@ class PolicyRunner:
         self.session = onnx_session(self.bundle.onnx_path, threads)
         self.num_observations, self.num_actions = self.bundle.num_observations, self.bundle.num_actions
 
-    def predict(self, observation: np.ndarray) -> np.ndarray:
-        """Actions ``(batch, A)`` float32 in [-1, 1] for raw observations ``(batch, O)``."""
+    def predict(self, observation: np.ndarray, check_finite: bool = True) -> np.ndarray:
+        """Actions ``(batch, A)`` float32 in [-1, 1] for raw observations ``(batch, O)``
+        (``check_finite=False``: the caller has checked them, as the server does per STATE)."""
         x = np.ascontiguousarray(observation, dtype=np.float32)
         if x.ndim != 2 or x.shape[1] != self.num_observations or x.shape[0] < 1:
             raise ValueError(f"observation must have shape (batch, {self.num_observations}) with batch >= 1, got {x.shape}")
-        if not np.isfinite(x).all():
+        if check_finite and not np.isfinite(x).all():
             bad = np.argwhere(~np.isfinite(x))[0]
             raise ValueError(f"observation holds non-finite values (first at index {tuple(int(i) for i in bad)})")
         return self.session.run([OUTPUT_NAME], {INPUT_NAME: x})[0]

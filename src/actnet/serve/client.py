@@ -45,15 +45,18 @@ def check_url(url: str) -> None:
         raise ValueError(f"server address {url!r}: {exc}") from None
 
 
-def hello_dict(frame: str = "world", bundle: str | None = None, features=None, token: str | None = None) -> dict:
-    d: dict = {"protocol": P.VERSION, "frame": frame}
-    if bundle is not None:
-        d["bundle"] = bundle
-    if features is not None:
-        d["features"] = features
-    if token is not None:
-        d["token"] = token
-    return d
+def hello_dict(frame: str = "world", bundle: str | None = None, features=None, token: str | None = None, protocol: int = P.VERSION, **layouts) -> dict:
+    """A HELLO's fields. ``layouts`` (protocol 2): ``body`` (a kind or an object of body
+    fields), ``observation``, ``action`` (column names, or objects of layout fields) the
+    client expects; None fields are left out."""
+    if protocol not in P.VERSIONS:
+        raise ValueError(f"protocol {protocol!r} not supported (this actnet speaks {', '.join(map(str, P.VERSIONS))})")
+    unknown = sorted(set(layouts) - {"body", "observation", "action"})
+    if unknown or (protocol < 2 and any(v is not None for v in layouts.values())):
+        raise ValueError(f"HELLO fields {unknown or sorted(layouts)} are not part of protocol {protocol}")
+    d: dict = {"protocol": protocol, "frame": frame}
+    given = {"bundle": bundle, "features": features, "token": token} | layouts
+    return d | {k: v for k, v in given.items() if v is not None}
 
 
 def _welcome(message) -> dict:
@@ -67,19 +70,26 @@ def _welcome(message) -> dict:
 
 
 class Client:
-    """Blocking client. ``with Client(url) as c: c.request(0, 0, row)``."""
+    """Blocking client. ``with Client(url) as c: c.request(0, 0, row)``.
 
-    def __init__(self, url: str, frame: str = "world", bundle: str | None = None, features=None, token: str | None = None, timeout: float = 5.0) -> None:
+    ``protocol``: the version spoken (default the newest); ``layouts``: ``body``,
+    ``observation`` and ``action`` the client expects (protocol 2, see :func:`hello_dict`).
+    """
+
+    def __init__(self, url: str, frame: str = "world", bundle: str | None = None, features=None, token: str | None = None, timeout: float = 5.0,
+                 protocol: int = P.VERSION, **layouts) -> None:  # fmt: skip
         from websockets.sync.client import connect
 
         self.timeout = timeout
+        self.version = protocol
+        hello = hello_dict(frame, bundle, features, token, protocol, **layouts)
         check_url(url)
         try:
             self.ws = connect(url, open_timeout=timeout, close_timeout=2, compression=None, max_size=4 * P.MAX_MESSAGE_BYTES, proxy=None, legacy=True)
         except (OSError, TimeoutError, InvalidHandshake) as exc:
             raise ServerError(None, f"cannot connect to {url}: {getattr(exc, 'strerror', None) or exc}") from None
         try:
-            self.ws.send(P.encode_hello(hello_dict(frame, bundle, features, token)))
+            self.ws.send(P.encode_hello(hello, protocol))
             self.welcome = _welcome(self.ws.recv(timeout=timeout))
         except Exception:
             self.ws.close()
@@ -99,13 +109,13 @@ class Client:
 
     def send_states(self, states) -> None:
         """Send ``(session, step, features)`` triples in one message."""
-        self.ws.send(P.encode_states(states))
+        self.ws.send(P.encode_states(states, self.version))
 
     def send_raw(self, data: bytes) -> None:
         self.ws.send(data)
 
     def reset(self, session: int) -> None:
-        self.ws.send(P.encode_reset(session))
+        self.ws.send(P.encode_reset(session, self.version))
 
     def recv(self, timeout: float | None = None) -> list:
         """The frames of the next message (ACTION / ERROR objects)."""
@@ -125,25 +135,28 @@ class AsyncClient:
     """asyncio client: ``c = await AsyncClient.connect(url)``; ``await c.send_states(...)``;
     ``await c.recv()``."""
 
-    def __init__(self, ws, welcome: dict) -> None:
+    def __init__(self, ws, welcome: dict, protocol: int = P.VERSION) -> None:
         self.ws = ws
         self.welcome = welcome
+        self.version = protocol
         self.num_features = int(welcome["num_features"])
         self.num_outputs = int(welcome["num_outputs"])
 
     @classmethod
-    async def connect(cls, url: str, frame: str = "world", bundle: str | None = None, features=None, token: str | None = None, timeout: float = 5.0) -> "AsyncClient":
+    async def connect(cls, url: str, frame: str = "world", bundle: str | None = None, features=None, token: str | None = None, timeout: float = 5.0,
+                      protocol: int = P.VERSION, **layouts) -> "AsyncClient":  # fmt: skip
         import asyncio
 
         from websockets.asyncio.client import connect
 
+        hello = hello_dict(frame, bundle, features, token, protocol, **layouts)
         ws = await connect(url, open_timeout=timeout, close_timeout=2, compression=None, max_size=4 * P.MAX_MESSAGE_BYTES, proxy=None)
-        await ws.send(P.encode_hello(hello_dict(frame, bundle, features, token)))
+        await ws.send(P.encode_hello(hello, protocol))
         welcome = _welcome(await asyncio.wait_for(ws.recv(), timeout))
-        return cls(ws, welcome)
+        return cls(ws, welcome, protocol)
 
     async def send_states(self, states) -> None:
-        await self.ws.send(P.encode_states(states))
+        await self.ws.send(P.encode_states(states, self.version))
 
     async def recv(self, timeout: float = 5.0) -> list:
         import asyncio
@@ -174,6 +187,44 @@ class RemoteStats:
                 "missed_deadlines": self.missed, "late_replies": self.late, "expired": self.expired}  # fmt: skip
 
 
+def request_in_time(client: Client, session: int, step: int, row: np.ndarray, deadline: float, stats: RemoteStats) -> P.Action | None:
+    """Send the STATE ``(session, step, row)`` and wait at most ``deadline`` seconds for its
+    ACTION; None when none came in time (or the server shed it: EXPIRED). Counts the step,
+    its round trip or its miss, and late replies of earlier steps (discarded) in ``stats``;
+    any other ERROR raises RuntimeError."""
+    sent = time.perf_counter()
+    client.send_states([(session, step, row)])
+    until = sent + deadline
+    got = None
+    while got is None:
+        left = until - time.perf_counter()
+        try:
+            items = client.recv(max(left, 0.0)) if left > 0 else []
+        except TimeoutError:
+            items = []
+        if not items and time.perf_counter() >= until:
+            break
+        for item in items:
+            if isinstance(item, P.Error) and item.code == P.ErrorCode.EXPIRED and item.session == session:
+                stats.expired += 1  # the server shed it (overload): hold the command
+                if item.step == step:
+                    until = time.perf_counter()
+                continue
+            if isinstance(item, P.Error):
+                raise RuntimeError(f"server error at step {item.step}: {item.name} {item.message}")
+            if isinstance(item, P.Action) and item.session == session:
+                if item.step == step:
+                    got = item
+                else:
+                    stats.late += 1
+    stats.steps += 1
+    if got is None:
+        stats.missed += 1
+    else:
+        stats.round_trips.append(time.perf_counter() - sent)
+    return got
+
+
 class RemoteController(Controller):
     """Commands from an inference server, in real time.
 
@@ -201,7 +252,7 @@ class RemoteController(Controller):
             raise ValueError(f"gap_correction must be in [0, 1], got {gap_correction}")
 
         self.url = url
-        self.client = Client(url, token=token, timeout=timeout)
+        self.client = Client(url, token=token, timeout=timeout, body="free")  # a jointed policy's server refuses: LAYOUT_MISMATCH
         self.spec = FeatureSpec.from_dict(self.client.welcome["features"])
         self.bones = self.spec.bone_indices
         self.fallback = AnalyticController() if len(self.bones) < 16 else None
@@ -246,37 +297,9 @@ class RemoteController(Controller):
             if wait > 0:
                 time.sleep(wait)
         row = feature_row(self.spec, obs, self.sent.inputs)
-        sent = time.perf_counter()
-        self.client.send_states([(self.session, obs.step, row)])
-        deadline = sent + (self.deadline if self.deadline is not None else dt)
-        got = None
-        while got is None:
-            left = deadline - time.perf_counter()
-            try:
-                items = self.client.recv(max(left, 0.0)) if left > 0 else []
-            except TimeoutError:
-                items = []
-            if not items and time.perf_counter() >= deadline:
-                break
-            for item in items:
-                if isinstance(item, P.Error) and item.code == P.ErrorCode.EXPIRED and item.session == self.session:
-                    self.stats.expired += 1  # the server shed it (overload): hold the command
-                    if item.step == obs.step:
-                        deadline = time.perf_counter()
-                    continue
-                if isinstance(item, P.Error):
-                    raise RuntimeError(f"server error at step {item.step}: {item.name} {item.message}")
-                if isinstance(item, P.Action) and item.session == self.session:
-                    if item.step == obs.step:
-                        got = item
-                    else:
-                        self.stats.late += 1
-        self.stats.steps += 1
+        got = request_in_time(self.client, self.session, obs.step, row, self.deadline if self.deadline is not None else dt, self.stats)
         if got is not None:
-            self.stats.round_trips.append(time.perf_counter() - sent)
             self._last = labels_to_world(self.spec, got.velocities[None], obs.qpos[None, 0, 3:])[0]
-        else:
-            self.stats.missed += 1
         if self.fallback is not None:
             self.fallback.command(obs, v_out, w_out)
         v_out[self.bones] = self._last[:, :3]

@@ -1,21 +1,24 @@
-"""The actnet wire protocol, version 1 (docs/PROTOCOL.md is the reference; the golden vectors
-in tests/data/protocol/ pin the bytes).
+"""The actnet wire protocol, versions 1 and 2 (docs/PROTOCOL.md is the reference; the golden
+vectors in tests/data/protocol/ pin the bytes).
 
 Every WebSocket message is binary and holds one or more *frames* back to back. A frame is a
 12-byte header and a payload, all little-endian::
 
     offset size  field
     0      4     magic    b"ACTN"
-    4      1     version  1
+    4      1     version  1 or 2 (one per connection: its HELLO's)
     5      1     type     FrameType
     6      2     flags    0 (reserved; must be 0)
     8      4     length   payload bytes that follow the header
 
 Payloads:
 
-- HELLO (client → server), WELCOME (server → client): UTF-8 JSON object.
-- STATE (client → server): ``session u32, step u32, features f32[F]``.
-- ACTION (server → client): ``session u32, step u32, velocities f32[L]``.
+- HELLO (client → server), WELCOME (server → client): UTF-8 JSON object (version 2 adds the
+  body and the observation and action layouts; see docs/PROTOCOL.md).
+- STATE (client → server): ``session u32, step u32, features f32[F]`` (version 2: the
+  observation, ``f32[O]``).
+- ACTION (server → client): ``session u32, step u32, velocities f32[L]`` (version 2: the
+  action, ``f32[A]``).
 - ERROR (server → client): ``session u32, step u32, code u16, reserved u16, message utf-8``
   (session ``0xFFFFFFFF`` for a connection-level error; that id is reserved, never a session).
 - RESET (client → server): ``session u32``: forget the session's window and last step.
@@ -33,7 +36,11 @@ from enum import IntEnum
 import numpy as np
 
 MAGIC = b"ACTN"
-VERSION = 1
+#: The newest version (what actnet's own clients speak); every version in :data:`VERSIONS`
+#: is served. Version 2 declares the body and the observation/action layouts in HELLO and
+#: WELCOME; its frames are version 1's.
+VERSION = 2
+VERSIONS = (1, 2)
 HEADER = struct.Struct("<4sBBHI")
 HEADER_SIZE = HEADER.size  # 12
 IDS = struct.Struct("<II")
@@ -76,6 +83,7 @@ class ErrorCode(IntEnum):
     HELLO_TIMEOUT = 17  # fatal: no HELLO within the server's hello timeout
     BAD_SESSION = 18  # a STATE or RESET for session 0xFFFFFFFF, the reserved id (frame rejected)
     EXPIRED = 19  # the STATE could not be answered before its deadline (overload; shed unanswered)
+    LAYOUT_MISMATCH = 20  # fatal: the client expects another body, observation or action layout (version 2)
 
     @property
     def fatal(self) -> bool:
@@ -86,6 +94,7 @@ _FATAL = {
     ErrorCode.BAD_MAGIC, ErrorCode.BAD_VERSION, ErrorCode.UNKNOWN_TYPE, ErrorCode.TRUNCATED,
     ErrorCode.TOO_LARGE, ErrorCode.NOT_READY, ErrorCode.BAD_HELLO, ErrorCode.UNAUTHORIZED,
     ErrorCode.BUNDLE_MISMATCH, ErrorCode.FEATURES_MISMATCH, ErrorCode.TEXT_MESSAGE, ErrorCode.HELLO_TIMEOUT,
+    ErrorCode.LAYOUT_MISMATCH,
 }  # fmt: skip
 
 #: WebSocket close codes the server uses after a fatal error.
@@ -107,10 +116,11 @@ class ProtocolError(Exception):
 
 @dataclass
 class Frame:
-    """One decoded frame: its type and raw payload bytes."""
+    """One decoded frame: its type, raw payload bytes and header version."""
 
     type: int
     payload: bytes
+    version: int = VERSION
 
 
 @dataclass
@@ -154,52 +164,53 @@ class Hello:
 # Encoding
 
 
-def header(frame_type: int, length: int) -> bytes:
-    return HEADER.pack(MAGIC, VERSION, int(frame_type), 0, length)
+def header(frame_type: int, length: int, version: int = VERSION) -> bytes:
+    """A frame header (``version``: the connection's protocol version)."""
+    return HEADER.pack(MAGIC, version, int(frame_type), 0, length)
 
 
-def encode_json(frame_type: int, data: dict) -> bytes:
+def encode_json(frame_type: int, data: dict, version: int = VERSION) -> bytes:
     """HELLO / WELCOME: compact JSON (``separators=(",", ":")``, key order kept, UTF-8)."""
     body = json.dumps(data, separators=(",", ":"), ensure_ascii=False, allow_nan=False).encode("utf-8")
-    return header(frame_type, len(body)) + body
+    return header(frame_type, len(body), version) + body
 
 
-def encode_hello(data: dict) -> bytes:
-    return encode_json(FrameType.HELLO, data)
+def encode_hello(data: dict, version: int = VERSION) -> bytes:
+    return encode_json(FrameType.HELLO, data, version)
 
 
-def encode_welcome(data: dict) -> bytes:
-    return encode_json(FrameType.WELCOME, data)
+def encode_welcome(data: dict, version: int = VERSION) -> bytes:
+    return encode_json(FrameType.WELCOME, data, version)
 
 
-def _vector_frame(frame_type: int, session: int, step: int, values) -> bytes:
+def _vector_frame(frame_type: int, session: int, step: int, values, version: int) -> bytes:
     v = np.ascontiguousarray(values, dtype="<f4").reshape(-1)
     body = v.tobytes()
-    return header(frame_type, IDS.size + len(body)) + IDS.pack(session, step) + body
+    return header(frame_type, IDS.size + len(body), version) + IDS.pack(session, step) + body
 
 
-def encode_state(session: int, step: int, features) -> bytes:
-    return _vector_frame(FrameType.STATE, session, step, features)
+def encode_state(session: int, step: int, features, version: int = VERSION) -> bytes:
+    return _vector_frame(FrameType.STATE, session, step, features, version)
 
 
-def encode_action(session: int, step: int, velocities) -> bytes:
-    return _vector_frame(FrameType.ACTION, session, step, velocities)
+def encode_action(session: int, step: int, velocities, version: int = VERSION) -> bytes:
+    return _vector_frame(FrameType.ACTION, session, step, velocities, version)
 
 
-def encode_error(session: int, step: int, code: int, message: str = "") -> bytes:
+def encode_error(session: int, step: int, code: int, message: str = "", version: int = VERSION) -> bytes:
     """ERROR frame; the message is cut to 1 024 bytes (what cannot be UTF-8, a lone surrogate
     echoed from a client's JSON, becomes ``?``)."""
     text = message.encode("utf-8", "replace")[:1024]
-    return header(FrameType.ERROR, ERROR_HEAD.size + len(text)) + ERROR_HEAD.pack(session, step, int(code), 0) + text
+    return header(FrameType.ERROR, ERROR_HEAD.size + len(text), version) + ERROR_HEAD.pack(session, step, int(code), 0) + text
 
 
-def encode_reset(session: int) -> bytes:
-    return header(FrameType.RESET, 4) + struct.pack("<I", session)
+def encode_reset(session: int, version: int = VERSION) -> bytes:
+    return header(FrameType.RESET, 4, version) + struct.pack("<I", session)
 
 
-def encode_states(session_steps_features) -> bytes:
+def encode_states(session_steps_features, version: int = VERSION) -> bytes:
     """Several STATE frames in one message: an iterable of ``(session, step, features)``."""
-    return b"".join(encode_state(s, t, f) for s, t, f in session_steps_features)
+    return b"".join(encode_state(s, t, f, version) for s, t, f in session_steps_features)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -222,14 +233,14 @@ def split_frames(message: bytes) -> list[Frame]:
         magic, version, ftype, flags, length = HEADER.unpack_from(buf, off)
         if magic != MAGIC:
             raise ProtocolError(ErrorCode.BAD_MAGIC, f"bad magic {bytes(magic)!r} at offset {off}")
-        if version != VERSION:
-            raise ProtocolError(ErrorCode.BAD_VERSION, f"protocol version {version} not supported (this server speaks {VERSION})")
+        if version not in VERSIONS:
+            raise ProtocolError(ErrorCode.BAD_VERSION, f"protocol version {version} not supported (this actnet speaks {', '.join(map(str, VERSIONS))})")
         if flags != 0:
             raise ProtocolError(ErrorCode.TRUNCATED, f"flags must be 0, got {flags}")
         off += HEADER_SIZE
         if length > n - off:
             raise ProtocolError(ErrorCode.TRUNCATED, f"frame length {length} runs past the message end ({n - off} bytes left)")
-        frames.append(Frame(ftype, bytes(buf[off : off + length])))
+        frames.append(Frame(ftype, bytes(buf[off : off + length]), version))
         off += length
     return frames
 

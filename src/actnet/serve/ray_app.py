@@ -154,10 +154,11 @@ class ActnetReplica:
 
 
 def bundle_files(path: str | Path) -> tuple[str, dict[str, bytes]]:
-    """``(folder name, {file name: bytes})`` of a valid bundle (checked by loading it)."""
-    from ..nn.bundle import load_bundle
+    """``(folder name, {file name: bytes})`` of a valid bundle of either kind (checked by
+    loading it)."""
+    from .model import load_served_bundle
 
-    bundle = load_bundle(path)
+    bundle = load_served_bundle(path)
     files = {p.name: p.read_bytes() for p in sorted(bundle.path.iterdir()) if p.is_file()}
     return bundle.path.name, files
 

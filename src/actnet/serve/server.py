@@ -69,10 +69,12 @@ from websockets.exceptions import ConnectionClosed
 from websockets.http11 import Response
 
 from .. import __version__
-from ..nn.bundle import Bundle, OnnxRunner, load_bundle
+from ..nn.bundle import Bundle
+from ..nn.policy_bundle import PolicyBundle
 from ..nn.windows import History
 from . import protocol as P
 from .convert import FRAMES, FrameConverter
+from .model import ServedModel, served_model
 
 log = logging.getLogger("actnet.serve")
 
@@ -158,6 +160,7 @@ class _Conn:
         self.ws = ws
         self.sessions: dict[int, _Session] = {}
         self.converter: FrameConverter | None = None
+        self.version = P.VERSIONS[0]  # the protocol version of its HELLO (the oldest until then: any client reads it)
         self.queue: deque = deque()
         self.scheduled = False  # in the server's round-robin of connections with queued STATEs
         self.pending = 0
@@ -197,15 +200,14 @@ def _pct(values, qs=(50, 90, 99, 99.9)) -> dict:
 class InferenceServer:
     """The server; ``await start()`` / ``await stop()``, or :func:`serve_forever`."""
 
-    def __init__(self, bundle: Bundle | str | Path, options: ServerOptions = ServerOptions()) -> None:
-        self.bundle = bundle if isinstance(bundle, Bundle) else load_bundle(bundle)
+    def __init__(self, bundle: Bundle | PolicyBundle | ServedModel | str | Path, options: ServerOptions = ServerOptions()) -> None:
+        self.model = bundle if isinstance(bundle, ServedModel) else served_model(bundle, options.threads)
+        self.bundle = self.model.bundle
         self.options = options
-        self.runner = OnnxRunner(self.bundle, threads=options.threads)
-        self.spec = self.bundle.spec
-        self.width = self.spec.num_features
-        self.seq = self.bundle.seq_length
+        self.width = self.model.num_inputs
+        self.seq = self.model.seq_length
         self.window_bytes = self.seq * self.width * 4  # one pending STATE's input window
-        self.sha256 = self.bundle.meta["sha256"]["onnx"]
+        self.sha256 = self.model.sha256
         self.stats = Stats()
         self.conns: set[_Conn] = set()
         self._ready: deque[_Conn] = deque()  # connections with queued STATEs, next to serve first
@@ -218,7 +220,7 @@ class InferenceServer:
         self.port: int | None = None
         # s: a call's fixed cost, and the moving average of the cost of each further row
         self._per_call, self._per_row = self._measure_call_cost()
-        deadline_ms = DEADLINE_STEPS * self.bundle.dt * 1e3 if options.deadline_ms is None else options.deadline_ms
+        deadline_ms = DEADLINE_STEPS * self.model.dt * 1e3 if options.deadline_ms is None else options.deadline_ms
         self.deadline = deadline_ms * 1e-3 if deadline_ms > 0 else None  # s, or never shed
 
     def _measure_call_cost(self) -> tuple[float, float]:
@@ -226,13 +228,13 @@ class InferenceServer:
         1 and of 64 rows after a warm-up: ONNX Runtime's fixed cost per call is several
         times a row's, so time / rows of a small batch would overstate a row's cost."""
         x = np.zeros((64, self.seq, self.width), np.float32)
-        self.runner.predict(x[:1])  # warm up
+        self.model.predict(x[:1])  # warm up
         times = {}
         for n in (1, 64):
             samples = []
             for _ in range(3):
                 t0 = time.perf_counter()
-                self.runner.predict(x[:n])
+                self.model.predict(x[:n])
                 samples.append(time.perf_counter() - t0)
             times[n] = min(samples)
         per_row = max((times[64] - times[1]) / 63, 1e-9)
@@ -296,24 +298,15 @@ class InferenceServer:
             self._trim_at.cancel()
         self._pool.shutdown(wait=True)
 
-    def welcome(self, frame: str) -> dict:
-        m = self.bundle.meta
-        return {
-            "protocol": P.VERSION,
-            "server": f"actnet {__version__}",
-            "bundle": {"name": self.bundle.path.name, "sha256": self.sha256, "kind": self.bundle.config.kind, "params": m.get("params")},
-            "features": self.spec.to_dict(),
-            "frame": frame,
-            "bones": list(self.spec.bones),
-            "dt": self.bundle.dt,
-            "seq_length": self.seq,
-            "num_features": self.width,
-            "num_outputs": self.bundle.num_outputs,
-            "max_sessions": self.options.max_sessions,
-            "max_pending": self.options.max_pending,
-            "max_message_bytes": self.options.max_message_bytes,
-            "worker": os.getpid(),
-        }
+    def welcome(self, frame: str, version: int = P.VERSION) -> dict:
+        """The WELCOME of a session in ``frame`` speaking protocol ``version`` (2 adds the
+        body and the observation and action layouts)."""
+        o = self.options
+        fields = self.model.welcome_fields()
+        welcome = {"protocol": version, "server": f"actnet {__version__}", "bundle": fields.pop("bundle"), "features": fields.pop("features"), "frame": frame,
+                   "bones": fields.pop("bones"), "dt": self.model.dt, **fields,
+                   "max_sessions": o.max_sessions, "max_pending": o.max_pending, "max_message_bytes": o.max_message_bytes, "worker": os.getpid()}  # fmt: skip
+        return welcome | self.model.layouts() if version >= 2 else welcome
 
     # -- HTTP ------------------------------------------------------------------------------------
 
@@ -331,7 +324,7 @@ class InferenceServer:
 
     def health_dict(self) -> dict:
         """``GET /health``: the bundle served, uptime (s) and this worker's process id."""
-        return {"status": "ok", "bundle": self.bundle.path.name, "sha256": self.sha256, "uptime_s": round(time.time() - self.stats.started, 3), "worker": os.getpid()}
+        return {"status": "ok", "bundle": self.model.name, "sha256": self.sha256, "uptime_s": round(time.time() - self.stats.started, 3), "worker": os.getpid()}
 
     def stats_dict(self) -> dict:
         s = self.stats
@@ -419,7 +412,7 @@ class InferenceServer:
         close = {P.ErrorCode.TOO_LARGE: P.CLOSE_TOO_BIG, P.ErrorCode.UNAUTHORIZED: P.CLOSE_POLICY}.get(exc.code, P.CLOSE_PROTOCOL)
         discard = asyncio.create_task(_discard_incoming(conn.ws))
         try:
-            await asyncio.wait_for(conn.ws.send(P.encode_error(exc.session, exc.step, exc.code, exc.message)), 1.0)
+            await asyncio.wait_for(conn.ws.send(P.encode_error(exc.session, exc.step, exc.code, exc.message, conn.version)), 1.0)
             await asyncio.wait_for(conn.ws.close(close, exc.code.name), 3.0)
         except (ConnectionClosed, asyncio.TimeoutError, OSError):
             pass
@@ -459,10 +452,10 @@ class InferenceServer:
             conn.ws.transport.abort()
         self._release(conn)
 
-    def _rejection(self, exc: P.ProtocolError) -> bytes:
+    def _rejection(self, conn: _Conn, exc: P.ProtocolError) -> bytes:
         """The ERROR frame of a rejected (non-fatal) frame, counted."""
         self.stats.error(exc.code)
-        return P.encode_error(exc.session, exc.step, exc.code, exc.message)
+        return P.encode_error(exc.session, exc.step, exc.code, exc.message, conn.version)
 
     def _hello(self, conn: _Conn, message) -> list[P.Frame]:
         """Check the first message's HELLO and answer WELCOME; returns the frames after it."""
@@ -475,40 +468,42 @@ class InferenceServer:
             if frames[0].type in (P.FrameType.STATE, P.FrameType.RESET):
                 raise P.ProtocolError(P.ErrorCode.NOT_READY, "send HELLO first")
             raise P.ProtocolError(P.ErrorCode.UNKNOWN_TYPE, f"frame type {frames[0].type} is not a client frame")
-        frame = self._check_hello(P.decode_json(frames[0].payload))
-        conn.converter = FrameConverter(self.spec, frame)
-        self._send(conn, P.encode_welcome(self.welcome(frame)))
+        conn.version = frames[0].version
+        frame = self._check_hello(P.decode_json(frames[0].payload), conn.version)
+        conn.converter = self.model.converter(frame)
+        self._send(conn, P.encode_welcome(self.welcome(frame, conn.version), conn.version))
         return frames[1:]
 
-    def _check_hello(self, hello: dict) -> str:
+    def _check_hello(self, hello: dict, version: int) -> str:
         """Check a HELLO's fields (a field of the wrong type: BAD_HELLO; a well-formed one that
-        this server cannot honour: its own code); returns the session frame."""
-        version = _hello_field(hello, "protocol", int, "an integer")
-        if version is not None and version != P.VERSION:
-            raise P.ProtocolError(P.ErrorCode.BAD_VERSION, f"protocol {version!r} not supported (this server speaks {P.VERSION})")
+        this server cannot honour: its own code), sent in protocol ``version`` (its header's);
+        returns the session frame."""
+        declared = _hello_field(hello, "protocol", int, "an integer")
+        if declared is not None and declared != version:
+            raise P.ProtocolError(P.ErrorCode.BAD_VERSION, f"HELLO says protocol {declared!r} in a version-{version} frame (this server speaks {', '.join(map(str, P.VERSIONS))})")
         got = _hello_field(hello, "token", str, "a string")
         token = self.options.token
         if token is not None and (got is None or not hmac.compare_digest(got.encode("utf-8", "surrogatepass"), token.encode("utf-8", "surrogatepass"))):
             raise P.ProtocolError(P.ErrorCode.UNAUTHORIZED, "token missing" if got is None else "token wrong")
+        if version not in self.model.protocols:
+            raise P.ProtocolError(P.ErrorCode.BAD_VERSION, f"this server runs a {self.model.body_kind}-body bundle, served in protocol {' or '.join(map(str, self.model.protocols))}, not {version}")
         frame = _hello_field(hello, "frame", str, f"one of {list(FRAMES)}")
         if frame is not None and frame not in FRAMES:
             raise P.ProtocolError(P.ErrorCode.BAD_HELLO, f"frame must be one of {list(FRAMES)}, got {frame!r:.80}")
         want = _hello_field(hello, "bundle", str, "a string: a sha256 (or its first 8+ hex digits) or a bundle name")
         if want == "":
             raise P.ProtocolError(P.ErrorCode.BAD_HELLO, "bundle must be a sha256 (or its first 8+ hex digits) or a bundle name, got ''")
-        if want is not None and not (want == self.bundle.path.name or (len(want) >= 8 and self.sha256.startswith(want.lower()))):
-            raise P.ProtocolError(P.ErrorCode.BUNDLE_MISMATCH, f"this server runs bundle {self.bundle.path.name} ({self.sha256[:12]}), not {want!r:.80}")
+        if want is not None and not (want == self.model.name or (len(want) >= 8 and self.sha256.startswith(want.lower()))):
+            raise P.ProtocolError(P.ErrorCode.BUNDLE_MISMATCH, f"this server runs bundle {self.model.name} ({self.sha256[:12]}), not {want!r:.80}")
         feats = _hello_field(hello, "features", (str, dict), "a feature-set name (string) or a feature-spec object")
-        if feats is not None and not self._features_match(feats):
-            raise P.ProtocolError(P.ErrorCode.FEATURES_MISMATCH, f"this bundle reads {self.spec.to_dict()}, not {feats!r:.200}")
+        if feats is not None and not self.model.features_match(feats):
+            reads = self.model.welcome_fields()["features"] or f"a {self.model.body_kind}-body observation, no feature set"
+            raise P.ProtocolError(P.ErrorCode.FEATURES_MISMATCH, f"this bundle reads {reads}, not {feats!r:.200}")
+        if version >= 2:
+            check_layouts(hello, self.model.layouts())
+        if (frame or "world") not in self.model.frames:
+            raise P.ProtocolError(P.ErrorCode.LAYOUT_MISMATCH, f"a {self.model.body_kind}-body bundle is served in frame {' or '.join(self.model.frames)}, not {frame!r}")
         return frame or "world"
-
-    def _features_match(self, feats: str | dict) -> bool:
-        """A feature-set name, or a partial feature spec: every field given is the bundle's."""
-        if isinstance(feats, str):
-            return feats == self.spec.name
-        mine = self.spec.to_dict()
-        return all(mine.get(k) == v for k, v in feats.items())
 
     async def _on_message(self, conn: _Conn, message) -> None:
         now = time.perf_counter()
@@ -534,17 +529,19 @@ class InferenceServer:
         queued = False
         try:
             for f in frames:
+                if f.version != conn.version:
+                    raise P.ProtocolError(P.ErrorCode.BAD_VERSION, f"a version-{f.version} frame on a version-{conn.version} connection")
                 if f.type == P.FrameType.STATE:
                     self.stats.frames += 1
                     try:
                         queued |= self._state(conn, f.payload, now)
                     except P.ProtocolError as exc:
-                        errors.append(self._rejection(exc))
+                        errors.append(self._rejection(conn, exc))
                 elif f.type == P.FrameType.RESET:
                     try:
                         self._reset(conn, f.payload)
                     except P.ProtocolError as exc:
-                        errors.append(self._rejection(exc))
+                        errors.append(self._rejection(conn, exc))
                 elif f.type == P.FrameType.HELLO:
                     raise P.ProtocolError(P.ErrorCode.BAD_HELLO, "HELLO sent twice")
                 else:
@@ -644,7 +641,7 @@ class InferenceServer:
             conn.pending_bytes -= self.window_bytes
             self.stats.error(P.ErrorCode.EXPIRED)
             if not conn.closed:
-                out.setdefault(conn, []).append(P.encode_error(sid, step, P.ErrorCode.EXPIRED, f"not answerable within {self.deadline * 1e3:g} ms"))
+                out.setdefault(conn, []).append(P.encode_error(sid, step, P.ErrorCode.EXPIRED, f"not answerable within {self.deadline * 1e3:g} ms", conn.version))
         for conn, frames in out.items():
             self._send(conn, b"".join(frames))
         return keep
@@ -658,9 +655,9 @@ class InferenceServer:
         t0 = time.perf_counter()
         try:
             if self._per_call + self._per_row * len(batch) <= INLINE_INFERENCE_S:
-                y = self.runner.predict(x, False)  # cheaper than the hand-off to the pool
+                y = self.model.predict(x)  # cheaper than the hand-off to the pool
             else:
-                y = await loop.run_in_executor(self._pool, self.runner.predict, x, False)
+                y = await loop.run_in_executor(self._pool, self.model.predict, x)
             failed = None
         except Exception as exc:  # noqa: BLE001 - reported to the clients
             y, failed = None, str(exc)[:200]
@@ -680,9 +677,9 @@ class InferenceServer:
                 continue
             if failed is not None:
                 self.stats.error(P.ErrorCode.INTERNAL)
-                frame = P.encode_error(sid, step, P.ErrorCode.INTERNAL, f"inference failed: {failed}")
+                frame = P.encode_error(sid, step, P.ErrorCode.INTERNAL, f"inference failed: {failed}", conn.version)
             else:
-                frame = P.encode_action(sid, step, conn.converter.velocities_out(y[i]))
+                frame = P.encode_action(sid, step, conn.converter.velocities_out(y[i]), conn.version)
                 self.stats.actions += 1
                 self.stats.latency.append(done - t_recv)
             out.setdefault(conn, []).append(frame)
@@ -706,6 +703,39 @@ def _hello_field(hello: dict, name: str, types, what: str):
     if value is not None and (isinstance(value, bool) or not isinstance(value, types)):
         raise P.ProtocolError(P.ErrorCode.BAD_HELLO, f"{name} must be {what}, got {value!r:.80}")
     return value
+
+
+def check_layouts(hello: dict, layouts: dict) -> None:
+    """A protocol-2 HELLO's ``body`` (a kind, or an object whose every field must be the
+    server's), ``observation`` and ``action`` (a list of column names, or an object whose
+    every field must be the server's) against the served ``layouts``: a field of the wrong
+    type is BAD_HELLO, one that differs LAYOUT_MISMATCH, naming where."""
+    body = _hello_field(hello, "body", (str, dict), "a body kind (string) or an object of body fields")
+    mine = layouts["body"]
+    if isinstance(body, str) and body != mine["kind"]:
+        raise P.ProtocolError(P.ErrorCode.LAYOUT_MISMATCH, f"this server drives the {mine['kind']} body, not {body!r:.80}")
+    if isinstance(body, dict):
+        _same_fields("body", body, mine)
+    for key in ("observation", "action"):
+        want = _hello_field(hello, key, (list, dict), "a list of column names or an object of layout fields")
+        if isinstance(want, list):
+            want = {"columns": want}
+        if want is not None:
+            _same_fields(key, want, layouts[key])
+
+
+def _same_fields(what: str, want: dict, mine: dict) -> None:
+    """LAYOUT_MISMATCH naming the first field of ``want`` that is not ``mine`` (for columns,
+    the first column that differs)."""
+    for key, value in want.items():
+        if mine.get(key) == value:
+            continue
+        if key == "columns" and isinstance(value, list) and isinstance(mine.get(key), list):
+            cols = mine[key]
+            at = next((i for i, (a, b) in enumerate(zip(value, cols)) if a != b), min(len(value), len(cols)))
+            theirs, ours = (value[at] if at < len(value) else "(none)"), (cols[at] if at < len(cols) else "(none)")
+            raise P.ProtocolError(P.ErrorCode.LAYOUT_MISMATCH, f"{what}.columns: {len(value)} columns, column {at} {theirs!r:.80}; this server's {what} has {len(cols)}, column {at} {ours!r:.80}")
+        raise P.ProtocolError(P.ErrorCode.LAYOUT_MISMATCH, f"{what}.{key:.80}: this server's is {mine.get(key)!r:.200}, not {value!r:.200}")
 
 
 def run_event_loop(main):

@@ -17,6 +17,12 @@ every avatar that publishes, each with its own window, and answers ``/avatar/7/s
 ``/avatar/7/action``. With ``frame="unity"`` (the default, what the thesis's client sent)
 features and velocities are in Unity's convention and converted at the boundary, as for a
 ``frame: "unity"`` session of ``actnet serve`` (see :mod:`actnet.serve.convert`).
+
+A jointed-body policy bundle (``actnet train-jointed``) is served the same way: in,
+``[time step, O observation]`` (the raw observation of ``actnet/JointedTrack-v0``, O = 151);
+out, ``[time step, A action]`` (A = 37, in [-1, 1]); actnet's frame only (``frame="world"``,
+its default for such a bundle). Ubi has no handshake to declare layouts in: a record of the
+wrong length is rejected and counted.
 """
 
 from __future__ import annotations
@@ -30,9 +36,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..nn.bundle import Bundle, OnnxRunner, load_bundle
-from ..serve.convert import FrameConverter
+from ..nn.bundle import Bundle
+from ..nn.policy_bundle import PolicyBundle
 from ..nn.windows import History
+from ..serve.model import served_model
 from .client import Record, UbiiClient
 
 log = logging.getLogger("actnet.ubii")
@@ -114,22 +121,24 @@ class UbiiBridge:
     """Answers input records with the bundle's velocities (see the module docstring).
 
     Args:
-        bundle: a :class:`~actnet.nn.bundle.Bundle` or a bundle directory.
+        bundle: a :class:`~actnet.nn.bundle.Bundle`, a
+            :class:`~actnet.nn.policy_bundle.PolicyBundle` or a bundle directory of either kind.
         route: which topics are inputs and where their answers go.
-        frame: ``"unity"`` or ``"world"`` (actnet's frame) for features and velocities.
+        frame: ``"unity"`` or ``"world"`` (actnet's frame) for features and velocities
+            (default: ``"unity"`` for a free-body bundle, ``"world"`` for a policy bundle).
         threads: ONNX Runtime intra-op threads.
         forget_after: seconds; an avatar whose topic was silent this long is forgotten (its
             window and last step), so a client that starts counting from 0 again after a
             pause is answered, and topics that come and go hold no memory.
     """
 
-    def __init__(self, bundle: Bundle | str | Path, route: TopicRoute, frame: str = "unity", threads: int = 1, forget_after: float = 5.0) -> None:
-        self.bundle = bundle if isinstance(bundle, Bundle) else load_bundle(bundle)
-        self.runner = OnnxRunner(self.bundle, threads=threads)
-        self.converter = FrameConverter(self.bundle.spec, frame)
+    def __init__(self, bundle: Bundle | PolicyBundle | str | Path, route: TopicRoute, frame: str | None = None, threads: int = 1, forget_after: float = 5.0) -> None:
+        self.model = served_model(bundle, threads)
+        self.bundle = self.model.bundle
+        self.converter = self.model.converter(frame or ("unity" if "unity" in self.model.frames else "world"))  # the thesis's client spoke Unity's
         self.route = route
-        self.seq = self.bundle.seq_length
-        self.width = self.bundle.spec.num_features
+        self.seq = self.model.seq_length
+        self.width = self.model.num_inputs
         if not forget_after > 0:
             raise ValueError(f"forget_after must be > 0 seconds, got {forget_after}")
         self.forget_after = forget_after
@@ -161,7 +170,7 @@ class UbiiBridge:
         if not batch:
             return []
         t0 = time.perf_counter()
-        y = self.runner.predict(np.stack([b[2] for b in batch]), check_finite=False)
+        y = self.model.predict(np.stack([b[2] for b in batch]))
         self.stats.inference_ms.append((time.perf_counter() - t0) * 1e3)
         y = self.converter.velocities_out(y)
         self.stats.answered += len(batch)
@@ -191,7 +200,8 @@ class UbiiBridge:
 
     def _check(self, rec: Record) -> np.ndarray | None:
         if len(rec.values) != 1 + self.width:
-            self._reject(rec.topic, "length", f"expected [time step, {self.width} features] = {1 + self.width} floats, got {len(rec.values)}")
+            what = "features" if self.model.body_kind == "free" else "observations"
+            self._reject(rec.topic, "length", f"expected [time step, {self.width} {what}] = {1 + self.width} floats, got {len(rec.values)}")
             return None
         if not np.isfinite(rec.values).all():
             self._reject(rec.topic, "non-finite", "NaN or Inf in the record")
