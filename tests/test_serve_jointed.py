@@ -179,3 +179,20 @@ def test_the_ubii_bridge_answers_observations_with_actions(policy):
     assert bridge.handle([Record("/avatar/0/obs", np.ones(97, np.float32))]) == [] and bridge.stats.rejected == {"length": 1}
     with pytest.raises(ValueError, match="actnet's frame only"):
         UbiiBridge(policy, TopicRoute("/a", "/b"), frame="unity")
+
+
+def test_a_malformed_policy_bundle_is_refused_before_serving(policy, tmp_path):
+    import shutil
+
+    from actnet.nn.bundle import BundleError
+    from actnet.serve.model import served_model
+
+    for field, value, says in (("action.columns", "offset", "action.columns"), ("body.joints", None, "must name its root"), ("body.kind", "free", "body.kind")):
+        copy = tmp_path / field
+        shutil.copytree(policy, copy)
+        meta = json.loads((copy / "bundle.json").read_text())
+        where, key = field.split(".")
+        meta[where][key] = value
+        (copy / "bundle.json").write_text(json.dumps(meta))
+        with pytest.raises(BundleError, match=says):
+            served_model(copy)

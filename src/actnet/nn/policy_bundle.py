@@ -79,10 +79,15 @@ class PolicyBundle(BundleFiles):
         return dict(self.meta["body"]["servo"])
 
 
-def load_policy_bundle(path: str | Path) -> PolicyBundle:
+def load_policy_bundle(path: str | Path, check_body: bool = True) -> PolicyBundle:
     """Read and validate the policy bundle directory ``path`` (files present, sha256s match,
-    schema version, layouts those of this actnet's jointed body and observation). Raises
-    :class:`~actnet.nn.bundle.BundleError` naming the file and field."""
+    schema version, layouts well formed and, with ``check_body``, those of this actnet's
+    jointed body and observation, which needs MuJoCo). Raises
+    :class:`~actnet.nn.bundle.BundleError` naming the file and field.
+
+    A server passes ``check_body=False``: it runs the network and declares the bundle's
+    layouts to its clients (protocol 2), whose HELLO says which body and layouts they
+    compute; so a serving machine needs neither MuJoCo nor this actnet's body."""
     path = Path(path)
     if not path.is_dir():
         raise BundleError(f"{path}: not a policy bundle directory (not found or not a directory)")
@@ -100,7 +105,7 @@ def load_policy_bundle(path: str | Path) -> PolicyBundle:
     missing = [k for k in REQUIRED_FIELDS if k not in meta]
     if missing:
         raise BundleError(f"{meta_path}: missing field(s) {', '.join(repr(m) for m in missing)}")
-    _check_layouts(meta, bad)
+    _check_layouts(meta, bad, expected_layouts() if check_body else None)
     check_files(path, meta, bad)
     return PolicyBundle(path=path, meta=meta)
 
@@ -118,14 +123,23 @@ def expected_layouts() -> tuple[dict, list[str], list[str]]:
     return {"kind": "jointed", "root": BONES[0], "joints": joints, "observation_set": f"{spec.name}/{VERSION}"}, spec.feature_columns(), dofs
 
 
-def _check_layouts(meta: dict, bad) -> None:
-    body, obs_columns, act_columns = expected_layouts()
+def _check_layouts(meta: dict, bad, expected: tuple[dict, list[str], list[str]] | None) -> None:
+    """The body and the layouts: well formed, and with ``expected`` (:func:`expected_layouts`)
+    this actnet's."""
     got = meta["body"]
     if not isinstance(got, dict):
         raise bad("body", "must be an object")
-    for key, want in body.items():
-        if got.get(key) != want:
-            raise bad(f"body.{key}", f"{got.get(key)!r} is not this actnet's jointed body ({want!r})")
+    if got.get("kind") != "jointed":
+        raise bad("body.kind", f"must be 'jointed', got {got.get('kind')!r}")
+    if expected is None:
+        if not isinstance(got.get("root"), str) or not isinstance(got.get("joints"), dict):
+            raise bad("body", "must name its root (a bone) and its joints (an object: bone -> joint kind)")
+        obs_columns, act_columns = _columns(meta, "observation", bad), _columns(meta, "action", bad)
+    else:
+        body, obs_columns, act_columns = expected
+        for key, want in body.items():
+            if got.get(key) != want:
+                raise bad(f"body.{key}", f"{got.get(key)!r} is not this actnet's jointed body ({want!r})")
     for key in ("control_dt", "physics_dt"):
         if not _positive(got.get(key)):
             raise bad(f"body.{key}", f"must be a positive number of seconds, got {got.get(key)!r}")
@@ -152,6 +166,16 @@ def _check_layouts(meta: dict, bad) -> None:
         raise bad("action.kind", f"one of {ACTION_KINDS}, got {action.get('kind')!r}")
     if not _positive(action.get("scale_rad")):
         raise bad("action.scale_rad", f"must be a positive number of radians, got {action.get('scale_rad')!r}")
+
+
+def _columns(meta: dict, key: str, bad) -> list[str]:
+    """The column names of layout ``key`` as the bundle states them (a non-empty list of
+    strings, no name twice)."""
+    io = meta[key]
+    columns = io.get("columns") if isinstance(io, dict) else None
+    if not isinstance(columns, list) or not columns or not all(isinstance(c, str) for c in columns) or len(set(columns)) != len(columns):
+        raise bad(f"{key}.columns", "must be a non-empty list of distinct column names")
+    return columns
 
 
 def _positive(value) -> bool:

@@ -170,12 +170,12 @@ class PolicyModel(ServedModel):
         return False  # it reads an observation, not a free-body feature set
 
     def welcome_fields(self) -> dict:
-        from ..rig import BONES
-
         m = self.bundle.meta
+        bones = [m["body"]["root"], *m["body"]["joints"]]  # checked on load
+        arch = m["architecture"] if isinstance(m["architecture"], dict) else {}
         return {
-            "bundle": {"name": self.name, "sha256": self.sha256, "kind": m["architecture"].get("kind"), "format": POLICY_FORMAT},
-            "features": None, "bones": list(BONES), "seq_length": 1, "num_features": self.num_inputs, "num_outputs": self.num_outputs,
+            "bundle": {"name": self.name, "sha256": self.sha256, "kind": arch.get("kind"), "format": POLICY_FORMAT},
+            "features": None, "bones": bones, "seq_length": 1, "num_features": self.num_inputs, "num_outputs": self.num_outputs,
         }  # fmt: skip
 
     def layouts(self) -> dict:
@@ -198,7 +198,7 @@ def load_served_bundle(path: str | Path) -> Bundle | PolicyBundle:
     """A free-body bundle or a policy bundle, by its ``format``, read and verified."""
     if isinstance(path, (Bundle, PolicyBundle)):
         return path
-    return load_policy_bundle(path) if bundle_format(path) == POLICY_FORMAT else load_bundle(path)
+    return load_policy_bundle(path, check_body=False) if bundle_format(path) == POLICY_FORMAT else load_bundle(path)
 
 
 def served_model(bundle: Bundle | PolicyBundle | str | Path, threads: int = 1) -> ServedModel:
