@@ -3,7 +3,8 @@
 The server (`actnet serve`, ONNX Runtime with 1 thread) runs in its own process pinned to one
 core; the clients (asyncio, this process) on the other. Per model (the shipped pretrained
 bundle, B2-shaped ActNet and C9-shaped AllForOne, trained bundles from out/results when
-present, else untrained ones of the same shape) and per avatar count: every 20 ms (50 Hz) each connection sends one message
+present, else untrained ones of the same shape; and a jointed policy bundle of
+``actnet train-jointed``'s default shape, served in protocol 2) and per avatar count: every 20 ms (50 Hz) each connection sends one message
 with a STATE per avatar; the round trip of each avatar is the time from that send to the
 arrival of its ACTION. Next to it, in-process ``OnnxRunner.predict`` (1 thread) on the same
 batch, and the ratio. First the host's own floor: a raw TCP echo at 50 Hz between the same
@@ -45,7 +46,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 
-from actnet.nn.bundle import OnnxRunner, load_bundle  # noqa: E402
+from actnet.nn.bundle import load_bundle  # noqa: E402
+from actnet.serve.model import served_model  # noqa: E402
 from actnet.serve import protocol as P  # noqa: E402
 from actnet.serve.client import AsyncClient  # noqa: E402
 from actnet.serve.server import run_event_loop  # noqa: E402
@@ -56,12 +58,15 @@ BURST_SESSIONS = 1000  # a burst: 1 000 sessions x 2 steps in one message
 
 
 def shaped_bundle(name: str, tmp: Path) -> Path:
-    """``pretrained``: the shipped default bundle. Else a trained bundle of that shape from
+    """``pretrained``: the shipped default bundle. ``policy``: an untrained jointed policy of
+    ``actnet train-jointed``'s default shape. Else a trained bundle of that shape from
     out/results, or an untrained one (same shape: latency does not depend on the weights)."""
     if name == "pretrained":
         from actnet.nn.bundle import PRETRAINED_BUNDLE
 
         return PRETRAINED_BUNDLE
+    if name == "policy":
+        return policy_bundle(tmp / name)
     for cand in (ROOT / "out/results" / f"{name}_rotvec/bundle", ROOT / "out/results" / f"{name}_thesis/bundle"):
         if (cand / "bundle.json").is_file():
             return cand
@@ -78,6 +83,20 @@ def shaped_bundle(name: str, tmp: Path) -> Path:
     torch.manual_seed(0)
     xs = fit_scaler("none", np.zeros((2, 96)))
     return save_bundle(tmp / name, build_model(cfg), cfg, spec, xs, fit_scaler("none", np.zeros((2, 96))), dt=DT)
+
+
+def policy_bundle(out: Path) -> Path:
+    """An untrained jointed policy bundle of ``actnet train-jointed``'s default shape."""
+    import torch
+
+    from actnet.nn.jointed_ppo import PPOConfig, PolicyNet, save_policy_bundle
+    from actnet.nn.policy_bundle import expected_layouts
+    from actnet.sim.servo import PD_ACTION_RAD, ServoGains
+
+    _, obs, act = expected_layouts()
+    torch.manual_seed(0)
+    net = PolicyNet(len(obs), len(act), hidden=PPOConfig().hidden)
+    return save_policy_bundle(net, out, gains=ServoGains(), control_dt=DT, physics_dt=0.005, scale_rad=PD_ACTION_RAD)
 
 
 #: The cores this bench may use, read before ``main`` pins itself to the clients' core: an
@@ -386,13 +405,13 @@ def memory(server: "ServerProcess", width: int, rounds: int) -> dict:
 
 
 def inprocess(bundle: Path, avatars: int, seconds: float) -> dict:
-    """In-process ``predict`` (1 thread) on the same batch: paced at 50 Hz like the server
-    sees it (the core idles between calls, caches go cold), and back to back."""
-    b = load_bundle(bundle)
-    runner = OnnxRunner(b, threads=1)
-    x = np.random.default_rng(0).normal(0, 0.01, (avatars, *b.input_shape)).astype(np.float32)
+    """In-process ONNX Runtime (1 thread) on the same batch, as the server calls it: paced at
+    50 Hz like the server sees it (the core idles between calls, caches go cold), and back to
+    back."""
+    model = served_model(bundle, threads=1)
+    x = np.random.default_rng(0).normal(0, 0.01, (avatars, model.seq_length, model.num_inputs)).astype(np.float32)
     for _ in range(3):
-        runner.predict(x)
+        model.predict(x)
     out = {}
     for mode in ("paced", "hot"):
         times: list[float] = []
@@ -401,7 +420,7 @@ def inprocess(bundle: Path, avatars: int, seconds: float) -> dict:
             if mode == "paced":
                 time.sleep(max(DT - (times[-1] if times else 0), 0))
             t = time.perf_counter()
-            runner.predict(x)
+            model.predict(x)
             times.append(time.perf_counter() - t)
         a = np.asarray(times) * 1e3
         out[mode] = {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99))}
@@ -526,7 +545,7 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="short runs (1.5 s per level, 20 s soak)")
     ap.add_argument("--seconds", type=float, default=5.0, help="seconds per avatar level")
     ap.add_argument("--soak", type=float, default=600.0, help="soak duration, s (0: skip)")
-    ap.add_argument("--models", default="pretrained,b2,c9", help="comma-separated models (pretrained: the shipped bundle; b2, c9: shapes); '' for the soak alone")
+    ap.add_argument("--models", default="pretrained,b2,c9,policy", help="comma-separated models (pretrained: the shipped bundle; b2, c9: shapes; policy: a jointed policy bundle); '' for the soak alone")
     ap.add_argument("--no-load", action="store_true", help="skip the fairness and memory runs")
     ap.add_argument("--workers", action=argparse.BooleanOptionalAction, default=True, help="the shipped bundle with 1 and 2 worker processes")
     ap.add_argument("--ray", action=argparse.BooleanOptionalAction, default=True, help="the shipped bundle through Ray Serve (actnet serve-ray) with 1 and 2 replicas")
@@ -547,11 +566,12 @@ def main() -> None:
     results = {"host_floor": floor, "websocket_floor": ws_floor}
     for name in [m for m in args.models.split(",") if m]:  # --models '' : the soak alone
         bundle = shaped_bundle(name, tmp)
-        meta = load_bundle(bundle)
-        print(f"\n{name.upper()}-shaped: {bundle} ({meta.config.kind}, {meta.meta.get('params'):,} params)", flush=True)
+        model = served_model(bundle)
+        params = model.bundle.meta.get("params") or model.bundle.meta["architecture"]["params"]
+        print(f"\n{name.upper()}-shaped: {bundle} ({model.body_kind} body, {model.welcome_fields()['bundle']['kind']}, {params:,} params)", flush=True)
         server = ServerProcess(bundle, server_core)
         try:
-            width = meta.num_features
+            width = model.num_inputs
             print("round trips over the socket vs in-process predict (paced at 50 Hz; 'hot' = back to back), ms")
             print(f"{'avatars':>8} {'conns':>5} {'rtt p50':>9} {'rtt p99':>9} {'inproc p50':>11} {'inproc p99':>11} {'hot p50':>8} {'p50 ratio':>10} {'p99 - inproc':>13} {'lost':>5}")
             rows = []
