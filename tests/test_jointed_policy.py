@@ -219,3 +219,23 @@ def test_ray_actors_step_the_environments_as_sb3_does_here():
         remote.close()
     finally:
         ray.shutdown()
+
+
+def test_late_the_policy_decides_on_the_predicted_present(policy):
+    """At a latency of two control steps, a policy made without latency that decides on the
+    predicted present takes the latency-0 run's steps (the prediction replays the servo
+    targets it sent since the observation); deciding on the late state, it does not."""
+    from actnet.control.predicted import PredictedServoController
+
+    clip = load_clip("squat").first_seconds(1.0)
+    body = build_jointed(clip.rig, servo=ServoGains())
+    reference = joint_reference(clip, body)
+    now = run_jointed(body, reference, JointedPolicyController(policy))
+    predicted = run_jointed(body, reference, PredictedServoController(JointedPolicyController(policy), 2 * 4), latency_steps=2)
+    late = run_jointed(body, reference, JointedPolicyController(policy), latency_steps=2)
+    n = min(now.num_steps, predicted.num_steps, late.num_steps) + 1
+    assert n > 10
+    assert np.abs(predicted.qpos[:n] - now.qpos[:n]).max() < 1e-6
+    assert np.abs(late.qpos[:n] - now.qpos[:n]).max() > 1e-3
+    with pytest.raises(ValueError, match="drives no servos"):
+        PredictedServoController(StablePDController(root=False), 8)

@@ -15,14 +15,22 @@ def jointed_controller(spec: str, assist, delay_steps: int = 0, deadline_s: floa
     """The controller ``spec`` names: a reference controller, ``delay_steps`` physics steps
     late (see :func:`actnet.control.jointed.reference_controller`), ``network:BUNDLE``, a
     policy bundle on servos (:mod:`actnet.control.jointed_network`; no assist), or
-    ``remote:URL``, a policy served by ``actnet serve`` (waiting ``deadline_s`` per step)."""
+    ``remote:URL``, a policy served by ``actnet serve`` (waiting ``deadline_s`` per step).
+    Late, a servo controller made without latency decides on the predicted present
+    (:class:`actnet.control.predicted.PredictedServoController`); a policy trained with
+    latency (``actnet train-jointed --latency-steps``) sees the late state it was trained on."""
     from ..control.jointed import reference_controller
 
     try:
         if spec == "servo" or spec == "network" or spec.startswith(("network:", "remote:")):
             if assist.limit != 0:
                 raise ValueError(f"{spec.partition(':')[0]} drives the body through the joints' servos alone: give --assist off, not {assist.label}")
-            return _servo_controller(spec, deadline_s)
+            controller = _servo_controller(spec, deadline_s)
+            if delay_steps and controller.latency_steps == 0:
+                from ..control.predicted import PredictedServoController
+
+                return PredictedServoController(controller, delay_steps)
+            return controller
         return reference_controller(spec, assist, delay_steps)
     except ValueError as exc:  # BundleError included
         raise typer.BadParameter(str(exc), param_hint="'--controller'") from None

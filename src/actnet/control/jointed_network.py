@@ -33,6 +33,7 @@ class ServoReferenceController:
 
     drives_servos = True
     name = "servo"
+    latency_steps = 0  # the control steps late its observations were when it was made (a policy trained with latency)
 
     def __init__(self, gains: ServoGains = ServoGains(), scale_rad: float = PD_ACTION_RAD) -> None:
         self.gains, self.scale_rad = gains, scale_rad
@@ -84,6 +85,7 @@ class JointedPolicyController(ServoReferenceController):
         self.runner = PolicyRunner(bundle)
         self.bundle = bundle
         self.name = f"network:{bundle.path.name}"
+        self.latency_steps = int(bundle.meta["observation"].get("latency_steps", 0))
 
     def reset(self, body: JointedBody, reference: JointReference) -> None:
         meta = self.bundle.meta["body"]

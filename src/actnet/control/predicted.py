@@ -70,3 +70,60 @@ def delayed_reference(reference: JointReference, delay_steps: int) -> JointRefer
     n = reference.num_frames
     seen = np.clip(np.arange(n) - delay_steps - 1, 0, n - 1)
     return JointReference(reference.name, reference.dt, reference.qpos[seen], reference.qvel[seen], reference.positions[seen], reference.rotations[seen], reference.report)
+
+
+class PredictedServoController:
+    """A servo controller (``drives_servos``: the servos alone, a policy bundle, a served
+    policy) deciding on the predicted present, ``delay_steps`` physics steps late.
+
+    The servos' targets it set over the last ``delay_steps`` physics steps are still unseen in
+    the late state, but it knows them: at each control step it copies the observed state into
+    a scratch ``MjData``, steps it with those targets, and lets ``inner`` decide on that
+    prediction as if there were no latency (the observation a policy trained without latency
+    expects), against the reference as it plays (a clip's frames are known ahead). Exact but
+    for what acts unseen on the body (a box thrown after the observation).
+
+    Args:
+        inner: a controller with ``drives_servos = True``
+            (:class:`~actnet.control.jointed_network.ServoReferenceController` or a subclass).
+        delay_steps: the latency, physics steps (control steps times substeps).
+    """
+
+    drives_servos = True
+
+    def __init__(self, inner, delay_steps: int) -> None:
+        if delay_steps < 1:
+            raise ValueError(f"a predictor needs a latency of at least one physics step, got {delay_steps}")
+        if not getattr(inner, "drives_servos", False):
+            raise ValueError(f"{inner.name} drives no servos: use PredictedStateController")
+        self.inner, self.delay = inner, delay_steps
+        self.name = inner.name
+        self.gains = inner.gains
+        if hasattr(inner, "summary"):  # a remote policy's round trips
+            self.summary = inner.summary
+
+    def reset(self, body: JointedBody, reference: JointReference) -> None:
+        self.inner.reset(body, reference)
+        self.body, self.model = body, body.model
+        self.scratch = mujoco.MjData(body.model)
+        self.substeps = self.inner.substeps
+        self._sent = np.zeros((self.delay, body.model.nu))  # ring: the targets of step s in slot s % D
+        self._obs = JointObservation()
+        self._obs.reference, self._obs.live = reference, None
+
+    def act(self, obs: JointObservation, torque: np.ndarray, assist: np.ndarray) -> None:
+        if obs.step % self.substeps == 0:
+            d, m = self.scratch, self.model
+            d.qpos[:], d.qvel[:] = obs.qpos, obs.qvel
+            for s in range(obs.observed_step, obs.step):  # the targets held since the observation
+                d.ctrl[:] = self._sent[s % self.delay]
+                mujoco.mj_step(m, d)
+            pred = self._obs
+            pred.step = pred.observed_step = obs.step
+            pred.qpos, pred.qvel = d.qpos, d.qvel
+            obs = pred
+        self.inner.act(obs, torque, assist)
+        self._sent[obs.step % self.delay] = self.body.data.ctrl
+
+    def close(self) -> None:
+        getattr(self.inner, "close", lambda: None)()

@@ -46,6 +46,7 @@ class RemoteJointedController(ServoReferenceController):
         body = welcome["body"]
         super().__init__(ServoGains(**body["servo"]), float(welcome["action"]["scale_rad"]))
         self.control_dt, self.physics_dt = float(body["control_dt"]), float(body["physics_dt"])
+        self.latency_steps = int(welcome["observation"].get("latency_steps", 0))
         self.name = f"remote:{url}"
         self.pace, self.deadline, self.session = pace, deadline, session
         self.stats = RemoteStats()
