@@ -252,6 +252,24 @@ def test_the_dome_hits_the_jointed_body_and_it_reacts():
     assert len(hook.launches) == 4 and len(hits) >= 3  # boxes fly a parabola under gravity and still arrive
     assert s["contact_steps"] > 0 and s["mpjpe_max_m"] > 1e-3 and not s["fell"]  # pushed, and back
     assert np.abs(traj.qpos[-1] - traj.target_qpos[-1]).max() < 1e-3
+    assert s["hits"] == len(hits) and s["hits_then_fell"] == 0
+
+
+def test_a_fall_counts_against_the_hit_before_it_within_the_window():
+    from actnet.sim.jointed_metrics import hits_then_falls
+
+    contact = np.zeros(400, bool)
+    contact[[10, 11, 100, 300]] = True  # hits at steps 10-11, 100, 300
+    fell = np.zeros(401, bool)
+    assert hits_then_falls(contact, fell, 0.02) == (3, 0)
+    fell[150:] = True  # 49 steps (0.98 s) after the second hit: its fall; the third hit finds the body down
+    assert hits_then_falls(contact, fell, 0.02) == (2, 1)
+    fell[:] = False
+    fell[250:] = True  # 149 steps (2.98 s) after the second hit: past the window, nobody's
+    assert hits_then_falls(contact, fell, 0.02) == (2, 0)
+    fell[:] = False
+    fell[60:] = True  # after the first hit, before the second
+    assert hits_then_falls(contact, fell, 0.02) == (1, 1)
 
 
 def test_clipped_joint_torques_still_give_the_root_its_planned_acceleration():

@@ -158,6 +158,7 @@ def jointed_table(summaries: list[dict], title: str = "jointed body: tracking un
         ("clip", lambda s: s["clip"]), ("controller", lambda s: s["controller"]), ("assist", lambda s: s["assist"]),
         ("s", lambda s: f"{s['seconds']:.1f}"), ("mpjpe mm", lambda s: cell("{:.3f}", _mm(s["mpjpe_m"]))),
         ("local mm", lambda s: cell("{:.3f}", _mm(s["mpjpe_local_m"]))), ("fell", run_status),
+        ("hits: fell after", lambda s: f"{s['hits_then_fell']} of {s['hits']}" if s.get("hits") else "-"),
         ("assist ratio", lambda s: cell("{:.3f}", s["assist_ratio"])), ("torque sat", lambda s: f"{s['torque_saturation']:.3f}"),
         ("foot skate m/s", lambda s: cell("{:.3f}", s["foot_skate_m_s"])), ("steps/s", lambda s: f"{s['steps_per_second']:,.0f}"),
     ]  # fmt: skip

@@ -13,6 +13,9 @@
 - ``foot_skate_m_s``: the mean horizontal speed of a foot while it stays on the floor (from
   one control step to the next), m/s.
 - ``penetration_max_m``: the deepest floor penetration at the run's control steps, m.
+- ``hits``, ``hits_then_fell``: under the collider dome, the contact episodes of a thrown box
+  with the body while it was still up, and how many of them the body fell after (within
+  :data:`HIT_FALL_WINDOW_S`, 2 s, of the hit's end, or before the next hit).
 - ``joint_gap``: a jointed body cannot come apart: its joint gap is zero by construction
   (``gap_max_m`` and ``broken`` keep their free-body meaning and are ``null``).
 """
@@ -53,6 +56,29 @@ def foot_skate(traj: JointedTrajectory) -> float:
     return float(both.mean()) if len(both) else 0.0
 
 
+#: A fall this soon after a hit (s; or before the next hit) counts as the hit's.
+HIT_FALL_WINDOW_S = 2.0
+
+
+def hits_then_falls(contact: np.ndarray, fell: np.ndarray, dt: float, window: float = HIT_FALL_WINDOW_S) -> tuple[int, int]:
+    """``(hits, hits followed by a fall)``: contact episodes of ``contact (T,)`` (a thrown
+    box touching the body) on a body still up when they start, and of those the ones after
+    which the body is fallen (``fell (T+1,)``, per state) within ``window`` seconds of the
+    hit's end or before the next hit, whichever comes first."""
+    from .metrics import contact_episodes
+
+    fell = np.asarray(fell, dtype=bool)
+    starts, ends = contact_episodes(contact)
+    hits = falls = 0
+    for i, (start, end) in enumerate(zip(starts, ends)):
+        if fell[start]:
+            continue
+        hits += 1
+        until = min(end + int(round(window / dt)), starts[i + 1] if i + 1 < len(starts) else len(fell) - 1)
+        falls += bool(fell[start + 1 : until + 1].any())
+    return hits, falls
+
+
 def summarize_jointed(traj: JointedTrajectory) -> dict:
     """The per-run summary (units in the key names; see the module docstring)."""
     err = np.linalg.norm(traj.pos[1:] - traj.target_pos[1:], axis=-1)
@@ -60,6 +86,7 @@ def summarize_jointed(traj: JointedTrajectory) -> dict:
     fell = fallen(traj)
     if traj.fell_step is not None:  # the loop ended the run there
         fell[traj.fell_step :] = True
+    hits, hit_falls = hits_then_falls(traj.external_contact, fell, traj.dt)
     summary = {
         "clip": traj.name,
         "body": "jointed",
@@ -86,6 +113,8 @@ def summarize_jointed(traj: JointedTrajectory) -> dict:
         "broken": None,
         "first_break_s": None,
         "contact_steps": int(traj.external_contact.sum()),
+        "hits": hits,
+        "hits_then_fell": hit_falls,
         "diverged": traj.diverged_step is not None,
         "diverged_at_s": None if traj.diverged_step is None else round(traj.diverged_step * traj.dt, 6),
     }

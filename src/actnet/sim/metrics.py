@@ -30,14 +30,20 @@ DEFAULT_BREAK_THRESHOLD_M = 0.05
 RECOVERY_THRESHOLD_M = 0.01
 
 
+def contact_episodes(contact: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(starts, ends)`` of the runs of steps in contact of ``contact (T,)``: episode ``i``
+    covers steps ``starts[i] .. ends[i] - 1``."""
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], np.asarray(contact, dtype=bool).astype(np.int8), [0]])))
+    return edges[::2], edges[1::2]
+
+
 def hit_recoveries(contact: np.ndarray, pos_err: np.ndarray, dt: float, threshold: float = RECOVERY_THRESHOLD_M) -> list[float | None]:
     """Per contact episode of ``contact (T,)``: seconds from its last contact step until
     ``pos_err (T, 16)`` is below ``threshold`` for every bone (0 if it already is), or None
     if that never happens before the next hit or the end of the run."""
     contact = np.asarray(contact, dtype=bool)
     good = np.asarray(pos_err).max(axis=1) < threshold
-    edges = np.flatnonzero(np.diff(np.concatenate([[0], contact.astype(np.int8), [0]])))
-    starts, ends = edges[::2], edges[1::2]  # episode i covers steps starts[i] .. ends[i] - 1
+    starts, ends = contact_episodes(contact)
     out: list[float | None] = []
     for i, end in enumerate(ends):
         until = starts[i + 1] if i + 1 < len(starts) else len(contact)
