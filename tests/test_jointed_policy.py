@@ -239,3 +239,14 @@ def test_late_the_policy_decides_on_the_predicted_present(policy):
     assert np.abs(late.qpos[:n] - now.qpos[:n]).max() > 1e-3
     with pytest.raises(ValueError, match="drives no servos"):
         PredictedServoController(StablePDController(root=False), 8)
+
+
+def test_evaluate_predicts_the_present_unless_told_not_to(policy):
+    def network_run(*args):
+        proc = subprocess.run(ACTNET + ["evaluate", "--body", "jointed", str(policy), "squat", "--seconds", "1", "--no-mirror", "--json", *args], capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 0, proc.stderr
+        return next(r for r in map(json.loads, (x for x in proc.stdout.splitlines() if x.startswith("{"))) if r["controller"] == "network:policy")
+
+    now, predicted, late = network_run(), network_run("--latency-steps", "2"), network_run("--latency-steps", "2", "--no-predict")
+    assert predicted["latency_steps"] == late["latency_steps"] == 2
+    assert abs(predicted["mpjpe_m"] - now["mpjpe_m"]) < 1e-6 and abs(late["mpjpe_m"] - now["mpjpe_m"]) > 1e-5

@@ -23,7 +23,7 @@ def evaluate_command(
     seconds: Annotated[Optional[float], typer.Option(callback=positive, help="At most this many seconds of each clip (default: whole).")] = None,
     seed: Annotated[Optional[int], typer.Option(min=0, max=SEED_MAX, help="Collider dome seed (with --dome; default 0).", show_default=False)] = None,
     gap_correction: Annotated[float, typer.Option(min=0.0, max=1.0, help="The network controller's joint-gap correction: how much of each bone's linear velocity (all but the Hips) is replaced by the one that keeps its joint on its parent's segment; 0: the network's velocities as they are.")] = 1.0,
-    predict: Annotated[bool, typer.Option("--predict/--no-predict", help="The network acts on the present predicted from its commands in flight (default), or on the late observation as it is (the thesis's setting).")] = True,
+    predict: Annotated[bool, typer.Option("--predict/--no-predict", help="Late, the network (free body) or a servo controller made without latency (jointed body: servo, a policy) acts on the present predicted from its commands in flight (default), or on the late observation as it is (the thesis's setting).")] = True,
     servo_stiffness: ServoStiffness = DEFAULT_SERVO_STIFFNESS,
     sequence_minutes: Annotated[Optional[float], typer.Option(callback=positive, help="Instead of one run per clip: one continuous run of the clips (and, with --mirror, their mirrored copies) played one after another with 0.5 s blends, repeated to at least this many minutes.")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="One JSON object per run.")] = False,
@@ -42,11 +42,11 @@ def evaluate_command(
     from ..sim.scene import SceneOptions
 
     if body == "jointed":
-        from .jointed import refuse_free_body_options
+        from .jointed import RunSettings, refuse_free_body_options
 
-        refuse_free_body_options(report=report is not None, sequence_minutes=sequence_minutes is not None, no_predict=not predict, servo_stiffness=servo_stiffness != DEFAULT_SERVO_STIFFNESS, gap_correction=gap_correction != 1.0)
+        refuse_free_body_options(report=report is not None, sequence_minutes=sequence_minutes is not None, servo_stiffness=servo_stiffness != DEFAULT_SERVO_STIFFNESS, gap_correction=gap_correction != 1.0)
         dome_seed = warn_unused_seed(seed, dome)
-        _evaluate_jointed(args, mirror, seconds, latency_steps, as_json, dome_seed if dome else None)
+        _evaluate_jointed(args, mirror, seconds, RunSettings(latency_steps, 0.02, as_json, dome_seed if dome else None, predict=predict))
     if body != "free":
         raise typer.BadParameter(f"use free or jointed, got {body!r}", param_hint="'--body'")
     bundle, clip_specs = _split_bundle(args)
@@ -80,7 +80,7 @@ def evaluate_command(
     raise typer.Exit(report_divergence([ev.outcomes["network"].summary for ev in evaluations]))
 
 
-def _evaluate_jointed(clip_specs: list[str], mirror: bool, seconds: float | None, latency_steps: int, as_json: bool, dome_seed: int | None) -> None:
+def _evaluate_jointed(clip_specs: list[str], mirror: bool, seconds: float | None, settings) -> None:
     """``[POLICY_BUNDLE] CLIP...``: the references side by side, and the policy where a bundle
     comes first."""
     from .jointed import evaluate_jointed
@@ -103,7 +103,7 @@ def _evaluate_jointed(clip_specs: list[str], mirror: bool, seconds: float | None
         clips = [c.first_seconds(seconds) if seconds else c for c in load_clips(clip_specs)]
     except USER_ERRORS as exc:
         fail(exc)
-    evaluate_jointed([r for c in clips for r in ((c, c.mirror()) if mirror else (c,))], latency_steps, as_json, dome_seed, policy)
+    evaluate_jointed([r for c in clips for r in ((c, c.mirror()) if mirror else (c,))], settings, policy)
     raise typer.Exit(0)
 
 

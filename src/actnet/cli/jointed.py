@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -11,14 +12,37 @@ from rich.table import Table
 
 from .common import USER_ERRORS, UnitsOption, cell, fail, out, report_divergence, run_status
 
-def jointed_controller(spec: str, assist, delay_steps: int = 0, deadline_s: float | None = None):
+@dataclass(frozen=True)
+class RunSettings:
+    """How :func:`simulate_jointed` and :func:`evaluate_jointed` run each clip.
+
+    Attributes:
+        latency_steps: control steps the controller sees the state late.
+        dt: control step, s.
+        as_json: print one JSON line per run.
+        dome_seed: the collider dome's seed (clip ``i`` gets ``dome_seed + i``); None: no dome.
+        deadline_s: how long a remote controller waits for each step's action (None: a step).
+        predict: late, a servo controller made without latency decides on the predicted present.
+    """
+
+    latency_steps: int = 0
+    dt: float = 0.02
+    as_json: bool = False
+    dome_seed: int | None = None
+    deadline_s: float | None = None
+    predict: bool = True
+
+
+def jointed_controller(spec: str, assist, delay_steps: int = 0, deadline_s: float | None = None, predict: bool = True):
     """The controller ``spec`` names: a reference controller, ``delay_steps`` physics steps
     late (see :func:`actnet.control.jointed.reference_controller`), ``network:BUNDLE``, a
     policy bundle on servos (:mod:`actnet.control.jointed_network`; no assist), or
     ``remote:URL``, a policy served by ``actnet serve`` (waiting ``deadline_s`` per step).
     Late, a servo controller made without latency decides on the predicted present
-    (:class:`actnet.control.predicted.PredictedServoController`); a policy trained with
-    latency (``actnet train-jointed --latency-steps``) sees the late state it was trained on."""
+    (:class:`actnet.control.predicted.PredictedServoController`), as contact-aware inverse
+    dynamics does, unless ``predict`` is off; a
+    policy trained with latency (``actnet train-jointed --latency-steps``) sees the late state
+    it was trained on."""
     from ..control.jointed import reference_controller
 
     try:
@@ -26,12 +50,12 @@ def jointed_controller(spec: str, assist, delay_steps: int = 0, deadline_s: floa
             if assist.limit != 0:
                 raise ValueError(f"{spec.partition(':')[0]} drives the body through the joints' servos alone: give --assist off, not {assist.label}")
             controller = _servo_controller(spec, deadline_s)
-            if delay_steps and controller.latency_steps == 0:
+            if predict and delay_steps and controller.latency_steps == 0:
                 from ..control.predicted import PredictedServoController
 
                 return PredictedServoController(controller, delay_steps)
             return controller
-        return reference_controller(spec, assist, delay_steps)
+        return reference_controller(spec, assist, delay_steps if predict else 0)  # its delay: the predictor's
     except ValueError as exc:  # BundleError included
         raise typer.BadParameter(str(exc), param_hint="'--controller'") from None
 
@@ -66,33 +90,30 @@ def refuse_free_body_options(**given: bool) -> None:
 REFERENCE_RUNS = (("inverse-dynamics", "unlimited"), ("inverse-dynamics", "off"), ("pd", "unlimited"), ("pd", "off"), ("servo", "off"), ("contact-inverse-dynamics", "off"))
 
 
-def simulate_jointed(clips: list, controller_spec: str, assist_text: str, latency_steps: int, dt: float, as_json: bool, dome_seed: int | None = None, rollouts: list | None = None,
-                     deadline_s: float | None = None) -> None:  # fmt: skip
-    """Run every clip (root motion kept, grounded) on the jointed body, with the collider dome
-    when ``dome_seed`` is given, writing a rollout per run where ``rollouts`` names one;
-    print the summaries; exit 1 if a run diverged. ``deadline_s``: how long a remote
-    controller waits for each step's action."""
-    summaries = _run_all(clips, [(controller_spec, assist_text)], latency_steps, dt, as_json, dome_seed, rollouts, deadline_s)
-    if not as_json:
+def simulate_jointed(clips: list, controller_spec: str, assist_text: str, settings: RunSettings, rollouts: list | None = None) -> None:
+    """Run every clip (root motion kept, grounded) on the jointed body, writing a rollout per
+    run where ``rollouts`` names one; print the summaries; exit 1 if a run diverged."""
+    summaries = _run_all(clips, [(controller_spec, assist_text)], settings, rollouts)
+    if not settings.as_json:
         out.print(jointed_table(summaries))
     raise typer.Exit(report_divergence(summaries))
 
 
-def evaluate_jointed(clips: list, latency_steps: int, as_json: bool, dome_seed: int | None = None, policy: str | None = None) -> None:
+def evaluate_jointed(clips: list, settings: RunSettings, policy: str | None = None) -> None:
     """The jointed body's references side by side on every clip (:data:`REFERENCE_RUNS`): the
     gap a learned controller must close; with ``policy`` (``network:BUNDLE``) that policy
     first, with no assist. A run that falls or diverges is a result, not a failure of the
     command."""
     runs = ([(policy, "off")] if policy else []) + list(REFERENCE_RUNS)
-    summaries = _run_all(clips, runs, latency_steps, 0.02, as_json, dome_seed)
-    if not as_json:
+    summaries = _run_all(clips, runs, settings)
+    if not settings.as_json:
         out.print(jointed_table(summaries, title=f"jointed body: {'the policy beside ' if policy else ''}the references"))
 
 
-def _run_all(clips: list, runs, latency_steps: int, dt: float, as_json: bool, dome_seed: int | None = None, rollouts: list | None = None, deadline_s: float | None = None) -> list[dict]:
+def _run_all(clips: list, runs, settings: RunSettings, rollouts: list | None = None) -> list[dict]:
     """Each clip with each ``(controller, assist)``; one JSON line per run with ``as_json``.
-    With ``dome_seed`` the collider dome throws the same boxes at every run of a clip (seed
-    ``dome_seed + clip index``); ``rollouts``: a rollout path (or None) per run, in order."""
+    Under the dome, the same boxes fly at every run of a clip; ``rollouts``: a rollout path
+    (or None) per run, in order."""
     from ..sim import kernels
     from ..sim.jointed_loop import Assist
 
@@ -104,14 +125,14 @@ def _run_all(clips: list, runs, latency_steps: int, dt: float, as_json: bool, do
     summaries = []
     policies: dict = {}  # network:BUNDLE and remote:URL controllers, loaded or connected once
     try:
-        _run_clips(clips, runs, assists, latency_steps, dt, as_json, dome_seed, rollouts, deadline_s, policies, summaries)
+        _run_clips(clips, runs, assists, settings, rollouts, policies, summaries)
     finally:
         for controller in policies.values():
             getattr(controller, "close", lambda: None)()
     return summaries
 
 
-def _run_clips(clips, runs, assists, latency_steps, dt, as_json, dome_seed, rollouts, deadline_s, policies: dict, summaries: list) -> None:
+def _run_clips(clips, runs, assists, settings: RunSettings, rollouts, policies: dict, summaries: list) -> None:
     """:func:`_run_all`'s loop: append each run's summary to ``summaries``."""
     from ..motion.fidelity import clip_fidelity
     from ..sim.dome import ColliderDome, DomeOptions
@@ -121,15 +142,16 @@ def _run_clips(clips, runs, assists, latency_steps, dt, as_json, dome_seed, roll
     from ..sim.jointed_metrics import summarize_jointed
     from ..sim.rollout import write_jointed_rollout
 
+    dt, dome_seed = settings.dt, settings.dome_seed
     for i, clip in enumerate(clips):
         try:
             dome = None if dome_seed is None else DomeOptions(seed=dome_seed + i)
             options = JointedOptions(control_dt=dt)
-            delay = latency_steps * round(dt / options.physics_dt)  # physics steps
+            delay = settings.latency_steps * round(dt / options.physics_dt)  # physics steps
             bodies: dict = {}  # servo gains (None: motors) -> (body, reference)
             for (spec, _), assist in zip(runs, assists):
                 hooks = [ColliderDome(dome)] if dome else []
-                controller = policies.get(spec) or jointed_controller(spec, assist, delay, deadline_s)
+                controller = policies.get(spec) or jointed_controller(spec, assist, delay, settings.deadline_s, settings.predict)
                 if spec.startswith(("network:", "remote:")):
                     policies[spec] = controller
                 servo = getattr(controller, "gains", None)
@@ -137,14 +159,14 @@ def _run_clips(clips, runs, assists, latency_steps, dt, as_json, dome_seed, roll
                     body = build_jointed(clip.rig, options, extra_worldbody=dome.xml() if dome else "", servo=servo)
                     bodies[servo] = (body, joint_reference(clip, body))
                 body, reference = bodies[servo]
-                traj = run_jointed(body, reference, controller, dt=dt, latency_steps=latency_steps, assist=assist, hooks=hooks)
+                traj = run_jointed(body, reference, controller, dt=dt, latency_steps=settings.latency_steps, assist=assist, hooks=hooks)
                 summaries.append(summarize_jointed(traj) | {"reference": reference.report, "retarget": clip_fidelity(clip)})
                 if hasattr(controller, "summary"):  # a remote policy: round trips, missed deadlines
                     summaries[-1]["remote"] = controller.summary()
                 path = rollouts[len(summaries) - 1] if rollouts else None
                 if path is not None:
                     write_jointed_rollout(path, traj, clip.rig, summaries[-1], dome=hooks[0] if hooks else None)
-                if as_json:
+                if settings.as_json:
                     print(json.dumps(summaries[-1]), flush=True)
         except USER_ERRORS as exc:
             fail(exc)

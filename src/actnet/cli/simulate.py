@@ -95,7 +95,7 @@ def simulate(
 
     bvh = bvh_options(mapping, units, up, root_translation, skip_first_frame, body_mass=body_mass)
     if body == "jointed":
-        from .jointed import refuse_free_body_options, simulate_jointed
+        from .jointed import RunSettings, refuse_free_body_options, simulate_jointed
 
         refuse_free_body_options(gain=gain != 1.0, gravity=gravity, self_collision=self_collision, keep_root_motion=keep_root_motion,
                                  save_commands=save_commands is not None, view=view, no_browser=no_browser,
@@ -111,8 +111,8 @@ def simulate(
             fail(exc)
         rollouts = _targets(out_path, runs, ".rollout")
         dome_seed = warn_unused_seed(seed, dome)
-        deadline_s = None if deadline_ms is None else deadline_ms / 1e3
-        simulate_jointed(runs, controller or "inverse-dynamics", assist, latency_steps, dt, as_json, dome_seed if dome else None, rollouts, deadline_s)
+        settings = RunSettings(latency_steps, dt, as_json, dome_seed if dome else None, None if deadline_ms is None else deadline_ms / 1e3)
+        simulate_jointed(runs, controller or "inverse-dynamics", assist, settings, rollouts)
     if body != "free":
         raise typer.BadParameter(f"use free or jointed, got {body!r}", param_hint="'--body'")
     if assist != "off":
