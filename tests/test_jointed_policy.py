@@ -250,3 +250,11 @@ def test_evaluate_predicts_the_present_unless_told_not_to(policy):
     now, predicted, late = network_run(), network_run("--latency-steps", "2"), network_run("--latency-steps", "2", "--no-predict")
     assert predicted["latency_steps"] == late["latency_steps"] == 2
     assert abs(predicted["mpjpe_m"] - now["mpjpe_m"]) < 1e-6 and abs(late["mpjpe_m"] - now["mpjpe_m"]) > 1e-5
+
+
+def test_evaluate_plays_the_clips_as_one_long_sequence(policy):
+    proc = subprocess.run(ACTNET + ["evaluate", "--body", "jointed", str(policy), "idle", "wave", "--seconds", "1", "--sequence-minutes", "0.05", "--json"], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    runs = [json.loads(x) for x in proc.stdout.splitlines() if x.startswith("{")]
+    assert len(runs) == 7 and {r["clip"] for r in runs} == {"sequence of 4 clips x 1"}  # idle, wave and their mirrors
+    assert max(r["steps"] for r in runs) * 0.02 > 3.0  # at least 0.05 minutes: the inverse dynamics with the assist runs it all

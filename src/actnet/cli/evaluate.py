@@ -44,9 +44,9 @@ def evaluate_command(
     if body == "jointed":
         from .jointed import RunSettings, refuse_free_body_options
 
-        refuse_free_body_options(report=report is not None, sequence_minutes=sequence_minutes is not None, servo_stiffness=servo_stiffness != DEFAULT_SERVO_STIFFNESS, gap_correction=gap_correction != 1.0)
+        refuse_free_body_options(report=report is not None, servo_stiffness=servo_stiffness != DEFAULT_SERVO_STIFFNESS, gap_correction=gap_correction != 1.0)
         dome_seed = warn_unused_seed(seed, dome)
-        _evaluate_jointed(args, mirror, seconds, RunSettings(latency_steps, 0.02, as_json, dome_seed if dome else None, predict=predict))
+        _evaluate_jointed(args, mirror, seconds, RunSettings(latency_steps, 0.02, as_json, dome_seed if dome else None, predict=predict), sequence_minutes)
     if body != "free":
         raise typer.BadParameter(f"use free or jointed, got {body!r}", param_hint="'--body'")
     bundle, clip_specs = _split_bundle(args)
@@ -80,9 +80,9 @@ def evaluate_command(
     raise typer.Exit(report_divergence([ev.outcomes["network"].summary for ev in evaluations]))
 
 
-def _evaluate_jointed(clip_specs: list[str], mirror: bool, seconds: float | None, settings) -> None:
+def _evaluate_jointed(clip_specs: list[str], mirror: bool, seconds: float | None, settings, sequence_minutes: float | None = None) -> None:
     """``[POLICY_BUNDLE] CLIP...``: the references side by side, and the policy where a bundle
-    comes first."""
+    comes first; with ``sequence_minutes``, on one long run of the clips one after another."""
     from .jointed import evaluate_jointed
     from ..motion.library import load_clips
 
@@ -103,7 +103,8 @@ def _evaluate_jointed(clip_specs: list[str], mirror: bool, seconds: float | None
         clips = [c.first_seconds(seconds) if seconds else c for c in load_clips(clip_specs)]
     except USER_ERRORS as exc:
         fail(exc)
-    evaluate_jointed([r for c in clips for r in ((c, c.mirror()) if mirror else (c,))], settings, policy)
+    runs = [r for c in clips for r in ((c, c.mirror()) if mirror else (c,))]
+    evaluate_jointed([_sequence(runs, sequence_minutes)] if sequence_minutes is not None else runs, settings, policy)
     raise typer.Exit(0)
 
 
