@@ -51,6 +51,7 @@ def test_connections_spread_over_the_workers_and_are_answered(two_workers):
 
 def test_sigterm_stops_every_worker(two_workers):
     proc, _, pids = two_workers
+    proc.send_signal(signal.SIGINT)  # Ctrl-C, and a supervisor's SIGTERM right after it
     proc.send_signal(signal.SIGTERM)
     assert proc.wait(timeout=30) == 0, proc.stderr.read()
     for pid in pids:

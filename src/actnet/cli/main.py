@@ -165,11 +165,9 @@ def serve_ray(
 ) -> None:
     """Serve a bundle on a Ray cluster through Ray Serve: the same protocol on
     ws://HOST:PORT/ (GET /health, /stats per replica). Stops on Ctrl-C or SIGTERM."""
-    import signal
-    import threading
-
     from ..nn.bundle import resolve_bundle
     from ..serve.model import load_served_bundle
+    from ..signals import StopFlag
     from ..serve.server import ServerOptions
 
     try:
@@ -181,11 +179,10 @@ def serve_ray(
     except ImportError as exc:
         fail(f"actnet serve-ray needs Ray Serve ({exc.name or exc}): pip install 'actnet[cluster]'", code=1)
     token = _serving_token(host, token)
-    stop = threading.Event()
+    stop = StopFlag()
 
     def ready(bound: int) -> None:
-        for sig in (signal.SIGINT, signal.SIGTERM):  # after ray.init, which installs its own
-            signal.signal(sig, lambda *_: stop.set())
+        stop.install()  # after ray.init, which installs its own handlers
         where = address or "a local Ray"
         print(f"actnet serve-ray: {bundle} on ws://{host}:{bound}/ (GET /health, /stats), {replicas} replicas on {where}", flush=True)
 

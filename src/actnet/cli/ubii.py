@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import json
 import logging
-import signal
-import threading
 from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
 
+from ..signals import StopFlag
 from .common import USER_ERRORS, console, error, fail
 
 
@@ -51,9 +50,7 @@ def ubii_command(
         fail(exc, code=1)
     except USER_ERRORS as exc:
         fail(exc)
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = StopFlag().install()
     print(f"actnet ubii: {bridge.bundle.path} as client {client.id} of {client.host}:{client.service_port}: {input_topic} -> {output_topic}", flush=True)
     try:
         bridge.serve(client, should_stop=stop.is_set)

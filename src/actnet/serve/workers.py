@@ -19,10 +19,10 @@ import multiprocessing as mp
 import os
 import signal
 import socket
-import threading
 from dataclasses import replace
 from pathlib import Path
 
+from ..signals import StopFlag
 from .server import ServerOptions
 
 
@@ -63,9 +63,7 @@ def serve_workers(bundle: str | Path, options: ServerOptions, workers: int, read
         raise RuntimeError(f"the workers did not all start within {start_timeout:g} s (exit codes {[p.exitcode for p in procs]})") from None
     finally:
         holder.close()
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = StopFlag().install()
     if ready is not None:
         ready(port, pids)
     status = 0
