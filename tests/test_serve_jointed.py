@@ -48,7 +48,7 @@ def policy(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def server(policy):
-    with ServerThread(policy, ServerOptions(port=0, hello_timeout=1.0)) as s:
+    with ServerThread(policy, ServerOptions(port=0, hello_timeout=1.0, deadline_ms=0)) as s:  # never shed: the tests compare every step
         yield s
 
 
@@ -124,7 +124,23 @@ def test_each_body_s_client_is_refused_by_the_other_body_s_server(server):
     with ServerThread(PRETRAINED_BUNDLE, ServerOptions(port=0)) as free:
         with pytest.raises(ServerError) as info:
             RemoteJointedController(free.url)
-        assert info.value.code == P.ErrorCode.LAYOUT_MISMATCH and "free body, not 'jointed'" in str(info.value)
+        assert info.value.code == P.ErrorCode.LAYOUT_MISMATCH and "body.kind: this server's is 'free', not 'jointed'" in str(info.value)
+
+
+def test_the_remote_controller_refuses_a_policy_made_for_another_jointed_body(policy, tmp_path):
+    """The server does not know this actnet's body (no MuJoCo needed): the client checks the
+    bundle's body (kind, root, joints, observation set) in its HELLO."""
+    import shutil
+
+    other = tmp_path / "other"
+    shutil.copytree(policy, other)
+    meta = json.loads((other / "bundle.json").read_text())
+    meta["body"]["observation_set"] = "proprio/999"
+    (other / "bundle.json").write_text(json.dumps(meta))
+    with ServerThread(other, ServerOptions(port=0)) as s:
+        with pytest.raises(ServerError) as info:
+            RemoteJointedController(s.url)
+    assert info.value.code == P.ErrorCode.LAYOUT_MISMATCH and "body.observation_set" in str(info.value)
 
 
 @pytest.mark.parametrize("latency", [0, 2])
@@ -145,7 +161,7 @@ def test_the_served_policy_takes_the_in_process_policys_steps(server, policy, la
 
 def test_actnet_serve_and_simulate_remote_end_to_end(policy):
     env = os.environ | {"ACTNET_TOKEN": "s3cret"}
-    proc = subprocess.Popen(ACTNET + ["serve", str(policy), "--port", "0"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    proc = subprocess.Popen(ACTNET + ["serve", str(policy), "--port", "0", "--deadline-ms", "0"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     try:
         line = proc.stdout.readline()
         assert "actnet serve:" in line and "policy" in line, line + proc.stderr.read()

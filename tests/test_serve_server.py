@@ -127,6 +127,19 @@ def test_protocol_2_declares_the_free_body_and_its_layouts_protocol_1_does_not(s
         Client(server.url, protocol=1, body="free")
 
 
+def test_a_client_falls_back_to_protocol_1_for_a_server_that_speaks_only_it(bundles):
+    with ServerThread(bundles["thesis"], ServerOptions(port=0)) as s:
+        s.server.model.protocols = (1,)  # as an actnet from before protocol 2
+        for layouts in ({}, {"body": "free"}):
+            with Client(s.url, **layouts) as c:
+                assert c.version == 1 and c.welcome["protocol"] == 1
+                assert isinstance(c.request(0, 0, np.zeros(96, np.float32)), P.Action)
+        for kwargs in ({"protocol": 2}, {"body": "free", "observation": ["Hips.err_pos.x"]}, {"body": "jointed"}):
+            with pytest.raises(ServerError) as info:
+                Client(s.url, **kwargs)
+            assert info.value.code == P.ErrorCode.BAD_VERSION
+
+
 def test_many_sessions_many_connections_match_in_process_windows(server, runner):
     rng = np.random.default_rng(1)
     clients = [Client(server.url, timeout=TIMEOUT) for _ in range(3)]

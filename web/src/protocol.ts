@@ -195,14 +195,15 @@ export class ActnetClient {
   }
 
   static connect(url: string, options: ClientOptions = {}, WebSocketImpl?: new (url: string) => WebSocketLike): Promise<ActnetClient> {
+    const version = options.protocol ?? VERSION;
+    if (!VERSIONS.includes(version)) return Promise.reject(new Error(`protocol ${version} not supported (${VERSIONS.join(", ")})`));
+    const layouts = (["body", "observation", "action"] as const).filter((key) => options[key] !== undefined);
+    if (version < 2 && layouts.length) return Promise.reject(new Error(`${layouts.join(", ")}: not part of protocol ${version}`));
+    const hello: Record<string, unknown> = { protocol: version, frame: options.frame ?? "world" };
+    for (const key of ["bundle", "features", "token", ...layouts] as const) if (options[key] !== undefined) hello[key] = options[key];
     const Impl = WebSocketImpl ?? (globalThis as unknown as { WebSocket: new (url: string) => WebSocketLike }).WebSocket;
     const ws = new Impl(url);
     ws.binaryType = "arraybuffer";
-    const version = options.protocol ?? VERSION;
-    if (!VERSIONS.includes(version)) throw new Error(`protocol ${version} not supported (${VERSIONS.join(", ")})`);
-    const hello: Record<string, unknown> = { protocol: version, frame: options.frame ?? "world" };
-    const keys: (keyof ClientOptions)[] = ["bundle", "features", "token", ...(version >= 2 ? (["body", "observation", "action"] as const) : [])];
-    for (const key of keys) if (options[key] !== undefined) hello[key] = options[key];
     return new Promise((resolve, reject) => {
       const timer = setTimeout(() => { ws.close(); reject(new Error("no WELCOME in time")); }, options.timeoutMs ?? 5000);
       ws.onopen = () => ws.send(encodeHello(hello, version));

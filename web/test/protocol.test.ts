@@ -1,7 +1,7 @@
 import assert from "node:assert/strict";
 import { readFileSync } from "node:fs";
 import { describe, it } from "node:test";
-import { concat, decodeMessage, encodeAction, encodeError, encodeHello, encodeJson, encodeReset, encodeState, ErrorCode, FrameType, ProtocolError, VERSION, VERSIONS } from "../src/protocol";
+import { ActnetClient, concat, decodeMessage, encodeAction, encodeError, encodeHello, encodeJson, encodeReset, encodeState, ErrorCode, FrameType, ProtocolError, VERSION, VERSIONS } from "../src/protocol";
 import { DATA } from "./vectors";
 
 const DIR = DATA + "protocol/";
@@ -58,5 +58,23 @@ describe("protocol golden vectors (tests/data/protocol)", () => {
     const buf = data.buffer.slice(data.byteOffset, data.byteOffset + data.byteLength);
     const [f] = decodeMessage(buf as ArrayBuffer);
     assert.equal(f.type, "ACTION");
+  });
+});
+
+describe("ActnetClient.connect refuses what it cannot ask for, before opening a socket", () => {
+  const opened: string[] = [];
+  class Recorder {
+    binaryType = ""; readyState = 0; onopen = null; onmessage = null; onclose = null; onerror = null;
+    constructor(url: string) { opened.push(url); }
+    send() {}
+    close() {}
+  }
+  it("an unknown protocol version", async () => {
+    await assert.rejects(ActnetClient.connect("ws://127.0.0.1:1", { protocol: 3 }, Recorder as any), /protocol 3 not supported/);
+    assert.deepEqual(opened, []);
+  });
+  it("layouts under protocol 1", async () => {
+    await assert.rejects(ActnetClient.connect("ws://127.0.0.1:1", { protocol: 1, body: "jointed" }, Recorder as any), /body: not part of protocol 1/);
+    assert.deepEqual(opened, []);
   });
 });

@@ -46,7 +46,7 @@ def evaluate_command(
 
         refuse_free_body_options(report=report is not None, servo_stiffness=servo_stiffness != DEFAULT_SERVO_STIFFNESS, gap_correction=gap_correction != 1.0)
         dome_seed = warn_unused_seed(seed, dome)
-        _evaluate_jointed(args, mirror, seconds, RunSettings(latency_steps, 0.02, as_json, dome_seed if dome else None, predict=predict), sequence_minutes)
+        _evaluate_jointed(args, mirror, seconds, RunSettings(latency_steps=latency_steps, as_json=as_json, dome_seed=dome_seed if dome else None, predict=predict), sequence_minutes)
     if body != "free":
         raise typer.BadParameter(f"use free or jointed, got {body!r}", param_hint="'--body'")
     bundle, clip_specs = _split_bundle(args)

@@ -10,7 +10,7 @@ from typing import Annotated, Optional
 import typer
 from rich.table import Table
 
-from .common import USER_ERRORS, UnitsOption, cell, fail, out, report_divergence, run_status
+from .common import USER_ERRORS, UnitsOption, cell, fail, out, report_divergence, run_status, warn
 
 @dataclass(frozen=True)
 class RunSettings:
@@ -77,6 +77,13 @@ def _servo_controller(spec: str, deadline_s: float | None = None):
     if not path:
         raise ValueError("no pretrained jointed policy ships yet: give network:BUNDLE, a policy bundle (`actnet train-jointed` writes one)")
     return JointedPolicyController(path)
+
+
+def _warn_latency(controller, latency_steps: int) -> None:
+    """Warn when a policy trained late (``latency_steps`` of its bundle) runs at another latency."""
+    trained = getattr(controller, "latency_steps", 0)
+    if trained and trained != latency_steps:
+        warn(f"{controller.name} was trained on states {trained} control steps late and runs at --latency-steps {latency_steps}: it sees them late by another amount than it learned")
 
 
 def refuse_free_body_options(**given: bool) -> None:
@@ -151,7 +158,10 @@ def _run_clips(clips, runs, assists, settings: RunSettings, rollouts, policies: 
             bodies: dict = {}  # servo gains (None: motors) -> (body, reference)
             for (spec, _), assist in zip(runs, assists):
                 hooks = [ColliderDome(dome)] if dome else []
-                controller = policies.get(spec) or jointed_controller(spec, assist, delay, settings.deadline_s, settings.predict)
+                controller = policies.get(spec)
+                if controller is None:
+                    controller = jointed_controller(spec, assist, delay, settings.deadline_s, settings.predict)
+                    _warn_latency(controller, settings.latency_steps)
                 if spec.startswith(("network:", "remote:")):
                     policies[spec] = controller
                 servo = getattr(controller, "gains", None)

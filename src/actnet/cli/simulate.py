@@ -111,7 +111,7 @@ def simulate(
             fail(exc)
         rollouts = _targets(out_path, runs, ".rollout")
         dome_seed = warn_unused_seed(seed, dome)
-        settings = RunSettings(latency_steps, dt, as_json, dome_seed if dome else None, None if deadline_ms is None else deadline_ms / 1e3)
+        settings = RunSettings(latency_steps=latency_steps, dt=dt, as_json=as_json, dome_seed=dome_seed if dome else None, deadline_s=None if deadline_ms is None else deadline_ms / 1e3)
         simulate_jointed(runs, controller or "inverse-dynamics", assist, settings, rollouts)
     if body != "free":
         raise typer.BadParameter(f"use free or jointed, got {body!r}", param_hint="'--body'")

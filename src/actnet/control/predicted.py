@@ -112,6 +112,10 @@ class PredictedServoController:
         self._obs.reference, self._obs.live = reference, None
 
     def act(self, obs: JointObservation, torque: np.ndarray, assist: np.ndarray) -> None:
+        """At a control step's first physics step, predict the present (``delay`` physics
+        steps of the scratch ``MjData`` from the observed state, each with the servo targets
+        of that step, rad: the ring ``_sent (delay, nu)``) and let ``inner`` decide on it;
+        then record the targets ``inner`` left in the body's ``ctrl`` for this step."""
         if obs.step % self.substeps == 0:
             d, m = self.scratch, self.model
             d.qpos[:], d.qvel[:] = obs.qpos, obs.qvel

@@ -157,15 +157,20 @@ def _check_layouts(meta: dict, bad, expected: tuple[dict, list[str], list[str]] 
             raise bad(f"{key}.shape", f"{io.get('shape')} is not this actnet's layout {[BATCH_DIM, len(columns)]}")
         got_columns = io.get("columns")
         if got_columns != columns:
-            at = next((i for i, (a, b) in enumerate(zip(got_columns or [], columns)) if a != b), min(len(got_columns or []), len(columns)))
-            mine = columns[at] if at < len(columns) else "(none)"
-            theirs = got_columns[at] if isinstance(got_columns, list) and at < len(got_columns) else "(none)"
+            at, theirs, mine = first_difference(got_columns if isinstance(got_columns, list) else [], columns)
             raise bad(f"{key}.columns", f"column {at} is {theirs!r}, this actnet's layout has {mine!r} there")
     action = meta["action"]
     if action.get("kind") not in ACTION_KINDS:
         raise bad("action.kind", f"one of {ACTION_KINDS}, got {action.get('kind')!r}")
     if not _positive(action.get("scale_rad")):
         raise bad("action.scale_rad", f"must be a positive number of radians, got {action.get('scale_rad')!r}")
+
+
+def first_difference(theirs: list, ours: list) -> tuple[int, object, object]:
+    """``(index, theirs[index], ours[index])`` at the first index where two column lists
+    differ (``"(none)"`` past the end of one)."""
+    at = next((i for i, (a, b) in enumerate(zip(theirs, ours)) if a != b), min(len(theirs), len(ours)))
+    return at, (theirs[at] if at < len(theirs) else "(none)"), (ours[at] if at < len(ours) else "(none)")
 
 
 def _columns(meta: dict, key: str, bad) -> list[str]:

@@ -72,31 +72,44 @@ def _welcome(message) -> dict:
 class Client:
     """Blocking client. ``with Client(url) as c: c.request(0, 0, row)``.
 
-    ``protocol``: the version spoken (default the newest); ``layouts``: ``body``,
+    ``protocol``: the version spoken; None (default): the newest, or version 1 when the server
+    speaks only that (an older actnet) and the client asks nothing version 2 adds beyond
+    ``body="free"`` (a version-1 server serves the free body only). ``layouts``: ``body``,
     ``observation`` and ``action`` the client expects (protocol 2, see :func:`hello_dict`).
     """
 
     def __init__(self, url: str, frame: str = "world", bundle: str | None = None, features=None, token: str | None = None, timeout: float = 5.0,
-                 protocol: int = P.VERSION, **layouts) -> None:  # fmt: skip
+                 protocol: int | None = None, **layouts) -> None:  # fmt: skip
+        self.timeout = timeout
+        check_url(url)
+        fields = (frame, bundle, features, token)
+        try:
+            self._handshake(url, protocol or P.VERSION, fields, layouts)
+        except ServerError as exc:
+            older = protocol is None and exc.code == P.ErrorCode.BAD_VERSION and layouts.get("body") in (None, "free")
+            if not older or any(layouts.get(k) is not None for k in ("observation", "action")):
+                raise
+            self._handshake(url, 1, fields, {})  # an older server: protocol 1 alone
+        self.num_features = int(self.welcome["num_features"])
+        self.num_outputs = int(self.welcome["num_outputs"])
+        self.dt = float(self.welcome["dt"])
+
+    def _handshake(self, url: str, protocol: int, fields: tuple, layouts: dict) -> None:
+        """Connect, send HELLO in ``protocol`` and read the WELCOME (ServerError otherwise)."""
         from websockets.sync.client import connect
 
-        self.timeout = timeout
-        self.version = protocol
-        hello = hello_dict(frame, bundle, features, token, protocol, **layouts)
-        check_url(url)
+        hello = hello_dict(*fields, protocol, **layouts)
         try:
-            self.ws = connect(url, open_timeout=timeout, close_timeout=2, compression=None, max_size=4 * P.MAX_MESSAGE_BYTES, proxy=None, legacy=True)
+            self.ws = connect(url, open_timeout=self.timeout, close_timeout=2, compression=None, max_size=4 * P.MAX_MESSAGE_BYTES, proxy=None, legacy=True)
         except (OSError, TimeoutError, InvalidHandshake) as exc:
             raise ServerError(None, f"cannot connect to {url}: {getattr(exc, 'strerror', None) or exc}") from None
         try:
             self.ws.send(P.encode_hello(hello, protocol))
-            self.welcome = _welcome(self.ws.recv(timeout=timeout))
+            self.welcome = _welcome(self.ws.recv(timeout=self.timeout))
         except Exception:
             self.ws.close()
             raise
-        self.num_features = int(self.welcome["num_features"])
-        self.num_outputs = int(self.welcome["num_outputs"])
-        self.dt = float(self.welcome["dt"])
+        self.version = protocol
 
     def __enter__(self) -> "Client":
         return self

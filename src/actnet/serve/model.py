@@ -180,8 +180,12 @@ class PolicyModel(ServedModel):
 
     def layouts(self) -> dict:
         m = self.bundle.meta
-        one_row = lambda io: {k: v for k, v in io.items() if k != "shape"} | {"shape": [int(io["shape"][1])]}  # noqa: E731
-        return {"body": dict(m["body"]), "observation": one_row(m["observation"]), "action": one_row(m["action"])}
+        return {"body": dict(m["body"]), "observation": _one_row(m["observation"]), "action": _one_row(m["action"])}
+
+
+def _one_row(io: dict) -> dict:
+    """A bundle's layout ``io`` (shape ``["batch", n]``) as one STATE's or ACTION's (``[n]``)."""
+    return {k: v for k, v in io.items() if k != "shape"} | {"shape": [int(io["shape"][1])]}
 
 
 def bundle_format(path: str | Path) -> str | None:
@@ -201,8 +205,11 @@ def load_served_bundle(path: str | Path) -> Bundle | PolicyBundle:
     return load_policy_bundle(path, check_body=False) if bundle_format(path) == POLICY_FORMAT else load_bundle(path)
 
 
-def served_model(bundle: Bundle | PolicyBundle | str | Path, threads: int = 1) -> ServedModel:
-    """The :class:`ServedModel` of a bundle or bundle directory (either kind)."""
+def served_model(bundle: ServedModel | Bundle | PolicyBundle | str | Path, threads: int = 1) -> ServedModel:
+    """The :class:`ServedModel` of a bundle or bundle directory (either kind); a
+    :class:`ServedModel` is returned as it is (its runner keeps its threads)."""
+    if isinstance(bundle, ServedModel):
+        return bundle
     bundle = load_served_bundle(bundle)
     if isinstance(bundle, PolicyBundle):
         return PolicyModel(bundle, threads)

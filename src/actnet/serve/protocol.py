@@ -134,7 +134,13 @@ class State:
 class Action:
     session: int
     step: int
-    velocities: np.ndarray  # (L,) float32
+    velocities: np.ndarray  # (L,) float32: a free-body bundle's velocities, a policy's action
+
+    @property
+    def values(self) -> np.ndarray:
+        """The ACTION's row, whatever the bundle (``velocities`` of a free-body bundle, the
+        action of a policy bundle)."""
+        return self.velocities
 
 
 @dataclass

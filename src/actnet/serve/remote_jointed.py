@@ -40,13 +40,17 @@ class RemoteJointedController(ServoReferenceController):
     """
 
     def __init__(self, url: str, token: str | None = None, pace: bool = True, deadline: float | None = None, session: int = 0, timeout: float = 5.0) -> None:
-        _, observation, action = expected_layouts()
-        self.client = Client(url, token=token, timeout=timeout, protocol=2, body="jointed", observation=observation, action=action)
-        welcome = self.client.welcome
-        body = welcome["body"]
-        super().__init__(ServoGains(**body["servo"]), float(welcome["action"]["scale_rad"]))
-        self.control_dt, self.physics_dt = float(body["control_dt"]), float(body["physics_dt"])
-        self.latency_steps = int(welcome["observation"].get("latency_steps", 0))
+        body, observation, action = expected_layouts()  # this actnet's body: kind, root, joints, observation set
+        self.client = Client(url, token=token, timeout=timeout, protocol=2, body=body, observation=observation, action=action)
+        try:
+            welcome = self.client.welcome
+            body = welcome["body"]
+            super().__init__(ServoGains(**body["servo"]), float(welcome["action"]["scale_rad"]))
+            self.control_dt, self.physics_dt = float(body["control_dt"]), float(body["physics_dt"])
+            self.latency_steps = int(welcome["observation"].get("latency_steps", 0))
+        except Exception:
+            self.client.close()
+            raise
         self.name = f"remote:{url}"
         self.pace, self.deadline, self.session = pace, deadline, session
         self.stats = RemoteStats()
@@ -68,7 +72,7 @@ class RemoteJointedController(ServoReferenceController):
         deadline = self.deadline if self.deadline is not None else self.control_dt
         got = request_in_time(self.client, self.session, k, self.policy_observation(obs)[0], deadline, self.stats)
         if got is not None:
-            self.action[:] = got.velocities  # the action row (protocol 2 names it so)
+            self.action[:] = got.values  # the action row
 
     def summary(self) -> dict:
         """Round trips (ms) and missed deadlines of the last run."""

@@ -70,7 +70,7 @@ from websockets.http11 import Response
 
 from .. import __version__
 from ..nn.bundle import Bundle
-from ..nn.policy_bundle import PolicyBundle
+from ..nn.policy_bundle import PolicyBundle, first_difference
 from ..nn.windows import History
 from . import protocol as P
 from .convert import FRAMES, FrameConverter
@@ -201,7 +201,7 @@ class InferenceServer:
     """The server; ``await start()`` / ``await stop()``, or :func:`serve_forever`."""
 
     def __init__(self, bundle: Bundle | PolicyBundle | ServedModel | str | Path, options: ServerOptions = ServerOptions()) -> None:
-        self.model = bundle if isinstance(bundle, ServedModel) else served_model(bundle, options.threads)
+        self.model = served_model(bundle, options.threads)
         self.bundle = self.model.bundle
         self.options = options
         self.width = self.model.num_inputs
@@ -732,8 +732,7 @@ def _same_fields(what: str, want: dict, mine: dict) -> None:
             continue
         if key == "columns" and isinstance(value, list) and isinstance(mine.get(key), list):
             cols = mine[key]
-            at = next((i for i, (a, b) in enumerate(zip(value, cols)) if a != b), min(len(value), len(cols)))
-            theirs, ours = (value[at] if at < len(value) else "(none)"), (cols[at] if at < len(cols) else "(none)")
+            at, theirs, ours = first_difference(value, cols)
             raise P.ProtocolError(P.ErrorCode.LAYOUT_MISMATCH, f"{what}.columns: {len(value)} columns, column {at} {theirs!r:.80}; this server's {what} has {len(cols)}, column {at} {ours!r:.80}")
         raise P.ProtocolError(P.ErrorCode.LAYOUT_MISMATCH, f"{what}.{key:.80}: this server's is {mine.get(key)!r:.200}, not {value!r:.200}")
 
