@@ -46,7 +46,7 @@ def jointed_controller(spec: str, assist, delay_steps: int = 0, deadline_s: floa
     from ..control.jointed import reference_controller
 
     try:
-        if spec == "servo" or spec == "network" or spec.startswith(("network:", "remote:")):
+        if spec in ("servo", "mpc", "network") or spec.startswith(("network:", "remote:")):
             if assist.limit != 0:
                 raise ValueError(f"{spec.partition(':')[0]} drives the body through the joints' servos alone: give --assist off, not {assist.label}")
             controller = _servo_controller(spec, deadline_s)
@@ -61,12 +61,16 @@ def jointed_controller(spec: str, assist, delay_steps: int = 0, deadline_s: floa
 
 
 def _servo_controller(spec: str, deadline_s: float | None = None):
-    """``servo`` (the servos on the reference), ``network:BUNDLE`` (a policy on them) or
-    ``remote:URL`` (a served policy on them)."""
+    """``servo`` (the servos on the reference), ``mpc`` (predictive sampling on them),
+    ``network:BUNDLE`` (a policy on them) or ``remote:URL`` (a served policy on them)."""
     from ..control.jointed_network import JointedPolicyController, ServoReferenceController
 
     if spec == "servo":
         return ServoReferenceController()
+    if spec == "mpc":
+        from ..control.mpc import SamplingMPC
+
+        return SamplingMPC()
     if spec.startswith("remote:"):
         from .simulate import remote_token
         from ..serve.remote_jointed import RemoteJointedController

@@ -1,0 +1,173 @@
+"""Model-predictive control of the jointed body on its servos: predictive sampling (the
+simplest planner of MuJoCo MPC) over MuJoCo's own rollouts, with no assist.
+
+A plan is, per control step of a horizon of ``H`` steps, offsets ``delta (nu,)`` rad added to
+the servos' targets on the reference (the zero plan is the servos on the reference,
+``--controller servo``); it is a piecewise-linear spline through ``K`` knots spread over the
+horizon. Once per control step, from the state it sees:
+
+1. candidates: the nominal plan (the last step's best, moved on one control step), the zero
+   plan, and ``N - 2`` Gaussian perturbations of the nominal (``sigma_rad`` per knot and
+   servo);
+2. each is rolled out ``H`` control steps in MuJoCo (``mujoco.rollout``, in C, across
+   threads), from the present state of the whole model: a box of the collider dome already
+   in flight is in the prediction;
+3. cost of a rollout: over the horizon's control steps, the mean squared distance of the 16
+   bones from the reference's at that time (m²), plus ``fall_cost`` for each step the body
+   counts as fallen (:func:`~actnet.sim.jointed_metrics.fall_mask`);
+4. the cheapest plan's first step goes to the servos; it is the next step's nominal.
+
+It plans with the same model it acts on, so its predictions are exact but for what it cannot
+know (a box thrown later). It is slower than real time (32 rollouts of 0.5 s per 20 ms step:
+figures in docs/RESULTS.md), an expert for a policy to learn from, not a controller for 50 Hz.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from ..sim.joint_space import JointReference
+from ..sim.jointed_body import JointedBody
+from ..sim.jointed_loop import JointObservation
+from ..sim.jointed_metrics import fall_mask
+from ..sim.servo import ServoGains, servo_targets
+
+
+@dataclass(frozen=True)
+class MPCConfig:
+    """Predictive sampling's settings.
+
+    Attributes:
+        samples: candidate plans per control step (N, at least 2: the nominal and zero).
+        horizon_steps: control steps each candidate is rolled out (H; 25: 0.5 s at 50 Hz).
+        knots: spline knots over the horizon (K, at least 2).
+        sigma_rad: standard deviation of a knot's perturbation, rad per servo.
+        fall_cost: added to a rollout's cost for each control step fallen (m² units).
+        threads: MuJoCo rollout threads.
+        seed: the perturbations' random seed (a run is reproducible).
+    """
+
+    samples: int = 32
+    horizon_steps: int = 25
+    knots: int = 3
+    sigma_rad: float = 0.03
+    fall_cost: float = 1.0
+    threads: int = 2
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.samples < 2 or self.horizon_steps < 1 or self.knots < 2 or self.threads < 1:
+            raise ValueError(f"need samples >= 2, horizon_steps >= 1, knots >= 2, threads >= 1, got {self}")
+        if not (self.sigma_rad >= 0 and self.fall_cost >= 0):
+            raise ValueError(f"sigma_rad and fall_cost must be >= 0, got {self.sigma_rad} and {self.fall_cost}")
+
+
+class SamplingMPC:
+    """The servos driven by predictive sampling (see the module docstring; ``--controller mpc``).
+
+    Args:
+        config: the planner's settings.
+        gains: the servos' gains (the body must carry them).
+    """
+
+    drives_servos = True
+    name = "mpc"
+    latency_steps = 0  # it plans from the state it is given (late: wrapped in a predictor)
+
+    def __init__(self, config: MPCConfig = MPCConfig(), gains: ServoGains = ServoGains()) -> None:
+        self.config, self.gains = config, gains
+
+    def reset(self, body: JointedBody, reference: JointReference) -> None:
+        if body.servo != self.gains:
+            raise ValueError(f"{self.name} drives servos {self.gains}; the body has {body.servo} (build it with those gains)")
+        c, m = self.config, body.model
+        self.body, self.reference = body, reference
+        self.substeps = round(body.control_dt / float(m.opt.timestep))
+        self.last = reference.num_frames - 1
+        self.reference_ctrl = np.zeros((reference.num_frames, m.nu))  # the servos on the reference, per physics frame
+        for k in range(reference.num_frames):
+            servo_targets(body, reference.qpos[k], reference.qvel[k], self.reference_ctrl[k])
+        self.nominal = np.zeros((c.knots, m.nu))
+        self.rng = np.random.default_rng(c.seed)
+        self.spline = _spline_weights(c.knots, c.horizon_steps)  # (H, K)
+        self.datas = [mujoco.MjData(m) for _ in range(c.threads)]
+        self.scratch = mujoco.MjData(m)
+        self.spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+        self.state = np.empty(mujoco.mj_stateSize(m, self.spec))
+        self.costs: list[float] = []  # the chosen plan's cost, per control step
+
+    def act(self, obs: JointObservation, torque: np.ndarray, assist: np.ndarray) -> None:
+        if obs.step % self.substeps:
+            return  # the targets hold over the control step
+        frames = np.minimum(obs.step + (np.arange(self.config.horizon_steps) + 1) * self.substeps, self.last)
+        plan = self.plan(obs, frames)
+        self.body.data.ctrl[:] = self.reference_ctrl[frames[0]] + plan[0]
+
+    def plan(self, obs: JointObservation, frames: np.ndarray) -> np.ndarray:
+        """The cheapest candidate's offsets ``(H, nu)`` rad for the control steps ending at
+        the reference's physics frames ``frames (H,)``; keeps it as the next nominal."""
+        c, m = self.config, self.body.model
+        knots = np.repeat(self.nominal[None], c.samples, axis=0)
+        knots[2:] += c.sigma_rad * self.rng.standard_normal(knots[2:].shape)
+        knots[1] = 0.0  # the servos on the reference
+        plans = np.einsum("hk,nku->nhu", self.spline, knots)  # (N, H, nu)
+        ctrl = np.repeat(self.reference_ctrl[frames][None] + plans, self.substeps, axis=1)
+        states = self._rollouts(obs, ctrl)
+        cost = self._costs(states, frames)
+        best = int(np.argmin(cost))
+        self.costs.append(float(cost[best]))
+        self.nominal = _shifted_knots(plans[best], c.knots)
+        return plans[best]
+
+    def _rollouts(self, obs: JointObservation, ctrl: np.ndarray) -> np.ndarray:
+        """``(N, H·substeps, nstate)`` full-physics states of the candidates' rollouts from
+        the observed state of the whole model."""
+        from mujoco import rollout
+
+        m, d = self.body.model, self.scratch
+        d.qpos[:], d.qvel[:] = obs.qpos, obs.qvel
+        mujoco.mj_getState(m, d, self.state, self.spec)
+        warm = obs.live.qacc_warmstart if obs.live is not None else None
+        states, _ = rollout.rollout(m, self.datas, np.tile(self.state, (len(ctrl), 1)), ctrl, initial_warmstart=warm)
+        return states
+
+    def _costs(self, states: np.ndarray, frames: np.ndarray) -> np.ndarray:
+        """``(N,)`` each rollout's cost: per control step, the bones' mean squared distance
+        from the reference's (m²), plus ``fall_cost`` when fallen."""
+        m, d, body = self.body.model, self.scratch, self.body
+        n, h = len(states), len(frames)
+        pos = np.empty((n, h, 16, 3))
+        ends = states[:, self.substeps - 1 :: self.substeps, 1 : 1 + m.nq]  # qpos at each control step's end
+        for i in range(n):
+            for j in range(h):
+                d.qpos[:] = ends[i, j]
+                mujoco.mj_kinematics(m, d)
+                pos[i, j] = d.xpos[body.body_ids]
+        target = self.reference.positions[frames][None]
+        err = np.mean(np.sum((pos - target) ** 2, axis=-1), axis=-1)  # (N, H) m²
+        return (err + self.config.fall_cost * fall_mask(pos, target)).sum(axis=1)
+
+
+def _spline_weights(knots: int, steps: int) -> np.ndarray:
+    """``(steps, knots)``: the weights of a piecewise-linear spline through ``knots`` evenly
+    spread over control steps ``0 .. steps - 1``."""
+    at = np.linspace(0, steps - 1, knots) if steps > 1 else np.zeros(knots)
+    w = np.zeros((steps, knots))
+    for i in range(steps):
+        j = min(int(np.searchsorted(at, i, side="right")) - 1, knots - 2)
+        span = at[j + 1] - at[j]
+        a = (i - at[j]) / span if span > 0 else 0.0
+        w[i, j], w[i, j + 1] = 1 - a, a
+    return w
+
+
+def _shifted_knots(plan: np.ndarray, knots: int) -> np.ndarray:
+    """``(knots, nu)``: the knots of ``plan (H, nu)`` moved on one control step (the last
+    step held)."""
+    h = len(plan)
+    at = np.linspace(0, h - 1, knots) if h > 1 else np.zeros(knots)
+    idx = np.minimum(np.round(at).astype(int) + 1, h - 1)
+    return plan[idx].copy()

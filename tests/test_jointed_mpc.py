@@ -1,0 +1,64 @@
+"""The jointed body's expert: predictive sampling on the servos (``--controller mpc``). With
+no perturbation it is the servos on the reference, step for step; with its defaults it keeps
+up a clip the servos alone fall on, with no assist."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from actnet.control.jointed_network import ServoReferenceController
+from actnet.control.mpc import MPCConfig, SamplingMPC, _spline_weights
+from actnet.motion.library import load_clip
+from actnet.sim.joint_space import joint_reference
+from actnet.sim.jointed_body import build_jointed
+from actnet.sim.jointed_loop import run_jointed
+from actnet.sim.servo import ServoGains
+
+ACTNET = [str(Path(sys.executable).with_name("actnet"))]
+
+
+def squat(seconds: float):
+    clip = load_clip("squat").first_seconds(seconds)
+    body = build_jointed(clip.rig, servo=ServoGains())
+    return body, joint_reference(clip, body)
+
+
+def test_unperturbed_it_is_the_servos_on_the_reference():
+    body, reference = squat(1.0)
+    servos = run_jointed(body, reference, ServoReferenceController())
+    mpc = run_jointed(body, reference, SamplingMPC(MPCConfig(samples=2, sigma_rad=0.0, horizon_steps=3, threads=1)))
+    assert mpc.num_steps == servos.num_steps and np.abs(mpc.qpos - servos.qpos).max() == 0.0
+
+
+def test_it_keeps_up_the_squat_the_servos_alone_fall_on():
+    body, reference = squat(2.4)
+    servos = run_jointed(body, reference, ServoReferenceController())
+    planner = SamplingMPC()
+    mpc = run_jointed(body, reference, planner)
+    assert servos.fell_step is not None and servos.fell_step * servos.dt < 2.0  # the servos fall at 1.76 s
+    assert mpc.fell_step is None and mpc.num_steps * mpc.dt > 2.3  # the whole 2.4 s, no assist
+    assert len(planner.costs) == mpc.num_steps and np.isfinite(planner.costs).all()
+
+
+def test_the_spline_passes_through_its_knots():
+    w = _spline_weights(3, 25)
+    assert w.shape == (25, 3) and np.allclose(w.sum(axis=1), 1.0)
+    assert np.array_equal(w[0], [1, 0, 0]) and np.array_equal(w[12], [0, 1, 0]) and np.array_equal(w[24], [0, 0, 1])
+    with pytest.raises(ValueError, match="samples >= 2"):
+        MPCConfig(samples=1)
+
+
+def test_simulate_runs_it_and_refuses_the_assist():
+    args = ["simulate", "idle", "--body", "jointed", "--controller", "mpc", "--seconds", "0.3", "--json"]
+    proc = subprocess.run(ACTNET + args, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    (run,) = [json.loads(x) for x in proc.stdout.splitlines() if x.startswith("{")]
+    assert run["controller"] == "mpc" and run["assist"] == "off" and not run["fell"] and run["mpjpe_m"] < 0.05
+    bad = subprocess.run(ACTNET + args + ["--assist", "unlimited"], capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "--assist off" in bad.stderr
