@@ -109,7 +109,7 @@ class SamplingMPC:
     def plan(self, obs: JointObservation, frames: np.ndarray) -> np.ndarray:
         """The cheapest candidate's offsets ``(H, nu)`` rad for the control steps ending at
         the reference's physics frames ``frames (H,)``; keeps it as the next nominal."""
-        c, m = self.config, self.body.model
+        c = self.config
         knots = np.repeat(self.nominal[None], c.samples, axis=0)
         knots[2:] += c.sigma_rad * self.rng.standard_normal(knots[2:].shape)
         knots[1] = 0.0  # the servos on the reference
