@@ -62,3 +62,11 @@ def test_simulate_runs_it_and_refuses_the_assist():
     assert run["controller"] == "mpc" and run["assist"] == "off" and not run["fell"] and run["mpjpe_m"] < 0.05
     bad = subprocess.run(ACTNET + args + ["--assist", "unlimited"], capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "--assist off" in bad.stderr
+
+
+def test_evaluate_puts_the_expert_beside_the_references():
+    proc = subprocess.run(ACTNET + ["evaluate", "--body", "jointed", "idle", "--seconds", "0.2", "--no-mirror", "--expert", "--json"], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert [json.loads(x)["controller"] for x in proc.stdout.splitlines() if x.startswith("{")][:2] == ["mpc", "inverse-dynamics"]
+    free = subprocess.run(ACTNET + ["evaluate", "idle", "--expert"], capture_output=True, text=True, timeout=120)
+    assert free.returncode == 2 and "--body jointed" in free.stderr

@@ -26,6 +26,7 @@ def evaluate_command(
     predict: Annotated[bool, typer.Option("--predict/--no-predict", help="Late, the network (free body) or a servo controller made without latency (jointed body: servo, a policy) acts on the present predicted from its commands in flight (default), or on the late observation as it is (the thesis's setting).")] = True,
     servo_stiffness: ServoStiffness = DEFAULT_SERVO_STIFFNESS,
     sequence_minutes: Annotated[Optional[float], typer.Option(callback=positive, help="Instead of one run per clip: one continuous run of the clips (and, with --mirror, their mirrored copies) played one after another with 0.5 s blends, repeated to at least this many minutes.")] = None,
+    expert: Annotated[bool, typer.Option("--expert", help="Jointed body: also run the expert, predictive sampling on the servos (--controller mpc; several times slower than real time).")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="One JSON object per run.")] = False,
     report: Annotated[Optional[Path], typer.Option(help="Write error-over-time plots and report.html into this folder.")] = None,
 ) -> None:
@@ -46,7 +47,9 @@ def evaluate_command(
 
         refuse_free_body_options(report=report is not None, servo_stiffness=servo_stiffness != DEFAULT_SERVO_STIFFNESS, gap_correction=gap_correction != 1.0)
         dome_seed = warn_unused_seed(seed, dome)
-        _evaluate_jointed(args, mirror, seconds, RunSettings(latency_steps=latency_steps, as_json=as_json, dome_seed=dome_seed if dome else None, predict=predict), sequence_minutes)
+        _evaluate_jointed(args, mirror, seconds, RunSettings(latency_steps=latency_steps, as_json=as_json, dome_seed=dome_seed if dome else None, predict=predict), sequence_minutes, expert)
+    if expert:
+        raise typer.BadParameter("the expert drives the jointed body: give --body jointed", param_hint="'--expert'")
     if body != "free":
         raise typer.BadParameter(f"use free or jointed, got {body!r}", param_hint="'--body'")
     bundle, clip_specs = _split_bundle(args)
@@ -80,7 +83,7 @@ def evaluate_command(
     raise typer.Exit(report_divergence([ev.outcomes["network"].summary for ev in evaluations]))
 
 
-def _evaluate_jointed(clip_specs: list[str], mirror: bool, seconds: float | None, settings, sequence_minutes: float | None = None) -> None:
+def _evaluate_jointed(clip_specs: list[str], mirror: bool, seconds: float | None, settings, sequence_minutes: float | None = None, expert: bool = False) -> None:
     """``[POLICY_BUNDLE] CLIP...``: the references side by side, and the policy where a bundle
     comes first; with ``sequence_minutes``, on one long run of the clips one after another."""
     from .jointed import evaluate_jointed
@@ -104,7 +107,7 @@ def _evaluate_jointed(clip_specs: list[str], mirror: bool, seconds: float | None
     except USER_ERRORS as exc:
         fail(exc)
     runs = [r for c in clips for r in ((c, c.mirror()) if mirror else (c,))]
-    evaluate_jointed([_sequence(runs, sequence_minutes)] if sequence_minutes is not None else runs, settings, policy)
+    evaluate_jointed([_sequence(runs, sequence_minutes)] if sequence_minutes is not None else runs, settings, policy, expert)
     raise typer.Exit(0)
 
 

@@ -110,12 +110,12 @@ def simulate_jointed(clips: list, controller_spec: str, assist_text: str, settin
     raise typer.Exit(report_divergence(summaries))
 
 
-def evaluate_jointed(clips: list, settings: RunSettings, policy: str | None = None) -> None:
+def evaluate_jointed(clips: list, settings: RunSettings, policy: str | None = None, expert: bool = False) -> None:
     """The jointed body's references side by side on every clip (:data:`REFERENCE_RUNS`): the
     gap a learned controller must close; with ``policy`` (``network:BUNDLE``) that policy
-    first, with no assist. A run that falls or diverges is a result, not a failure of the
-    command."""
-    runs = ([(policy, "off")] if policy else []) + list(REFERENCE_RUNS)
+    first, with no assist, and with ``expert`` predictive sampling (``mpc``) after it. A run
+    that falls or diverges is a result, not a failure of the command."""
+    runs = ([(policy, "off")] if policy else []) + ([("mpc", "off")] if expert else []) + list(REFERENCE_RUNS)
     summaries = _run_all(clips, runs, settings)
     if not settings.as_json:
         out.print(jointed_table(summaries, title=f"jointed body: {'the policy beside ' if policy else ''}the references"))
