@@ -213,7 +213,11 @@ def max_avatars(url: str, width: int, seconds: float, levels=LEVELS, connections
     carry ``n`` avatars (default: one per 16 avatars, at most 4)."""
     best = 0
     for n in levels:
-        r = run_event_loop(drive(url, n, seconds, width, connections=connections(n) if connections else None))
+        try:
+            r = run_event_loop(drive(url, n, seconds, width, connections=connections(n) if connections else None))
+        except (TimeoutError, OSError) as exc:  # a connection not even opened in time: past what it carries
+            print(f"  {n} avatars: a connection failed to open ({type(exc).__name__}: {exc}) -> over", flush=True)
+            break
         ok = r["p99"] < GOAL_P99_MS and r["lost"] == 0 and r["errors"] == 0 and r["expired"] == 0
         print(f"  {n} avatars over {r['connections']} connections: p99 {r['p99']:.2f} ms, lost {r['lost']}, expired {r['expired']} -> {'ok' if ok else 'over'}", flush=True)
         if not ok:
