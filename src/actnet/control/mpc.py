@@ -30,6 +30,7 @@ import mujoco
 import numpy as np
 
 from ..sim.joint_space import JointReference
+from .jointed_network import ServoReferenceController
 from ..sim.jointed_body import JointedBody
 from ..sim.jointed_loop import JointObservation
 from ..sim.jointed_metrics import fall_mask
@@ -65,7 +66,7 @@ class MPCConfig:
             raise ValueError(f"sigma_rad and fall_cost must be >= 0, got {self.sigma_rad} and {self.fall_cost}")
 
 
-class SamplingMPC:
+class SamplingMPC(ServoReferenceController):
     """The servos driven by predictive sampling (see the module docstring; ``--controller mpc``).
 
     Args:
@@ -73,20 +74,15 @@ class SamplingMPC:
         gains: the servos' gains (the body must carry them).
     """
 
-    drives_servos = True
     name = "mpc"
-    latency_steps = 0  # it plans from the state it is given (late: wrapped in a predictor)
 
     def __init__(self, config: MPCConfig = MPCConfig(), gains: ServoGains = ServoGains()) -> None:
-        self.config, self.gains = config, gains
+        super().__init__(gains)
+        self.config = config
 
     def reset(self, body: JointedBody, reference: JointReference) -> None:
-        if body.servo != self.gains:
-            raise ValueError(f"{self.name} drives servos {self.gains}; the body has {body.servo} (build it with those gains)")
+        super().reset(body, reference)  # the gains checked; substeps, last frame
         c, m = self.config, body.model
-        self.body, self.reference = body, reference
-        self.substeps = round(body.control_dt / float(m.opt.timestep))
-        self.last = reference.num_frames - 1
         self.reference_ctrl = np.zeros((reference.num_frames, m.nu))  # the servos on the reference, per physics frame
         for k in range(reference.num_frames):
             servo_targets(body, reference.qpos[k], reference.qvel[k], self.reference_ctrl[k])
