@@ -243,3 +243,18 @@ def one_line(exc: Any) -> str:
     if ctx is None:
         return message
     return f"{ctx.command_path}: {message} (see {ctx.command_path} --help)"
+
+
+def remote_token(connect):
+    """``connect(token)`` with the token from ``$ACTNET_TOKEN`` (None when unset); a server
+    that refuses it says how to give the right one."""
+    from ..serve.client import ServerError
+    from ..serve.protocol import ErrorCode
+
+    token = os.environ.get("ACTNET_TOKEN")
+    try:
+        return connect(token)
+    except ServerError as exc:
+        if exc.code == ErrorCode.UNAUTHORIZED:
+            raise ServerError(exc.error, f"{exc}: the server wants a token; set $ACTNET_TOKEN to it{' (it is set, to another token)' if token else ''}") from None
+        raise

@@ -10,7 +10,7 @@ from typing import Annotated, Optional
 import typer
 from rich.table import Table
 
-from .common import USER_ERRORS, UnitsOption, cell, fail, out, report_divergence, run_status, warn
+from .common import USER_ERRORS, UnitsOption, cell, fail, out, remote_token, report_divergence, run_status, warn
 
 @dataclass(frozen=True)
 class RunSettings:
@@ -72,7 +72,6 @@ def _servo_controller(spec: str, deadline_s: float | None = None):
 
         return SamplingMPC()
     if spec.startswith("remote:"):
-        from .simulate import remote_token
         from ..serve.remote_jointed import RemoteJointedController
 
         url = spec.partition(":")[2]

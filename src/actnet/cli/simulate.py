@@ -11,25 +11,10 @@ from typing import Annotated, Optional
 import typer
 from .common import (
     SEED_MAX, USER_ERRORS, MappingOption, RootTranslationOption, ServoStiffness, SkipFirstFrameOption, UnitsOption, UpOption, cell, check_latency_fits, console,
-    fail, note, out, positive, report_divergence, run_status, bvh_options, warn, warn_unused_seed,
+    fail, note, out, positive, remote_token, report_divergence, run_status, bvh_options, warn, warn_unused_seed,
 )
 from ..sim import DEFAULT_SERVO_STIFFNESS
 from rich.table import Table
-
-def remote_token(connect):
-    """``connect(token)`` with the token from ``$ACTNET_TOKEN`` (None when unset); a server
-    that refuses it says how to give the right one."""
-    from ..serve.client import ServerError
-    from ..serve.protocol import ErrorCode
-
-    token = os.environ.get("ACTNET_TOKEN")
-    try:
-        return connect(token)
-    except ServerError as exc:
-        if exc.code == ErrorCode.UNAUTHORIZED:
-            raise ServerError(exc.error, f"{exc}: the server wants a token; set $ACTNET_TOKEN to it{' (it is set, to another token)' if token else ''}") from None
-        raise
-
 
 def _controller(spec: str, gain: float, deadline_ms: float | None = None, gap_correction: float = 1.0):
     from ..control.analytic import AnalyticController, PlaybackController
