@@ -25,6 +25,7 @@ from __future__ import annotations
 import numpy as np
 
 from .jointed_loop import JointedTrajectory
+from .metrics import contact_episodes
 
 FALL_HEAD_FRACTION = 0.5
 FALL_ROOT_DISTANCE_M = 0.5
@@ -65,8 +66,6 @@ def hits_then_falls(contact: np.ndarray, fell: np.ndarray, dt: float, window: fl
     box touching the body) on a body still up when they start, and of those the ones after
     which the body is fallen (``fell (T+1,)``, per state) within ``window`` seconds of the
     hit's end or before the next hit, whichever comes first."""
-    from .metrics import contact_episodes
-
     fell = np.asarray(fell, dtype=bool)
     starts, ends = contact_episodes(contact)
     hits = falls = 0
