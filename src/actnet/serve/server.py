@@ -208,6 +208,7 @@ class InferenceServer:
         self.seq = self.model.seq_length
         self.window_bytes = self.seq * self.width * 4  # one pending STATE's input window
         self.sha256 = self.model.sha256
+        self.layouts = self.model.layouts()  # what protocol 2 declares, built once (read at every HELLO)
         self.stats = Stats()
         self.conns: set[_Conn] = set()
         self._ready: deque[_Conn] = deque()  # connections with queued STATEs, next to serve first
@@ -306,7 +307,7 @@ class InferenceServer:
         welcome = {"protocol": version, "server": f"actnet {__version__}", "bundle": fields.pop("bundle"), "features": fields.pop("features"), "frame": frame,
                    "bones": fields.pop("bones"), "dt": self.model.dt, **fields,
                    "max_sessions": o.max_sessions, "max_pending": o.max_pending, "max_message_bytes": o.max_message_bytes, "worker": os.getpid()}  # fmt: skip
-        return welcome | self.model.layouts() if version >= 2 else welcome
+        return welcome | self.layouts if version >= 2 else welcome
 
     # -- HTTP ------------------------------------------------------------------------------------
 
@@ -500,7 +501,7 @@ class InferenceServer:
             reads = self.model.welcome_fields()["features"] or f"a {self.model.body_kind}-body observation, no feature set"
             raise P.ProtocolError(P.ErrorCode.FEATURES_MISMATCH, f"this bundle reads {reads}, not {feats!r:.200}")
         if version >= 2:
-            check_layouts(hello, self.model.layouts())
+            check_layouts(hello, self.layouts)
         if (frame or "world") not in self.model.frames:
             raise P.ProtocolError(P.ErrorCode.LAYOUT_MISMATCH, f"a {self.model.body_kind}-body bundle is served in frame {' or '.join(self.model.frames)}, not {frame!r}")
         return frame or "world"
