@@ -36,6 +36,33 @@ def test_unperturbed_it_is_the_servos_on_the_reference():
     assert mpc.num_steps == servos.num_steps and np.abs(mpc.qpos - servos.qpos).max() == 0.0
 
 
+def test_its_effort_cost_holds_the_plans_to_the_reference():
+    """Offsets cost effort: at a prohibitive cost the zero plan always wins (the servos on the
+    reference, step for step); at the default the offsets are smaller than with none."""
+    body, reference = squat(1.0)
+    servos = run_jointed(body, reference, ServoReferenceController())
+    held = run_jointed(body, reference, SamplingMPC(MPCConfig(samples=4, horizon_steps=3, threads=1, effort_cost=1e9)))
+    assert np.abs(held.qpos - servos.qpos).max() == 0.0
+    rms = {}
+    for cost in (0.0, MPCConfig().effort_cost):
+        taken = []
+        planner = SamplingMPC(MPCConfig(samples=8, horizon_steps=5, threads=1, effort_cost=cost))
+        planner.decide = _recording(planner, taken)
+        run_jointed(body, reference, planner)
+        rms[cost] = float(np.sqrt(np.mean(np.square(taken))))
+    assert MPCConfig().effort_cost > 0 and 0 < rms[MPCConfig().effort_cost] < rms[0.0]
+
+
+def _recording(planner, taken):
+    plain = planner.decide
+
+    def decide(obs):
+        plain(obs)
+        taken.append(planner.action.copy())
+
+    return decide
+
+
 def test_it_keeps_up_the_squat_the_servos_alone_fall_on():
     body, reference = squat(2.4)
     servos = run_jointed(body, reference, ServoReferenceController())

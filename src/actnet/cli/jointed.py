@@ -78,7 +78,7 @@ def _servo_controller(spec: str, deadline_s: float | None = None):
         return remote_token(lambda token: RemoteJointedController(url, token=token, deadline=deadline_s))
     path = spec.partition(":")[2]
     if not path:
-        raise ValueError("no pretrained jointed policy ships yet: give network:BUNDLE, a policy bundle (`actnet train-jointed` writes one)")
+        raise ValueError("no pretrained jointed policy ships yet: give network:BUNDLE, a policy bundle (`actnet distill-jointed` or `actnet train-jointed` writes one)")
     return JointedPolicyController(path)
 
 

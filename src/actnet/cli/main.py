@@ -106,7 +106,7 @@ def _serving_token(host: str, token: str | None) -> str | None:
 
 
 def serve(
-    bundle: Annotated[Optional[Path], typer.Argument(help="Model bundle directory: a free-body bundle (actnet train) or a jointed-body policy bundle (actnet train-jointed, served in protocol 2); default: the pretrained free-body bundle.", show_default=False)] = None,
+    bundle: Annotated[Optional[Path], typer.Argument(help="Model bundle directory: a free-body bundle (actnet train) or a jointed-body policy bundle (actnet distill-jointed or train-jointed, served in protocol 2); default: the pretrained free-body bundle.", show_default=False)] = None,
     host: Annotated[str, typer.Option(help="Address to bind (127.0.0.1: this machine only).")] = "127.0.0.1",
     port: Annotated[int, typer.Option(min=0, max=65535, help="Port (0: any free port, printed).")] = 8770,
     token: Annotated[Optional[str], typer.Option(help="Clients must send this token in HELLO (default: $ACTNET_TOKEN, else none).")] = None,
@@ -152,7 +152,7 @@ def serve(
 
 
 def serve_ray(
-    bundle: Annotated[Optional[Path], typer.Argument(help="Model bundle directory: a free-body bundle (actnet train) or a jointed-body policy bundle (actnet train-jointed); default: the pretrained free-body bundle. Only this machine needs it: it travels to the replicas.", show_default=False)] = None,
+    bundle: Annotated[Optional[Path], typer.Argument(help="Model bundle directory: a free-body bundle (actnet train) or a jointed-body policy bundle (actnet distill-jointed or train-jointed); default: the pretrained free-body bundle. Only this machine needs it: it travels to the replicas.", show_default=False)] = None,
     replicas: Annotated[int, typer.Option(min=1, max=4096, help="Server replicas across the cluster; a connection and its sessions stay on one.")] = 1,
     replica_cpus: Annotated[float, typer.Option(callback=positive, help="CPUs Ray reserves per replica.")] = 1.0,
     address: Annotated[Optional[str], typer.Option(help="Ray cluster to deploy on ('auto': the one this machine joined with `ray start`; default: start a local Ray).", show_default=False)] = None,
@@ -281,7 +281,7 @@ from .crossval import crossval_command  # noqa: E402
 from .train import bundle_app, dagger_command, train_command, unroll_command  # noqa: E402
 from .ubii import ubii_command  # noqa: E402
 from .jointed import export_mjcf_command  # noqa: E402
-from .train_jointed import train_jointed_command  # noqa: E402
+from .train_jointed import distill_jointed_command, train_jointed_command  # noqa: E402
 from .site import site_command  # noqa: E402
 
 app.command()(clips)
@@ -293,6 +293,7 @@ app.command()(view)
 app.add_typer(data_app, name="data")
 app.command("train")(train_command)
 app.command("train-jointed")(train_jointed_command)
+app.command("distill-jointed")(distill_jointed_command)
 app.command("dagger")(dagger_command)
 app.command("unroll")(unroll_command)
 app.command("demo")(demo_command)

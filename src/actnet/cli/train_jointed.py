@@ -79,3 +79,55 @@ def _widths(text: str) -> tuple[int, ...]:
     if not all(1 <= w <= MAX_WIDTH for w in widths):
         raise ValueError(f"--hidden: every width must be in [1, {MAX_WIDTH}], got {text!r}")
     return widths
+
+
+def distill_jointed_command(
+    out_dir: Annotated[Path, typer.Argument(metavar="OUT", help="The policy bundle folder to write after every round (replaced if it holds one).")],
+    clip: Annotated[Optional[list[str]], typer.Option("--clip", help="A training clip (built-in, bundled, motion file or folder); repeat it. Default: the built-in clips.", show_default=False)] = None,
+    rounds: Annotated[int, typer.Option(min=1, max=100, help="DAgger rounds to run (round 0: the expert drives alone).")] = 4,
+    beta: Annotated[float, typer.Option(min=0.0, max=1.0, help="Round r lets the expert drive a fraction beta^r of the steps, the policy the rest.")] = 0.5,
+    noise: Annotated[float, typer.Option(min=0.0, max=1.0, help="Gaussian noise on the expert's servo targets where it drives, rad (DART; the servos are stiff: 0.02 fells it on every built-in clip).")] = 0.005,
+    hidden: Annotated[str, typer.Option(help="Hidden layer widths of the policy, comma-separated.")] = "256,256",
+    epochs: Annotated[int, typer.Option(min=1, help="Epochs of the fit after every round (over all rows so far).")] = 100,
+    obs_noise: Annotated[float, typer.Option(min=0.0, max=10.0, help="The fit's input noise, in standard deviations of each observation column.")] = 0.3,
+    weight_decay: Annotated[float, typer.Option(min=0.0, max=1.0, help="The fit's weight decay (AdamW).")] = 0.01,
+    batch_size: Annotated[int, typer.Option(min=1, help="The fit's minibatch size.")] = 256,
+    learning_rate: Annotated[float, typer.Option(min=1e-7, max=1.0, help="Adam's learning rate (cosine decay over the epochs).")] = 1e-3,
+    samples: Annotated[int, typer.Option(min=2, help="The expert's candidate plans per control step.")] = 32,
+    horizon: Annotated[int, typer.Option(min=1, help="The expert's horizon, control steps.")] = 25,
+    effort_cost: Annotated[float, typer.Option(min=0.0, help="The expert's cost of its plans' mean squared offset, m² per rad² (see MPCConfig).")] = 0.3,
+    segment_seconds: Annotated[float, typer.Option(min=0.0, help="Rounds after the first also start an episode every this many seconds of each clip, s (0: whole clips only).")] = 2.0,
+    workers: Annotated[int, typer.Option(min=1, max=256, help="Episodes side by side in worker processes (the expert on one thread each).")] = 2,
+    mirrors: Annotated[bool, typer.Option("--mirrors/--no-mirrors", help="Also train on each clip's mirror image.")] = True,
+    warps: Annotated[str, typer.Option(help="Time-warp factors each clip is also played at, comma-separated ('' for none).")] = "",
+    dataset: Annotated[Optional[Path], typer.Option(help="Also write the rows (observations and the expert's actions) as a Parquet dataset here, after every round.", show_default=False)] = None,
+    resume: Annotated[Optional[Path], typer.Option(help="Start from the rows of a dataset an earlier run wrote (--dataset): a policy fitted to them drives the next round, then --rounds more.", show_default=False)] = None,
+    seed: Annotated[int, typer.Option(min=0, max=SEED_MAX, help="Seeds the expert's samples, the noise and the fits.")] = 0,
+    ray: Annotated[Optional[str], typer.Option(help="Run the episodes as Ray tasks: 'local' (start Ray here), 'auto' or a cluster ADDRESS; the fits stay here.")] = None,
+) -> None:
+    """Distil the expert (`--controller mpc`: predictive sampling on the servos) into a policy
+    with DAgger: the expert drives the clips, then each round's policy drives while the expert
+    labels every state it visits; after every round an MLP is fitted to all rows and written as
+    a policy bundle (action kind "servo") that `simulate --body jointed --controller
+    network:OUT`, `evaluate --body jointed OUT` and `actnet serve OUT` run."""
+    from ..control.mpc import MPCConfig
+    from ..nn.jointed_distill import DistillConfig, distill
+    from ..nn.jointed_ppo import TaskConfig
+
+    try:
+        task = TaskConfig(clips=tuple(clip or ()), mirrors=mirrors, warps=_floats(warps, "--warps"))
+        config = DistillConfig(rounds=rounds, beta=beta, noise_rad=noise, hidden=_widths(hidden), epochs=epochs, batch_size=batch_size, learning_rate=learning_rate, weight_decay=weight_decay, obs_noise=obs_noise, workers=workers, seed=seed, segment_seconds=segment_seconds, mpc=MPCConfig(samples=samples, horizon_steps=horizon, effort_cost=effort_cost, threads=1, seed=seed))
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc)) from None
+
+    def progress(r) -> None:
+        out.print(
+            f"round {r.index}: expert on {r.expert_fraction:.0%} of steps; {r.episodes} episodes, {r.fell} fell, drove {r.seconds_driven:.1f} of {r.clip_seconds:.1f} s; "
+            f"{r.rows_added:,} rows (total {r.rows_total:,}); fit mse {r.loss:.5f}; {r.wall_seconds:.0f} s"
+        )
+
+    try:
+        distill(out_dir, task, config, dataset, ray, progress, resume)
+    except USER_ERRORS as exc:
+        fail(exc)
+    out.print(f"wrote {out_dir}")

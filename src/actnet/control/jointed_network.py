@@ -4,7 +4,9 @@ Once per control step (the first physics step of it) the controller observes as
 ``actnet/JointedTrack-v0`` does (:func:`actnet.data.proprio.observe` of the state it sees,
 ``latency`` late, against the reference one control step after that state), runs the
 policy in ONNX Runtime, and sets the servos' targets: the reference's pose at the end of the
-present step turned by the action (:func:`actnet.sim.servo.residual_targets`). Run from a
+present step turned by the action (``pd``: :func:`actnet.sim.servo.residual_targets`; or, a
+``servo`` action, the servos' targets on it moved by the action:
+:func:`actnet.sim.servo.offset_targets`). Run from a
 clip's first frame, it takes the same steps as the environment's episode from there.
 """
 
@@ -19,7 +21,7 @@ from ..nn.policy_bundle import PolicyBundle, PolicyRunner, load_policy_bundle
 from ..sim.joint_space import JointReference
 from ..sim.jointed_body import JointedBody
 from ..sim.jointed_loop import JointObservation
-from ..sim.servo import PD_ACTION_RAD, ServoGains, residual_targets
+from ..sim.servo import ACTION_TARGETS, PD_ACTION_RAD, ServoGains
 
 
 class ServoReferenceController:
@@ -34,6 +36,7 @@ class ServoReferenceController:
     drives_servos = True
     name = "servo"
     latency_steps = 0  # the control steps late its observations were when it was made (a policy trained with latency)
+    action_kind = "pd"  # how ``action`` turns into targets (:data:`~actnet.sim.servo.ACTION_TARGETS`)
 
     def __init__(self, gains: ServoGains = ServoGains(), scale_rad: float = PD_ACTION_RAD) -> None:
         self.gains, self.scale_rad = gains, scale_rad
@@ -53,7 +56,7 @@ class ServoReferenceController:
         self.decide(obs)
         body, ref = self.body, self.reference
         k = min(obs.step + self.substeps, self.last)
-        residual_targets(body, ref.qpos[k], ref.qvel[k], self.action, self.scale_rad, body.data.ctrl)
+        ACTION_TARGETS[self.action_kind](body, ref.qpos[k], ref.qvel[k], self.action, self.scale_rad, body.data.ctrl)
 
     def decide(self, obs: JointObservation) -> None:
         """Set ``self.action`` for this control step (here: none, the reference itself)."""
@@ -86,6 +89,7 @@ class JointedPolicyController(ServoReferenceController):
         self.bundle = bundle
         self.name = f"network:{bundle.path.name}"
         self.latency_steps = int(bundle.meta["observation"].get("latency_steps", 0))
+        self.action_kind = bundle.action_kind
 
     def reset(self, body: JointedBody, reference: JointReference) -> None:
         meta = self.bundle.meta["body"]

@@ -14,8 +14,13 @@ horizon. Once per control step, from the state it sees:
    in flight is in the prediction;
 3. cost of a rollout: over the horizon's control steps, the mean squared distance of the 16
    bones from the reference's at that time (m²), plus ``fall_cost`` for each step the body
-   counts as fallen (:func:`~actnet.sim.jointed_metrics.fall_mask`);
+   counts as fallen (:func:`~actnet.sim.jointed_metrics.fall_mask`), plus ``effort_cost``
+   times the plan's mean squared offset (rad²);
 4. the cheapest plan's first step goes to the servos; it is the next step's nominal.
+
+That first step is :meth:`SamplingMPC.decide`'s action, of the kind ``"servo"`` (offsets to
+the servos' reference targets in units of ``scale_rad``, :func:`~actnet.sim.servo.offset_targets`):
+the action a policy distilled from it (:mod:`actnet.nn.jointed_distill`) learns.
 
 It plans with the same model it acts on, so its predictions are exact but for what it cannot
 know (a box thrown later). It is slower than real time (32 rollouts of 0.5 s per 20 ms step:
@@ -47,6 +52,10 @@ class MPCConfig:
         knots: spline knots over the horizon (K, at least 2).
         sigma_rad: standard deviation of a knot's perturbation, rad per servo.
         fall_cost: added to a rollout's cost for each control step fallen (m² units).
+        effort_cost: weight of a plan's mean squared offset (rad²) per control step, in m²
+            per rad²: it keeps the offsets near zero where the reference's own targets do.
+            Without it (0) the offsets wander (0.36 to 0.55 of 0.5 rad RMS on the walk, squat
+            and dance) and track worse (walk 103 mm against 29 mm at 0.3: docs/RESULTS.md).
         threads: MuJoCo rollout threads.
         seed: the perturbations' random seed (a run is reproducible).
     """
@@ -56,14 +65,15 @@ class MPCConfig:
     knots: int = 3
     sigma_rad: float = 0.03
     fall_cost: float = 1.0
+    effort_cost: float = 0.3
     threads: int = 2
     seed: int = 0
 
     def __post_init__(self) -> None:
         if self.samples < 2 or self.horizon_steps < 1 or self.knots < 2 or self.threads < 1:
             raise ValueError(f"need samples >= 2, horizon_steps >= 1, knots >= 2, threads >= 1, got {self}")
-        if not (self.sigma_rad >= 0 and self.fall_cost >= 0):
-            raise ValueError(f"sigma_rad and fall_cost must be >= 0, got {self.sigma_rad} and {self.fall_cost}")
+        if not (self.sigma_rad >= 0 and self.fall_cost >= 0 and self.effort_cost >= 0):
+            raise ValueError(f"sigma_rad, fall_cost and effort_cost must be >= 0, got {self.sigma_rad}, {self.fall_cost} and {self.effort_cost}")
 
 
 class SamplingMPC(ServoReferenceController):
@@ -75,6 +85,7 @@ class SamplingMPC(ServoReferenceController):
     """
 
     name = "mpc"
+    action_kind = "servo"  # its plans are offsets to the servos' targets on the reference
 
     def __init__(self, config: MPCConfig = MPCConfig(), gains: ServoGains = ServoGains()) -> None:
         super().__init__(gains)
@@ -95,12 +106,10 @@ class SamplingMPC(ServoReferenceController):
         self.state = np.empty(mujoco.mj_stateSize(m, self.spec))
         self.costs: list[float] = []  # the chosen plan's cost, per control step
 
-    def act(self, obs: JointObservation, torque: np.ndarray, assist: np.ndarray) -> None:
-        if obs.step % self.substeps:
-            return  # the targets hold over the control step
+    def decide(self, obs: JointObservation) -> None:
+        """The cheapest plan's first step, as a servo-offset action (rad / ``scale_rad``)."""
         frames = np.minimum(obs.step + (np.arange(self.config.horizon_steps) + 1) * self.substeps, self.last)
-        plan = self.plan(obs, frames)
-        self.body.data.ctrl[:] = self.reference_ctrl[frames[0]] + plan[0]
+        self.action[:] = self.plan(obs, frames)[0] / self.scale_rad
 
     def plan(self, obs: JointObservation, frames: np.ndarray) -> np.ndarray:
         """The cheapest candidate's offsets ``(H, nu)`` rad for the control steps ending at
@@ -112,7 +121,7 @@ class SamplingMPC(ServoReferenceController):
         plans = np.einsum("hk,nku->nhu", self.spline, knots)  # (N, H, nu)
         ctrl = np.repeat(self.reference_ctrl[frames][None] + plans, self.substeps, axis=1)
         states = self._rollouts(obs, ctrl)
-        cost = self._costs(states, frames)
+        cost = self._costs(states, frames) + c.effort_cost * np.mean(plans**2, axis=2).sum(axis=1)
         best = int(np.argmin(cost))
         self.costs.append(float(cost[best]))
         self.nominal = _shifted_knots(plans[best], c.knots)

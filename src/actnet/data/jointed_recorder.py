@@ -50,6 +50,8 @@ class JointedRecordOptions:
         if self.controller not in REFERENCE_CONTROLLERS:
             raise ValueError(f"controller {self.controller!r} does not label the jointed body: use {', '.join(REFERENCE_CONTROLLERS)}")
         reference_controller(self.controller, Assist.parse(self.assist))  # the pair is one it takes
+        if self.spec.labels != "torque":
+            raise ValueError(f"the recorder labels with a reference controller's torques, not {self.spec.labels!r} (actnet distill-jointed writes the expert's actions)")
 
     def to_dict(self) -> dict:
         return {"body": "jointed", "controller": self.controller, "assist": self.assist, "mirror": self.mirror, "dome": self.dome, "seed": self.seed, "dt": self.dt}

@@ -20,6 +20,8 @@ in this order (``J`` = 15 joints: 11 ball, 4 hinge; 48 joint coordinates, 37 DOF
 Labels (a reference controller's command over the step, the mean of its physics steps):
 ``tau.<bone>.x/y/z`` / ``tau.<bone>.angle`` (N·m, joint torques) and the root assist
 ``assist.force.x/y/z`` (N, heading frame) and ``assist.torque.x/y/z`` (N·m, Hips frame).
+With ``labels="servo_action"`` instead: ``offset.<bone>.x/y/z`` / ``offset.<bone>.angle``,
+the expert's action at the step (see :data:`LABEL_SETS`).
 """
 
 from __future__ import annotations
@@ -35,6 +37,10 @@ from .features import heading_quat
 
 NAME = "proprio"
 VERSION = 1
+#: The label sets: ``"torque"`` (a reference controller's joint torques and root wrench) and
+#: ``"servo_action"`` (``offset.<bone>.*``: an expert's servo-offset actions,
+#: :func:`actnet.sim.servo.offset_targets`; the datasets of ``actnet distill-jointed``).
+LABEL_SETS = ("torque", "servo_action")
 
 
 def _joint_names(prefix: str, quaternion: bool) -> list[str]:
@@ -54,10 +60,13 @@ class JointedFeatureSpec:
     """The jointed body's observation and labels (see the module docstring)."""
 
     name: str = NAME
+    labels: str = "torque"
 
     def __post_init__(self) -> None:
         if self.name != NAME:
             raise ValueError(f"unknown jointed feature set {self.name!r}; this actnet has {NAME!r}")
+        if self.labels not in LABEL_SETS:
+            raise ValueError(f"unknown jointed label set {self.labels!r}; this actnet has {', '.join(LABEL_SETS)}")
 
     body = "jointed"
     version = VERSION
@@ -71,6 +80,8 @@ class JointedFeatureSpec:
         return q + qd + root + target
 
     def label_columns(self) -> list[str]:
+        if self.labels == "servo_action":
+            return _joint_names("offset.", False)
         return _joint_names("tau.", False) + [f"assist.force.{a}" for a in "xyz"] + [f"assist.torque.{a}" for a in "xyz"]
 
     @property
@@ -86,6 +97,7 @@ class JointedFeatureSpec:
             "q": "quaternion (ball) or rad (hinge)", "qd": "rad/s", "root.height": "m", "root.tilt": "quaternion",
             "root.vel": "m/s, heading frame", "root.angvel": "rad/s, heading frame", "target.root.pos": "m, heading frame",
             "target.root.rot": "quaternion, Hips frame", "tau": "N·m", "assist.force": "N, heading frame", "assist.torque": "N·m, Hips frame",
+            "offset": "servo-offset action, in units of the dataset's scale_rad (rad), on the servos' targets one control step ahead",
         }  # fmt: skip
 
     def unit(self, column: str) -> str:
@@ -97,11 +109,11 @@ class JointedFeatureSpec:
         return self.unit(column[len("target.") :]) if column.startswith("target.") else ""
 
     def to_dict(self) -> dict:
-        return {"name": self.name, "body": self.body, "version": self.version}
+        return {"name": self.name, "body": self.body, "version": self.version} | ({"labels": self.labels} if self.labels != "torque" else {})
 
     @classmethod
     def from_dict(cls, d: dict) -> "JointedFeatureSpec":
-        spec = cls(name=d["name"])
+        spec = cls(name=d["name"], labels=d.get("labels", "torque"))
         if int(d.get("version", VERSION)) != VERSION:
             raise ValueError(f"jointed feature set {spec.name!r} version {d['version']} is not supported (this actnet has {VERSION})")
         return spec

@@ -93,7 +93,7 @@ def concat_datasets(first: Dataset, *more: Dataset) -> Dataset:
     ``first``'s, with the others' recorder options listed under ``"appended"``."""
     for d in more:
         if d.spec.to_dict() != first.spec.to_dict():
-            raise ValueError(f"cannot concatenate datasets of different features ({first.spec.name} and {d.spec.name})")
+            raise ValueError(f"cannot concatenate datasets of different features or labels ({first.spec.to_dict()} and {d.spec.to_dict()})")
         if abs(d.dt - first.dt) > 1e-12:
             raise ValueError(f"cannot concatenate datasets of different dt ({first.dt} and {d.dt})")
     parts = (first, *more)

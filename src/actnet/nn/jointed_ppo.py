@@ -114,8 +114,13 @@ class PolicyNet(nn.Module):
         self.net = nn.Sequential(*layers, nn.Linear(width, num_act))
 
     def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        return torch.clamp(self.unclipped(observation), -1.0, 1.0)
+
+    def unclipped(self, observation: torch.Tensor) -> torch.Tensor:
+        """The action before its clip to [-1, 1] (what a regression fits: the clip has no
+        gradient past its bounds)."""
         x = torch.clamp((observation - self.obs_mean) * self.obs_inv_std, -self.clip_obs, self.clip_obs)
-        return torch.clamp(self.net(x), -1.0, 1.0)
+        return self.net(x)
 
 
 def policy_from_sb3(model, normalizer) -> PolicyNet:
@@ -135,11 +140,14 @@ def policy_from_sb3(model, normalizer) -> PolicyNet:
     return net.eval()
 
 
-def save_policy_bundle(net: PolicyNet, out_dir: str | Path, *, gains, control_dt: float, physics_dt: float, scale_rad: float, latency_steps: int = 0, metrics: dict | None = None, training: dict | None = None) -> Path:
+def save_policy_bundle(net: PolicyNet, out_dir: str | Path, *, gains, control_dt: float, physics_dt: float, scale_rad: float, action_kind: str = "pd", latency_steps: int = 0, metrics: dict | None = None, training: dict | None = None) -> Path:
     """Write ``net`` as a policy bundle at ``out_dir`` (atomically: built and verified beside
     it, then renamed; an existing bundle there is replaced). ``gains``: the body's
-    :class:`~actnet.sim.servo.ServoGains`; ``latency_steps``: how late (control steps) the
+    :class:`~actnet.sim.servo.ServoGains`; ``action_kind``: ``"pd"`` or ``"servo"`` (see
+    :mod:`actnet.nn.policy_bundle`); ``latency_steps``: how late (control steps) the
     observations it trained on were. Returns ``out_dir``."""
+    if action_kind not in ACTION_UNITS:
+        raise ValueError(f"action_kind must be one of {tuple(ACTION_UNITS)}, got {action_kind!r}")
     out_dir = Path(out_dir)
     check_replaceable(out_dir)
     body, obs_columns, act_columns = expected_layouts()
@@ -149,7 +157,7 @@ def save_policy_bundle(net: PolicyNet, out_dir: str | Path, *, gains, control_dt
     def build(tmp: Path) -> None:
         _write_weights(net, tmp / WEIGHTS_FILE)
         ops, opset = _export_onnx(net, len(obs_columns), tmp / ONNX_FILE)
-        meta = _metadata(net, body | {"servo": asdict(gains), "control_dt": float(control_dt), "physics_dt": float(physics_dt)}, obs_columns, act_columns, scale_rad, ops, opset)
+        meta = _metadata(net, body | {"servo": asdict(gains), "control_dt": float(control_dt), "physics_dt": float(physics_dt)}, obs_columns, act_columns, scale_rad, action_kind, ops, opset)
         meta["observation"]["latency_steps"] = int(latency_steps)
         meta |= {"metrics": _jsonable(metrics or {}, "metrics"), "training": _jsonable(training or {}, "training")}
         meta["sha256"] = {"weights": sha256_file(tmp / WEIGHTS_FILE), "onnx": sha256_file(tmp / ONNX_FILE)}
@@ -177,14 +185,20 @@ def check_replaceable(out_dir: Path) -> None:
         raise BundleError(f"{out_dir}: a non-empty directory that is not a policy bundle ({'format ' + repr(kind) if kind else 'no readable ' + META_FILE}); refusing to replace it")
 
 
-def _metadata(net: PolicyNet, body: dict, obs_columns: list, act_columns: list, scale_rad: float, ops: list, opset: int) -> dict:
+#: ``action.units`` of a bundle, per action kind.
+ACTION_UNITS = {
+    "pd": "in [-1, 1]: residual PD targets, times scale_rad per joint DOF, on the reference's pose one control step ahead",
+    "servo": "in [-1, 1]: offsets, times scale_rad (rad), added to each servo's target on the reference's pose one control step ahead",
+}
+
+
+def _metadata(net: PolicyNet, body: dict, obs_columns: list, act_columns: list, scale_rad: float, action_kind: str, ops: list, opset: int) -> dict:
     hidden = [m.out_features for m in net.net if isinstance(m, nn.Linear)][:-1]
     return {
         "schema_version": SCHEMA_VERSION, "format": FORMAT, "body": body,
         "observation": {"name": INPUT_NAME, "shape": [BATCH_DIM, len(obs_columns)], "dtype": "float32", "columns": obs_columns,
                         "units": "raw, as actnet/JointedTrack-v0 observes (actnet.data.proprio); the normaliser is inside model.onnx"},
-        "action": {"name": OUTPUT_NAME, "shape": [BATCH_DIM, len(act_columns)], "dtype": "float32", "columns": act_columns, "kind": "pd", "scale_rad": float(scale_rad),
-                   "units": "in [-1, 1]: residual PD targets, times scale_rad per joint DOF, on the reference's pose one control step ahead"},
+        "action": {"name": OUTPUT_NAME, "shape": [BATCH_DIM, len(act_columns)], "dtype": "float32", "columns": act_columns, "kind": action_kind, "scale_rad": float(scale_rad), "units": ACTION_UNITS[action_kind]},
         "architecture": {"kind": "mlp", "hidden": hidden, "activation": "tanh", "params": int(sum(p.numel() for p in net.parameters()))},
         "normalizer": {"clip_obs": net.clip_obs, "mean": net.obs_mean.tolist(), "inv_std": net.obs_inv_std.tolist()},
         "actnet_version": __version__, "onnx_opset": opset, "onnx_ops": ops, "files": {"weights": WEIGHTS_FILE, "onnx": ONNX_FILE},

@@ -13,9 +13,16 @@ which observation and which action, so an engine needs nothing else::
 
 ``model.onnx`` takes ``observation (batch, O)`` float32, the raw observation of
 ``actnet/JointedTrack-v0`` (:mod:`actnet.data.proprio`, ``O = 151``), and returns
-``action (batch, A)`` float32 in [-1, 1], the deterministic (mean) action: with
-``action.kind = "pd"``, residual PD targets in units of ``action.scale_rad`` per joint DOF
-(``A = 37``, see :func:`actnet.sim.servo.residual_targets`). The graph computes::
+``action (batch, A)`` float32 in [-1, 1], the deterministic (mean) action, in units of
+``action.scale_rad`` per joint DOF (``A = 37``, one per servo), of one of two kinds:
+
+- ``action.kind = "pd"``: residual PD targets, the reference's pose one control step ahead
+  turned by the action (:func:`actnet.sim.servo.residual_targets`; PPO's policies);
+- ``action.kind = "servo"``: offsets added to the servos' targets on that pose
+  (:func:`actnet.sim.servo.offset_targets`; the expert's plans, and the policies distilled
+  from it).
+
+Both are zero on the reference. The graph computes::
 
     action = clip(net(clip((observation - mean) * inv_std, -clip_obs, clip_obs)), -1, 1)
 
@@ -46,7 +53,7 @@ INPUT_NAME = "observation"
 OUTPUT_NAME = "action"
 BATCH_DIM = "batch"
 OPSET = 15
-ACTION_KINDS = ("pd",)
+ACTION_KINDS = ("pd", "servo")  # see the module docstring
 
 REQUIRED_FIELDS = (
     "schema_version", "format", "body", "observation", "action", "architecture", "normalizer",
@@ -69,6 +76,11 @@ class PolicyBundle(BundleFiles):
     @property
     def action_scale_rad(self) -> float:
         return float(self.meta["action"]["scale_rad"])
+
+    @property
+    def action_kind(self) -> str:
+        """``"pd"`` or ``"servo"`` (see the module docstring)."""
+        return str(self.meta["action"]["kind"])
 
     @property
     def dt(self) -> float:
@@ -118,7 +130,7 @@ def expected_layouts() -> tuple[dict, list[str], list[str]]:
     from ..rig import BONES
 
     spec = JointedFeatureSpec()
-    dofs = [c.replace("tau.", "offset.", 1) for c in spec.label_columns() if c.startswith("tau.")]
+    dofs = JointedFeatureSpec(labels="servo_action").label_columns()  # offset.<bone>.*, one per servo
     joints = {bone: JOINTS[bone].kind for bone in BONES[1:]}
     return {"kind": "jointed", "root": BONES[0], "joints": joints, "observation_set": f"{spec.name}/{VERSION}"}, spec.feature_columns(), dofs
 

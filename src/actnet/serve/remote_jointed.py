@@ -23,7 +23,7 @@ from ..nn.policy_bundle import expected_layouts
 from ..sim.joint_space import JointReference
 from ..sim.jointed_body import JointedBody
 from ..sim.jointed_loop import JointObservation
-from ..sim.servo import ServoGains
+from ..sim.servo import ACTION_TARGETS, ServoGains
 from .client import Client, RemoteStats, request_in_time
 
 
@@ -41,13 +41,17 @@ class RemoteJointedController(ServoReferenceController):
 
     def __init__(self, url: str, token: str | None = None, pace: bool = True, deadline: float | None = None, session: int = 0, timeout: float = 5.0) -> None:
         body, observation, action = expected_layouts()  # this actnet's body: kind, root, joints, observation set
-        self.client = Client(url, token=token, timeout=timeout, protocol=2, body=body, observation=observation, action=action)
+        action_layout = {"columns": action, "kinds": list(ACTION_TARGETS)}  # the server's kind must be one this controller applies
+        self.client = Client(url, token=token, timeout=timeout, protocol=2, body=body, observation=observation, action=action_layout)
         try:
             welcome = self.client.welcome
             body = welcome["body"]
             super().__init__(ServoGains(**body["servo"]), float(welcome["action"]["scale_rad"]))
             self.control_dt, self.physics_dt = float(body["control_dt"]), float(body["physics_dt"])
             self.latency_steps = int(welcome["observation"].get("latency_steps", 0))
+            self.action_kind = welcome["action"].get("kind", "pd")
+            if self.action_kind not in ACTION_TARGETS:
+                raise ValueError(f"{url}: the served policy's action kind {self.action_kind!r} is not one this actnet drives ({', '.join(ACTION_TARGETS)})")
         except Exception:
             self.client.close()
             raise

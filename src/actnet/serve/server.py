@@ -721,8 +721,28 @@ def check_layouts(hello: dict, layouts: dict) -> None:
         want = _hello_field(hello, key, (list, dict), "a list of column names or an object of layout fields")
         if isinstance(want, list):
             want = {"columns": want}
+        if want is not None and key == "action":
+            want = _check_action_kind(want, layouts["action"], mine["kind"])
         if want is not None:
             _same_fields(key, want, layouts[key])
+
+
+def _check_action_kind(want: dict, mine: dict, body_kind: str) -> dict:
+    """A HELLO's ``action`` object against the served action's ``kind``: its ``kinds`` (a list
+    of the kinds the client applies) must hold it; a jointed client that declares neither
+    ``kind`` nor ``kinds`` applies ``"pd"`` actions (protocol 2 before the ``servo`` kind), so
+    another kind is LAYOUT_MISMATCH. Returns ``want`` without ``kinds``."""
+    kinds = want.get("kinds")
+    served = mine.get("kind")
+    if kinds is not None:
+        if not isinstance(kinds, list) or not all(isinstance(k, str) for k in kinds):
+            raise P.ProtocolError(P.ErrorCode.BAD_HELLO, f"action.kinds must be a list of action kinds, got {kinds!r:.80}")
+        if served not in kinds:
+            raise P.ProtocolError(P.ErrorCode.LAYOUT_MISMATCH, f"action.kind: this server's is {served!r}, not one of {kinds!r:.200}")
+        return {k: v for k, v in want.items() if k != "kinds"}
+    if body_kind == "jointed" and "kind" not in want and served != "pd":
+        raise P.ProtocolError(P.ErrorCode.LAYOUT_MISMATCH, f"action.kind: this server's actions are of kind {served!r}; a client that declares no action kind applies 'pd' actions (declare action.kind or action.kinds)")
+    return want
 
 
 def _same_fields(what: str, want: dict, mine: dict) -> None:

@@ -109,6 +109,21 @@ def residual_targets(body: "JointedBody", qpos: np.ndarray, qvel: np.ndarray, of
     return servo_targets(body, target[: body.nq], qvel, out)
 
 
+def offset_targets(body: "JointedBody", qpos: np.ndarray, qvel: np.ndarray, offsets: np.ndarray, scale_rad: float, out: np.ndarray) -> np.ndarray:
+    """Write into ``out (nu,)`` the servos' ``ctrl`` for a servo-offset action: the servos on
+    the reference (:func:`servo_targets` of ``qpos (nq,)``, ``qvel (nv,)``) plus ``offsets
+    (nu,)`` times ``scale_rad``, rad per servo (the action the expert, ``--controller mpc``,
+    plans in)."""
+    servo_targets(body, qpos, qvel, out)
+    out += offsets * scale_rad
+    return out
+
+
+#: A policy's action kinds: ``"pd"`` (:func:`residual_targets`) and ``"servo"``
+#: (:func:`offset_targets`); both are ``(nu,)`` in units of a scale in rad, zero on the reference.
+ACTION_TARGETS = {"pd": residual_targets, "servo": offset_targets}
+
+
 @dataclass(frozen=True)
 class JointLimits:
     """The limits of a set of joints, indexed once for :meth:`apply` (which runs every
