@@ -169,6 +169,10 @@ def test_a_run_resumes_from_the_rows_an_earlier_one_wrote(tmp_path):
     assert len(data) == first[0].rows_added + more[0].rows_added
     with pytest.raises(ValueError, match="scale"):
         distill(tmp_path / "p3", task, replace(config, scale_rad=0.25), resume=tmp_path / "r1.parquet")
+    assert distill(tmp_path / "refit", task, replace(config, rounds=0, obs_noise=0.0), resume=tmp_path / "r1.parquet") == []
+    assert load_policy_bundle(tmp_path / "refit").meta["training"]["distill"]["obs_noise"] == 0.0  # a refit alone
+    with pytest.raises(ValueError, match="only refit"):
+        distill(tmp_path / "p4", task, replace(config, rounds=0))
 
 
 def test_a_distilled_policy_drives_the_servos_over_serve_as_in_process(servo_policy):

@@ -84,7 +84,7 @@ def _widths(text: str) -> tuple[int, ...]:
 def distill_jointed_command(
     out_dir: Annotated[Path, typer.Argument(metavar="OUT", help="The policy bundle folder to write after every round (replaced if it holds one).")],
     clip: Annotated[Optional[list[str]], typer.Option("--clip", help="A training clip (built-in, bundled, motion file or folder); repeat it. Default: the built-in clips.", show_default=False)] = None,
-    rounds: Annotated[int, typer.Option(min=1, max=100, help="DAgger rounds to run (round 0: the expert drives alone).")] = 4,
+    rounds: Annotated[int, typer.Option(min=0, max=100, help="DAgger rounds to run (round 0: the expert drives alone; 0 with --resume: only refit its rows).")] = 4,
     beta: Annotated[float, typer.Option(min=0.0, max=1.0, help="Round r lets the expert drive a fraction beta^r of the steps, the policy the rest.")] = 0.5,
     noise: Annotated[float, typer.Option(min=0.0, max=1.0, help="Gaussian noise on the expert's servo targets where it drives, rad (DART; the servos are stiff: 0.02 fells it on every built-in clip).")] = 0.005,
     hidden: Annotated[str, typer.Option(help="Hidden layer widths of the policy, comma-separated.")] = "256,256",
@@ -126,6 +126,10 @@ def distill_jointed_command(
             f"{r.rows_added:,} rows (total {r.rows_total:,}); fit mse {r.loss:.5f}; {r.wall_seconds:.0f} s"
         )
 
+    import signal
+    import sys
+
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # a stop that unwinds: the worker processes end with it
     try:
         distill(out_dir, task, config, dataset, ray, progress, resume)
     except USER_ERRORS as exc:

@@ -48,7 +48,8 @@ class DistillConfig:
     """DAgger's settings (see the module docstring).
 
     Attributes:
-        rounds: rounds in all (round 0 is the expert's alone).
+        rounds: rounds to run (round 0 is the expert's alone; 0 rounds: only refit the rows
+            a run resumes from).
         beta: round ``r`` lets the expert act on a fraction ``beta ** r`` of its steps.
         noise_rad: standard deviation of the noise on the expert's targets wherever it drives, rad.
         hidden: the policy's hidden layer widths (tanh).
@@ -82,8 +83,8 @@ class DistillConfig:
     segment_seconds: float = 2.0
 
     def __post_init__(self) -> None:
-        if self.rounds < 1 or self.workers < 1 or self.epochs < 1 or self.batch_size < 1:
-            raise ValueError(f"rounds, workers, epochs and batch_size must be >= 1, got {self.rounds}, {self.workers}, {self.epochs}, {self.batch_size}")
+        if self.rounds < 0 or self.workers < 1 or self.epochs < 1 or self.batch_size < 1:
+            raise ValueError(f"rounds must be >= 0, workers, epochs and batch_size >= 1, got {self.rounds}, {self.workers}, {self.epochs}, {self.batch_size}")
         if not (0.0 <= self.beta <= 1.0) or not (self.noise_rad >= 0.0 and self.segment_seconds >= 0.0) or not (self.scale_rad > 0.0 and self.learning_rate > 0.0):
             raise ValueError(f"need 0 <= beta <= 1, noise_rad >= 0, segment_seconds >= 0, scale_rad > 0 and learning_rate > 0, got {self}")
 
@@ -230,10 +231,9 @@ def run_episodes(tasks: list[EpisodeTask], workers: int = 1, ray: str | None = N
         return list(ray_module.get([remote.remote(t) for t in tasks]))
     if workers > 1 and len(tasks) > 1:
         import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor
 
-        with ProcessPoolExecutor(min(workers, len(tasks)), mp_context=multiprocessing.get_context("spawn")) as pool:
-            return list(pool.map(label_episode, tasks))
+        with multiprocessing.get_context("spawn").Pool(min(workers, len(tasks))) as pool:  # leaving it terminates the workers
+            return pool.map(label_episode, tasks, chunksize=1)
     return [label_episode(t) for t in tasks]
 
 
@@ -297,13 +297,15 @@ def distill(out_dir: str | Path, task, config: DistillConfig = DistillConfig(), 
     :class:`~actnet.nn.jointed_ppo.TaskConfig`: clips, mirrors, time-warps); after every round
     the policy bundle at ``out_dir`` and, with ``dataset_path``, the rows so far (a Parquet
     dataset, labels ``servo_action``) are written, each atomically. With ``resume`` (such a
-    dataset) its rows come first: a policy fitted to them drives the next round, and
-    ``config.rounds`` more rounds follow. ``progress`` gets each round's
+    dataset) its rows come first: a policy fitted to them is written and drives the next
+    round, and ``config.rounds`` more rounds follow (none: a refit with other settings). ``progress`` gets each round's
     :class:`RoundReport`. Returns them all."""
     from .jointed_ppo import _body_of, augmented_clips, check_replaceable
 
     out_dir = Path(out_dir)
     check_replaceable(out_dir)  # before the hours of planning, not after
+    if config.rounds == 0 and resume is None:
+        raise ValueError("0 rounds only refit the rows of a run resumed from (give resume)")
     if task.latency_steps or task.dome or task.episode_seconds != type(task)().episode_seconds:
         raise ValueError("distillation runs whole clips at latency 0 without the dome: leave latency_steps, dome and episode_seconds at their defaults")
     if dataset_path is not None:
