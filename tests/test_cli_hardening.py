@@ -304,7 +304,7 @@ VALID_ARGS = {
     "simulate": ["walk"], "record": ["walk", "--out", "x.parquet"], "train": ["c.toml", "--data", "d.parquet", "--out", "o"],
     "evaluate": ["walk"], "serve": [], "serve-ray": [], "view": ["x.rollout"], "dagger": ["c.toml", "walk", "--data", "d.parquet", "--out", "o"],
     "unroll": ["pretrained", "walk", "--out", "o"], "demo": [], "ubii": [], "data import-csv": ["x.csv", "y.csv", "--out", "o.parquet"],
-    "export-mjcf": ["out.xml"], "site": ["out"], "crossval": ["c.toml", "--data", "d.parquet", "--out", "o"], "train-jointed": ["out"],
+    "export-mjcf": ["out.xml"], "site": ["out"], "crossval": ["c.toml", "--data", "d.parquet", "--out", "o"], "train-jointed": ["out"], "distill-jointed": ["out"],
 }  # fmt: skip
 BAD = {float: ["abc", "nan", "inf", "-inf", "1e999", "-1e30"], int: ["abc", "1.5", "nan", "-10000000000"]}
 
