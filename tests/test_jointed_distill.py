@@ -119,6 +119,9 @@ def test_episodes_in_worker_processes_and_ray_tasks_are_the_ones_here():
     for other in (run_episodes(tasks, workers=2), run_episodes(tasks, ray="local")):
         for a, b in zip(here, other):
             assert a.clip == b.clip and np.array_equal(a.X, b.X) and np.array_equal(a.y, b.y)
+    import ray
+
+    assert not ray.is_initialized()  # the call that started Ray stopped it
 
 
 def test_the_fit_learns_a_mapping_from_observations_to_actions():

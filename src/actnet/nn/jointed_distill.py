@@ -26,6 +26,7 @@ as Ray tasks anywhere on a cluster.
 
 from __future__ import annotations
 
+import contextlib
 import tempfile
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -226,9 +227,13 @@ def run_episodes(tasks: list[EpisodeTask], workers: int = 1, ray: str | None = N
 
         from .ray_vec_env import init_ray
 
-        init_ray(ray)
-        remote = ray_module.remote(num_cpus=tasks[0].mpc.threads if tasks else 1)(label_episode)
-        return list(ray_module.get([remote.remote(t) for t in tasks]))
+        connected = init_ray(ray)
+        try:
+            remote = ray_module.remote(num_cpus=tasks[0].mpc.threads if tasks else 1)(label_episode)
+            return list(ray_module.get([remote.remote(t) for t in tasks]))
+        finally:
+            if connected:  # this call connected: it disconnects (distill connects once for all rounds)
+                ray_module.shutdown()
     if workers > 1 and len(tasks) > 1:
         import multiprocessing
 
@@ -324,24 +329,44 @@ def distill(out_dir: str | Path, task, config: DistillConfig = DistillConfig(), 
 
     if first:
         write(*fit_policy(*rows.arrays(), config))  # the policy that drives the first new round
-    for r in range(first, first + config.rounds):
-        t0 = time.perf_counter()
-        fraction = config.beta**r
-        files = bundle_files(out_dir) if r else None
-        segments = episode_clips(clips, config.segment_seconds if r else 0.0)
-        tasks = [EpisodeTask(c, files, fraction, config.noise_rad, config.seed + 7919 * r + i, config.mpc, config.scale_rad) for i, (c, _) in enumerate(segments)]
-        got = run_episodes(tasks, config.workers, ray)
-        rows.add(got, [start for _, start in segments], r)
-        net, loss = fit_policy(*rows.arrays(), config)
-        added = sum(len(e.X) for e in got)
-        reports.append(RoundReport(
-            r, fraction, len(got), added, len(rows), sum(e.fell_step is not None for e in got),
-            added * body.control_dt, sum(e.clip_steps for e in got) * body.control_dt, loss, time.perf_counter() - t0,
-        ))  # fmt: skip
-        write(net, loss)
-        if progress:
-            progress(reports[-1])
+    with _ray_connection(ray):
+        for r in range(first, first + config.rounds):
+            t0 = time.perf_counter()
+            fraction = config.beta**r
+            files = bundle_files(out_dir) if r else None
+            segments = episode_clips(clips, config.segment_seconds if r else 0.0)
+            tasks = [EpisodeTask(c, files, fraction, config.noise_rad, config.seed + 7919 * r + i, config.mpc, config.scale_rad) for i, (c, _) in enumerate(segments)]
+            got = run_episodes(tasks, config.workers, ray)
+            rows.add(got, [start for _, start in segments], r)
+            net, loss = fit_policy(*rows.arrays(), config)
+            added = sum(len(e.X) for e in got)
+            reports.append(RoundReport(
+                r, fraction, len(got), added, len(rows), sum(e.fell_step is not None for e in got),
+                added * body.control_dt, sum(e.clip_steps for e in got) * body.control_dt, loss, time.perf_counter() - t0,
+            ))  # fmt: skip
+            write(net, loss)
+            if progress:
+                progress(reports[-1])
     return reports
+
+
+@contextlib.contextmanager
+def _ray_connection(ray: str | None):
+    """Connected to Ray for the block (with ``ray``: every round's episodes on one
+    connection), and disconnected after it if this connected."""
+    if not ray:
+        yield
+        return
+    import ray as ray_module
+
+    from .ray_vec_env import init_ray
+
+    connected = init_ray(ray)
+    try:
+        yield
+    finally:
+        if connected:
+            ray_module.shutdown()
 
 
 @dataclass
