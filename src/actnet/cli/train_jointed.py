@@ -122,7 +122,7 @@ def distill_jointed_command(
 
     def progress(r) -> None:
         out.print(
-            f"round {r.index}: expert on {r.expert_fraction:.0%} of steps; {r.episodes} episodes, {r.fell} fell, drove {r.seconds_driven:.1f} of {r.clip_seconds:.1f} s; "
+            f"round {r.index}: expert on {r.expert_fraction:.0%} of steps; {r.episodes} episode{'s' if r.episodes != 1 else ''}, {r.fell} fell, drove {r.seconds_driven:.1f} of {r.clip_seconds:.1f} s; "
             f"{r.rows_added:,} rows (total {r.rows_total:,}); fit mse {r.loss:.5f}; {r.wall_seconds:.0f} s"
         )
 
