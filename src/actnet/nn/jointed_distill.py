@@ -58,8 +58,8 @@ class DistillConfig:
             error).
         obs_noise: the fit adds Gaussian noise of this many standard deviations (of each
             observation column) to its inputs: the policy must answer near the states it
-            was shown, not only on them (without it, it stays up on 1 of 8 built-in clips it
-            was trained on; with 0.3, on 5: docs/RESULTS.md).
+            was shown, not only on them (refitting the same rows, it stays up on 1 of the 12
+            built-in clips it was trained on without it, on 5 with 0.3: docs/RESULTS.md).
         workers: worker processes for the episodes (each runs the expert on one thread).
         seed: seeds the episodes and the fits.
         mpc: the expert's settings (its ``threads`` per episode).
