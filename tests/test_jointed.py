@@ -149,8 +149,9 @@ def test_inverse_dynamics_reproduces_the_reference_accelerations():
 
 
 def test_the_tree_solves_agree_with_dense_linear_algebra():
-    """The sparse tree factorisation of stable PD and the floating-base solve against numpy,
-    on the jointed body's own mass matrix at a state of the walk."""
+    """The sparse tree factorisation of the floating-base solve and stable PD's system, solved
+    by MuJoCo's factorisation of ``M + h Kd``, against numpy, on the jointed body's own mass
+    matrix at a state of the walk."""
     from actnet.control.jointed import mass_matrix_function
     from actnet.sim import kernels
 
@@ -170,16 +171,55 @@ def test_the_tree_solves_agree_with_dense_linear_algebra():
     kernels.tree_spd_solve(mass, np.zeros(6), parent[:6], rhs[:6], np.zeros((6, 6)), root)
     np.testing.assert_allclose(root, np.linalg.solve(mass[:6, :6], rhs[:6]), rtol=1e-10, atol=1e-12)
 
-    err, vel, ref_vel = (rng.normal(size=m.nv) for _ in range(3))
+
+    # stable PD: its system and MuJoCo's sparse factorisation of M + h Kd, against numpy
+    from actnet.control.jointed import ShiftedMass, body_joints
+
+    shifted = ShiftedMass(m, m.nv)
+    target = ref.qpos[21]
+    vel, ref_vel = rng.normal(size=m.nv), rng.normal(size=m.nv)
     kp, kd, h = rng.uniform(10, 100, m.nv), rng.uniform(1, 10, m.nv), 0.005
-    acc, tau = np.zeros(m.nv), np.zeros(m.nv)
-    kernels.stable_pd(err, vel, ref_vel, kp, kd, h, mass, parent, d.qfrc_bias, d.qfrc_passive, np.zeros_like(mass), np.zeros((2, m.nv)), acc, tau)
+    tau, rhs, acc = np.zeros(m.nv), np.zeros((1, m.nv)), np.zeros((1, m.nv))
+    kernels.stable_pd_system(*body_joints(body), target, d.qpos, vel, ref_vel, kp, kd, h, d.qfrc_bias, d.qfrc_passive, shifted.mass_of(d), shifted.mass, shifted.diagonal, tau, rhs[0])
+    shifted.solve(acc, rhs)
+    assist, torque = np.zeros(6), np.zeros(m.nv - 6)
+    kernels.stable_pd_torque(tau, kd, h, acc[0], assist, torque)
+    err = np.zeros(m.nv)
+    mujoco.mj_differentiatePos(m, err, 1.0, target, d.qpos)  # q ⊖ q*
     pd = -kp * (err + h * vel) - kd * (vel - ref_vel)
     expected_acc = np.linalg.solve(mass + np.diag(h * kd), pd - d.qfrc_bias + d.qfrc_passive)
-    np.testing.assert_allclose(acc, expected_acc, rtol=1e-9, atol=1e-9)
-    np.testing.assert_allclose(tau, pd - h * kd * expected_acc, rtol=1e-9, atol=1e-9)
-    # tau is the force that gives acc: M a + c = tau + passive
-    np.testing.assert_allclose(mass @ acc + d.qfrc_bias, tau + d.qfrc_passive, rtol=1e-8, atol=1e-8)
+    np.testing.assert_allclose(acc[0], expected_acc, rtol=1e-9, atol=1e-9)
+    force = np.concatenate([assist, torque])
+    np.testing.assert_allclose(force, pd - h * kd * expected_acc, rtol=1e-9, atol=1e-9)
+    # the force is the one that gives acc: M a + c = tau + passive
+    np.testing.assert_allclose(mass @ acc[0] + d.qfrc_bias, force + d.qfrc_passive, rtol=1e-8, atol=1e-8)
+    # the state's own factor (the constraint solver's) is untouched
+    before = d.qLD.copy()
+    shifted.solve(acc, rhs)
+    np.testing.assert_array_equal(d.qLD, before)
+
+
+def test_the_floor_contact_kernel_reads_the_feet_and_the_deepest_penetration():
+    """kernels.floor_contacts against MuJoCo's contact list read in numpy, on states of the
+    walk pressed 1 cm into the floor (both feet, one foot, none)."""
+    from actnet.sim import kernels
+
+    body, ref = reference_of("walk", seconds=2.0)
+    m, d = body.model, body.data
+    seen = set()
+    for frame in range(0, ref.num_frames, 7):
+        d.qpos[:] = ref.qpos[frame]
+        d.qpos[2] -= 0.01
+        mujoco.mj_forward(m, d)
+        geoms, dist = d.contact.geom, d.contact.dist
+        on_floor = (geoms == body.floor_geom).any(axis=1)
+        expected_feet = [bool((geoms[on_floor] == g).any()) for g in body.foot_geoms]
+        expected_depth = max(0.0, float(-dist[on_floor].min())) if on_floor.any() else 0.0
+        feet = np.ones(2, bool)
+        depth = kernels.floor_contacts(geoms, dist, body.floor_geom, *body.foot_geoms, feet)
+        assert list(feet) == expected_feet and depth == expected_depth, frame
+        seen.add(tuple(expected_feet))
+    assert len(seen) >= 2  # the walk gives states with different feet down
 
 
 def test_pd_tracks_with_assist_and_falls_without():

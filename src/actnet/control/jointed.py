@@ -193,7 +193,6 @@ class StablePDController:
     def reset(self, body: JointedBody, reference: JointReference) -> None:
         m = body.model
         nv = self.nv = body.nv
-        self.nq = body.nq
         self.model = m
         self.scratch = mujoco.MjData(m)
         self.h = float(m.opt.timestep)
@@ -202,18 +201,13 @@ class StablePDController:
         self.kd = 2.0 * self.damping_ratio * m.dof_M0[:nv] * w
         if not self.root:
             self.kp[:6] = self.kd[:6] = 0.0
-        self._parent = np.ascontiguousarray(m.dof_parentid[:nv], dtype=np.int64)
-        self._mass = np.zeros((m.nv, m.nv))
-        self._work = np.zeros((nv, nv))
-        self._two = np.zeros((2, nv))
-        self._err = np.zeros(m.nv)
-        self._acc = np.zeros(nv)
         self._tau = np.zeros(nv)
+        self._rhs, self._acc = np.zeros((1, m.nv)), np.zeros((1, m.nv))  # mj_solveM's (1, nv) rows
         self._joints = body_joints(body)
         self._last = len(reference.qpos) - 1
-        self._full_m = mass_matrix_function()
+        self._shifted = ShiftedMass(m, nv)
         # Views of both datas' arrays, taken once (each attribute access builds a new view).
-        self._arrays = {id(d): (d.qfrc_bias, d.qfrc_passive) for d in (body.data, self.scratch)}
+        self._arrays = {id(d): (d.qfrc_bias, d.qfrc_passive, self._shifted.mass_of(d)) for d in (body.data, self.scratch)}
 
     def act(self, obs: JointObservation, torque: np.ndarray, assist: np.ndarray) -> None:
         m = self.model
@@ -222,12 +216,46 @@ class StablePDController:
             mujoco.mj_fwdPosition(m, d)
             mujoco.mj_fwdVelocity(m, d)
         k = min(obs.observed_step + 1, self._last)
-        kernels.qpos_difference(*self._joints, obs.reference.qpos[k], obs.qpos, self._err)  # q ⊖ q*
-        self._full_m(m, d, self._mass)
-        bias, passive = self._arrays[id(d)]
-        kernels.stable_pd(self._err, obs.qvel, obs.reference.qvel[k], self.kp, self.kd, self.h, self._mass, self._parent, bias, passive, self._work, self._two, self._acc, self._tau)
-        torque[:] = self._tau[6:]
-        assist[:] = self._tau[:6]
+        bias, passive, mass = self._arrays[id(d)]
+        shifted = self._shifted
+        kernels.stable_pd_system(*self._joints, obs.reference.qpos[k], obs.qpos, obs.qvel, obs.reference.qvel[k], self.kp, self.kd, self.h, bias, passive, mass, shifted.mass, shifted.diagonal, self._tau, self._rhs[0])
+        shifted.solve(self._acc, self._rhs)
+        kernels.stable_pd_torque(self._tau, self.kd, self.h, self._acc[0], assist, torque)
+
+
+class ShiftedMass:
+    """Solves ``(M + S) x = y``, a state's mass matrix ``M`` plus a diagonal ``S`` on its first
+    ``n`` DOFs, with MuJoCo's own sparse ``L^T D L`` factorisation (``mj_factorM``,
+    ``mj_solveM``) of a private ``MjData``, so the state's own factor, which the constraint
+    solver uses next, is left as it is.
+
+    The caller writes ``M + S`` into :attr:`mass` (MuJoCo's sparse storage, ``(nM,)``; each
+    DOF's diagonal entry at :attr:`diagonal`, ``(n,)`` int64), then calls :meth:`solve`.
+    """
+
+    def __init__(self, model: mujoco.MjModel, n: int) -> None:
+        self.model = model
+        self.factor = mujoco.MjData(model)
+        self.mass = self.mass_of(self.factor)
+        if _CSR_MASS:  # MuJoCo 4: rows in compressed sparse form, the diagonal last in each
+            diagonal = model.M_rowadr[:n] + model.M_rownnz[:n] - 1
+        else:  # MuJoCo 3: each DOF's row from its diagonal along its ancestors
+            diagonal = model.dof_Madr[:n]
+        self.diagonal = np.ascontiguousarray(diagonal, dtype=np.int64)
+
+    @staticmethod
+    def mass_of(data: mujoco.MjData) -> np.ndarray:
+        """``data``'s sparse mass matrix ``(nM,)`` (a view)."""
+        return data.M if _CSR_MASS else data.qM
+
+    def solve(self, x: np.ndarray, y: np.ndarray) -> None:
+        """``x (1, nv) = (M + S)^-1 y (1, nv)`` for the matrix in :attr:`mass`."""
+        mujoco.mj_factorM(self.model, self.factor)
+        mujoco.mj_solveM(self.model, self.factor, x, y)
+
+
+#: Whether this MuJoCo keeps the mass matrix as ``MjData.M`` (compressed rows, MuJoCo 4) or ``qM``.
+_CSR_MASS = getattr(mujoco.MjData, "qM", None) is None and hasattr(mujoco.MjData, "M")
 
 
 #: The reference controllers of the jointed body, by name (``--controller``).
@@ -304,6 +332,6 @@ def body_joints(body: JointedBody) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def mass_matrix_function():
     """``f(model, data, out)`` writing the dense ``(nv, nv)`` mass matrix of ``data``'s state
     into ``out`` (``mj_fullM`` takes the data in MuJoCo 4, the sparse matrix in MuJoCo 3)."""
-    if getattr(mujoco.MjData, "qM", None) is None and hasattr(mujoco.MjData, "M"):
+    if _CSR_MASS:
         return mujoco.mj_fullM
     return lambda model, data, out: mujoco.mj_fullM(model, out, data.qM)

@@ -15,6 +15,7 @@ only force from outside the body.
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from dataclasses import dataclass, field
@@ -234,15 +235,23 @@ def has_fallen(body: JointedBody, target_pos: np.ndarray) -> bool:
     """The fall criterion of :func:`~actnet.sim.jointed_metrics.fall_mask` on the current
     state against the reference's bones ``target_pos (16, 3)`` m (runs the kinematics; scalar
     arithmetic, as the loop asks once per control step)."""
-    from .jointed_metrics import FALL_HEAD_FRACTION, FALL_ROOT_DISTANCE_M, HEAD
-
+    head_fraction, root_distance, head = _fall_criterion()
     mujoco.mj_kinematics(body.model, body.data)
     xpos = body.data.xpos
-    head, hips = xpos[body.body_ids[HEAD]], xpos[body.body_ids[0]]
-    if head[2] < FALL_HEAD_FRACTION * target_pos[HEAD, 2]:
+    if xpos[body.body_ids[head], 2] < head_fraction * target_pos[head, 2]:
         return True
-    ref = target_pos[0]
-    return math.dist((hips[0], hips[1], hips[2]), (ref[0], ref[1], ref[2])) > FALL_ROOT_DISTANCE_M
+    root = body.body_ids[0]
+    dx, dy, dz = xpos[root, 0] - target_pos[0, 0], xpos[root, 1] - target_pos[0, 1], xpos[root, 2] - target_pos[0, 2]
+    return dx * dx + dy * dy + dz * dz > root_distance * root_distance
+
+
+@functools.cache
+def _fall_criterion() -> tuple[float, float, int]:
+    """(head height fraction, root distance m, head bone) of the fall criterion (imported on
+    first use: the metrics module imports this one)."""
+    from .jointed_metrics import FALL_HEAD_FRACTION, FALL_ROOT_DISTANCE_M, HEAD
+
+    return FALL_HEAD_FRACTION, FALL_ROOT_DISTANCE_M, HEAD
 
 
 def _step_all(body, reference, controller, traj, substeps, delay, assist, hooks, stop_at_fall) -> None:
@@ -265,18 +274,23 @@ def _step_all(body, reference, controller, traj, substeps, delay, assist, hooks,
     servo_cap = limit * (1 - 1e-9)
     qpos_now, qvel_now = data.qpos[:nq], data.qvel[:nv]  # views: they follow the state
     traj.qpos[0], traj.qvel[0] = qpos_now, qvel_now
-    deepest, traj.foot_contact[0] = _floor_contacts(body)
+    deepest = _floor_contacts(body, traj.foot_contact[0])
+    bad_acceleration = data.warning[int(mujoco.mjtWarning.mjWARN_BADQACC)]  # a view: it follows the data
+    live = delay == 0
+    obs.live = data if live else None
+    if live:
+        obs.qpos, obs.qvel = history.observe(0, data)
     for t in range(traj.num_steps):
         for hook in hooks:
             hook.before_step(t, body)
-        torque_sum[:] = 0.0
-        wrench_sum[:] = 0.0
         for s in range(substeps):
             k = t * substeps + s
-            obs.step, obs.observed_step = k, max(k - delay, 0)
-            obs.qpos, obs.qvel = history.observe(k, data)
+            if live:
+                obs.step = obs.observed_step = k
+            else:
+                obs.step, obs.observed_step = k, max(k - delay, 0)
+                obs.qpos, obs.qvel = history.observe(k, data)
             mujoco.mj_step1(model, data)  # this state's kinematics, inertia, contacts, bias forces
-            obs.live = data if delay == 0 else None
             controller.act(obs, torque, wrench)
             if not unlimited:
                 assist.clip(wrench, body)
@@ -290,12 +304,10 @@ def _step_all(body, reference, controller, traj, substeps, delay, assist, hooks,
                 saturated += int(np.count_nonzero(np.abs(servos) >= servo_cap))
             if bodies_outside and data.ncon:
                 traj.external_contact[t] |= _external_contact(body)
-        traj.torque[t] = torque_sum / substeps
-        traj.assist_wrench[t] = wrench_sum / substeps
+        kernels.control_step_means(torque_sum, wrench_sum, substeps, traj.torque[t], traj.assist_wrench[t])  # and zeroes the sums
         traj.qpos[t + 1], traj.qvel[t + 1] = qpos_now, qvel_now
-        depth, traj.foot_contact[t + 1] = _floor_contacts(body)
-        deepest = max(deepest, depth)
-        if data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number:  # MuJoCo reset the state
+        deepest = max(deepest, _floor_contacts(body, traj.foot_contact[t + 1]))
+        if bad_acceleration.number:  # MuJoCo reset the state
             traj.diverged_step = t
             break
         if stop_at_fall and has_fallen(body, traj.target_pos[t + 1]):
@@ -331,21 +343,13 @@ class _History:
         return self.q[seen], self.v[seen]
 
 
-def _floor_contacts(body: JointedBody) -> tuple[float, np.ndarray]:
-    """Now: the deepest floor penetration (m, 0 if none) and ``(2,)`` whether the left and
-    right foot boxes touch the floor (MuJoCo's contacts of the last step; read once per
-    control step, as reading them costs about as much as a physics step's control)."""
-    feet = np.zeros(2, bool)
-    if not body.data.ncon:
-        return 0.0, feet
+def _floor_contacts(body: JointedBody, feet: np.ndarray) -> float:
+    """Now: the deepest floor penetration (m, 0 if none), and into ``feet (2,)`` bool whether
+    the left and right foot boxes touch the floor (MuJoCo's contacts of the last step; read
+    once per control step)."""
     contact = body.data.contact
-    geoms = contact.geom
-    on_floor = (geoms == body.floor_geom).any(axis=1)
-    if not on_floor.any():
-        return 0.0, feet
-    touching = geoms[on_floor]
-    feet[0], feet[1] = (touching == body.foot_geoms[0]).any(), (touching == body.foot_geoms[1]).any()
-    return float(max(0.0, -contact.dist[on_floor].min())), feet
+    left, right = body.foot_geoms
+    return kernels.floor_contacts(contact.geom, contact.dist, body.floor_geom, left, right, feet)
 
 
 def _external_contact(body: JointedBody) -> bool:

@@ -123,25 +123,42 @@ def tree_spd_solve(mass: np.ndarray, diagonal: np.ndarray, parent: np.ndarray, r
 
 
 @_jit
-def stable_pd(position_error, velocity, reference_velocity, kp, kd, h, mass, parent, bias, passive, work, scratch, acc, tau):  # pragma: no cover - compiled
-    """Stable PD (Tan, Liu and Turk 2011) for ``n = tau.shape[0]`` DOFs, in place.
+def stable_pd_system(joint_type, qpos_adr, dof_adr, target_qpos, qpos, velocity, reference_velocity, kp, kd, h, bias, passive, mass, shifted_mass, diagonal_index, tau, rhs):  # pragma: no cover - compiled
+    """The linear system of stable PD (Tan, Liu and Turk 2011) for the body's ``n = kp.shape[0]``
+    DOFs, in place, to be solved by MuJoCo's sparse factorisation (:mod:`actnet.control.jointed`).
 
-    position_error ``(n,)`` ``q ⊖ q*`` (the observed state against the target); velocity,
-    reference_velocity ``(n,)``; kp, kd ``(n,)`` gains; h the physics step, s; mass the dense
-    mass matrix (``>= n`` square); parent ``(n,)`` DOF parents; bias, passive ``(n,)`` MuJoCo's
-    ``qfrc_bias`` and ``qfrc_passive``; work ``(>= n, >= n)`` and scratch ``(2, n)``. Writes
-    ``acc (n,)``, the acceleration solved together with the torque from
-    ``(M + h Kd) a = -c + p``, ``p = -Kp (e + h v) - Kd (v - v*)``, and ``tau (n,) = p - h Kd a``.
+    The position error ``e = q ⊖ q*`` (``qpos`` against ``target_qpos``, :func:`qpos_difference`
+    for the joints listed); ``tau (n,) = p = -Kp (e + h v) - Kd (v - v*)`` (velocity,
+    reference_velocity ``(n,)``; kp, kd ``(n,)`` gains; h the physics step, s);
+    ``rhs (>= n,) = p - c + passive`` (bias, passive ``(n,)``: MuJoCo's ``qfrc_bias``,
+    ``qfrc_passive``; rows past n zeroed); ``shifted_mass = mass + h Kd`` in MuJoCo's sparse
+    storage (``mass``, ``shifted_mass`` ``(nM,)``; ``diagonal_index (n,)``: each DOF's diagonal
+    entry there). The acceleration of ``(M + h Kd) a = rhs`` gives the torque
+    (:func:`stable_pd_torque`).
     """
-    n = tau.shape[0]
-    h_kd, rhs = scratch[0], scratch[1]
+    n = kp.shape[0]
+    qpos_difference(joint_type, qpos_adr, dof_adr, target_qpos, qpos, tau)
     for i in range(n):
-        tau[i] = -kp[i] * (position_error[i] + h * velocity[i]) - kd[i] * (velocity[i] - reference_velocity[i])
-        rhs[i] = tau[i] - bias[i] + passive[i]
-        h_kd[i] = h * kd[i]
-    tree_spd_solve(mass, h_kd, parent, rhs, work, acc)
+        p = -kp[i] * (tau[i] + h * velocity[i]) - kd[i] * (velocity[i] - reference_velocity[i])
+        tau[i] = p
+        rhs[i] = p - bias[i] + passive[i]
+    for i in range(n, rhs.shape[0]):
+        rhs[i] = 0.0
+    for i in range(mass.shape[0]):
+        shifted_mass[i] = mass[i]
     for i in range(n):
-        tau[i] -= h_kd[i] * acc[i]
+        shifted_mass[diagonal_index[i]] += h * kd[i]
+
+
+@_jit
+def stable_pd_torque(tau, kd, h, acc, assist, torque):  # pragma: no cover - compiled
+    """Stable PD's force ``tau - h Kd a`` for the ``(6 + m,)`` DOFs of ``tau`` and ``kd`` with
+    the acceleration ``acc (>= 6 + m,)``: the root's rows into ``assist (6,)``, the joints'
+    into ``torque (m,)``."""
+    for i in range(6):
+        assist[i] = tau[i] - h * kd[i] * acc[i]
+    for i in range(torque.shape[0]):
+        torque[i] = tau[6 + i] - h * kd[6 + i] * acc[6 + i]
 
 
 @_jit
@@ -165,6 +182,38 @@ def apply_torques(torque: np.ndarray, wrench: np.ndarray, limit: np.ndarray, qfr
         qfrc[i] = wrench[i]
         wrench_sum[i] += wrench[i]
     return at_limit, np.sqrt(wrench[0] ** 2 + wrench[1] ** 2 + wrench[2] ** 2)
+
+
+@_jit
+def control_step_means(torque_sum, wrench_sum, substeps, torque_mean, wrench_mean) -> None:  # pragma: no cover - compiled
+    """A control step's mean joint torque ``(n,)`` and root wrench ``(6,)`` over its
+    ``substeps`` physics steps from their sums, which are zeroed for the next step."""
+    for i in range(torque_sum.shape[0]):
+        torque_mean[i] = torque_sum[i] / substeps
+        torque_sum[i] = 0.0
+    for i in range(6):
+        wrench_mean[i] = wrench_sum[i] / substeps
+        wrench_sum[i] = 0.0
+
+
+@_jit
+def floor_contacts(geom, dist, floor, left_foot, right_foot, feet) -> float:  # pragma: no cover - compiled
+    """Of MuJoCo's contacts ``geom (ncon, 2)`` (geom ids) with distances ``dist (ncon,)`` m:
+    the deepest penetration into the ``floor`` geom (m, 0 if none), and into ``feet (2,)``
+    bool whether the ``left_foot`` and ``right_foot`` geoms touch it."""
+    feet[0] = feet[1] = False
+    deepest = 0.0
+    for i in range(geom.shape[0]):
+        a, b = geom[i, 0], geom[i, 1]
+        if a != floor and b != floor:
+            continue
+        other = b if a == floor else a
+        if other == left_foot:
+            feet[0] = True
+        elif other == right_foot:
+            feet[1] = True
+        deepest = max(deepest, -dist[i])
+    return deepest
 
 
 @_jit
@@ -252,14 +301,17 @@ def warm_up() -> None:
     generalized_force(np.zeros(6), np.zeros(6), np.zeros(6), np.zeros(6), 50.0, np.zeros(6))
     parent = np.array([-1, 0])
     tree_spd_solve(np.eye(2), np.ones(2), parent, np.ones(2), np.zeros((2, 2)), np.zeros(2))
-    z2 = np.zeros(2)
-    stable_pd(z2, z2, z2, z2, z2, 0.01, np.eye(2), parent, z2, z2, np.zeros((2, 2)), np.zeros((2, 2)), np.zeros(2), np.zeros(2))
     apply_torques(np.zeros(2), np.zeros(6), np.ones(2), np.zeros(8), np.zeros(2), np.zeros(6))
     inverse_command(np.zeros(8), np.zeros(8), False, np.ones(2), np.zeros(2), np.zeros(6))
     tracking_acceleration(np.zeros(2), 1.0, 1.0, np.zeros(2), np.zeros(2), 0.01, np.zeros(2))
     types, adr = np.array([3, 1], np.int32), np.array([0, 1], np.int32)
     qpos1 = np.array([0.0, 1.0, 0.0, 0.0, 0.0])
     tracking_acceleration_toward(types, adr, adr, qpos1, qpos1, 1.0, 1.0, np.zeros(4), np.zeros(4), 0.01, np.zeros(4), np.zeros(4))
+    z4 = np.zeros(4)
+    stable_pd_system(types, adr, adr, qpos1, qpos1, z4, z4, z4, z4, 0.01, z4, z4, z4, np.zeros(4), np.arange(4), np.zeros(4), np.zeros(5))
+    stable_pd_torque(np.zeros(8), np.zeros(8), 0.01, np.zeros(8), np.zeros(6), np.zeros(2))
+    floor_contacts(np.zeros((1, 2), np.int32), np.zeros(1), 0, 1, 2, np.zeros(2, bool))
+    control_step_means(np.zeros(2), np.zeros(6), 4, np.zeros(2), np.zeros(6))
     parents = np.array([-1, 0])
     tracking_errors(np.zeros((2, 2, 7)), np.zeros((1, 2, 3)), np.zeros((1, 2, 4)), np.zeros((2, 3)), parents,
                     np.zeros((1, 2)), np.zeros((1, 2)), np.zeros((1, 2)), np.zeros((1, 1)))
