@@ -174,13 +174,14 @@ def test_the_tree_solves_agree_with_dense_linear_algebra():
 
     # stable PD: its system and MuJoCo's sparse factorisation of M + h Kd, against numpy
     from actnet.control.jointed import ShiftedMass, body_joints
+    from actnet.sim.mass import mass_of
 
     shifted = ShiftedMass(m, m.nv)
     target = ref.qpos[21]
     vel, ref_vel = rng.normal(size=m.nv), rng.normal(size=m.nv)
     kp, kd, h = rng.uniform(10, 100, m.nv), rng.uniform(1, 10, m.nv), 0.005
     tau, rhs, acc = np.zeros(m.nv), np.zeros((1, m.nv)), np.zeros((1, m.nv))
-    kernels.stable_pd_system(*body_joints(body), target, d.qpos, vel, ref_vel, kp, kd, h, d.qfrc_bias, d.qfrc_passive, shifted.mass_of(d), shifted.mass, shifted.diagonal, tau, rhs[0])
+    kernels.stable_pd_system(*body_joints(body), target, d.qpos, vel, ref_vel, kp, kd, h, d.qfrc_bias, d.qfrc_passive, mass_of(d), shifted.mass, shifted.diagonal, tau, rhs[0])
     shifted.solve(acc, rhs)
     assist, torque = np.zeros(6), np.zeros(m.nv - 6)
     kernels.stable_pd_torque(tau, kd, h, acc[0], assist, torque)

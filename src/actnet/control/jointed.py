@@ -44,6 +44,7 @@ from ..rig import BONES
 from ..sim.joint_space import JointReference
 from ..sim.jointed_body import JointedBody
 from ..sim import kernels
+from ..sim.mass import CSR_MASS, mass_of, sparse_layout
 from ..sim.jointed_loop import JointObservation
 
 
@@ -207,7 +208,7 @@ class StablePDController:
         self._last = len(reference.qpos) - 1
         self._shifted = ShiftedMass(m, nv)
         # Views of both datas' arrays, taken once (each attribute access builds a new view).
-        self._arrays = {id(d): (d.qfrc_bias, d.qfrc_passive, self._shifted.mass_of(d)) for d in (body.data, self.scratch)}
+        self._arrays = {id(d): (d.qfrc_bias, d.qfrc_passive, mass_of(d)) for d in (body.data, self.scratch)}
 
     def act(self, obs: JointObservation, torque: np.ndarray, assist: np.ndarray) -> None:
         m = self.model
@@ -236,26 +237,13 @@ class ShiftedMass:
     def __init__(self, model: mujoco.MjModel, n: int) -> None:
         self.model = model
         self.factor = mujoco.MjData(model)
-        self.mass = self.mass_of(self.factor)
-        if _CSR_MASS:  # MuJoCo 4: rows in compressed sparse form, the diagonal last in each
-            diagonal = model.M_rowadr[:n] + model.M_rownnz[:n] - 1
-        else:  # MuJoCo 3: each DOF's row from its diagonal along its ancestors
-            diagonal = model.dof_Madr[:n]
-        self.diagonal = np.ascontiguousarray(diagonal, dtype=np.int64)
-
-    @staticmethod
-    def mass_of(data: mujoco.MjData) -> np.ndarray:
-        """``data``'s sparse mass matrix ``(nM,)`` (a view)."""
-        return data.M if _CSR_MASS else data.qM
+        self.mass = mass_of(self.factor)
+        self.diagonal = sparse_layout(model, n).diagonal
 
     def solve(self, x: np.ndarray, y: np.ndarray) -> None:
         """``x (1, nv) = (M + S)^-1 y (1, nv)`` for the matrix in :attr:`mass`."""
         mujoco.mj_factorM(self.model, self.factor)
         mujoco.mj_solveM(self.model, self.factor, x, y)
-
-
-#: Whether this MuJoCo keeps the mass matrix as ``MjData.M`` (compressed rows, MuJoCo 4) or ``qM``.
-_CSR_MASS = getattr(mujoco.MjData, "qM", None) is None and hasattr(mujoco.MjData, "M")
 
 
 #: The reference controllers of the jointed body, by name (``--controller``).
@@ -332,6 +320,6 @@ def body_joints(body: JointedBody) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def mass_matrix_function():
     """``f(model, data, out)`` writing the dense ``(nv, nv)`` mass matrix of ``data``'s state
     into ``out`` (``mj_fullM`` takes the data in MuJoCo 4, the sparse matrix in MuJoCo 3)."""
-    if _CSR_MASS:
+    if CSR_MASS:
         return mujoco.mj_fullM
     return lambda model, data, out: mujoco.mj_fullM(model, out, data.qM)

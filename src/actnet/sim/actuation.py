@@ -15,10 +15,10 @@ as a force and torque at the centre of mass, world frame, for engines that apply
 
 from __future__ import annotations
 
-import mujoco
 import numpy as np
 
 from . import kernels
+from .mass import mass_of, sparse_layout
 from .scene import Scene
 
 NUM_FOLLOWER_DOFS = 16 * 6
@@ -39,11 +39,10 @@ class VelocityActuation:
         self._qpos = d.qpos[: 16 * 7].reshape(16, 7)
         self._qvel = d.qvel[:NUM_FOLLOWER_DOFS].reshape(16, 6)
         self._qvel_des = np.zeros((16, 6))
-        self._delta_full = np.zeros(m.nv)
-        self._delta = self._delta_full[:NUM_FOLLOWER_DOFS].reshape(16, 6)
-        self._m_delta_full = np.zeros(m.nv)
-        self._m_delta = self._m_delta_full[:NUM_FOLLOWER_DOFS]
-        self._qvel_des_flat = self._qvel_des.reshape(-1)
+        self._delta = np.zeros((16, 6))
+        self._m_delta = np.zeros(NUM_FOLLOWER_DOFS)
+        self._mass = mass_of(d)
+        self._layout = sparse_layout(m, NUM_FOLLOWER_DOFS)[:3]  # the follower's rows couple only among themselves
         self._damping = np.array(m.dof_damping[:NUM_FOLLOWER_DOFS])
         self._bias = d.qfrc_bias[:NUM_FOLLOWER_DOFS]
         self._applied = d.qfrc_applied[:NUM_FOLLOWER_DOFS]
@@ -51,9 +50,7 @@ class VelocityActuation:
     def apply(self, v: np.ndarray, w: np.ndarray) -> None:
         """Set ``qfrc_applied`` so the follower's velocities after this step are ``v, w``
         (``(16, 3)`` each, world frame) when nothing else acts on it."""
-        kernels.velocity_delta(self._qpos, self._qvel, v, w, self._qvel_des, self._delta)
-        mujoco.mj_mulM(self._model, self._data, self._m_delta_full, self._delta_full)
-        kernels.generalized_force(self._m_delta, self._bias, self._damping, self._qvel_des_flat, self._inv_dt, self._applied)
+        kernels.velocity_force(self._qpos, self._qvel, v, w, self._mass, *self._layout, self._bias, self._damping, self._inv_dt, self._qvel_des, self._delta, self._m_delta, self._applied)
 
     def wrench_at_com(self) -> tuple[np.ndarray, np.ndarray]:
         """The applied generalised force as forces ``(16, 3)`` N and torques ``(16, 3)`` N·m

@@ -79,6 +79,33 @@ def generalized_force(m_delta, bias, damping, qvel_des, inv_dt, out):  # pragma:
 
 
 @_jit
+def symmetric_multiply(mass, rowadr, rownnz, colind, x, out):  # pragma: no cover - compiled
+    """``out (n,) = M x`` for a mass matrix whose first ``n = rowadr.shape[0]`` rows couple
+    only among themselves (a free body's blocks), from its lower triangle in compressed rows
+    (:func:`actnet.sim.mass.sparse_layout`; ``mass (nM,)``: MuJoCo's sparse storage). ``x (>= n,)``."""
+    n = rowadr.shape[0]
+    for i in range(n):
+        out[i] = 0.0
+    for i in range(n):
+        for k in range(rowadr[i], rowadr[i] + rownnz[i]):
+            j = colind[k]
+            out[i] += mass[k] * x[j]
+            if j != i:
+                out[j] += mass[k] * x[i]
+
+
+@_jit
+def velocity_force(qpos, qvel, v, w, mass, rowadr, rownnz, colind, bias, damping, inv_dt, qvel_des, delta, m_delta, out):  # pragma: no cover - compiled
+    """The follower's generalised force for commanded velocities in one call:
+    :func:`velocity_delta`, ``M·delta`` (:func:`symmetric_multiply`), :func:`generalized_force`.
+    qpos ``(n, 7)``, qvel ``(n, 6)``, v, w ``(n, 3)``; qvel_des, delta ``(n, 6)`` (written);
+    m_delta, out ``(6n,)``; bias, damping ``(6n,)``."""
+    velocity_delta(qpos, qvel, v, w, qvel_des, delta)
+    symmetric_multiply(mass, rowadr, rownnz, colind, delta.reshape(-1), m_delta)
+    generalized_force(m_delta, bias, damping, qvel_des.reshape(-1), inv_dt, out)
+
+
+@_jit
 def tree_spd_solve(mass: np.ndarray, diagonal: np.ndarray, parent: np.ndarray, rhs: np.ndarray, work: np.ndarray, out: np.ndarray) -> None:  # pragma: no cover - compiled
     """Solve ``(mass + diag(diagonal)) out = rhs`` for the mass matrix of a kinematic tree.
 
@@ -197,6 +224,25 @@ def control_step_means(torque_sum, wrench_sum, substeps, torque_mean, wrench_mea
 
 
 @_jit
+def record_and_pose(qpos, qvel, t, qpos_now, qvel_now, target_pos, target_quat, mocap_pos, mocap_quat):  # pragma: no cover - compiled
+    """End of the free body's control step ``t - 1``: record the state into row ``t`` of
+    ``qpos (T + 1, 16, 7)`` and ``qvel (T + 1, 16, 6)`` from ``qpos_now (16, 7)``,
+    ``qvel_now (16, 6)``, and, if ``t < T``, pose the groundtruth (``mocap_pos (16, 3)``,
+    ``mocap_quat (16, 4)``) at row ``t`` of ``target_pos (T, 16, 3)``, ``target_quat (T, 16, 4)``."""
+    for b in range(qpos_now.shape[0]):
+        for i in range(7):
+            qpos[t, b, i] = qpos_now[b, i]
+        for i in range(6):
+            qvel[t, b, i] = qvel_now[b, i]
+    if t < target_pos.shape[0]:
+        for b in range(mocap_pos.shape[0]):
+            for i in range(3):
+                mocap_pos[b, i] = target_pos[t, b, i]
+            for i in range(4):
+                mocap_quat[b, i] = target_quat[t, b, i]
+
+
+@_jit
 def floor_contacts(geom, dist, floor, left_foot, right_foot, feet) -> float:  # pragma: no cover - compiled
     """Of MuJoCo's contacts ``geom (ncon, 2)`` (geom ids) with distances ``dist (ncon,)`` m:
     the deepest penetration into the ``floor`` geom (m, 0 if none), and into ``feet (2,)``
@@ -311,7 +357,10 @@ def warm_up() -> None:
     stable_pd_system(types, adr, adr, qpos1, qpos1, z4, z4, z4, z4, 0.01, z4, z4, z4, np.zeros(4), np.arange(4), np.zeros(4), np.zeros(5))
     stable_pd_torque(np.zeros(8), np.zeros(8), 0.01, np.zeros(8), np.zeros(6), np.zeros(2))
     floor_contacts(np.zeros((1, 2), np.int32), np.zeros(1), 0, 1, 2, np.zeros(2, bool))
+    one = np.arange(6, dtype=np.int64)
+    velocity_force(qpos, np.zeros((1, 6)), z3, z3, np.ones(6), one, np.ones(6, np.int64), one, np.zeros(6), np.zeros(6), 50.0, np.zeros((1, 6)), np.zeros((1, 6)), np.zeros(6), np.zeros(6))
     control_step_means(np.zeros(2), np.zeros(6), 4, np.zeros(2), np.zeros(6))
+    record_and_pose(np.zeros((2, 1, 7)), np.zeros((2, 1, 6)), 1, np.zeros((1, 7)), np.zeros((1, 6)), np.zeros((1, 1, 3)), np.zeros((1, 1, 4)), np.zeros((1, 3)), np.zeros((1, 4)))
     parents = np.array([-1, 0])
     tracking_errors(np.zeros((2, 2, 7)), np.zeros((1, 2, 3)), np.zeros((1, 2, 4)), np.zeros((2, 3)), parents,
                     np.zeros((1, 2)), np.zeros((1, 2)), np.zeros((1, 2)), np.zeros((1, 1)))

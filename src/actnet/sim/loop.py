@@ -17,6 +17,7 @@ import mujoco
 import numpy as np
 
 from ..motion.clip import MotionClip
+from . import kernels
 from .actuation import VelocityActuation
 from .controllers import Controller, Observation
 from .scene import Scene, SceneOptions, build_scene
@@ -176,15 +177,13 @@ def _step_all(scene: Scene, controller: Controller, traj: Trajectory, latency: i
     qpos, qvel, tpos, tquat = traj.qpos, traj.qvel, traj.target_pos, traj.target_quat
     v_all = np.zeros((traj.num_steps, 16, 3))
     w_all = np.zeros((traj.num_steps, 16, 3))
-    qpos[0] = qpos_now
-    qvel[0] = qvel_now
+    record = kernels.record_and_pose
+    record(qpos, qvel, 0, qpos_now, qvel_now, tpos, tquat, mocap_pos, mocap_quat)
     obs = Observation(traj.dt)
     step1, step2 = mujoco.mj_step1, mujoco.mj_step2
     command, apply = controller.command, actuation.apply
     contact = traj.contact
-    for t in range(traj.num_steps):
-        mocap_pos[:] = tpos[t]
-        mocap_quat[:] = tquat[t]
+    for t in range(traj.num_steps):  # the groundtruth is posed at step t (record_and_pose)
         for hook in hooks:
             hook(t, scene)
         step1(m, d)
@@ -200,8 +199,7 @@ def _step_all(scene: Scene, controller: Controller, traj: Trajectory, latency: i
         command(obs, v, w)
         apply(v, w)
         step2(m, d)
-        qpos[t + 1] = qpos_now
-        qvel[t + 1] = qvel_now
+        record(qpos, qvel, t + 1, qpos_now, qvel_now, tpos, tquat, mocap_pos, mocap_quat)  # and poses step t + 1
         if d.ncon:
             contact[t] = True
         if progress is not None and t % 500 == 499:

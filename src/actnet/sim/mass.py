@@ -1,0 +1,56 @@
+"""MuJoCo's sparse mass matrix, the same to the caller in MuJoCo 3 and 4.
+
+MuJoCo keeps the joint-space inertia ``M (nv, nv)`` as the lower triangle of each row's
+nonzeros: a row holds the DOF's ancestors in the kinematic tree and the DOF itself. MuJoCo 4
+stores it as ``MjData.M`` in compressed sparse rows (``M_rowadr``, ``M_rownnz``,
+``M_colind``; the diagonal last in each row); MuJoCo 3 as ``MjData.qM``, each row from its
+diagonal at ``dof_Madr`` up the chain of parents (``dof_parentid``). :func:`sparse_layout`
+gives both as compressed rows, for the compiled kernels that read the matrix directly.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import mujoco
+import numpy as np
+
+#: Whether this MuJoCo keeps the mass matrix as ``MjData.M`` (compressed rows, MuJoCo 4) or ``qM``.
+CSR_MASS = getattr(mujoco.MjData, "qM", None) is None and hasattr(mujoco.MjData, "M")
+
+
+class SparseLayout(NamedTuple):
+    """Where the entries of ``M``'s first ``n`` rows lie in :func:`mass_of`'s ``(nM,)`` array.
+
+    rowadr, rownnz ``(n,)``: each row's first entry and its count; colind ``(nM,)``: each
+    entry's column; diagonal ``(n,)``: each row's diagonal entry. All int64.
+    """
+
+    rowadr: np.ndarray
+    rownnz: np.ndarray
+    colind: np.ndarray
+    diagonal: np.ndarray
+
+
+def mass_of(data: mujoco.MjData) -> np.ndarray:
+    """``data``'s sparse mass matrix ``(nM,)`` (a view; computed by ``mj_step1``/``mj_forward``)."""
+    return data.M if CSR_MASS else data.qM
+
+
+def sparse_layout(model: mujoco.MjModel, n: int | None = None) -> SparseLayout:
+    """The layout of the mass matrix's first ``n`` rows (default: all ``nv``)."""
+    n = model.nv if n is None else n
+    as_int = lambda a: np.ascontiguousarray(a, dtype=np.int64)  # noqa: E731
+    if CSR_MASS:
+        rowadr, rownnz = as_int(model.M_rowadr[:n]), as_int(model.M_rownnz[:n])
+        return SparseLayout(rowadr, rownnz, as_int(model.M_colind), rowadr + rownnz - 1)
+    rowadr = as_int(model.dof_Madr[:n])
+    rownnz = np.zeros(n, dtype=np.int64)
+    colind = np.zeros(model.nM, dtype=np.int64)
+    for i in range(n):  # the row from the diagonal up the chain of parents
+        j = i
+        while j >= 0:
+            colind[rowadr[i] + rownnz[i]] = j
+            rownnz[i] += 1
+            j = model.dof_parentid[j]
+    return SparseLayout(rowadr, rownnz, colind, rowadr.copy())
