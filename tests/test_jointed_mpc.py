@@ -63,6 +63,46 @@ def _recording(planner, taken):
     return decide
 
 
+def test_an_elite_plan_is_the_mean_of_the_cheapest_candidates():
+    """With ``elite`` k the plan is the mean of the k cheapest candidates' offsets (the same
+    candidates as predictive sampling draws, same seed); k must lie in [1, samples]."""
+    body, reference = squat(0.2)
+    traj = run_jointed(body, reference, ServoReferenceController())
+    from actnet.sim.jointed_loop import JointObservation
+
+    obs = JointObservation()
+    obs.reference, obs.step, obs.observed_step, obs.live = reference, 0, 0, None
+    obs.qpos, obs.qvel = traj.qpos[0], traj.qvel[0]
+    frames = np.arange(1, 6) * 4
+    plans, costs = {}, {}
+    for k in (1, 3):
+        planner = SamplingMPC(MPCConfig(samples=6, horizon_steps=5, threads=1, elite=k))
+        planner.reset(body, reference)
+        candidates = []
+        original = planner._costs
+
+        def costs_of(states, frames, planner=planner, original=original, candidates=candidates):
+            cost = original(states, frames)
+            candidates.append(cost)
+            return cost
+
+        planner._costs = costs_of
+        plans[k], costs[k] = planner.plan(obs, frames), candidates[0]
+    assert np.array_equal(costs[1], costs[3])  # the same candidates
+    c = MPCConfig(samples=6, horizon_steps=5)
+    knots = np.zeros((c.samples, c.knots, body.model.nu))  # the first nominal: zero
+    knots[2:] += c.sigma_rad * np.random.default_rng(c.seed).standard_normal(knots[2:].shape)
+    candidates = np.einsum("hk,nku->nhu", _spline_weights(c.knots, c.horizon_steps), knots)
+    total = costs[1] + c.effort_cost * np.mean(candidates**2, axis=2).sum(axis=1)  # tracking + effort
+    order = np.argsort(total, kind="stable")
+    np.testing.assert_array_equal(plans[1], candidates[order[0]])
+    np.testing.assert_allclose(plans[3], candidates[order[:3]].mean(axis=0), rtol=0, atol=1e-15)
+    assert not np.allclose(plans[1], plans[3])
+    for bad in (0, 7):
+        with pytest.raises(ValueError, match="elite"):
+            MPCConfig(samples=6, elite=bad)
+
+
 def test_it_keeps_up_the_squat_the_servos_alone_fall_on():
     body, reference = squat(2.4)
     servos = run_jointed(body, reference, ServoReferenceController())

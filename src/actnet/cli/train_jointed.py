@@ -96,6 +96,7 @@ def distill_jointed_command(
     samples: Annotated[int, typer.Option(min=2, help="The expert's candidate plans per control step.")] = 32,
     horizon: Annotated[int, typer.Option(min=1, help="The expert's horizon, control steps.")] = 25,
     effort_cost: Annotated[float, typer.Option(min=0.0, help="The expert's cost of its plans' mean squared offset, m² per rad² (see MPCConfig).")] = 0.3,
+    elite: Annotated[int, typer.Option(min=1, help="The expert's plan is the mean of its this many cheapest candidates (1: the cheapest alone; see MPCConfig).")] = 1,
     segment_seconds: Annotated[float, typer.Option(min=0.0, help="Rounds after the first also start an episode every this many seconds of each clip, s (0: whole clips only).")] = 2.0,
     workers: Annotated[int, typer.Option(min=1, max=256, help="Episodes side by side in worker processes (the expert on one thread each).")] = 2,
     mirrors: Annotated[bool, typer.Option("--mirrors/--no-mirrors", help="Also train on each clip's mirror image.")] = True,
@@ -116,7 +117,7 @@ def distill_jointed_command(
 
     try:
         task = TaskConfig(clips=tuple(clip or ()), mirrors=mirrors, warps=_floats(warps, "--warps"))
-        config = DistillConfig(rounds=rounds, beta=beta, noise_rad=noise, hidden=_widths(hidden), epochs=epochs, batch_size=batch_size, learning_rate=learning_rate, weight_decay=weight_decay, obs_noise=obs_noise, workers=workers, seed=seed, segment_seconds=segment_seconds, mpc=MPCConfig(samples=samples, horizon_steps=horizon, effort_cost=effort_cost, threads=1, seed=seed))
+        config = DistillConfig(rounds=rounds, beta=beta, noise_rad=noise, hidden=_widths(hidden), epochs=epochs, batch_size=batch_size, learning_rate=learning_rate, weight_decay=weight_decay, obs_noise=obs_noise, workers=workers, seed=seed, segment_seconds=segment_seconds, mpc=MPCConfig(samples=samples, horizon_steps=horizon, effort_cost=effort_cost, elite=elite, threads=1, seed=seed))
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from None
 

@@ -56,6 +56,9 @@ class MPCConfig:
             per rad²: it keeps the offsets near zero where the reference's own targets do.
             Without it (0) the offsets wander (0.36 to 0.55 of 0.5 rad RMS on the walk, squat
             and dance) and track worse (walk 103 mm against 29 mm at 0.3: docs/RESULTS.md).
+        elite: how many of the cheapest candidates the plan averages (1: the cheapest alone,
+            predictive sampling; more: the mean of the ``elite`` cheapest, the cross-entropy
+            method's update, which moves the plan less from one step to the next).
         threads: MuJoCo rollout threads.
         seed: the perturbations' random seed (a run is reproducible).
     """
@@ -66,12 +69,13 @@ class MPCConfig:
     sigma_rad: float = 0.03
     fall_cost: float = 1.0
     effort_cost: float = 0.3
+    elite: int = 1
     threads: int = 2
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if self.samples < 2 or self.horizon_steps < 1 or self.knots < 2 or self.threads < 1:
-            raise ValueError(f"need samples >= 2, horizon_steps >= 1, knots >= 2, threads >= 1, got {self}")
+        if self.samples < 2 or self.horizon_steps < 1 or self.knots < 2 or self.threads < 1 or not 1 <= self.elite <= self.samples:
+            raise ValueError(f"need samples >= 2, horizon_steps >= 1, knots >= 2, threads >= 1, 1 <= elite <= samples, got {self}")
         if not (self.sigma_rad >= 0 and self.fall_cost >= 0 and self.effort_cost >= 0):
             raise ValueError(f"sigma_rad, fall_cost and effort_cost must be >= 0, got {self.sigma_rad}, {self.fall_cost} and {self.effort_cost}")
 
@@ -112,8 +116,9 @@ class SamplingMPC(ServoReferenceController):
         self.action[:] = self.plan(obs, frames)[0] / self.scale_rad
 
     def plan(self, obs: JointObservation, frames: np.ndarray) -> np.ndarray:
-        """The cheapest candidate's offsets ``(H, nu)`` rad for the control steps ending at
-        the reference's physics frames ``frames (H,)``; keeps it as the next nominal."""
+        """The cheapest candidate's offsets ``(H, nu)`` rad (the mean of the ``elite``
+        cheapest) for the control steps ending at the reference's physics frames
+        ``frames (H,)``; keeps it as the next nominal."""
         c = self.config
         knots = np.repeat(self.nominal[None], c.samples, axis=0)
         knots[2:] += c.sigma_rad * self.rng.standard_normal(knots[2:].shape)
@@ -122,10 +127,11 @@ class SamplingMPC(ServoReferenceController):
         ctrl = np.repeat(self.reference_ctrl[frames][None] + plans, self.substeps, axis=1)
         states = self._rollouts(obs, ctrl)
         cost = self._costs(states, frames) + c.effort_cost * np.mean(plans**2, axis=2).sum(axis=1)
-        best = int(np.argmin(cost))
-        self.costs.append(float(cost[best]))
-        self.nominal = _shifted_knots(plans[best], c.knots)
-        return plans[best]
+        order = np.argsort(cost, kind="stable")
+        self.costs.append(float(cost[order[0]]))
+        plan = plans[order[0]] if c.elite == 1 else plans[order[: c.elite]].mean(axis=0)
+        self.nominal = _shifted_knots(plan, c.knots)
+        return plan
 
     def _rollouts(self, obs: JointObservation, ctrl: np.ndarray) -> np.ndarray:
         """``(N, H·substeps, nstate)`` full-physics states of the candidates' rollouts from
