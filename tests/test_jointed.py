@@ -200,6 +200,36 @@ def test_the_tree_solves_agree_with_dense_linear_algebra():
     np.testing.assert_array_equal(d.qLD, before)
 
 
+def test_stable_pd_solves_the_body_alone_when_the_model_holds_a_box():
+    """With a dome box after the body (``model.nv > body.nv``) stable PD's solve covers the
+    body's DOFs and gives the box none: the body's block of the dense system, against numpy."""
+    from actnet.control.jointed import ShiftedMass, body_joints, mass_matrix_function
+    from actnet.sim import kernels
+    from actnet.sim.dome import DomeOptions
+    from actnet.sim.mass import mass_of
+
+    clip = load_clip("walk").first_seconds(1.0)
+    body = build_jointed(clip.rig, extra_worldbody=DomeOptions().xml())
+    ref = joint_reference(clip, body)
+    m, d, n = body.model, body.data, body.nv
+    assert m.nv > n
+    d.qpos[: body.nq], d.qvel[:n] = ref.qpos[20], ref.qvel[20]
+    d.qvel[n:] = 1.0  # the box moving: nothing of it may leak into the body's solve
+    mujoco.mj_forward(m, d)
+    rng = np.random.default_rng(1)
+    kp, kd, h = rng.uniform(10, 100, n), rng.uniform(1, 10, n), 0.005
+    shifted = ShiftedMass(m, n)
+    tau, rhs, acc = np.zeros(n), np.zeros((1, m.nv)), np.zeros((1, m.nv))
+    rhs[0, n:] = 7.0  # stale values past the body: the kernel zeroes them
+    kernels.stable_pd_system(*body_joints(body), ref.qpos[21], d.qpos, d.qvel, ref.qvel[21], kp, kd, h, d.qfrc_bias, d.qfrc_passive, mass_of(d), shifted.mass, shifted.diagonal, tau, rhs[0])
+    shifted.solve(acc, rhs)
+    dense = np.zeros((m.nv, m.nv))
+    mass_matrix_function()(m, d, dense)
+    expected = np.linalg.solve(dense[:n, :n] + np.diag(h * kd), rhs[0, :n])
+    np.testing.assert_allclose(acc[0, :n], expected, rtol=1e-9, atol=1e-9)
+    assert np.all(rhs[0, n:] == 0.0) and np.all(acc[0, n:] == 0.0)
+
+
 def test_the_floor_contact_kernel_reads_the_feet_and_the_deepest_penetration():
     """kernels.floor_contacts against MuJoCo's contact list read in numpy, on states of the
     walk pressed 1 cm into the floor (both feet, one foot, none)."""

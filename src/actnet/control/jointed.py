@@ -44,7 +44,7 @@ from ..rig import BONES
 from ..sim.joint_space import JointReference
 from ..sim.jointed_body import JointedBody
 from ..sim import kernels
-from ..sim.mass import CSR_MASS, mass_of, sparse_layout
+from ..sim.mass import mass_of, sparse_layout
 from ..sim.jointed_loop import JointObservation
 
 
@@ -320,6 +320,6 @@ def body_joints(body: JointedBody) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def mass_matrix_function():
     """``f(model, data, out)`` writing the dense ``(nv, nv)`` mass matrix of ``data``'s state
     into ``out`` (``mj_fullM`` takes the data in MuJoCo 4, the sparse matrix in MuJoCo 3)."""
-    if CSR_MASS:
+    if not hasattr(mujoco.MjData, "qM"):
         return mujoco.mj_fullM
     return lambda model, data, out: mujoco.mj_fullM(model, out, data.qM)

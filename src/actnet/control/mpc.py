@@ -16,7 +16,8 @@ horizon. Once per control step, from the state it sees:
    bones from the reference's at that time (m²), plus ``fall_cost`` for each step the body
    counts as fallen (:func:`~actnet.sim.jointed_metrics.fall_mask`), plus ``effort_cost``
    times the plan's mean squared offset (rad²);
-4. the cheapest plan's first step goes to the servos; it is the next step's nominal.
+4. the cheapest plan's first step goes to the servos (with ``elite`` K > 1: the mean of the K
+   cheapest plans, the cross-entropy method's update); that plan is the next step's nominal.
 
 That first step is :meth:`SamplingMPC.decide`'s action, of the kind ``"servo"`` (offsets to
 the servos' reference targets in units of ``scale_rad``, :func:`~actnet.sim.servo.offset_targets`):
@@ -108,10 +109,10 @@ class SamplingMPC(ServoReferenceController):
         self.scratch = mujoco.MjData(m)
         self.spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
         self.state = np.empty(mujoco.mj_stateSize(m, self.spec))
-        self.costs: list[float] = []  # the chosen plan's cost, per control step
+        self.costs: list[float] = []  # the cheapest candidate's cost, per control step
 
     def decide(self, obs: JointObservation) -> None:
-        """The cheapest plan's first step, as a servo-offset action (rad / ``scale_rad``)."""
+        """The plan's first step (:meth:`plan`), as a servo-offset action (rad / ``scale_rad``)."""
         frames = np.minimum(obs.step + (np.arange(self.config.horizon_steps) + 1) * self.substeps, self.last)
         self.action[:] = self.plan(obs, frames)[0] / self.scale_rad
 

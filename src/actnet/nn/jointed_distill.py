@@ -237,8 +237,11 @@ def run_episodes(tasks: list[EpisodeTask], workers: int = 1, ray: str | None = N
     if workers > 1 and len(tasks) > 1:
         import multiprocessing
 
-        with multiprocessing.get_context("spawn").Pool(min(workers, len(tasks))) as pool:  # leaving it terminates the workers
-            return pool.map(label_episode, tasks, chunksize=1)
+        with multiprocessing.get_context("spawn").Pool(min(workers, len(tasks))) as pool:  # leaving it early terminates the workers
+            rows = pool.map(label_episode, tasks, chunksize=1)
+            pool.close()  # done: the workers exit on their own, their queues' semaphores released
+            pool.join()
+            return rows
     return [label_episode(t) for t in tasks]
 
 

@@ -2,10 +2,11 @@
 
 The control loop runs tens of thousands of steps per second, so the per-bone arithmetic of
 one step is fused into a few compiled calls instead of dozens of small numpy operations.
-Each kernel has a vectorised numpy equivalent in :mod:`actnet.transforms`; tests check
-that both agree.
+Tests check each kernel against numpy (:mod:`actnet.transforms`) or MuJoCo's own functions
+(``mj_differentiatePos``, ``mj_mulM``, ``mj_fullM``, the contact list).
 
-Array arguments are float64 and C-contiguous; shapes are noted per argument.
+Array arguments are float64 unless noted (ids and addresses: integers); shapes are noted per
+argument.
 """
 
 from __future__ import annotations
@@ -356,11 +357,16 @@ def warm_up() -> None:
     z4 = np.zeros(4)
     stable_pd_system(types, adr, adr, qpos1, qpos1, z4, z4, z4, z4, 0.01, z4, z4, z4, np.zeros(4), np.arange(4), np.zeros(4), np.zeros(5))
     stable_pd_torque(np.zeros(8), np.zeros(8), 0.01, np.zeros(8), np.zeros(6), np.zeros(2))
-    floor_contacts(np.zeros((1, 2), np.int32), np.zeros(1), 0, 1, 2, np.zeros(2, bool))
+    contacts = np.zeros((2, 4), np.int32)[:, :2], np.zeros(4)[::2]  # MuJoCo's contact fields are strided views
+    floor_contacts(*contacts, 0, 1, 2, np.zeros(2, bool))
     one = np.arange(6, dtype=np.int64)
     velocity_force(qpos, np.zeros((1, 6)), z3, z3, np.ones(6), one, np.ones(6, np.int64), one, np.zeros(6), np.zeros(6), 50.0, np.zeros((1, 6)), np.zeros((1, 6)), np.zeros(6), np.zeros(6))
     control_step_means(np.zeros(2), np.zeros(6), 4, np.zeros(2), np.zeros(6))
-    record_and_pose(np.zeros((2, 1, 7)), np.zeros((2, 1, 6)), 1, np.zeros((1, 7)), np.zeros((1, 6)), np.zeros((1, 1, 3)), np.zeros((1, 1, 4)), np.zeros((1, 3)), np.zeros((1, 4)))
+    targets = np.zeros((1, 1, 3)), np.zeros((1, 1, 4))
+    for writable in (True, False):  # a clip's arrays may be read-only
+        for a in targets:
+            a.setflags(write=writable)
+        record_and_pose(np.zeros((2, 1, 7)), np.zeros((2, 1, 6)), 1, np.zeros((1, 7)), np.zeros((1, 6)), *targets, np.zeros((1, 3)), np.zeros((1, 4)))
     parents = np.array([-1, 0])
     tracking_errors(np.zeros((2, 2, 7)), np.zeros((1, 2, 3)), np.zeros((1, 2, 4)), np.zeros((2, 3)), parents,
                     np.zeros((1, 2)), np.zeros((1, 2)), np.zeros((1, 2)), np.zeros((1, 1)))

@@ -4,19 +4,36 @@ MuJoCo keeps the joint-space inertia ``M (nv, nv)`` as the lower triangle of eac
 nonzeros: a row holds the DOF's ancestors in the kinematic tree and the DOF itself. MuJoCo 4
 stores it as ``MjData.M`` in compressed sparse rows (``M_rowadr``, ``M_rownnz``,
 ``M_colind``; the diagonal last in each row); MuJoCo 3 as ``MjData.qM``, each row from its
-diagonal at ``dof_Madr`` up the chain of parents (``dof_parentid``). :func:`sparse_layout`
-gives both as compressed rows, for the compiled kernels that read the matrix directly.
+diagonal at ``dof_Madr`` up the chain of parents (``dof_parentid``); late 3.3 releases keep
+both and factor ``M``. :func:`storage` says which array ``mj_factorM`` factors,
+:func:`sparse_layout` gives its layout as compressed rows, for the compiled kernels that read
+or write the matrix directly.
 """
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import mujoco
 import numpy as np
 
-#: Whether this MuJoCo keeps the mass matrix as ``MjData.M`` (compressed rows, MuJoCo 4) or ``qM``.
-CSR_MASS = getattr(mujoco.MjData, "qM", None) is None and hasattr(mujoco.MjData, "M")
+@functools.cache
+def storage() -> str:
+    """The ``MjData`` array that holds the sparse mass matrix ``mj_factorM`` factors: ``"M"``
+    (compressed rows: MuJoCo 4, and late 3.3 releases, which also keep ``qM``) or ``"qM"``
+    (MuJoCo 3's own layout). Found by factoring a one-DOF model's matrix, not by the version."""
+    if not hasattr(mujoco.MjData, "M"):
+        return "qM"
+    if not hasattr(mujoco.MjData, "qM"):
+        return "M"
+    model = mujoco.MjModel.from_xml_string('<mujoco><worldbody><body><joint type="slide"/><geom size="0.1" mass="1"/></body></worldbody></mujoco>')
+    data = mujoco.MjData(model)
+    data.qM[:], data.M[:] = 2.0, 4.0
+    mujoco.mj_factorM(model, data)
+    x = np.zeros((1, 1))
+    mujoco.mj_solveM(model, data, x, np.ones((1, 1)))
+    return "M" if abs(x[0, 0] - 0.25) < 1e-12 else "qM"
 
 
 class SparseLayout(NamedTuple):
@@ -33,15 +50,16 @@ class SparseLayout(NamedTuple):
 
 
 def mass_of(data: mujoco.MjData) -> np.ndarray:
-    """``data``'s sparse mass matrix ``(nM,)`` (a view; computed by ``mj_step1``/``mj_forward``)."""
-    return data.M if CSR_MASS else data.qM
+    """``data``'s sparse mass matrix ``(nM,)`` (a view; computed by ``mj_step1``/``mj_forward``):
+    the array ``mj_factorM`` factors (:func:`storage`)."""
+    return getattr(data, storage())
 
 
 def sparse_layout(model: mujoco.MjModel, n: int | None = None) -> SparseLayout:
     """The layout of the mass matrix's first ``n`` rows (default: all ``nv``)."""
     n = model.nv if n is None else n
     as_int = lambda a: np.ascontiguousarray(a, dtype=np.int64)  # noqa: E731
-    if CSR_MASS:
+    if storage() == "M":
         rowadr, rownnz = as_int(model.M_rowadr[:n]), as_int(model.M_rownnz[:n])
         return SparseLayout(rowadr, rownnz, as_int(model.M_colind), rowadr + rownnz - 1)
     rowadr = as_int(model.dof_Madr[:n])
