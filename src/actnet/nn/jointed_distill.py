@@ -38,6 +38,8 @@ import numpy as np
 from ..control.jointed_network import JointedPolicyController, ServoReferenceController
 from ..control.mpc import MPCConfig, SamplingMPC
 from ..sim.jointed_loop import JointObservation
+from ..sim.servo import PD_ACTION_RAD
+from .policy_bundle import META_FILE
 
 #: The normaliser's smallest variance per observation column (a column constant in the rows,
 #: such as a joint the clips never move, must not be scaled up without bound).
@@ -80,7 +82,7 @@ class DistillConfig:
     workers: int = 2
     seed: int = 0
     mpc: MPCConfig = field(default_factory=lambda: MPCConfig(threads=1))
-    scale_rad: float = 0.5
+    scale_rad: float = PD_ACTION_RAD  # the servo offsets' unit, as JointedTrack-v0's PD action
     segment_seconds: float = 2.0
 
     def __post_init__(self) -> None:
@@ -157,7 +159,7 @@ def bundle_files(path: str | Path) -> dict[str, bytes]:
     from .policy_bundle import load_policy_bundle
 
     bundle = load_policy_bundle(path)
-    return {p.name: p.read_bytes() for p in (bundle.path / "bundle.json", bundle.weights_path, bundle.onnx_path)}
+    return {p.name: p.read_bytes() for p in (bundle.path / META_FILE, bundle.weights_path, bundle.onnx_path)}
 
 
 class DAggerController(ServoReferenceController):
