@@ -152,7 +152,7 @@ def test_the_tree_solves_agree_with_dense_linear_algebra():
     """The sparse tree factorisation of the floating-base solve and stable PD's system, solved
     by MuJoCo's factorisation of ``M + h Kd``, against numpy, on the jointed body's own mass
     matrix at a state of the walk."""
-    from actnet.control.jointed import mass_matrix_function
+    from actnet.sim.mass import mass_matrix_function
     from actnet.sim import kernels
 
     body, ref = reference_of("walk", seconds=1.0)
@@ -171,10 +171,10 @@ def test_the_tree_solves_agree_with_dense_linear_algebra():
     kernels.tree_spd_solve(mass, np.zeros(6), parent[:6], rhs[:6], np.zeros((6, 6)), root)
     np.testing.assert_allclose(root, np.linalg.solve(mass[:6, :6], rhs[:6]), rtol=1e-10, atol=1e-12)
 
-
     # stable PD: its system and MuJoCo's sparse factorisation of M + h Kd, against numpy
-    from actnet.control.jointed import ShiftedMass, body_joints
-    from actnet.sim.mass import mass_of
+    from actnet.control.jointed import body_joints
+    from actnet.sim.jointed_loop import JointObservation
+    from actnet.sim.mass import ShiftedMass, mass_of
 
     shifted = ShiftedMass(m, m.nv)
     target = ref.qpos[21]
@@ -194,16 +194,21 @@ def test_the_tree_solves_agree_with_dense_linear_algebra():
     np.testing.assert_allclose(force, pd - h * kd * expected_acc, rtol=1e-9, atol=1e-9)
     # the force is the one that gives acc: M a + c = tau + passive
     np.testing.assert_allclose(mass @ acc[0] + d.qfrc_bias, force + d.qfrc_passive, rtol=1e-8, atol=1e-8)
-    # the state's own factor (the constraint solver's) is untouched
+    # acting on the live state, the controller leaves its factor (the constraint solver's) as it was
+    controller = StablePDController()
+    controller.reset(body, ref)
+    obs = JointObservation()
+    obs.reference, obs.live, obs.qpos, obs.qvel, obs.step, obs.observed_step = ref, d, d.qpos, d.qvel, 20, 20
     before = d.qLD.copy()
-    shifted.solve(acc, rhs)
+    controller.act(obs, np.zeros(m.nv - 6), np.zeros(6))
     np.testing.assert_array_equal(d.qLD, before)
 
 
 def test_stable_pd_solves_the_body_alone_when_the_model_holds_a_box():
     """With a dome box after the body (``model.nv > body.nv``) stable PD's solve covers the
     body's DOFs and gives the box none: the body's block of the dense system, against numpy."""
-    from actnet.control.jointed import ShiftedMass, body_joints, mass_matrix_function
+    from actnet.control.jointed import body_joints
+    from actnet.sim.mass import ShiftedMass, mass_matrix_function
     from actnet.sim import kernels
     from actnet.sim.dome import DomeOptions
     from actnet.sim.mass import mass_of

@@ -7,12 +7,11 @@ import mujoco
 import numpy as np
 import pytest
 
-from actnet.control.jointed import mass_matrix_function
 from actnet.motion.library import load_clip
 from actnet.sim import kernels
 from actnet.sim.dome import DomeOptions
 from actnet.sim.jointed_body import build_jointed
-from actnet.sim.mass import mass_of, sparse_layout
+from actnet.sim.mass import mass_matrix_function, mass_of, sparse_layout
 from actnet.sim.scene import SceneOptions, build_scene
 
 

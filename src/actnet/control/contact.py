@@ -59,7 +59,8 @@ from ..sim import kernels
 from ..sim.joint_space import JointReference, lowest_foot_points
 from ..sim.jointed_body import FOOT_BONES, GRAVITY, JointedBody
 from ..sim.jointed_loop import JointObservation
-from .jointed import body_alone_data, body_joints, mass_matrix_function
+from ..sim.mass import mass_matrix_function
+from .jointed import body_alone_data, body_joints
 
 
 #: The bottom corners of a foot box in units of its half sizes (its sole).

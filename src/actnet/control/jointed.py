@@ -44,7 +44,7 @@ from ..rig import BONES
 from ..sim.joint_space import JointReference
 from ..sim.jointed_body import JointedBody
 from ..sim import kernels
-from ..sim.mass import mass_of, sparse_layout
+from ..sim.mass import ShiftedMass, mass_matrix_function, mass_of
 from ..sim.jointed_loop import JointObservation
 
 
@@ -224,28 +224,6 @@ class StablePDController:
         kernels.stable_pd_torque(self._tau, self.kd, self.h, self._acc[0], assist, torque)
 
 
-class ShiftedMass:
-    """Solves ``(M + S) x = y``, a state's mass matrix ``M`` plus a diagonal ``S`` on its first
-    ``n`` DOFs, with MuJoCo's own sparse ``L^T D L`` factorisation (``mj_factorM``,
-    ``mj_solveM``) of a private ``MjData``, so the state's own factor, which the constraint
-    solver uses next, is left as it is.
-
-    The caller writes ``M + S`` into :attr:`mass` (MuJoCo's sparse storage, ``(nM,)``; each
-    DOF's diagonal entry at :attr:`diagonal`, ``(n,)`` int64), then calls :meth:`solve`.
-    """
-
-    def __init__(self, model: mujoco.MjModel, n: int) -> None:
-        self.model = model
-        self.factor = mujoco.MjData(model)
-        self.mass = mass_of(self.factor)
-        self.diagonal = sparse_layout(model, n).diagonal
-
-    def solve(self, x: np.ndarray, y: np.ndarray) -> None:
-        """``x (1, nv) = (M + S)^-1 y (1, nv)`` for the matrix in :attr:`mass`."""
-        mujoco.mj_factorM(self.model, self.factor)
-        mujoco.mj_solveM(self.model, self.factor, x, y)
-
-
 #: The reference controllers of the jointed body, by name (``--controller``).
 REFERENCE_CONTROLLERS = ("inverse-dynamics", "pd", "contact-inverse-dynamics")
 
@@ -315,11 +293,3 @@ def body_joints(body: JointedBody) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     m = body.model
     joints = list(range(m.joint(BONES[-1]).id + 1))
     return tuple(np.ascontiguousarray(a[joints], dtype=np.int32) for a in (m.jnt_type, m.jnt_qposadr, m.jnt_dofadr))
-
-
-def mass_matrix_function():
-    """``f(model, data, out)`` writing the dense ``(nv, nv)`` mass matrix of ``data``'s state
-    into ``out`` (``mj_fullM`` takes the data in MuJoCo 4, the sparse matrix in MuJoCo 3)."""
-    if not hasattr(mujoco.MjData, "qM"):
-        return mujoco.mj_fullM
-    return lambda model, data, out: mujoco.mj_fullM(model, out, data.qM)

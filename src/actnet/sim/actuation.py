@@ -34,7 +34,6 @@ class VelocityActuation:
     def __init__(self, scene: Scene) -> None:
         self.scene = scene
         m, d = scene.model, scene.data
-        self._model, self._data = m, d
         self._inv_dt = 1.0 / m.opt.timestep
         self._qpos = d.qpos[: 16 * 7].reshape(16, 7)
         self._qvel = d.qvel[:NUM_FOLLOWER_DOFS].reshape(16, 6)

@@ -7,7 +7,8 @@ stores it as ``MjData.M`` in compressed sparse rows (``M_rowadr``, ``M_rownnz``,
 diagonal at ``dof_Madr`` up the chain of parents (``dof_parentid``); late 3.3 releases keep
 both and factor ``M``. :func:`storage` says which array ``mj_factorM`` factors,
 :func:`sparse_layout` gives its layout as compressed rows, for the compiled kernels that read
-or write the matrix directly.
+or write the matrix directly; :func:`mass_matrix_function` the dense matrix;
+:class:`ShiftedMass` solves with the matrix plus a diagonal.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from typing import NamedTuple
 
 import mujoco
 import numpy as np
+
 
 @functools.cache
 def storage() -> str:
@@ -72,3 +74,33 @@ def sparse_layout(model: mujoco.MjModel, n: int | None = None) -> SparseLayout:
             rownnz[i] += 1
             j = model.dof_parentid[j]
     return SparseLayout(rowadr, rownnz, colind, rowadr.copy())
+
+
+def mass_matrix_function():
+    """``f(model, data, out)`` writing the dense ``(nv, nv)`` mass matrix of ``data``'s state
+    into ``out`` (``mj_fullM`` takes the data in MuJoCo 4, the sparse matrix in MuJoCo 3)."""
+    if not hasattr(mujoco.MjData, "qM"):
+        return mujoco.mj_fullM
+    return lambda model, data, out: mujoco.mj_fullM(model, out, data.qM)
+
+
+class ShiftedMass:
+    """Solves ``(M + S) x = y``, a state's mass matrix ``M`` plus a diagonal ``S`` on its first
+    ``n`` DOFs, with MuJoCo's own sparse ``L^T D L`` factorisation (``mj_factorM``,
+    ``mj_solveM``) of a private ``MjData``, so the state's own factor, which the constraint
+    solver uses next, is left as it is.
+
+    The caller writes ``M + S`` into :attr:`mass` (MuJoCo's sparse storage, ``(nM,)``; each
+    DOF's diagonal entry at :attr:`diagonal`, ``(n,)`` int64), then calls :meth:`solve`.
+    """
+
+    def __init__(self, model: mujoco.MjModel, n: int) -> None:
+        self.model = model
+        self.factor = mujoco.MjData(model)
+        self.mass = mass_of(self.factor)
+        self.diagonal = sparse_layout(model, n).diagonal
+
+    def solve(self, x: np.ndarray, y: np.ndarray) -> None:
+        """``x (1, nv) = (M + S)^-1 y (1, nv)`` for the matrix in :attr:`mass`."""
+        mujoco.mj_factorM(self.model, self.factor)
+        mujoco.mj_solveM(self.model, self.factor, x, y)
