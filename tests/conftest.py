@@ -102,3 +102,32 @@ def start_serving(cmd: list[str], timeout: float = 120.0, stderr=None):
         guard.cancel()
     assert "ws://127.0.0.1:" in line, line + (proc.stderr.read() if stderr is None else Path(stderr).read_text())
     return proc, int(line.split("ws://127.0.0.1:")[1].split()[0].rstrip("/")), line
+
+
+def jointed_clip(seconds: float = 1.0, name: str = "wave"):
+    """The first ``seconds`` of built-in clip ``name``, a jointed body with the default
+    servos for its rig, and its joint-space reference: ``(clip, body, reference)``."""
+    from actnet.motion.library import load_clip
+    from actnet.sim.joint_space import joint_reference
+    from actnet.sim.jointed_body import build_jointed
+    from actnet.sim.servo import ServoGains
+
+    clip = load_clip(name).first_seconds(seconds)
+    body = build_jointed(clip.rig, servo=ServoGains())
+    return clip, body, joint_reference(clip, body)
+
+
+def random_servo_policy(out, seed: int, hidden: tuple[int, ...] = (32,), previous_action: bool = False):
+    """A servo-offset policy bundle at ``out`` of a small random network (seeded; its actions
+    far from zero), observing the previous action or not."""
+    import torch
+
+    from actnet.nn.jointed_ppo import PolicyNet, save_policy_bundle
+    from actnet.nn.policy_bundle import expected_layouts
+
+    _, body, _ = jointed_clip(0.2)
+    _, observation, action = expected_layouts(previous_action)
+    torch.manual_seed(seed)
+    net = PolicyNet(len(observation), len(action), hidden=hidden)
+    dt = float(body.model.opt.timestep)
+    return save_policy_bundle(net, out, gains=body.servo, control_dt=body.control_dt, physics_dt=dt, scale_rad=0.1, action_kind="servo", previous_action=previous_action)

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from conftest import jointed_clip, random_servo_policy
 
 from actnet.control.jointed_network import JointedPolicyController
 from actnet.control.mpc import MPCConfig, SamplingMPC
@@ -29,8 +30,6 @@ from actnet.serve import protocol as P
 from actnet.serve.client import Client, ServerError
 from actnet.serve.remote_jointed import RemoteJointedController
 from actnet.serve.server import ServerOptions, ServerThread
-from actnet.sim.joint_space import joint_reference
-from actnet.sim.jointed_body import build_jointed
 from actnet.sim.jointed_loop import run_jointed
 from actnet.sim.servo import ACTION_TARGETS, ServoGains, offset_targets, servo_targets
 
@@ -39,20 +38,13 @@ TINY = MPCConfig(samples=4, horizon_steps=3, threads=1, effort_cost=0.0)  # a ch
 _, OBSERVATION, ACTION = expected_layouts()
 
 
-def wave(seconds: float = 1.0, name: str = "wave"):
-    clip = load_clip(name).first_seconds(seconds)
-    body = build_jointed(clip.rig, servo=ServoGains())
-    return clip, body, joint_reference(clip, body)
+wave = jointed_clip
 
 
 @pytest.fixture(scope="module")
 def servo_policy(tmp_path_factory) -> Path:
     """A servo-offset policy bundle of a small random network (its actions far from zero)."""
-    torch.manual_seed(1)
-    net = PolicyNet(len(OBSERVATION), len(ACTION), hidden=(32,))
-    _, body, _ = wave()
-    out = tmp_path_factory.mktemp("distilled") / "policy"
-    return save_policy_bundle(net, out, gains=ServoGains(), control_dt=body.control_dt, physics_dt=float(body.model.opt.timestep), scale_rad=0.1, action_kind="servo")
+    return random_servo_policy(tmp_path_factory.mktemp("distilled") / "policy", seed=1)
 
 
 def test_a_servo_action_moves_each_servos_target_by_its_offset():

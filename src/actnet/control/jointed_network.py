@@ -37,6 +37,7 @@ class ServoReferenceController:
     name = "servo"
     latency_steps = 0  # the control steps late its observations were when it was made (a policy trained with latency)
     action_kind = "pd"  # how ``action`` turns into targets (:data:`~actnet.sim.servo.ACTION_TARGETS`)
+    previous_action = False  # whether its observation ends with the action applied at the last control step
 
     def __init__(self, gains: ServoGains = ServoGains(), scale_rad: float = PD_ACTION_RAD) -> None:
         self.gains, self.scale_rad = gains, scale_rad
@@ -61,12 +62,20 @@ class ServoReferenceController:
     def decide(self, obs: JointObservation) -> None:
         """Set ``self.action`` for this control step (here: none, the reference itself)."""
 
+    def last_decision(self) -> np.ndarray:
+        """``(nu,)`` the action decided at the last control step (zero before the first): what
+        a policy with ``previous_action`` observes. Here ``action`` before this step's
+        decision; a controller that adds noise to what it applies returns the action clean."""
+        return self.action
+
     def policy_observation(self, obs: JointObservation) -> np.ndarray:
         """``(1, O)`` float32: what ``actnet/JointedTrack-v0`` observes of ``obs`` (the state
-        seen, against the reference one control step after it)."""
+        seen, against the reference one control step after it); with ``previous_action``,
+        ending with :meth:`last_decision`."""
         body = self.body
         target = self.reference.qpos[min(obs.observed_step + self.substeps, self.last)]
-        return proprio.observe(obs.qpos[None, : body.nq], obs.qvel[None, : body.nv], target[None]).astype(np.float32)
+        previous = self.last_decision()[None] if self.previous_action else None
+        return proprio.observe(obs.qpos[None, : body.nq], obs.qvel[None, : body.nv], target[None], previous).astype(np.float32)
 
 
 def check_steps(name: str, control_dt: float, physics_dt: float, body: JointedBody) -> None:
@@ -90,6 +99,7 @@ class JointedPolicyController(ServoReferenceController):
         self.name = f"network:{bundle.path.name}"
         self.latency_steps = int(bundle.meta["observation"].get("latency_steps", 0))
         self.action_kind = bundle.action_kind
+        self.previous_action = bundle.previous_action
 
     def reset(self, body: JointedBody, reference: JointReference) -> None:
         meta = self.bundle.meta["body"]

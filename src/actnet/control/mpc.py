@@ -6,9 +6,13 @@ the servos' targets on the reference (the zero plan is the servos on the referen
 ``--controller servo``); it is a piecewise-linear spline through ``K`` knots spread over the
 horizon. Once per control step, from the state it sees:
 
-1. candidates: the nominal plan (the last step's best, moved on one control step), the zero
-   plan, and ``N - 2`` Gaussian perturbations of the nominal (``sigma_rad`` per knot and
-   servo);
+1. candidates: the nominal plan, the zero plan, and ``N - 2`` Gaussian perturbations of the
+   nominal (``sigma_rad`` per knot and servo). The nominal is the last step's best plan moved
+   on one control step (``nominal="plan"``); that plan shifted to start at the action applied
+   at the last control step (``"anchored"``: what a distillation uses, where a policy may
+   have chosen that action); or that action held over the horizon (``"hold"``). The expert's
+   action is mostly its nominal's first step (docs/RESULTS.md, "What the expert's action
+   depends on"): anchored or held, that is an action a policy can observe;
 2. each is rolled out ``H`` control steps in MuJoCo (``mujoco.rollout``, in C, across
    threads), from the present state of the whole model: a box of the collider dome already
    in flight is in the prediction;
@@ -43,6 +47,10 @@ from ..sim.jointed_metrics import fall_mask
 from ..sim.servo import ServoGains, servo_targets
 
 
+#: What the candidates perturb (:attr:`MPCConfig.nominal`).
+NOMINALS = ("plan", "anchored", "hold")
+
+
 @dataclass(frozen=True)
 class MPCConfig:
     """Predictive sampling's settings.
@@ -60,6 +68,11 @@ class MPCConfig:
         elite: how many of the cheapest candidates the plan averages (1: the cheapest alone,
             predictive sampling; more: the mean of the ``elite`` cheapest, the cross-entropy
             method's update, which moves the plan less from one step to the next).
+        nominal: what the candidates perturb: ``"plan"``, the last step's best plan moved on
+            one control step; ``"anchored"``, that plan shifted by a constant so that it
+            starts at the action in :attr:`SamplingMPC.action` when it plans (the one decided
+            at the last control step; a distillation puts there the last step's decision,
+            whoever made it, without its noise); ``"hold"``, that action held over the horizon.
         threads: MuJoCo rollout threads.
         seed: the perturbations' random seed (a run is reproducible).
     """
@@ -71,6 +84,7 @@ class MPCConfig:
     fall_cost: float = 1.0
     effort_cost: float = 0.3
     elite: int = 1
+    nominal: str = "plan"
     threads: int = 2
     seed: int = 0
 
@@ -79,6 +93,8 @@ class MPCConfig:
             raise ValueError(f"need samples >= 2, horizon_steps >= 1, knots >= 2, threads >= 1, 1 <= elite <= samples, got {self}")
         if not (self.sigma_rad >= 0 and self.fall_cost >= 0 and self.effort_cost >= 0):
             raise ValueError(f"sigma_rad, fall_cost and effort_cost must be >= 0, got {self.sigma_rad}, {self.fall_cost} and {self.effort_cost}")
+        if self.nominal not in NOMINALS:
+            raise ValueError(f"nominal must be one of {', '.join(NOMINALS)}, got {self.nominal!r}")
 
 
 class SamplingMPC(ServoReferenceController):
@@ -121,6 +137,10 @@ class SamplingMPC(ServoReferenceController):
         cheapest) for the control steps ending at the reference's physics frames
         ``frames (H,)``; keeps it as the next nominal."""
         c = self.config
+        if c.nominal == "hold":
+            self.nominal[:] = self.action * self.scale_rad  # the action decided at the last control step
+        elif c.nominal == "anchored":
+            self.nominal += self.action * self.scale_rad - self.nominal[0]
         knots = np.repeat(self.nominal[None], c.samples, axis=0)
         knots[2:] += c.sigma_rad * self.rng.standard_normal(knots[2:].shape)
         knots[1] = 0.0  # the servos on the reference

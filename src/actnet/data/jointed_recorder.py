@@ -52,6 +52,8 @@ class JointedRecordOptions:
         reference_controller(self.controller, Assist.parse(self.assist))  # the pair is one it takes
         if self.spec.labels != "torque":
             raise ValueError(f"the recorder labels with a reference controller's torques, not {self.spec.labels!r} (actnet distill-jointed writes the expert's actions)")
+        if self.spec.previous_action:
+            raise ValueError("the recorder's reference controllers apply torques, not servo-offset actions: it records no previous action (actnet distill-jointed --previous-action does)")
 
     def to_dict(self) -> dict:
         return {"body": "jointed", "controller": self.controller, "assist": self.assist, "mirror": self.mirror, "dome": self.dome, "seed": self.seed, "dt": self.dt}

@@ -17,6 +17,11 @@ in this order (``J`` = 15 joints: 11 ball, 4 hinge; 48 joint coordinates, 37 DOF
   reference's Hips relative to the body's, heading frame); ``target.root.rot.w/x/y/z``
   (the reference's Hips rotation in the body's Hips frame).
 
+With ``previous_action`` the observation ends with ``prev.offset.<bone>.x/y/z`` /
+``prev.offset.<bone>.angle``: the servo-offset action decided at the last control step (zero at
+an episode's first), so that a policy can continue what it did, as the expert it learns from
+does (:attr:`actnet.control.mpc.MPCConfig.nominal` ``"hold"``).
+
 Labels (a reference controller's command over the step, the mean of its physics steps):
 ``tau.<bone>.x/y/z`` / ``tau.<bone>.angle`` (N·m, joint torques) and the root assist
 ``assist.force.x/y/z`` (N, heading frame) and ``assist.torque.x/y/z`` (N·m, Hips frame).
@@ -57,10 +62,13 @@ def _joint_names(prefix: str, quaternion: bool) -> list[str]:
 
 @dataclass(frozen=True)
 class JointedFeatureSpec:
-    """The jointed body's observation and labels (see the module docstring)."""
+    """The jointed body's observation and labels (see the module docstring): ``labels`` one
+    of :data:`LABEL_SETS`; ``previous_action``: the observation ends with the servo-offset
+    action decided at the last control step."""
 
     name: str = NAME
     labels: str = "torque"
+    previous_action: bool = False
 
     def __post_init__(self) -> None:
         if self.name != NAME:
@@ -77,7 +85,7 @@ class JointedFeatureSpec:
         q, qd = _joint_names("q.", True), _joint_names("qd.", False)
         root = ["root.height", *(f"root.tilt.{a}" for a in "wxyz"), *(f"root.vel.{a}" for a in "xyz"), *(f"root.angvel.{a}" for a in "xyz")]
         target = ["target." + c for c in q] + [f"target.root.pos.{a}" for a in "xyz"] + [f"target.root.rot.{a}" for a in "wxyz"]
-        return q + qd + root + target
+        return q + qd + root + target + (_joint_names("prev.offset.", False) if self.previous_action else [])
 
     def label_columns(self) -> list[str]:
         if self.labels == "servo_action":
@@ -98,6 +106,7 @@ class JointedFeatureSpec:
             "root.vel": "m/s, heading frame", "root.angvel": "rad/s, heading frame", "target.root.pos": "m, heading frame",
             "target.root.rot": "quaternion, Hips frame", "tau": "N·m", "assist.force": "N, heading frame", "assist.torque": "N·m, Hips frame",
             "offset": "servo-offset action, in units of the dataset's scale_rad (rad), on the servos' targets one control step ahead",
+            "prev.offset": "the servo-offset action decided at the last control step, in units of scale_rad (rad)",
         }  # fmt: skip
 
     def unit(self, column: str) -> str:
@@ -109,11 +118,15 @@ class JointedFeatureSpec:
         return self.unit(column[len("target.") :]) if column.startswith("target.") else ""
 
     def to_dict(self) -> dict:
-        return {"name": self.name, "body": self.body, "version": self.version} | ({"labels": self.labels} if self.labels != "torque" else {})
+        d = {"name": self.name, "body": self.body, "version": self.version} | ({"labels": self.labels} if self.labels != "torque" else {})
+        return d | ({"previous_action": True} if self.previous_action else {})
 
     @classmethod
     def from_dict(cls, d: dict) -> "JointedFeatureSpec":
-        spec = cls(name=d["name"], labels=d.get("labels", "torque"))
+        previous = d.get("previous_action", False)
+        if not isinstance(previous, bool):
+            raise ValueError(f"jointed feature set: previous_action must be true or false, got {previous!r}")
+        spec = cls(name=d["name"], labels=d.get("labels", "torque"), previous_action=previous)
         if int(d.get("version", VERSION)) != VERSION:
             raise ValueError(f"jointed feature set {spec.name!r} version {d['version']} is not supported (this actnet has {VERSION})")
         return spec
@@ -124,11 +137,14 @@ def _column_count(spec: JointedFeatureSpec, which: str) -> int:
     return len(getattr(spec, which)())
 
 
-def observe(qpos: np.ndarray, qvel: np.ndarray, target_qpos: np.ndarray) -> np.ndarray:
+def observe(qpos: np.ndarray, qvel: np.ndarray, target_qpos: np.ndarray, previous_action: np.ndarray | None = None) -> np.ndarray:
     """Observations ``(T, F)`` float64 of body states ``qpos (T, nq)``, ``qvel (T, nv)``
     (MuJoCo's: root position m, quaternion, joints; root linear velocity world, angular
-    body frame) against the reference's ``target_qpos (T, nq)`` one control step later."""
+    body frame) against the reference's ``target_qpos (T, nq)`` one control step later; with
+    ``previous_action (T, nv - 6)`` (servo-offset actions, units of scale_rad) it ends the
+    observation (a spec with ``previous_action``)."""
     qpos, qvel, target = np.atleast_2d(qpos), np.atleast_2d(qvel), np.atleast_2d(target_qpos)
+    extra = [] if previous_action is None else [np.atleast_2d(previous_action)]
     root_quat = qpos[:, 3:7]
     inv = tf.quat_conj(heading_quat(root_quat))
     omega_world = tf.quat_rotate(root_quat, qvel[:, 3:6])
@@ -136,7 +152,7 @@ def observe(qpos: np.ndarray, qvel: np.ndarray, target_qpos: np.ndarray) -> np.n
         _joints_positive(qpos[:, 7:]), qvel[:, 6:], qpos[:, 2:3], tf.quat_positive(tf.quat_mul(inv, root_quat)),
         tf.quat_rotate(inv, qvel[:, :3]), tf.quat_rotate(inv, omega_world),
         _joints_positive(target[:, 7:]), tf.quat_rotate(inv, target[:, :3] - qpos[:, :3]),
-        tf.quat_positive(tf.quat_mul(tf.quat_conj(root_quat), target[:, 3:7])),
+        tf.quat_positive(tf.quat_mul(tf.quat_conj(root_quat), target[:, 3:7])), *extra,
     ], axis=1)  # fmt: skip
 
 

@@ -68,6 +68,9 @@ class DistillConfig:
         scale_rad: what an action of 1 moves a servo's target by, rad.
         segment_seconds: rounds after the first also start an episode every this many
             seconds of each clip (:func:`episode_clips`; 0: whole clips only).
+        previous_action: the policy observes the action decided at the last control step
+            too (:class:`~actnet.data.proprio.JointedFeatureSpec`); meant with the expert's
+            ``nominal="hold"``, whose answer then depends only on what the policy observes.
     """
 
     rounds: int = 4
@@ -84,6 +87,7 @@ class DistillConfig:
     mpc: MPCConfig = field(default_factory=lambda: MPCConfig(threads=1))
     scale_rad: float = PD_ACTION_RAD  # the servo offsets' unit, as JointedTrack-v0's PD action
     segment_seconds: float = 2.0
+    previous_action: bool = False
 
     def __post_init__(self) -> None:
         if self.rounds < 0 or self.workers < 1 or self.epochs < 1 or self.batch_size < 1:
@@ -98,7 +102,8 @@ class EpisodeTask:
     the policy bundle whose files are ``bundle`` (file name -> bytes, so that a worker on
     another machine needs no shared disk; None: the expert alone), the expert acting on a
     fraction ``expert_fraction`` of the steps, its targets with noise ``noise_rad``; ``seed``
-    seeds the expert's samples and, independently, the noise and the choice of steps."""
+    seeds the expert's samples and, independently, the noise and the choice of steps; with
+    ``previous_action`` the rows' observations end with the action decided at the last step."""
 
     clip: object
     bundle: dict[str, bytes] | None
@@ -107,6 +112,7 @@ class EpisodeTask:
     seed: int
     mpc: MPCConfig
     scale_rad: float
+    previous_action: bool = False
 
 
 @dataclass
@@ -167,7 +173,10 @@ class DAggerController(ServoReferenceController):
 
     At each control step: the expert plans from the state (its action is the row's label),
     then either the expert (with probability ``task.expert_fraction``, its action plus
-    Gaussian noise of ``task.noise_rad``) or the policy drives the step."""
+    Gaussian noise of ``task.noise_rad``) or the policy drives the step. The action decided at
+    the last control step, whoever decided it (without the noise: that is a disturbance of
+    the body, not a decision), is what both the expert (its ``"anchored"`` or ``"hold"``
+    nominal) and the policy (its previous action, if it observes one) start from."""
 
     name = "dagger"
     action_kind = "servo"
@@ -180,6 +189,9 @@ class DAggerController(ServoReferenceController):
             _check_policy(self.policy, task.scale_rad)
         super().__init__(self.expert.gains, task.scale_rad)
         self.expert.scale_rad = task.scale_rad
+        self.previous_action = task.previous_action
+        if self.policy is not None and self.policy.previous_action != task.previous_action:
+            raise ValueError(f"{self.policy.name}: its observation {'ends' if self.policy.previous_action else 'does not end'} with the previous action; this distillation's {'does' if task.previous_action else 'does not'}")
         self.task = task
         self.rows_X: list[np.ndarray] = []
         self.rows_y: list[np.ndarray] = []
@@ -191,18 +203,25 @@ class DAggerController(ServoReferenceController):
             self.policy.reset(body, reference)
         self.rng = np.random.default_rng(self.noise_seed)
         self.rows_X, self.rows_y = [], []
+        self.decided = np.zeros_like(self.action)  # the last step's decision, without the noise
+
+    def last_decision(self) -> np.ndarray:
+        return self.decided
 
     def decide(self, obs: JointObservation) -> None:
+        self.expert.action[:] = self.decided  # the last step's decision: the "anchored" or "hold" nominal
         self.expert.decide(obs)
         label = np.clip(self.expert.action, -1.0, 1.0)
         self.rows_X.append(self.policy_observation(obs)[0])
         self.rows_y.append(label)
         if self.policy is None or self.rng.random() < self.task.expert_fraction:
             noise = self.rng.normal(0.0, self.task.noise_rad, self.action.shape) if self.task.noise_rad > 0 else 0.0
+            self.decided[:] = label
             self.action[:] = label + noise / self.scale_rad  # the label as applied: within the policy's range
         else:
+            self.policy.action[:] = self.decided  # its previous action: the last step's decision
             self.policy.decide(obs)
-            self.action[:] = self.policy.action
+            self.decided[:] = self.action[:] = self.policy.action
 
 
 def episode_seeds(seed: int) -> tuple[int, int]:
@@ -322,14 +341,14 @@ def distill(out_dir: str | Path, task, config: DistillConfig = DistillConfig(), 
         check_dataset_path(Path(dataset_path))
     clips = augmented_clips(task)
     body = _body_of(clips[0])
-    rows = ExpertRows.load(resume, config.scale_rad, body.control_dt) if resume is not None else ExpertRows()
+    rows = ExpertRows.load(resume, config.scale_rad, body.control_dt, config.previous_action) if resume is not None else ExpertRows()
     first = rows.next_round
     reports: list[RoundReport] = []
 
     def write(net, loss: float) -> None:
         training = {"algorithm": "DAgger on predictive sampling (actnet distill-jointed)", "distill": _jsonable_config(config), "task": {"clips": [c.name for c in clips], "mirrors": task.mirrors, "warps": list(task.warps)}, "rounds": [asdict(x) for x in reports], "resumed_from": str(resume) if resume is not None else None, "backend": f"ray ({ray})" if ray else f"{config.workers} worker process(es)"}
         if dataset_path is not None:
-            rows.save(dataset_path, body.control_dt, config.scale_rad, training)
+            rows.save(dataset_path, body.control_dt, config.scale_rad, training, config.previous_action)
         save_policy_bundle_servo(net, out_dir, body, config, loss, training)
 
     if first:
@@ -340,7 +359,7 @@ def distill(out_dir: str | Path, task, config: DistillConfig = DistillConfig(), 
             fraction = config.beta**r
             files = bundle_files(out_dir) if r else None
             segments = episode_clips(clips, config.segment_seconds if r else 0.0)
-            tasks = [EpisodeTask(c, files, fraction, config.noise_rad, config.seed + 7919 * r + i, config.mpc, config.scale_rad) for i, (c, _) in enumerate(segments)]
+            tasks = [EpisodeTask(c, files, fraction, config.noise_rad, config.seed + 7919 * r + i, config.mpc, config.scale_rad, config.previous_action) for i, (c, _) in enumerate(segments)]
             got = run_episodes(tasks, config.workers, ray)
             rows.add(got, [start for _, start in segments], r)
             net, loss = fit_policy(*rows.arrays(), config)
@@ -399,9 +418,9 @@ class ExpertRows:
         """``X (N, 151)``, ``y (N, 37)`` float32: every row."""
         return np.concatenate([e.X for e in self.episodes]), np.concatenate([e.y for e in self.episodes])
 
-    def save(self, path: str | Path, dt: float, scale_rad: float, training: dict) -> Path:
-        """Write the rows as an actnet dataset (Parquet, atomically): features ``proprio``,
-        labels ``servo_action``; one run per episode (``runs[i]``: its ``round``, ``start_s``
+    def save(self, path: str | Path, dt: float, scale_rad: float, training: dict, previous_action: bool = False) -> Path:
+        """Write the rows as an actnet dataset (Parquet, atomically): features ``proprio``
+        (with ``previous_action``, ending with the last applied action), labels ``servo_action``; one run per episode (``runs[i]``: its ``round``, ``start_s``
         in its clip and ``fell_s``); ``meta.scale_rad`` the actions' scale."""
         from ..data.proprio import JointedFeatureSpec
         from ..data.store import Dataset, save_dataset
@@ -413,15 +432,15 @@ class ExpertRows:
         steps = np.concatenate([np.arange(len(e.X)) for e in self.episodes]).astype(np.int32)
         X, y = self.arrays()
         data = Dataset(
-            spec=JointedFeatureSpec(labels="servo_action"), X=X, y=y, runs=runs, step=steps, time=(steps * dt).astype(np.float32),
+            spec=JointedFeatureSpec(labels="servo_action", previous_action=previous_action), X=X, y=y, runs=runs, step=steps, time=(steps * dt).astype(np.float32),
             contact=np.zeros(len(steps), bool), meta={"dt": dt, "scale_rad": scale_rad, "recorder": {"distill": training}},
         )  # fmt: skip
         return save_dataset(data, path)
 
     @classmethod
-    def load(cls, path: str | Path, scale_rad: float, dt: float) -> "ExpertRows":
-        """The rows of a dataset :meth:`save` wrote, refused when its labels, action scale or
-        control step are not these."""
+    def load(cls, path: str | Path, scale_rad: float, dt: float, previous_action: bool = False) -> "ExpertRows":
+        """The rows of a dataset :meth:`save` wrote, refused when its labels, action scale,
+        control step or observation (``previous_action``) are not these."""
         from ..data.store import load_dataset
 
         data = load_dataset(path)
@@ -429,6 +448,8 @@ class ExpertRows:
             raise ValueError(f"{path}: not a dataset of the expert's actions (labels servo_action, as distill-jointed writes)")
         if data.meta.get("scale_rad") != scale_rad or abs(data.dt - dt) > 1e-12:
             raise ValueError(f"{path}: actions at scale {data.meta.get('scale_rad')} rad and dt {data.dt} s; this distillation's are {scale_rad} and {dt}")
+        if data.spec.previous_action != previous_action:
+            raise ValueError(f"{path}: its observations {'end' if data.spec.previous_action else 'do not end'} with the previous action; this distillation's {'do' if previous_action else 'do not'} (--previous-action)")
         rows, b = cls(), data.boundaries
         for i, r in enumerate(data.runs):
             fell = None if r.get("fell_s") is None else round(r["fell_s"] / dt)
@@ -476,5 +497,5 @@ def save_policy_bundle_servo(net, out_dir: Path, body, config: DistillConfig, lo
 
     return save_policy_bundle(
         net, out_dir, gains=body.servo, control_dt=body.control_dt, physics_dt=float(body.model.opt.timestep),
-        scale_rad=config.scale_rad, action_kind="servo", metrics={"fit_mse": loss}, training=training,
+        scale_rad=config.scale_rad, action_kind="servo", previous_action=config.previous_action, metrics={"fit_mse": loss}, training=training,
     )  # fmt: skip

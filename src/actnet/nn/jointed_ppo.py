@@ -140,17 +140,18 @@ def policy_from_sb3(model, normalizer) -> PolicyNet:
     return net.eval()
 
 
-def save_policy_bundle(net: PolicyNet, out_dir: str | Path, *, gains, control_dt: float, physics_dt: float, scale_rad: float, action_kind: str = "pd", latency_steps: int = 0, metrics: dict | None = None, training: dict | None = None) -> Path:
+def save_policy_bundle(net: PolicyNet, out_dir: str | Path, *, gains, control_dt: float, physics_dt: float, scale_rad: float, action_kind: str = "pd", latency_steps: int = 0, previous_action: bool = False, metrics: dict | None = None, training: dict | None = None) -> Path:
     """Write ``net`` as a policy bundle at ``out_dir`` (atomically: built and verified beside
     it, then renamed; an existing bundle there is replaced). ``gains``: the body's
     :class:`~actnet.sim.servo.ServoGains`; ``action_kind``: ``"pd"`` or ``"servo"`` (see
     :mod:`actnet.nn.policy_bundle`); ``latency_steps``: how late (control steps) the
-    observations it trained on were. Returns ``out_dir``."""
+    observations it trained on were; ``previous_action``: its observation ends with the
+    action decided at the last control step. Returns ``out_dir``."""
     if action_kind not in ACTION_UNITS:
         raise ValueError(f"action_kind must be one of {tuple(ACTION_UNITS)}, got {action_kind!r}")
     out_dir = Path(out_dir)
     check_replaceable(out_dir)
-    body, obs_columns, act_columns = expected_layouts()
+    body, obs_columns, act_columns = expected_layouts(previous_action)
     if net.net[0].in_features != len(obs_columns) or net.net[-1].out_features != len(act_columns):
         raise BundleError(f"{out_dir}: the network maps {net.net[0].in_features} to {net.net[-1].out_features}, the jointed body's layouts are {len(obs_columns)} to {len(act_columns)}")
 
@@ -159,6 +160,8 @@ def save_policy_bundle(net: PolicyNet, out_dir: str | Path, *, gains, control_dt
         ops, opset = _export_onnx(net, len(obs_columns), tmp / ONNX_FILE)
         meta = _metadata(net, body | {"servo": asdict(gains), "control_dt": float(control_dt), "physics_dt": float(physics_dt)}, obs_columns, act_columns, scale_rad, action_kind, ops, opset)
         meta["observation"]["latency_steps"] = int(latency_steps)
+        if previous_action:
+            meta["observation"]["previous_action"] = True
         meta |= {"metrics": _jsonable(metrics or {}, "metrics"), "training": _jsonable(training or {}, "training")}
         meta["sha256"] = {"weights": sha256_file(tmp / WEIGHTS_FILE), "onnx": sha256_file(tmp / ONNX_FILE)}
         (tmp / META_FILE).write_text(json.dumps(meta, indent=2, allow_nan=False) + "\n", encoding="utf-8")

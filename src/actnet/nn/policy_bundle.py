@@ -12,7 +12,9 @@ which observation and which action, so an engine needs nothing else::
     model.onnx            ONNX opset 15, standard ops only, normaliser folded in
 
 ``model.onnx`` takes ``observation (batch, O)`` float32, the raw observation of
-``actnet/JointedTrack-v0`` (:mod:`actnet.data.proprio`, ``O = 151``), and returns
+``actnet/JointedTrack-v0`` (:mod:`actnet.data.proprio`, ``O = 151``; with
+``observation.previous_action`` true, ``O = 188``: the action decided at the last control step
+ends it), and returns
 ``action (batch, A)`` float32 in [-1, 1], the deterministic (mean) action, in units of
 ``action.scale_rad`` per joint DOF (``A = 37``, one per servo), of one of two kinds:
 
@@ -83,6 +85,11 @@ class PolicyBundle(BundleFiles):
         return str(self.meta["action"]["kind"])
 
     @property
+    def previous_action(self) -> bool:
+        """Whether the observation ends with the action decided at the last control step."""
+        return bool(self.meta["observation"].get("previous_action", False))
+
+    @property
     def dt(self) -> float:
         return float(self.meta["body"]["control_dt"])
 
@@ -117,22 +124,32 @@ def load_policy_bundle(path: str | Path, check_body: bool = True) -> PolicyBundl
     missing = [k for k in REQUIRED_FIELDS if k not in meta]
     if missing:
         raise BundleError(f"{meta_path}: missing field(s) {', '.join(repr(m) for m in missing)}")
-    _check_layouts(meta, bad, expected_layouts() if check_body else None)
+    _check_layouts(meta, bad, expected_layouts(_previous_action(meta, bad)) if check_body else None)
     check_files(path, meta, bad)
     return PolicyBundle(path=path, meta=meta)
 
 
-def expected_layouts() -> tuple[dict, list[str], list[str]]:
+def expected_layouts(previous_action: bool = False) -> tuple[dict, list[str], list[str]]:
     """This actnet's jointed body and its layouts: (``body`` without servo and steps, the
-    observation's column names, the action's column names)."""
+    observation's column names, with ``previous_action`` those ending with the last
+    action's, the action's column names)."""
     from ..data.proprio import JointedFeatureSpec, VERSION
     from ..sim.jointed_body import JOINTS
     from ..rig import BONES
 
-    spec = JointedFeatureSpec()
+    spec = JointedFeatureSpec(previous_action=previous_action)
     dofs = JointedFeatureSpec(labels="servo_action").label_columns()  # offset.<bone>.*, one per servo
     joints = {bone: JOINTS[bone].kind for bone in BONES[1:]}
     return {"kind": "jointed", "root": BONES[0], "joints": joints, "observation_set": f"{spec.name}/{VERSION}"}, spec.feature_columns(), dofs
+
+
+def _previous_action(meta: dict, bad) -> bool:
+    """``observation.previous_action`` of a bundle's metadata (absent: false)."""
+    io = meta["observation"]
+    value = io.get("previous_action", False) if isinstance(io, dict) else False
+    if not isinstance(value, bool):
+        raise bad("observation.previous_action", f"must be true or false, got {value!r}")
+    return value
 
 
 def _check_layouts(meta: dict, bad, expected: tuple[dict, list[str], list[str]] | None) -> None:

@@ -2,9 +2,11 @@
 in real time: ``actnet simulate --body jointed --controller remote:ws://HOST:PORT``.
 
 The client speaks protocol 2 and declares the body and the layouts it computes (this actnet's
-jointed body, :func:`actnet.nn.policy_bundle.expected_layouts`): a server running another
-body or another observation refuses at HELLO (LAYOUT_MISMATCH) instead of returning actions
-for the wrong joints. The servo gains, the action's scale and the steps come from the WELCOME.
+jointed body, :func:`actnet.nn.policy_bundle.expected_layouts`: the observation with or
+without the previous action, as ``observation.column_sets``): a server running another body
+or another observation refuses at HELLO (LAYOUT_MISMATCH) instead of returning actions for
+the wrong joints. The servo gains, the action's scale, the steps and whether the observation
+ends with the previous action come from the WELCOME.
 
 Once per control step it observes as the in-process :class:`~actnet.control.jointed_network.
 JointedPolicyController` does, sends the observation as the STATE of that control step, and
@@ -41,8 +43,10 @@ class RemoteJointedController(ServoReferenceController):
 
     def __init__(self, url: str, token: str | None = None, pace: bool = True, deadline: float | None = None, session: int = 0, timeout: float = 5.0) -> None:
         body, observation, action = expected_layouts()  # this actnet's body: kind, root, joints, observation set
+        with_previous = expected_layouts(previous_action=True)[1]
+        observation_layout = {"column_sets": [observation, with_previous]}  # the server's must be one this controller computes
         action_layout = {"columns": action, "kinds": list(ACTION_TARGETS)}  # the server's kind must be one this controller applies
-        self.client = Client(url, token=token, timeout=timeout, protocol=2, body=body, observation=observation, action=action_layout)
+        self.client = Client(url, token=token, timeout=timeout, protocol=2, body=body, observation=observation_layout, action=action_layout)
         try:
             welcome = self.client.welcome
             body = welcome["body"]
@@ -50,6 +54,7 @@ class RemoteJointedController(ServoReferenceController):
             self.control_dt, self.physics_dt = float(body["control_dt"]), float(body["physics_dt"])
             self.latency_steps = int(welcome["observation"].get("latency_steps", 0))
             self.action_kind = welcome["action"].get("kind", "pd")
+            self.previous_action = welcome["observation"].get("columns") == with_previous
             if self.action_kind not in ACTION_TARGETS:
                 raise ValueError(f"{url}: the served policy's action kind {self.action_kind!r} is not one this actnet drives ({', '.join(ACTION_TARGETS)})")
         except Exception:

@@ -723,6 +723,8 @@ def check_layouts(hello: dict, layouts: dict) -> None:
             want = {"columns": want}
         if want is not None and key == "action":
             want = _check_action_kind(want, layouts["action"], mine["kind"])
+        if want is not None and key == "observation":
+            want = _check_column_sets(want, layouts["observation"])
         if want is not None:
             _same_fields(key, want, layouts[key])
 
@@ -743,6 +745,21 @@ def _check_action_kind(want: dict, mine: dict, body_kind: str) -> dict:
     if body_kind == "jointed" and "kind" not in want and served != "pd":
         raise P.ProtocolError(P.ErrorCode.LAYOUT_MISMATCH, f"action.kind: this server's actions are of kind {served!r}; a client that declares no action kind applies 'pd' actions (declare action.kind or action.kinds)")
     return want
+
+
+def _check_column_sets(want: dict, mine: dict) -> dict:
+    """A HELLO's ``observation`` object against the served observation's ``columns``: its
+    ``column_sets`` (a list of the column lists the client can compute) must hold them.
+    Returns ``want`` without ``column_sets``."""
+    sets = want.get("column_sets")
+    if sets is None:
+        return want
+    if not isinstance(sets, list) or not sets or not all(isinstance(c, list) and all(isinstance(n, str) for n in c) for c in sets):
+        raise P.ProtocolError(P.ErrorCode.BAD_HELLO, f"observation.column_sets must be a non-empty list of lists of column names, got {sets!r:.80}")
+    if mine.get("columns") not in sets:
+        cols = mine.get("columns") or []
+        raise P.ProtocolError(P.ErrorCode.LAYOUT_MISMATCH, f"observation.column_sets: this server's observation ({len(cols)} columns, the last {cols[-1] if cols else None!r:.80}) is none of the {len(sets)} the client computes ({', '.join(str(len(c)) for c in sets)} columns)")
+    return {k: v for k, v in want.items() if k != "column_sets"}
 
 
 def _same_fields(what: str, want: dict, mine: dict) -> None:
