@@ -19,7 +19,7 @@ from actnet.control.mpc import MPCConfig, SamplingMPC
 from actnet.data.jointed_recorder import JointedRecordOptions
 from actnet.data.proprio import JointedFeatureSpec
 from actnet.nn.bundle import BundleError
-from actnet.nn.jointed_distill import DistillConfig, EpisodeTask, bundle_files, distill, label_episode
+from actnet.nn.jointed_distill import DAggerController, DistillConfig, EpisodeTask, bundle_files, distill, label_episode
 from actnet.nn.jointed_ppo import TaskConfig
 from actnet.nn.policy_bundle import expected_layouts, load_policy_bundle
 from actnet.serve import protocol as P
@@ -92,6 +92,49 @@ def test_dagger_rows_end_with_the_action_decided_at_the_step_before():
     assert np.array_equal(plain.X, rows.X[:, :-37]) and np.array_equal(plain.y, rows.y)
 
 
+def test_with_both_driving_the_row_and_the_experts_nominal_take_the_last_decision(previous_policy):
+    """The expert and the policy drive alternate steps at random: each row ends with the
+    decision of the step before, whoever made it, and the expert starts from it too."""
+    clip, body, ref = clip_and_body()
+    controller = DAggerController(EpisodeTask(clip, None, 0.5, 0.004, 7, TINY, 0.1, previous_action=True), previous_policy)
+    starts, decisions = [], []
+    expert_decide, decide = controller.expert.decide, controller.decide
+
+    def expert_spy(obs):
+        starts.append((controller.expert.action.copy(), controller.decided.copy()))
+        expert_decide(obs)
+
+    def spy(obs):
+        decide(obs)
+        decisions.append(controller.decided.copy())
+
+    controller.expert.decide, controller.decide = expert_spy, spy
+    run_jointed(body, ref, controller)
+    X, y, decided = np.array(controller.rows_X), np.array(controller.rows_y), np.array(decisions)
+    by_expert = np.all(decided == y, axis=1)
+    assert 5 < by_expert.sum() < len(y) - 5  # both drove
+    assert np.array_equal(X[0, -37:], np.zeros(37)) and np.allclose(X[1:, -37:], decided[:-1], atol=1e-6)
+    assert all(np.array_equal(a, d) for a, d in starts)
+
+
+def test_a_client_of_an_older_server_connects_with_the_plain_layout(monkeypatch, previous_policy, tmp_path):
+    """A server from before ``column_sets`` compares it as any other field and refuses it: the
+    client then declares the 151 columns alone (served there: the policy of an older actnet
+    observes no previous action)."""
+    from actnet.serve import server as server_module
+
+    monkeypatch.setattr(server_module, "_check_column_sets", lambda want, mine: want)
+    plain = random_servo_policy(tmp_path / "plain", seed=3)
+    with ServerThread(plain, ServerOptions(port=0)) as s:
+        remote = RemoteJointedController(s.url, pace=False)
+        assert not remote.previous_action and remote.client.welcome["observation"]["columns"] == PLAIN
+        remote.close()
+    with ServerThread(previous_policy, ServerOptions(port=0)) as s:
+        with pytest.raises(ServerError) as info:
+            RemoteJointedController(s.url)
+    assert info.value.code == P.ErrorCode.LAYOUT_MISMATCH and "151 columns" in str(info.value)
+
+
 def test_a_policy_observes_the_action_it_decided_last(previous_policy):
     clip, body, ref = clip_and_body()
 
@@ -137,7 +180,7 @@ def test_served_it_takes_the_in_process_steps_and_a_client_without_it_is_refused
 
 
 def test_a_bundle_says_it_in_its_observation_and_is_checked(previous_policy, tmp_path):
-    for value, says in (("yes", "observation.previous_action': must be true or false"), (False, "observation.shape")):
+    for value, says in (("yes", "observation.previous_action': must be true or false"), (False, r"observation.shape.*\(observation.previous_action is false\)")):
         other = tmp_path / f"bad_{value}"
         shutil.copytree(previous_policy, other)
         meta = json.loads((other / "bundle.json").read_text())
@@ -145,6 +188,9 @@ def test_a_bundle_says_it_in_its_observation_and_is_checked(previous_policy, tmp
         (other / "bundle.json").write_text(json.dumps(meta))
         with pytest.raises(BundleError, match=says):
             load_policy_bundle(other)
+        served = "must be true or false" if value == "yes" else "is false, but the observation's columns end with prev"
+        with pytest.raises(BundleError, match=served):  # a server, which does not know the body, checks the flag too
+            load_policy_bundle(other, check_body=False)
 
 
 def test_a_distillation_resumes_only_from_rows_that_observe_as_it_does(tmp_path):

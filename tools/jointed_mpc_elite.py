@@ -1,5 +1,5 @@
 """The expert (predictive sampling on the servos, no assist) with its plan averaged over its
-``--elite`` cheapest candidates and its nominal ``--nominal`` (plan or hold): per clip whether it stays up, its error, and how much its
+``--elite`` cheapest candidates and its nominal ``--nominal`` (plan, anchored or hold): per clip whether it stays up, its error, and how much its
 action changes from one control step to the next (RMS, action units: how noisy a teacher it
 is). One JSON line per clip, printed and written to ``--out``.
 

@@ -37,7 +37,7 @@ class ServoReferenceController:
     name = "servo"
     latency_steps = 0  # the control steps late its observations were when it was made (a policy trained with latency)
     action_kind = "pd"  # how ``action`` turns into targets (:data:`~actnet.sim.servo.ACTION_TARGETS`)
-    previous_action = False  # whether its observation ends with the action applied at the last control step
+    previous_action = False  # whether its observation ends with the action decided at the last control step
 
     def __init__(self, gains: ServoGains = ServoGains(), scale_rad: float = PD_ACTION_RAD) -> None:
         self.gains, self.scale_rad = gains, scale_rad

@@ -8,11 +8,12 @@ horizon. Once per control step, from the state it sees:
 
 1. candidates: the nominal plan, the zero plan, and ``N - 2`` Gaussian perturbations of the
    nominal (``sigma_rad`` per knot and servo). The nominal is the last step's best plan moved
-   on one control step (``nominal="plan"``); that plan shifted to start at the action applied
-   at the last control step (``"anchored"``: what a distillation uses, where a policy may
-   have chosen that action); or that action held over the horizon (``"hold"``). The expert's
+   on one control step (``nominal="plan"``); that plan shifted to start at the action decided
+   at the last control step (``"anchored"``: for a distillation, where a policy may have
+   decided that action); or that action held over the horizon (``"hold"``). The expert's
    action is mostly its nominal's first step (docs/RESULTS.md, "What the expert's action
-   depends on"): anchored or held, that is an action a policy can observe;
+   depends on"): anchored or held, that first step is an action a policy can observe (the
+   anchored plan's shape over the horizon it cannot; holding carries none, and plans worse);
 2. each is rolled out ``H`` control steps in MuJoCo (``mujoco.rollout``, in C, across
    threads), from the present state of the whole model: a box of the collider dome already
    in flight is in the prediction;

@@ -70,7 +70,7 @@ class DistillConfig:
             seconds of each clip (:func:`episode_clips`; 0: whole clips only).
         previous_action: the policy observes the action decided at the last control step
             too (:class:`~actnet.data.proprio.JointedFeatureSpec`); meant with the expert's
-            ``nominal="hold"``, whose answer then depends only on what the policy observes.
+            ``nominal="anchored"`` (or ``"hold"``), whose answer then starts from that action.
     """
 
     rounds: int = 4
@@ -117,7 +117,7 @@ class EpisodeTask:
 
 @dataclass
 class EpisodeRows:
-    """What one episode gave: ``X (T, 151)`` observations and ``y (T, 37)`` the expert's
+    """What one episode gave: ``X (T, O)`` observations (O = 151, or 188 with the previous action) and ``y (T, 37)`` the expert's
     actions (in [-1, 1]) at its ``T`` control steps, float32; the clip's name and whether it
     is a mirror image, its length (control steps), the step it fell at (or None) and the
     wall time (s)."""
@@ -267,7 +267,7 @@ def run_episodes(tasks: list[EpisodeTask], workers: int = 1, ray: str | None = N
 
 
 def fit_policy(X: np.ndarray, y: np.ndarray, config: DistillConfig, progress: Callable[[int, float], None] | None = None):
-    """A :class:`~actnet.nn.jointed_ppo.PolicyNet` fitted to observations ``X (N, 151)`` and
+    """A :class:`~actnet.nn.jointed_ppo.PolicyNet` fitted to observations ``X (N, O)`` and
     actions ``y (N, 37)`` in [-1, 1] by mean squared error (AdamW, ``config.epochs`` over the
     rows in shuffled minibatches, inputs with ``config.obs_noise`` noise); its normaliser is
     the rows' mean and variance (at least :data:`VAR_FLOOR`). Returns the network and its
@@ -279,7 +279,7 @@ def fit_policy(X: np.ndarray, y: np.ndarray, config: DistillConfig, progress: Ca
     torch.manual_seed(config.seed)
     net = PolicyNet(X.shape[1], y.shape[1], config.hidden, X.mean(axis=0), np.maximum(X.var(axis=0), VAR_FLOOR))
     opt = torch.optim.AdamW(net.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
-    noise_std = config.obs_noise / net.obs_inv_std  # (151,) raw units
+    noise_std = config.obs_noise / net.obs_inv_std  # (O,) raw units
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=config.epochs)
     tx, ty = torch.from_numpy(np.asarray(X, np.float32)), torch.from_numpy(np.asarray(y, np.float32))
     gen = torch.Generator().manual_seed(config.seed)
@@ -415,12 +415,12 @@ class ExpertRows:
         self.rounds += [round_index] * len(episodes)
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray]:
-        """``X (N, 151)``, ``y (N, 37)`` float32: every row."""
+        """``X (N, O)``, ``y (N, 37)`` float32: every row."""
         return np.concatenate([e.X for e in self.episodes]), np.concatenate([e.y for e in self.episodes])
 
     def save(self, path: str | Path, dt: float, scale_rad: float, training: dict, previous_action: bool = False) -> Path:
         """Write the rows as an actnet dataset (Parquet, atomically): features ``proprio``
-        (with ``previous_action``, ending with the last applied action), labels ``servo_action``; one run per episode (``runs[i]``: its ``round``, ``start_s``
+        (with ``previous_action``, ending with the last step's decision), labels ``servo_action``; one run per episode (``runs[i]``: its ``round``, ``start_s``
         in its clip and ``fell_s``); ``meta.scale_rad`` the actions' scale."""
         from ..data.proprio import JointedFeatureSpec
         from ..data.store import Dataset, save_dataset

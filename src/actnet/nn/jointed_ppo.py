@@ -161,7 +161,7 @@ def save_policy_bundle(net: PolicyNet, out_dir: str | Path, *, gains, control_dt
         meta = _metadata(net, body | {"servo": asdict(gains), "control_dt": float(control_dt), "physics_dt": float(physics_dt)}, obs_columns, act_columns, scale_rad, action_kind, ops, opset)
         meta["observation"]["latency_steps"] = int(latency_steps)
         if previous_action:
-            meta["observation"]["previous_action"] = True
+            meta["observation"] |= {"previous_action": True, "units": OBSERVATION_UNITS + PREVIOUS_ACTION_UNITS}
         meta |= {"metrics": _jsonable(metrics or {}, "metrics"), "training": _jsonable(training or {}, "training")}
         meta["sha256"] = {"weights": sha256_file(tmp / WEIGHTS_FILE), "onnx": sha256_file(tmp / ONNX_FILE)}
         (tmp / META_FILE).write_text(json.dumps(meta, indent=2, allow_nan=False) + "\n", encoding="utf-8")
@@ -188,6 +188,10 @@ def check_replaceable(out_dir: Path) -> None:
         raise BundleError(f"{out_dir}: a non-empty directory that is not a policy bundle ({'format ' + repr(kind) if kind else 'no readable ' + META_FILE}); refusing to replace it")
 
 
+#: ``observation.units`` of a bundle (with the previous action: and the second).
+OBSERVATION_UNITS = "raw, as actnet/JointedTrack-v0 observes (actnet.data.proprio); the normaliser is inside model.onnx"
+PREVIOUS_ACTION_UNITS = "; then prev.offset.*: the action decided at the last control step (zero at a run's first), as the action's units"
+
 #: ``action.units`` of a bundle, per action kind.
 ACTION_UNITS = {
     "pd": "in [-1, 1]: residual PD targets, times scale_rad per joint DOF, on the reference's pose one control step ahead",
@@ -200,7 +204,7 @@ def _metadata(net: PolicyNet, body: dict, obs_columns: list, act_columns: list, 
     return {
         "schema_version": SCHEMA_VERSION, "format": FORMAT, "body": body,
         "observation": {"name": INPUT_NAME, "shape": [BATCH_DIM, len(obs_columns)], "dtype": "float32", "columns": obs_columns,
-                        "units": "raw, as actnet/JointedTrack-v0 observes (actnet.data.proprio); the normaliser is inside model.onnx"},
+                        "units": OBSERVATION_UNITS},
         "action": {"name": OUTPUT_NAME, "shape": [BATCH_DIM, len(act_columns)], "dtype": "float32", "columns": act_columns, "kind": action_kind, "scale_rad": float(scale_rad), "units": ACTION_UNITS[action_kind]},
         "architecture": {"kind": "mlp", "hidden": hidden, "activation": "tanh", "params": int(sum(p.numel() for p in net.parameters()))},
         "normalizer": {"clip_obs": net.clip_obs, "mean": net.obs_mean.tolist(), "inv_std": net.obs_inv_std.tolist()},

@@ -124,7 +124,8 @@ def load_policy_bundle(path: str | Path, check_body: bool = True) -> PolicyBundl
     missing = [k for k in REQUIRED_FIELDS if k not in meta]
     if missing:
         raise BundleError(f"{meta_path}: missing field(s) {', '.join(repr(m) for m in missing)}")
-    _check_layouts(meta, bad, expected_layouts(_previous_action(meta, bad)) if check_body else None)
+    previous = _previous_action(meta, bad)
+    _check_layouts(meta, bad, expected_layouts(previous) if check_body else None, previous)
     check_files(path, meta, bad)
     return PolicyBundle(path=path, meta=meta)
 
@@ -152,8 +153,9 @@ def _previous_action(meta: dict, bad) -> bool:
     return value
 
 
-def _check_layouts(meta: dict, bad, expected: tuple[dict, list[str], list[str]] | None) -> None:
-    """The body and the layouts: well formed, and with ``expected`` (:func:`expected_layouts`)
+def _check_layouts(meta: dict, bad, expected: tuple[dict, list[str], list[str]] | None, previous_action: bool = False) -> None:
+    """The body and the layouts: well formed (an observation ends with the previous action's
+    columns exactly when ``previous_action``), and with ``expected`` (:func:`expected_layouts`)
     this actnet's."""
     got = meta["body"]
     if not isinstance(got, dict):
@@ -164,6 +166,9 @@ def _check_layouts(meta: dict, bad, expected: tuple[dict, list[str], list[str]] 
         if not isinstance(got.get("root"), str) or not isinstance(got.get("joints"), dict):
             raise bad("body", "must name its root (a bone) and its joints (an object: bone -> joint kind)")
         obs_columns, act_columns = _columns(meta, "observation", bad), _columns(meta, "action", bad)
+        ends = len(obs_columns) > len(act_columns) and obs_columns[-len(act_columns) :] == ["prev." + c for c in act_columns]
+        if ends != previous_action:
+            raise bad("observation.previous_action", f"is {str(previous_action).lower()}, but the observation's columns {'end' if ends else 'do not end'} with prev.<column> of every action column")
     else:
         body, obs_columns, act_columns = expected
         for key, want in body.items():
@@ -183,7 +188,8 @@ def _check_layouts(meta: dict, bad, expected: tuple[dict, list[str], list[str]] 
         if io.get("name") != name or io.get("dtype") != "float32":
             raise bad(key, f"expected name {name!r} and dtype 'float32', got {io.get('name')!r} and {io.get('dtype')!r}")
         if io.get("shape") != [BATCH_DIM, len(columns)]:
-            raise bad(f"{key}.shape", f"{io.get('shape')} is not this actnet's layout {[BATCH_DIM, len(columns)]}")
+            hint = f" (observation.previous_action is {str(previous_action).lower()})" if key == "observation" else ""
+            raise bad(f"{key}.shape", f"{io.get('shape')} is not this actnet's layout {[BATCH_DIM, len(columns)]}{hint}")
         got_columns = io.get("columns")
         if got_columns != columns:
             at, theirs, mine = first_difference(got_columns if isinstance(got_columns, list) else [], columns)

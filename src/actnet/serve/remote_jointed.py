@@ -26,7 +26,8 @@ from ..sim.joint_space import JointReference
 from ..sim.jointed_body import JointedBody
 from ..sim.jointed_loop import JointObservation
 from ..sim.servo import ACTION_TARGETS, ServoGains
-from .client import Client, RemoteStats, request_in_time
+from . import protocol as P
+from .client import Client, RemoteStats, ServerError, request_in_time
 
 
 class RemoteJointedController(ServoReferenceController):
@@ -44,9 +45,8 @@ class RemoteJointedController(ServoReferenceController):
     def __init__(self, url: str, token: str | None = None, pace: bool = True, deadline: float | None = None, session: int = 0, timeout: float = 5.0) -> None:
         body, observation, action = expected_layouts()  # this actnet's body: kind, root, joints, observation set
         with_previous = expected_layouts(previous_action=True)[1]
-        observation_layout = {"column_sets": [observation, with_previous]}  # the server's must be one this controller computes
         action_layout = {"columns": action, "kinds": list(ACTION_TARGETS)}  # the server's kind must be one this controller applies
-        self.client = Client(url, token=token, timeout=timeout, protocol=2, body=body, observation=observation_layout, action=action_layout)
+        self.client = _connect(url, token, timeout, body, {"column_sets": [observation, with_previous]}, observation, action_layout)
         try:
             welcome = self.client.welcome
             body = welcome["body"]
@@ -89,3 +89,16 @@ class RemoteJointedController(ServoReferenceController):
 
     def close(self) -> None:
         self.client.close()
+
+
+def _connect(url: str, token: str | None, timeout: float, body: dict, observation_sets: dict, plain: list[str], action: dict) -> Client:
+    """A protocol-2 client declaring the observation layouts it computes
+    (``observation_sets``); a server of an actnet from before ``column_sets`` refuses that
+    field (LAYOUT_MISMATCH naming it, "this server's is None"): then it connects again with
+    the ``plain`` layout alone, which such a server serves."""
+    try:
+        return Client(url, token=token, timeout=timeout, protocol=2, body=body, observation=observation_sets, action=action)
+    except ServerError as exc:
+        if exc.code != P.ErrorCode.LAYOUT_MISMATCH or "observation.column_sets: this server's is None" not in str(exc):
+            raise
+    return Client(url, token=token, timeout=timeout, protocol=2, body=body, observation=plain, action=action)
