@@ -137,3 +137,30 @@ def test_evaluate_puts_the_expert_beside_the_references():
     assert [json.loads(x)["controller"] for x in proc.stdout.splitlines() if x.startswith("{")][:2] == ["mpc", "inverse-dynamics"]
     free = subprocess.run(ACTNET + ["evaluate", "idle", "--expert"], capture_output=True, text=True, timeout=120)
     assert free.returncode == 2 and "--body jointed" in free.stderr
+
+
+def test_rollout_noise_is_one_disturbance_for_every_candidate():
+    """With ``rollout_noise_rad`` every candidate's rolled-out targets carry the same noise,
+    held over each control step: two candidates' controls differ by their plans alone."""
+    body, reference = squat(0.2)
+    from actnet.sim.jointed_loop import JointObservation
+
+    obs = JointObservation()
+    obs.reference, obs.step, obs.observed_step, obs.live = reference, 0, 0, None
+    obs.qpos, obs.qvel = reference.qpos[0].copy(), reference.qvel[0].copy()
+    frames = np.arange(1, 6) * 4
+    sent = {}
+    for noise in (0.0, 0.01):
+        planner = SamplingMPC(MPCConfig(samples=4, horizon_steps=5, threads=1, rollout_noise_rad=noise))
+        planner.reset(body, reference)
+        rollouts = planner._rollouts
+        planner._rollouts = lambda obs, ctrl, rollouts=rollouts, noise=noise: (sent.__setitem__(noise, ctrl.copy()), rollouts(obs, ctrl))[1]
+        planner.plan(obs, frames)
+    quiet, noisy = sent[0.0], sent[0.01]
+    assert noisy.shape == quiet.shape == (4, 5 * 4, body.model.nu)
+    disturbance = noisy - quiet  # the same samples (drawn before the noise), so the plans cancel
+    assert np.allclose(disturbance, disturbance[:1], atol=1e-12)  # one draw for all candidates
+    assert np.allclose(disturbance[:, ::4], disturbance[:, 3::4], atol=1e-12)  # held over a control step
+    assert 0.005 < float(np.std(disturbance)) < 0.02
+    with pytest.raises(ValueError, match="rollout_noise_rad"):
+        MPCConfig(rollout_noise_rad=-0.1)

@@ -98,6 +98,7 @@ def distill_jointed_command(
     effort_cost: Annotated[float, typer.Option(min=0.0, help="The expert's cost of its plans' mean squared offset, m² per rad² (see MPCConfig).")] = 0.3,
     elite: Annotated[int, typer.Option(min=1, help="The expert's plan is the mean of its this many cheapest candidates (1: the cheapest alone; see MPCConfig).")] = 1,
     nominal: Annotated[str, typer.Option(help="What the expert's candidates perturb: 'plan' (its last best plan, moved on one step), 'anchored' (that plan shifted to start at the action decided at the last step, whoever chose it: what a policy observing --previous-action can follow) or 'hold' (that action held); see MPCConfig.")] = "plan",
+    rollout_noise: Annotated[float, typer.Option(min=0.0, max=1.0, help="Noise on the servo targets in the expert's rollouts, rad, one draw for all its candidates: it picks plans that stay up under such errors (see MPCConfig).")] = 0.0,
     previous_action: Annotated[bool, typer.Option("--previous-action/--no-previous-action", help="The policy also observes the action decided at the last control step (with --nominal anchored or hold).")] = False,
     segment_seconds: Annotated[float, typer.Option(min=0.0, help="Rounds after the first also start an episode every this many seconds of each clip, s (0: whole clips only).")] = 2.0,
     workers: Annotated[int, typer.Option(min=1, max=256, help="Episodes side by side in worker processes (the expert on one thread each).")] = 2,
@@ -119,7 +120,7 @@ def distill_jointed_command(
 
     try:
         task = TaskConfig(clips=tuple(clip or ()), mirrors=mirrors, warps=_floats(warps, "--warps"))
-        config = DistillConfig(rounds=rounds, beta=beta, noise_rad=noise, hidden=_widths(hidden), epochs=epochs, batch_size=batch_size, learning_rate=learning_rate, weight_decay=weight_decay, obs_noise=obs_noise, workers=workers, seed=seed, segment_seconds=segment_seconds, previous_action=previous_action, mpc=MPCConfig(samples=samples, horizon_steps=horizon, effort_cost=effort_cost, elite=elite, nominal=nominal, threads=1, seed=seed))
+        config = DistillConfig(rounds=rounds, beta=beta, noise_rad=noise, hidden=_widths(hidden), epochs=epochs, batch_size=batch_size, learning_rate=learning_rate, weight_decay=weight_decay, obs_noise=obs_noise, workers=workers, seed=seed, segment_seconds=segment_seconds, previous_action=previous_action, mpc=MPCConfig(samples=samples, horizon_steps=horizon, effort_cost=effort_cost, elite=elite, nominal=nominal, rollout_noise_rad=rollout_noise, threads=1, seed=seed))
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from None
 

@@ -74,6 +74,11 @@ class MPCConfig:
             starts at the action in :attr:`SamplingMPC.action` when it plans (the one decided
             at the last control step; a distillation puts there the last step's decision,
             whoever made it, without its noise); ``"hold"``, that action held over the horizon.
+        rollout_noise_rad: standard deviation of Gaussian noise on every candidate's servo
+            targets in its rollout, rad, drawn per control step and servo, the same draw for
+            all candidates (common random numbers: they are compared on the same
+            disturbance); 0: none. A plan chosen so stays up under errors of that size in
+            what is applied, such as a policy's imitation error.
         threads: MuJoCo rollout threads.
         seed: the perturbations' random seed (a run is reproducible).
     """
@@ -86,14 +91,15 @@ class MPCConfig:
     effort_cost: float = 0.3
     elite: int = 1
     nominal: str = "plan"
+    rollout_noise_rad: float = 0.0
     threads: int = 2
     seed: int = 0
 
     def __post_init__(self) -> None:
         if self.samples < 2 or self.horizon_steps < 1 or self.knots < 2 or self.threads < 1 or not 1 <= self.elite <= self.samples:
             raise ValueError(f"need samples >= 2, horizon_steps >= 1, knots >= 2, threads >= 1, 1 <= elite <= samples, got {self}")
-        if not (self.sigma_rad >= 0 and self.fall_cost >= 0 and self.effort_cost >= 0):
-            raise ValueError(f"sigma_rad, fall_cost and effort_cost must be >= 0, got {self.sigma_rad}, {self.fall_cost} and {self.effort_cost}")
+        if not (self.sigma_rad >= 0 and self.fall_cost >= 0 and self.effort_cost >= 0 and self.rollout_noise_rad >= 0):
+            raise ValueError(f"sigma_rad, fall_cost, effort_cost and rollout_noise_rad must be >= 0, got {self.sigma_rad}, {self.fall_cost}, {self.effort_cost} and {self.rollout_noise_rad}")
         if self.nominal not in NOMINALS:
             raise ValueError(f"nominal must be one of {', '.join(NOMINALS)}, got {self.nominal!r}")
 
@@ -146,7 +152,10 @@ class SamplingMPC(ServoReferenceController):
         knots[2:] += c.sigma_rad * self.rng.standard_normal(knots[2:].shape)
         knots[1] = 0.0  # the servos on the reference
         plans = np.einsum("hk,nku->nhu", self.spline, knots)  # (N, H, nu)
-        ctrl = np.repeat(self.reference_ctrl[frames][None] + plans, self.substeps, axis=1)
+        targets = self.reference_ctrl[frames][None] + plans
+        if c.rollout_noise_rad > 0:  # one disturbance for all candidates
+            targets = targets + c.rollout_noise_rad * self.rng.standard_normal(targets.shape[1:])
+        ctrl = np.repeat(targets, self.substeps, axis=1)
         states = self._rollouts(obs, ctrl)
         cost = self._costs(states, frames) + c.effort_cost * np.mean(plans**2, axis=2).sum(axis=1)
         order = np.argsort(cost, kind="stable")
