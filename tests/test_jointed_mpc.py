@@ -155,7 +155,9 @@ def test_rollout_noise_is_one_disturbance_for_every_candidate():
         planner.reset(body, reference)
         rollouts = planner._rollouts
         planner._rollouts = lambda obs, ctrl, rollouts=rollouts, noise=noise: (sent.__setitem__(noise, ctrl.copy()), rollouts(obs, ctrl))[1]
-        planner.plan(obs, frames)
+        plan = planner.plan(obs, frames)
+        quiet_targets = sent[0.0][:, ::4]  # (N, H, nu): the candidates without noise (the same samples in both runs)
+        assert any(np.allclose(plan + planner.reference_ctrl[frames], row, atol=1e-12) for row in quiet_targets)  # the plan is one, free of the noise
     quiet, noisy = sent[0.0], sent[0.01]
     assert noisy.shape == quiet.shape == (4, 5 * 4, body.model.nu)
     disturbance = noisy - quiet  # the same samples (drawn before the noise), so the plans cancel

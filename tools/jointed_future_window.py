@@ -4,7 +4,8 @@ control steps after its target (joint coordinates, and the root against the targ
 the target's heading frame: 55 columns each, from the row's clip, mirror, segment start and
 step), an MLP is fitted as `distill-jointed` fits (its defaults), and it drives the 12 built-in
 clips with no assist. ``--deltas ''`` is the control: the rows as they are, which gives what
-`distill-jointed --resume ROWS --rounds 0` gives.
+`distill-jointed --resume ROWS --rounds 0` gives (with `--previous-action` for rows that
+observe the previous action).
 
     .venv/bin/python tools/jointed_future_window.py ROWS.parquet --deltas 2,5,10,20
 """

@@ -98,7 +98,7 @@ def distill_jointed_command(
     effort_cost: Annotated[float, typer.Option(min=0.0, help="The expert's cost of its plans' mean squared offset, m² per rad² (see MPCConfig).")] = 0.3,
     elite: Annotated[int, typer.Option(min=1, help="The expert's plan is the mean of its this many cheapest candidates (1: the cheapest alone; see MPCConfig).")] = 1,
     nominal: Annotated[str, typer.Option(help="What the expert's candidates perturb: 'plan' (its last best plan, moved on one step), 'anchored' (that plan shifted to start at the action decided at the last step, whoever chose it: what a policy observing --previous-action can follow) or 'hold' (that action held); see MPCConfig.")] = "plan",
-    rollout_noise: Annotated[float, typer.Option(min=0.0, max=1.0, help="Noise on the servo targets in the expert's rollouts, rad, one draw for all its candidates: it picks plans that stay up under such errors (see MPCConfig).")] = 0.0,
+    rollout_noise: Annotated[float, typer.Option(min=0.0, max=1.0, help="Gaussian noise on the servo targets in the expert's rollouts, rad, the same draw for all its candidates: meant to pick plans robust to such errors (one draw at 0.005 did not help: docs/RESULTS.md; see MPCConfig).")] = 0.0,
     previous_action: Annotated[bool, typer.Option("--previous-action/--no-previous-action", help="The policy also observes the action decided at the last control step (with --nominal anchored or hold).")] = False,
     segment_seconds: Annotated[float, typer.Option(min=0.0, help="Rounds after the first also start an episode every this many seconds of each clip, s (0: whole clips only).")] = 2.0,
     workers: Annotated[int, typer.Option(min=1, max=256, help="Episodes side by side in worker processes (the expert on one thread each).")] = 2,

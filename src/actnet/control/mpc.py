@@ -16,7 +16,8 @@ horizon. Once per control step, from the state it sees:
    anchored plan's shape over the horizon it cannot; holding carries none, and plans worse);
 2. each is rolled out ``H`` control steps in MuJoCo (``mujoco.rollout``, in C, across
    threads), from the present state of the whole model: a box of the collider dome already
-   in flight is in the prediction;
+   in flight is in the prediction (with ``rollout_noise_rad``, all under one draw of noise
+   on their targets);
 3. cost of a rollout: over the horizon's control steps, the mean squared distance of the 16
    bones from the reference's at that time (m²), plus ``fall_cost`` for each step the body
    counts as fallen (:func:`~actnet.sim.jointed_metrics.fall_mask`), plus ``effort_cost``
@@ -77,8 +78,9 @@ class MPCConfig:
         rollout_noise_rad: standard deviation of Gaussian noise on every candidate's servo
             targets in its rollout, rad, drawn per control step and servo, the same draw for
             all candidates (common random numbers: they are compared on the same
-            disturbance); 0: none. A plan chosen so stays up under errors of that size in
-            what is applied, such as a policy's imitation error.
+            disturbance); 0: none. Meant to pick plans robust to errors of that size in what
+            is applied, such as a policy's imitation error (one draw at 0.005 rad did not
+            help: docs/RESULTS.md).
         threads: MuJoCo rollout threads.
         seed: the perturbations' random seed (a run is reproducible).
     """
