@@ -131,3 +131,17 @@ def random_servo_policy(out, seed: int, hidden: tuple[int, ...] = (32,), previou
     net = PolicyNet(len(observation), len(action), hidden=hidden)
     dt = float(body.model.opt.timestep)
     return save_policy_bundle(net, out, gains=body.servo, control_dt=body.control_dt, physics_dt=dt, scale_rad=0.1, action_kind="servo", previous_action=previous_action)
+
+
+def run_remote_jointed(url: str, body, reference, deadline: float = 10.0, latency_steps: int = 0):
+    """Run ``reference`` on ``body`` with the policy served at ``url``, unpaced; returns the
+    trajectory and the (closed) :class:`~actnet.serve.remote_jointed.RemoteJointedController`,
+    whose WELCOME fields and round-trip summary stay readable."""
+    from actnet.serve.remote_jointed import RemoteJointedController
+    from actnet.sim.jointed_loop import run_jointed
+
+    remote = RemoteJointedController(url, pace=False, deadline=deadline)
+    try:
+        return run_jointed(body, reference, remote, latency_steps=latency_steps), remote
+    finally:
+        remote.close()

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import jointed_clip, random_servo_policy
+from conftest import jointed_clip, random_servo_policy, run_remote_jointed
 
 from actnet.control.jointed_network import JointedPolicyController
 from actnet.control.mpc import MPCConfig, SamplingMPC
@@ -28,7 +28,6 @@ from actnet.nn.jointed_ppo import PolicyNet, TaskConfig, save_policy_bundle
 from actnet.nn.policy_bundle import expected_layouts, load_policy_bundle
 from actnet.serve import protocol as P
 from actnet.serve.client import Client, ServerError
-from actnet.serve.remote_jointed import RemoteJointedController
 from actnet.serve.server import ServerOptions, ServerThread
 from actnet.sim.jointed_loop import run_jointed
 from actnet.sim.servo import ACTION_TARGETS, ServoGains, offset_targets, servo_targets
@@ -174,12 +173,8 @@ def test_a_distilled_policy_drives_the_servos_over_serve_as_in_process(servo_pol
     clip, body, ref = wave(1.2)
     here = run_jointed(body, ref, JointedPolicyController(servo_policy))
     with ServerThread(servo_policy, ServerOptions(port=0, deadline_ms=0)) as server:
-        remote = RemoteJointedController(server.url, pace=False, deadline=10.0)
-        try:
-            assert remote.action_kind == "servo"
-            there = run_jointed(body, ref, remote)
-        finally:
-            remote.close()
+        there, remote = run_remote_jointed(server.url, body, ref)
+        assert remote.action_kind == "servo"
     assert there.num_steps == here.num_steps > 10 and np.abs(there.qpos - here.qpos).max() <= 1e-9
 
 

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import jointed_clip, random_servo_policy
+from conftest import jointed_clip, random_servo_policy, run_remote_jointed
 
 from actnet.control.jointed_network import JointedPolicyController
 from actnet.control.mpc import MPCConfig, SamplingMPC
@@ -161,12 +161,8 @@ def test_served_it_takes_the_in_process_steps_and_a_client_without_it_is_refused
     _, body, ref = clip_and_body(1.2)
     here = run_jointed(body, ref, JointedPolicyController(previous_policy))
     with ServerThread(previous_policy, ServerOptions(port=0, deadline_ms=0)) as server:
-        remote = RemoteJointedController(server.url, pace=False, deadline=10.0)
-        try:
-            assert remote.previous_action and remote.client.welcome["observation"]["previous_action"] is True
-            there = run_jointed(body, ref, remote)
-        finally:
-            remote.close()
+        there, remote = run_remote_jointed(server.url, body, ref)
+        assert remote.previous_action and remote.client.welcome["observation"]["previous_action"] is True
         kinds = {"columns": ACTION, "kinds": ["servo"]}
         for observation, code, says in (
             (PLAIN, P.ErrorCode.LAYOUT_MISMATCH, "151 columns"),

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import run_remote_jointed
 import torch
 
 from actnet.control.jointed_network import JointedPolicyController
@@ -149,12 +150,8 @@ def test_the_served_policy_takes_the_in_process_policys_steps(server, policy, la
     body = build_jointed(clip.rig, servo=ServoGains())
     reference = joint_reference(clip, body)
     here = run_jointed(body, reference, JointedPolicyController(policy), latency_steps=latency)
-    remote = RemoteJointedController(server.url, pace=False, deadline=TIMEOUT)
-    try:
-        there = run_jointed(body, reference, remote, latency_steps=latency)
-        summary = remote.summary()
-    finally:
-        remote.close()
+    there, remote = run_remote_jointed(server.url, body, reference, TIMEOUT, latency)
+    summary = remote.summary()
     assert there.num_steps == here.num_steps > 10 and np.abs(there.qpos - here.qpos).max() <= 1e-9
     assert summary["steps"] >= there.num_steps // round(body.control_dt / float(body.model.opt.timestep)) and summary["missed_deadlines"] == 0
 

@@ -20,7 +20,7 @@ in this order (``J`` = 15 joints: 11 ball, 4 hinge; 48 joint coordinates, 37 DOF
 With ``previous_action`` the observation ends with ``prev.offset.<bone>.x/y/z`` /
 ``prev.offset.<bone>.angle``: the servo-offset action decided at the last control step (zero at
 an episode's first), so that a policy can continue what it did, as the expert it learns from
-does (:attr:`actnet.control.mpc.MPCConfig.nominal` ``"hold"``).
+does (:attr:`actnet.control.mpc.MPCConfig.nominal` ``"anchored"`` or ``"hold"``).
 
 Labels (a reference controller's command over the step, the mean of its physics steps):
 ``tau.<bone>.x/y/z`` / ``tau.<bone>.angle`` (N·m, joint torques) and the root assist
@@ -46,6 +46,13 @@ VERSION = 1
 #: ``"servo_action"`` (``offset.<bone>.*``: an expert's servo-offset actions,
 #: :func:`actnet.sim.servo.offset_targets`; the datasets of ``actnet distill-jointed``).
 LABEL_SETS = ("torque", "servo_action")
+#: What the previous action's columns are named: this before each action column.
+PREVIOUS_ACTION_PREFIX = "prev."
+
+
+def previous_action_columns(action_columns: list[str]) -> list[str]:
+    """The observation's columns of the previous action, for ``action_columns`` (a bundle's)."""
+    return [PREVIOUS_ACTION_PREFIX + c for c in action_columns]
 
 
 def _joint_names(prefix: str, quaternion: bool) -> list[str]:
@@ -85,7 +92,7 @@ class JointedFeatureSpec:
         q, qd = _joint_names("q.", True), _joint_names("qd.", False)
         root = ["root.height", *(f"root.tilt.{a}" for a in "wxyz"), *(f"root.vel.{a}" for a in "xyz"), *(f"root.angvel.{a}" for a in "xyz")]
         target = ["target." + c for c in q] + [f"target.root.pos.{a}" for a in "xyz"] + [f"target.root.rot.{a}" for a in "wxyz"]
-        return q + qd + root + target + (_joint_names("prev.offset.", False) if self.previous_action else [])
+        return q + qd + root + target + (previous_action_columns(_joint_names("offset.", False)) if self.previous_action else [])
 
     def label_columns(self) -> list[str]:
         if self.labels == "servo_action":

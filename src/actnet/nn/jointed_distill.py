@@ -186,12 +186,10 @@ class DAggerController(ServoReferenceController):
         self.expert = SamplingMPC(replace(task.mpc, seed=expert_seed))
         self.policy = JointedPolicyController(bundle_path) if bundle_path is not None else None
         if self.policy is not None:
-            _check_policy(self.policy, task.scale_rad)
+            _check_policy(self.policy, task.scale_rad, task.previous_action)
         super().__init__(self.expert.gains, task.scale_rad)
         self.expert.scale_rad = task.scale_rad
         self.previous_action = task.previous_action
-        if self.policy is not None and self.policy.previous_action != task.previous_action:
-            raise ValueError(f"{self.policy.name}: its observation {'ends' if self.policy.previous_action else 'does not end'} with the previous action; this distillation's {'does' if task.previous_action else 'does not'}")
         self.task = task
         self.rows_X: list[np.ndarray] = []
         self.rows_y: list[np.ndarray] = []
@@ -231,12 +229,15 @@ def episode_seeds(seed: int) -> tuple[int, int]:
     return int(expert), int(noise)
 
 
-def _check_policy(policy: JointedPolicyController, scale_rad: float) -> None:
-    """Refuse a policy DAgger cannot drive with: another action kind or scale, or trained late."""
+def _check_policy(policy: JointedPolicyController, scale_rad: float, previous_action: bool) -> None:
+    """Refuse a policy DAgger cannot drive with: another action kind or scale, trained late,
+    or observing otherwise than the rows (``previous_action``)."""
     if policy.action_kind != "servo":
         raise ValueError(f"{policy.name}: DAgger drives with servo-offset policies, this one's actions are {policy.action_kind!r}")
     if abs(policy.scale_rad - scale_rad) > 1e-12 or policy.latency_steps:
         raise ValueError(f"{policy.name}: acts at scale {policy.scale_rad} rad with latency {policy.latency_steps}; DAgger labels at scale {scale_rad} rad and latency 0")
+    if policy.previous_action != previous_action:
+        raise ValueError(f"{policy.name}: its observation {'ends' if policy.previous_action else 'does not end'} with the previous action; this distillation's {'does' if previous_action else 'does not'}")
 
 
 def run_episodes(tasks: list[EpisodeTask], workers: int = 1, ray: str | None = None) -> list[EpisodeRows]:

@@ -158,10 +158,8 @@ def save_policy_bundle(net: PolicyNet, out_dir: str | Path, *, gains, control_dt
     def build(tmp: Path) -> None:
         _write_weights(net, tmp / WEIGHTS_FILE)
         ops, opset = _export_onnx(net, len(obs_columns), tmp / ONNX_FILE)
-        meta = _metadata(net, body | {"servo": asdict(gains), "control_dt": float(control_dt), "physics_dt": float(physics_dt)}, obs_columns, act_columns, scale_rad, action_kind, ops, opset)
+        meta = _metadata(net, body | {"servo": asdict(gains), "control_dt": float(control_dt), "physics_dt": float(physics_dt)}, obs_columns, act_columns, scale_rad, action_kind, ops, opset, previous_action)
         meta["observation"]["latency_steps"] = int(latency_steps)
-        if previous_action:
-            meta["observation"] |= {"previous_action": True, "units": OBSERVATION_UNITS + PREVIOUS_ACTION_UNITS}
         meta |= {"metrics": _jsonable(metrics or {}, "metrics"), "training": _jsonable(training or {}, "training")}
         meta["sha256"] = {"weights": sha256_file(tmp / WEIGHTS_FILE), "onnx": sha256_file(tmp / ONNX_FILE)}
         (tmp / META_FILE).write_text(json.dumps(meta, indent=2, allow_nan=False) + "\n", encoding="utf-8")
@@ -199,12 +197,12 @@ ACTION_UNITS = {
 }
 
 
-def _metadata(net: PolicyNet, body: dict, obs_columns: list, act_columns: list, scale_rad: float, action_kind: str, ops: list, opset: int) -> dict:
+def _metadata(net: PolicyNet, body: dict, obs_columns: list, act_columns: list, scale_rad: float, action_kind: str, ops: list, opset: int, previous_action: bool) -> dict:
     hidden = [m.out_features for m in net.net if isinstance(m, nn.Linear)][:-1]
     return {
         "schema_version": SCHEMA_VERSION, "format": FORMAT, "body": body,
         "observation": {"name": INPUT_NAME, "shape": [BATCH_DIM, len(obs_columns)], "dtype": "float32", "columns": obs_columns,
-                        "units": OBSERVATION_UNITS},
+                        "units": OBSERVATION_UNITS + (PREVIOUS_ACTION_UNITS if previous_action else "")} | ({"previous_action": True} if previous_action else {}),
         "action": {"name": OUTPUT_NAME, "shape": [BATCH_DIM, len(act_columns)], "dtype": "float32", "columns": act_columns, "kind": action_kind, "scale_rad": float(scale_rad), "units": ACTION_UNITS[action_kind]},
         "architecture": {"kind": "mlp", "hidden": hidden, "activation": "tanh", "params": int(sum(p.numel() for p in net.parameters()))},
         "normalizer": {"clip_obs": net.clip_obs, "mean": net.obs_mean.tolist(), "inv_std": net.obs_inv_std.tolist()},

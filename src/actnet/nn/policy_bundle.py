@@ -166,7 +166,9 @@ def _check_layouts(meta: dict, bad, expected: tuple[dict, list[str], list[str]] 
         if not isinstance(got.get("root"), str) or not isinstance(got.get("joints"), dict):
             raise bad("body", "must name its root (a bone) and its joints (an object: bone -> joint kind)")
         obs_columns, act_columns = _columns(meta, "observation", bad), _columns(meta, "action", bad)
-        ends = len(obs_columns) > len(act_columns) and obs_columns[-len(act_columns) :] == ["prev." + c for c in act_columns]
+        from ..data.proprio import previous_action_columns
+
+        ends = len(obs_columns) > len(act_columns) and obs_columns[-len(act_columns) :] == previous_action_columns(act_columns)
         if ends != previous_action:
             raise bad("observation.previous_action", f"is {str(previous_action).lower()}, but the observation's columns {'end' if ends else 'do not end'} with prev.<column> of every action column")
     else:
