@@ -1,4 +1,5 @@
-"""``actnet train-jointed``: PPO on ``actnet/JointedTrack-v0`` (PD targets), written as a policy bundle."""
+"""``actnet train-jointed``: PPO on ``actnet/JointedTrack-v0`` (PD targets or servo offsets, from
+scratch or fine-tuning a bundle), written as a policy bundle."""
 
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ def train_jointed_command(
     clip: Annotated[Optional[list[str]], typer.Option("--clip", help="A training clip (built-in, bundled, motion file or folder); repeat it. Default: the built-in clips.", show_default=False)] = None,
     steps: Annotated[int, typer.Option(min=1, help="Environment steps in all (20 ms control steps over all environments).")] = 2_000_000,
     envs: Annotated[int, typer.Option(min=1, max=64, help="Environments stepped side by side (one process each when more than one).")] = 2,
-    hidden: Annotated[str, typer.Option(help="Hidden layer widths of the policy and the value function, comma-separated.")] = "256,256",
+    hidden: Annotated[Optional[str], typer.Option(help="Hidden layer widths of the policy and the value function, comma-separated (default: 256,256, or --init's).", show_default=False)] = None,
     n_steps: Annotated[int, typer.Option(min=8, help="Steps per environment per PPO update.")] = 2048,
     batch_size: Annotated[int, typer.Option(min=8, help="PPO minibatch size.")] = 256,
     epochs: Annotated[int, typer.Option(min=1, help="PPO epochs per update.")] = 5,
@@ -31,16 +32,22 @@ def train_jointed_command(
     seed: Annotated[int, typer.Option(min=0, max=SEED_MAX, help="Seeds the networks and the environments.")] = 0,
     ray: Annotated[Optional[str], typer.Option(help="Step the environments in Ray actors: 'local' (start Ray here), 'auto' or a cluster ADDRESS; PPO's updates stay here.")] = None,
     checkpoint_steps: Annotated[Optional[int], typer.Option(min=1, help="Also write the bundle every this many steps (a run stopped early keeps its last one).", show_default=False)] = None,
+    init: Annotated[Optional[Path], typer.Option(help="Fine-tune this policy bundle (e.g. one distill-jointed wrote): PPO starts from its network and holds its normaliser; --action, --previous-action and --hidden default to its own.", show_default=False)] = None,
+    action: Annotated[Optional[str], typer.Option(help="The action: 'pd' (residual PD targets) or 'servo' (offsets to the servos' targets, distill-jointed's); default: pd, or --init's.", show_default=False)] = None,
+    previous_action: Annotated[Optional[bool], typer.Option("--previous-action/--no-previous-action", help="The policy also observes its last action (default: no, or --init's).", show_default=False)] = None,
+    critic_warmup: Annotated[int, typer.Option(min=0, help="Environment steps at the start in which only the value function learns, the policy held (for --init).")] = 0,
 ) -> None:
     """Train a policy for the jointed body with PPO (stable-baselines3) on the DeepMimic reward
     of actnet/JointedTrack-v0, acting through PD targets with no assist; write it as a policy
     bundle (bundle.json + weights.safetensors + model.onnx) that `simulate --body jointed
-    --controller network:OUT` and `evaluate --body jointed OUT CLIP...` run."""
+    --controller network:OUT` and `evaluate --body jointed OUT CLIP...` run. With --init,
+    fine-tune a bundle's policy (a distilled one, say) on its own closed loop."""
     from ..nn.jointed_ppo import PPOConfig, TaskConfig, train_ppo
 
     try:
-        task = TaskConfig(clips=tuple(clip or ()), mirrors=mirrors, warps=_floats(warps, "--warps"), latency_steps=latency_steps, dome=dome, episode_seconds=episode_seconds)
-        ppo = PPOConfig(steps=steps, envs=envs, hidden=_widths(hidden), n_steps=n_steps, batch_size=batch_size, epochs=epochs, gamma=gamma, learning_rate=learning_rate, log_std_init=log_std, seed=seed)
+        start = _init_layout(init) if init is not None else {"action": "pd", "previous_action": False, "hidden": "256,256"}
+        task = TaskConfig(clips=tuple(clip or ()), mirrors=mirrors, warps=_floats(warps, "--warps"), latency_steps=latency_steps, dome=dome, episode_seconds=episode_seconds, action=action or start["action"], previous_action=start["previous_action"] if previous_action is None else previous_action)
+        ppo = PPOConfig(steps=steps, envs=envs, hidden=_widths(start["hidden"] if hidden is None else hidden), n_steps=n_steps, batch_size=batch_size, epochs=epochs, gamma=gamma, learning_rate=learning_rate, log_std_init=log_std, critic_warmup_steps=critic_warmup, seed=seed)
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from None
 
@@ -50,10 +57,19 @@ def train_jointed_command(
         out.print(f"{done:>10,} steps  episode {length}  reward/step {per_step}")
 
     try:
-        result = train_ppo(out_dir, task, ppo, progress, checkpoint_steps, ray)
+        result = train_ppo(out_dir, task, ppo, progress, checkpoint_steps, ray, init)
     except USER_ERRORS as exc:
         fail(exc)
     out.print(f"wrote {result.bundle}: {result.steps:,} steps in {result.wall_seconds:.0f} s ({result.steps / result.wall_seconds:,.0f} steps/s)")
+
+
+def _init_layout(path: Path) -> dict:
+    """``--init``'s action kind, previous-action flag and hidden widths (``--hidden``'s form),
+    the defaults of the options left out."""
+    from ..nn.policy_bundle import load_policy_bundle
+
+    bundle = load_policy_bundle(path)
+    return {"action": bundle.action_kind, "previous_action": bundle.previous_action, "hidden": ",".join(str(w) for w in bundle.meta["architecture"]["hidden"])}
 
 
 def _floats(text: str, option: str) -> tuple[float, ...]:

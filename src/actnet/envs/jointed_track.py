@@ -1,5 +1,5 @@
 """``actnet/JointedTrack-v0``: track a clip with the jointed body under gravity, by joint
-torques or by PD targets.
+torques, by PD targets or by offsets to the servos' targets.
 
 One environment step is one 20 ms control step: the action is held over the physics steps
 in it (4 of 5 ms). An episode starts at a random frame of a random clip, on the reference's
@@ -20,6 +20,10 @@ Action (``action=``):
   MoCapAct act through PD targets too, as absolute targets with no velocity term.) With
   ``latency_steps`` the observation is late but the servos' base is the reference at the
   present step: the motion to track is known ahead, only the body's state arrives late.
+- ``"servo"``: ``(nu,)`` offsets in [-1, 1] times ``PD_ACTION_RAD`` added to each servo's
+  target on the reference's pose at the end of the step (:func:`actnet.sim.servo.offset_targets`),
+  on the same servos: the action the expert (``--controller mpc``) plans in and that
+  ``actnet distill-jointed`` writes, so PPO can fine-tune a distilled policy.
 
 ``info["torque"]`` is the step's mean joint torque ``(nv - 6,)`` N·m (the servos' forces with
 ``"pd"``), for effort penalties.
@@ -31,8 +35,12 @@ Observation ``(151,)`` float32: the body's proprioception and its next target in
 frame (the root's yaw removed), as :mod:`actnet.data.proprio` defines them (the columns of a
 jointed dataset): joint positions and velocities, the root's height, tilt and velocities,
 and the reference's joint positions, root position and rotation one control step later.
+With ``previous_action`` (``(188,)``) it ends with the action of the last step, clipped to
+[-1, 1] (zero at an episode's start; not with an assist), as a bundle's
+``observation.previous_action`` policy observes it.
 
-With ``latency_steps`` the observation is that many control steps old.
+With ``latency_steps`` the observation is that many control steps old (the previous action
+is not: the policy knows what it decided).
 
 Reward (DeepMimic's, Peng et al. 2018, with its weights), each term in [0, 1], at the state
 after the step against the reference at the same time:
@@ -59,11 +67,11 @@ from ..sim.dome import ColliderDome, DomeOptions
 from ..sim.joint_space import JointReference, joint_reference
 from ..sim.jointed_body import JointedBody, build_jointed
 from ..sim.jointed_loop import Assist, has_fallen
-from ..sim.servo import PD_ACTION_RAD, ServoGains, residual_targets
+from ..sim.servo import ACTION_TARGETS, PD_ACTION_RAD, ServoGains
 
 END_EFFECTORS = tuple(BONE_INDEX[b] for b in ("Head", "LeftHand", "RightHand", "LeftFoot", "RightFoot"))
 REWARD_WEIGHTS = {"pose": 0.65, "velocity": 0.1, "end_effectors": 0.15, "root": 0.1}
-ACTIONS = ("torque", "pd")
+ACTIONS = ("torque", "pd", "servo")
 
 
 class JointedTrackEnv(gym.Env):
@@ -76,18 +84,22 @@ class JointedTrackEnv(gym.Env):
         assist: ``"off"`` or K (multiples of body weight); an unlimited assist has no scale
             for a normalised action.
         episode_seconds: longest episode, s.
-        action: ``"torque"`` or ``"pd"`` (see the module docstring).
+        action: ``"torque"``, ``"pd"`` or ``"servo"`` (see the module docstring).
+        previous_action: the observation ends with the last step's action.
     """
 
     metadata = {"render_modes": []}
 
-    def __init__(self, clips=None, latency_steps: int = 0, dome: bool = False, assist: str | float = "off", episode_seconds: float = 10.0, action: str = "torque") -> None:
+    def __init__(self, clips=None, latency_steps: int = 0, dome: bool = False, assist: str | float = "off", episode_seconds: float = 10.0, action: str = "torque", previous_action: bool = False) -> None:
         if action not in ACTIONS:
             raise ValueError(f"JointedTrack-v0's action is one of {', '.join(ACTIONS)}, got {action!r}")
         self.action_kind = action
         self.assist = Assist.parse(str(assist))
         if self.assist.limit is None:
             raise ValueError("JointedTrack-v0 takes assist 'off' or a number K: an unlimited assist has no scale for a normalised action")
+        if previous_action and self.assist.limit:
+            raise ValueError("JointedTrack-v0's previous_action observes the joints' action, so it takes assist 'off'")
+        self.previous_action = bool(previous_action)
         if latency_steps < 0 or not episode_seconds > 0:
             raise ValueError("latency_steps must be >= 0 and episode_seconds > 0")
         self.latency_steps, self.episode_seconds = latency_steps, episode_seconds
@@ -98,11 +110,12 @@ class JointedTrackEnv(gym.Env):
         self._substeps = round(body.control_dt / body.model.opt.timestep)
         n_act = body.nv - 6 + (6 if self.assist.limit else 0)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (n_act,), np.float32)
-        size = len(self._observe_now(body, self._tasks[0][1], 0))
+        self._previous = np.zeros(n_act, dtype=np.float32)
+        size = len(self._observe_now(body, self._tasks[0][1], 0)) + (n_act if self.previous_action else 0)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (size,), np.float32)
 
     def _prepare(self, clip: MotionClip) -> tuple[JointedBody, JointReference]:
-        body = build_jointed(clip.rig, extra_worldbody=self._dome.xml() if self._dome else "", servo=ServoGains() if self.action_kind == "pd" else None)
+        body = build_jointed(clip.rig, extra_worldbody=self._dome.xml() if self._dome else "", servo=ServoGains() if self.action_kind != "torque" else None)
         return body, joint_reference(clip, body)
 
     # ---------------------------------------------------------------- Gymnasium API
@@ -130,13 +143,14 @@ class JointedTrackEnv(gym.Env):
         self._sums = (np.zeros(self.body.nv - 6), np.zeros(6))
         first = self._observe_now(self.body, self.reference, self._frame())
         self._history = [first] * (self.latency_steps + 1)
-        return self._history[0].copy(), {"clip": self.reference.name, "start_step": self.start}
+        self._previous[:] = 0.0
+        return self._observation(), {"clip": self.reference.name, "start_step": self.start}
 
     def step(self, action):
         action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
         body, m, d = self.body, self.body.model, self.body.data
         n = body.nv - 6
-        if self.action_kind == "pd":
+        if self.action_kind != "torque":
             self._servo_targets(action[:n])
         else:
             self._torque[:] = action[:n] * body.torque_limit
@@ -152,24 +166,31 @@ class JointedTrackEnv(gym.Env):
             mujoco.mj_step1(m, d)
             kernels.apply_torques(self._torque, self._wrench, body.torque_limit, d.qfrc_applied, *self._sums)
             mujoco.mj_step2(m, d)
-            applied += d.actuator_force if self.action_kind == "pd" else self._torque
+            applied += d.actuator_force if self.action_kind != "torque" else self._torque
         self.t += 1
         frame = self._frame()
         diverged = bool(d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number)
         fell = has_fallen(body, self.reference.positions[min(frame, self.reference.num_frames - 1)]) or diverged  # runs the kinematics
         terms = tracking_reward(body, self.reference, frame)
         self._history = self._history[1:] + [self._observe_now(body, self.reference, frame)]
+        self._previous[:] = action
         reward = 0.0 if diverged else float(sum(REWARD_WEIGHTS[k] * v for k, v in terms.items()))
         truncated = self.t >= self.limit_steps and not fell
         info = {"reward_terms": terms, "diverged": diverged, "torque": applied / self._substeps}
-        return self._history[0].copy(), reward, fell, truncated, info
+        return self._observation(), reward, fell, truncated, info
 
     # ---------------------------------------------------------------- parts
-    def _servo_targets(self, offsets: np.ndarray) -> None:
-        """Set the servos' ``ctrl``: the reference's pose at the end of the step turned by
-        ``offsets (nv - 6,)`` times :data:`PD_ACTION_RAD`, with the reference's velocity."""
+    def _servo_targets(self, action: np.ndarray) -> None:
+        """Set the servos' ``ctrl`` for ``action (nu,)`` (``pd`` or ``servo``, times
+        :data:`PD_ACTION_RAD`) on the reference's pose at the end of the step, with its velocity."""
         k = min(self._frame() + self._substeps, self.reference.num_frames - 1)
-        residual_targets(self.body, self.reference.qpos[k], self.reference.qvel[k], offsets, PD_ACTION_RAD, self.body.data.ctrl)
+        ACTION_TARGETS[self.action_kind](self.body, self.reference.qpos[k], self.reference.qvel[k], action, PD_ACTION_RAD, self.body.data.ctrl)
+
+    def _observation(self) -> np.ndarray:
+        """What the policy sees now: the observation ``latency_steps`` late, with the last
+        action after it when ``previous_action``."""
+        late = self._history[0]
+        return np.concatenate([late, self._previous]) if self.previous_action else late.copy()
 
     def _frame(self) -> int:
         """The reference frame (physics step) of the current state."""

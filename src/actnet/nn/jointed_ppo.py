@@ -1,4 +1,4 @@
-"""PPO on ``actnet/JointedTrack-v0`` (PD targets) and the policy bundle it writes.
+"""PPO on ``actnet/JointedTrack-v0`` (PD targets or servo offsets) and the policy bundle it writes.
 
 Training is stable-baselines3's PPO (Schulman et al. 2017) on the task's DeepMimic reward,
 with a Gaussian MLP policy over the normalised observation (SB3's ``VecNormalize``: running
@@ -9,6 +9,14 @@ time-warps (:func:`augmented_clips`).
 
 The exported network is the policy's mean action with the observation normaliser folded in
 (:class:`PolicyNet`), written as a policy bundle (:mod:`actnet.nn.policy_bundle`).
+
+Fine-tuning (``train_ppo(..., init=BUNDLE)``, ``actnet train-jointed --init``): PPO starts
+from a policy bundle's network (for example one ``actnet distill-jointed`` wrote): its action
+kind, previous-action observation and hidden widths, its mean action as the policy's mean,
+its normaliser held fixed (so the policy's function is the bundle's at the start and moves
+only by PPO's updates). The value function starts untrained: ``critic_warmup_steps`` trains
+it alone first, the policy frozen, so that the first policy updates follow a fitted
+advantage rather than a random one.
 """
 
 from __future__ import annotations
@@ -43,6 +51,8 @@ class PPOConfig:
         n_steps: steps per environment per update.
         batch_size, epochs, learning_rate, gamma, gae_lambda, clip_range: PPO's own.
         log_std_init: initial log standard deviation of the action (in action units).
+        critic_warmup_steps: environment steps at the start in which only the value function
+            learns (the policy frozen; for fine-tuning a policy from a bundle).
         seed: seeds the networks and the environments.
     """
 
@@ -57,6 +67,7 @@ class PPOConfig:
     gae_lambda: float = 0.95
     clip_range: float = 0.2
     log_std_init: float = -3.0
+    critic_warmup_steps: int = 0
     seed: int = 0
 
 
@@ -68,7 +79,8 @@ class TaskConfig:
         clips: clip names or paths (default: the built-in clips).
         mirrors: add each clip's mirror image.
         warps: time-warp factors to add each clip at (besides 1).
-        latency_steps, dome, episode_seconds: the task's own.
+        latency_steps, dome, episode_seconds, previous_action: the task's own.
+        action: the action kind, ``"pd"`` or ``"servo"`` (the bundle's ``action.kind``).
     """
 
     clips: tuple[str, ...] = ()
@@ -77,6 +89,12 @@ class TaskConfig:
     latency_steps: int = 0
     dome: bool = False
     episode_seconds: float = 10.0
+    action: str = "pd"
+    previous_action: bool = False
+
+    def __post_init__(self) -> None:
+        if self.action not in ACTION_UNITS:
+            raise ValueError(f"the task's action is one of {tuple(ACTION_UNITS)} (a policy bundle's kinds), got {self.action!r}")
 
 
 def augmented_clips(task: TaskConfig) -> list:
@@ -270,14 +288,16 @@ class TrainResult:
     history: list = field(default_factory=list)
 
 
-def train_ppo(out_dir: str | Path, task: TaskConfig = TaskConfig(), ppo: PPOConfig = PPOConfig(), progress=None, checkpoint_steps: int | None = None, ray: str | None = None) -> TrainResult:
-    """Train a PD-target policy with PPO on ``task`` and write its bundle to ``out_dir``, at
-    the end and, with ``checkpoint_steps``, every that many steps on the way (each write
-    atomic: a long run stopped early leaves its last bundle). ``progress(steps,
-    episode_seconds, reward_per_step)`` is called after every update. With ``ray`` (``local``,
-    ``auto`` or a cluster address) the environments step in Ray actors
+def train_ppo(out_dir: str | Path, task: TaskConfig = TaskConfig(), ppo: PPOConfig = PPOConfig(), progress=None, checkpoint_steps: int | None = None, ray: str | None = None, init: str | Path | None = None) -> TrainResult:
+    """Train a policy with PPO on ``task`` and write its bundle to ``out_dir``, at the end
+    and, with ``checkpoint_steps``, every that many steps on the way (each write atomic: a
+    long run stopped early leaves its last bundle). ``progress(steps, episode_seconds,
+    reward_per_step)`` is called after every update. With ``ray`` (``local``, ``auto`` or a
+    cluster address) the environments step in Ray actors
     (:class:`~actnet.nn.ray_vec_env.RayVecEnv`), else in processes here (one environment:
-    in this one)."""
+    in this one). With ``init`` (a policy bundle) PPO fine-tunes its network (module
+    docstring); the task's action kind and previous action and ``ppo.hidden`` must be the
+    bundle's (:func:`check_init`)."""
     from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecNormalize
@@ -286,6 +306,8 @@ def train_ppo(out_dir: str | Path, task: TaskConfig = TaskConfig(), ppo: PPOConf
 
     check_replaceable(Path(out_dir))  # before the hours of training, not after
     clips = augmented_clips(task)
+    body = _body_of(clips[0])
+    start = check_init(init, task, ppo, body) if init is not None else None
     make = [_EnvFactory(clips, task) for _ in range(ppo.envs)]  # PPO seeds them seed, seed + 1, ...
     if ray:
         from .ray_vec_env import RayVecEnv
@@ -295,17 +317,21 @@ def train_ppo(out_dir: str | Path, task: TaskConfig = TaskConfig(), ppo: PPOConf
         venv = SubprocVecEnv(make, start_method="spawn") if ppo.envs > 1 else DummyVecEnv(make)
     venv = VecNormalize(venv, norm_obs=True, norm_reward=True, gamma=ppo.gamma)
     history: list = []
-    body = _body_of(clips[0])
     saved = [0]
 
     def save(model, metrics: dict, extra: dict) -> None:
         training = {"algorithm": "PPO (stable-baselines3)", "ppo": asdict(ppo), "task": asdict(task) | {"clips": [c.name for c in clips]}, "steps": int(model.num_timesteps), "history": history, "backend": f"ray ({ray})" if ray else "local"} | extra
+        if start is not None:
+            training["init"] = {"bundle": str(start.path), "sha256": start.meta["sha256"]}
         net = policy_from_sb3(model, venv)
-        save_policy_bundle(net, out_dir, gains=body.servo, control_dt=body.control_dt, physics_dt=float(body.model.opt.timestep), scale_rad=PD_ACTION_RAD, latency_steps=task.latency_steps, metrics=metrics, training=training)
+        save_policy_bundle(net, out_dir, gains=body.servo, control_dt=body.control_dt, physics_dt=float(body.model.opt.timestep), scale_rad=PD_ACTION_RAD, action_kind=task.action, latency_steps=task.latency_steps, previous_action=task.previous_action, metrics=metrics, training=training)
 
     class Report(BaseCallback):
         def _on_step(self) -> bool:
             return True
+
+        def _on_rollout_start(self) -> None:
+            freeze_policy(self.model.policy, self.num_timesteps < ppo.critic_warmup_steps)
 
         def _on_rollout_end(self) -> None:
             buf = self.model.ep_info_buffer
@@ -323,6 +349,8 @@ def train_ppo(out_dir: str | Path, task: TaskConfig = TaskConfig(), ppo: PPOConf
         gamma=ppo.gamma, gae_lambda=ppo.gae_lambda, clip_range=ppo.clip_range, seed=ppo.seed, device="cpu", verbose=0,
         policy_kwargs={"net_arch": {"pi": list(ppo.hidden), "vf": list(ppo.hidden)}, "activation_fn": nn.Tanh, "log_std_init": ppo.log_std_init},
     )  # fmt: skip
+    if start is not None:
+        start_from_bundle(model, venv, start)
     t0 = time.perf_counter()
     try:
         model.learn(total_timesteps=ppo.steps, callback=Report())
@@ -332,6 +360,69 @@ def train_ppo(out_dir: str | Path, task: TaskConfig = TaskConfig(), ppo: PPOConf
     last = history[-1] if history else {"episode_seconds": None, "reward_per_step": None}
     save(model, {"episode_seconds": last["episode_seconds"], "reward_per_step": last["reward_per_step"]}, {"checkpoint": False, "wall_seconds": wall})
     return TrainResult(Path(out_dir), int(model.num_timesteps), wall, last["episode_seconds"], last["reward_per_step"], history)
+
+
+def check_init(path: str | Path, task: TaskConfig, ppo: PPOConfig, body):
+    """The policy bundle at ``path`` to fine-tune, checked against the run (``body``: the
+    training body): its action kind, previous-action flag, hidden widths, action scale, servo
+    gains and steps must be the run's; raises ``ValueError`` naming the first that differs."""
+    from ..sim.servo import PD_ACTION_RAD, ServoGains
+
+    bundle = load_policy_bundle(path)
+    meta = bundle.meta
+    checks = [
+        ("action.kind", bundle.action_kind, task.action, "--action"),
+        ("observation.previous_action", bundle.previous_action, task.previous_action, "--previous-action"),
+        ("architecture.hidden", tuple(meta["architecture"]["hidden"]), tuple(ppo.hidden), "--hidden"),
+        ("action.scale_rad", bundle.action_scale_rad, PD_ACTION_RAD, "JointedTrack-v0's PD_ACTION_RAD"),
+        ("body.servo", ServoGains(**bundle.servo), body.servo, "the servo gains PPO trains with"),
+        ("body.control_dt", meta["body"]["control_dt"], body.control_dt, "the body's control step, s"),
+        ("body.physics_dt", meta["body"]["physics_dt"], float(body.model.opt.timestep), "the body's physics step, s"),
+    ]
+    for field_name, theirs, ours, what in checks:
+        if theirs != ours:
+            raise ValueError(f"{path}: the bundle's {field_name} is {theirs!r}, the run's ({what}) {ours!r}; fine-tuning needs them equal")
+    return bundle
+
+
+def fixed_stats(mean: np.ndarray, var: np.ndarray):
+    """A ``RunningMeanStd`` of ``mean``, ``var`` that does not update: a bundle's normaliser
+    held fixed while PPO fine-tunes its network (``VecNormalize.obs_rms``)."""
+    from stable_baselines3.common.running_mean_std import RunningMeanStd
+
+    class FixedStats(RunningMeanStd):
+        def update(self, arr: np.ndarray) -> None:
+            """Keep the statistics (``VecNormalize`` calls it on every step)."""
+
+    stats = FixedStats(shape=np.shape(mean))
+    stats.mean, stats.var = np.asarray(mean, np.float64), np.asarray(var, np.float64)
+    return stats
+
+
+def start_from_bundle(model, venv, bundle) -> None:
+    """Set SB3 ``model``'s policy mean to ``bundle``'s network and ``venv``'s observation
+    normaliser to its normaliser, held fixed, so that the policy's mean action is the
+    bundle's (to float32 rounding)."""
+    net = load_policy_net(bundle)
+    inv_std = net.obs_inv_std.double().numpy()
+    venv.obs_rms = fixed_stats(net.obs_mean.double().numpy(), np.maximum(1.0 / inv_std**2 - venv.epsilon, 0.0))
+    venv.clip_obs = net.clip_obs
+    policy = model.policy
+    theirs = [m for m in list(policy.mlp_extractor.policy_net) + [policy.action_net] if isinstance(m, nn.Linear)]
+    mine = [m for m in net.net if isinstance(m, nn.Linear)]
+    with torch.no_grad():
+        for target, source in zip(theirs, mine, strict=True):
+            target.weight.copy_(source.weight)
+            target.bias.copy_(source.bias)
+
+
+def freeze_policy(policy, frozen: bool) -> None:
+    """Hold SB3 ``policy``'s actor (its network, mean and log std) fixed, or free it: the
+    critic warm-up of a fine-tuning run (the optimiser skips parameters with no gradient)."""
+    for module in (policy.mlp_extractor.policy_net, policy.action_net):
+        for p in module.parameters():
+            p.requires_grad_(not frozen)
+    policy.log_std.requires_grad_(not frozen)
 
 
 def _body_of(clip):
@@ -353,4 +444,4 @@ class _EnvFactory:
         from ..envs.jointed_track import JointedTrackEnv
 
         t = self.task
-        return Monitor(JointedTrackEnv(self.clips, latency_steps=t.latency_steps, dome=t.dome, episode_seconds=t.episode_seconds, action="pd"))
+        return Monitor(JointedTrackEnv(self.clips, latency_steps=t.latency_steps, dome=t.dome, episode_seconds=t.episode_seconds, action=t.action, previous_action=t.previous_action))
