@@ -183,3 +183,15 @@ def test_ppo_smoke_run(env_id):
     obs, _ = env.reset(seed=0)
     action, _ = model.predict(obs, deterministic=True)
     assert action.shape == env.action_space.shape and np.isfinite(action).all()
+
+
+def test_servo_gains_reach_the_environments_body():
+    from actnet.sim.servo import ServoGains
+
+    soft = ServoGains(stiffness_rad=0.3)
+    env = gym.make("actnet/JointedTrack-v0", clips=["idle"], action="servo", servo=soft).unwrapped
+    env.reset(seed=0)
+    assert env.body.servo == soft
+    assert gym.make("actnet/JointedTrack-v0", clips=["idle"], action="pd").unwrapped.servo == ServoGains()
+    with pytest.raises(ValueError, match="torque"):
+        gym.make("actnet/JointedTrack-v0", clips=["idle"], action="torque", servo=soft)

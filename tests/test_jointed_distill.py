@@ -206,3 +206,39 @@ def test_the_label_set_round_trips_and_old_datasets_keep_torques():
     assert JointedFeatureSpec.from_dict(json.loads(json.dumps({"name": "proprio", "body": "jointed", "version": 1}))).labels == "torque"
     with pytest.raises(ValueError, match="label set"):
         replace(spec, labels="velocities")
+
+
+SOFT = ServoGains(stiffness_rad=0.2)
+
+
+def test_softer_servos_reach_the_body_the_expert_the_bundle_and_the_rows(tmp_path, servo_policy):
+    """With softer servos the episodes run on a body with them, the expert plans with them,
+    and the bundle and the dataset record them; rows labelled on other gains, or a policy
+    that drives other gains, are refused."""
+    config = DistillConfig(rounds=1, epochs=2, hidden=(16,), workers=1, mpc=TINY, segment_seconds=0.0)
+    task = TaskConfig(clips=("wave",), mirrors=False, warps=(), servo=SOFT)
+    distill(tmp_path / "soft", task, config, tmp_path / "soft.parquet")
+    bundle = load_policy_bundle(tmp_path / "soft")
+    assert ServoGains(**bundle.servo) == SOFT and load_dataset(tmp_path / "soft.parquet").meta["servo"] == {"stiffness_rad": 0.2, "damping_s": 0.1}
+    assert JointedPolicyController(tmp_path / "soft").gains == SOFT
+    with pytest.raises(ValueError, match="labelled on servos"):
+        distill(tmp_path / "stiff", replace(task, servo=ServoGains()), config, resume=tmp_path / "soft.parquet")
+    clip = load_clip("wave").first_seconds(0.2)
+    with pytest.raises(ValueError, match="drives servos"):
+        label_episode(EpisodeTask(clip, bundle_files(servo_policy), 0.0, 0.0, 0, TINY, 0.1, servo=SOFT))  # the policy's are the default gains
+    stiff, soft = [label_episode(EpisodeTask(clip, None, 1.0, 0.0, 0, TINY, 0.1, servo=g)) for g in (ServoGains(), SOFT)]
+    assert len(stiff.X) == len(soft.X) and not np.allclose(stiff.X, soft.X, atol=1e-4)  # softer servos: another run
+
+
+def test_a_dataset_without_recorded_gains_was_labelled_on_the_default_ones(tmp_path):
+    config = DistillConfig(rounds=1, epochs=2, hidden=(16,), workers=1, mpc=TINY, segment_seconds=0.0)
+    task = TaskConfig(clips=("wave",), mirrors=False, warps=())
+    distill(tmp_path / "p", task, config, tmp_path / "r.parquet")
+    data = load_dataset(tmp_path / "r.parquet")
+    del data.meta["servo"]
+    from actnet.data.store import save_dataset
+
+    save_dataset(data, tmp_path / "old.parquet")
+    assert [r.index for r in distill(tmp_path / "q", task, replace(config, rounds=0), resume=tmp_path / "old.parquet")] == []
+    with pytest.raises(ValueError, match="labelled on servos"):
+        distill(tmp_path / "q2", replace(task, servo=SOFT), replace(config, rounds=0), resume=tmp_path / "old.parquet")

@@ -19,7 +19,7 @@ from actnet.control.jointed_network import JointedPolicyController
 from actnet.nn.jointed_ppo import PPOConfig, TaskConfig, train_ppo
 from actnet.nn.policy_bundle import PolicyRunner, load_policy_bundle
 from actnet.sim.jointed_loop import run_jointed
-from actnet.sim.servo import PD_ACTION_RAD
+from actnet.sim.servo import PD_ACTION_RAD, ServoGains
 
 ACTNET = [str(Path(sys.executable).with_name("actnet"))]
 HIDDEN = (32,)
@@ -85,6 +85,7 @@ def test_a_bundle_that_does_not_fit_the_run_is_refused_before_training(start, tm
         (TaskConfig(**{**TASK.__dict__, "previous_action": False}), TINY, "observation.previous_action"),
         (TaskConfig(**{**TASK.__dict__, "action": "pd"}), TINY, "action.kind"),
         (TASK, PPOConfig(**{**TINY.__dict__, "hidden": (16,)}), "architecture.hidden"),
+        (TaskConfig(**{**TASK.__dict__, "servo": ServoGains(stiffness_rad=0.2)}), TINY, "body.servo"),
     ]:
         with pytest.raises(ValueError, match=field):
             train_ppo(tmp_path / "out", task, ppo, init=start)

@@ -3,8 +3,15 @@
 action changes from one control step to the next (RMS, action units: how noisy a teacher it
 is). One JSON line per clip, printed and written to ``--out``.
 
+``--stiffness RAD`` builds the body with softer (or stiffer) servos (``ServoGains.stiffness_rad``:
+the error at which a joint reaches its torque limit; the expert plans with the same), and
+``--target-noise RAD`` adds Gaussian noise of that size to the targets it applies, drawn per
+control step and servo (seed ``--seed``), as a policy's imitation error would (DART's noise):
+how robust a teacher it is. ``--controller servo`` runs the servos on the reference instead.
+
     .venv/bin/python tools/jointed_mpc_elite.py --elite 4 --out e4.jsonl [--samples 32]
         [--nominal hold] [--threads 1] [--clips idle walk ...]
+        [--stiffness 0.2] [--target-noise 0.005] [--controller servo]
 """
 
 from __future__ import annotations
@@ -16,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from actnet.control.jointed_network import ServoReferenceController
 from actnet.control.mpc import NOMINALS, MPCConfig, SamplingMPC
 from actnet.motion.library import builtin_names, load_clip
 from actnet.sim.joint_space import joint_reference
@@ -25,29 +33,49 @@ from actnet.sim.jointed_metrics import summarize_jointed
 from actnet.sim.servo import ServoGains
 
 
-class RecordingMPC(SamplingMPC):
-    """The expert, keeping every action it takes (``actions``: one ``(nu,)`` row per step)."""
+class Recording:
+    """Mixin: keeps every action decided (``actions``: one ``(nu,)`` row per control step,
+    before the noise), then adds ``noise_rad`` of Gaussian noise to what is applied."""
+
+    noise_rad = 0.0
+    noise_seed = 0
 
     def reset(self, body, reference) -> None:
         super().reset(body, reference)
         self.actions: list[np.ndarray] = []
+        self.noise = np.random.default_rng(self.noise_seed)
 
     def decide(self, obs) -> None:
+        if self.actions:
+            self.action[:] = self.actions[-1]  # the last decision without its noise (the servos' is zero; the anchored nominal starts there)
         super().decide(obs)
         self.actions.append(self.action.copy())
+        if self.noise_rad > 0:
+            self.action += self.noise.normal(0.0, self.noise_rad, self.action.shape) / self.scale_rad
 
 
-def run_clip(name: str, config: MPCConfig) -> dict:
+class RecordingMPC(Recording, SamplingMPC):
+    """The expert, keeping every action it takes."""
+
+
+class RecordingServos(Recording, ServoReferenceController):
+    """The servos on the reference (the zero action), with the same noise."""
+
+    action_kind = "servo"  # the noise is an offset to the targets, as for the expert
+
+
+def run_clip(name: str, config: MPCConfig, gains: ServoGains = ServoGains(), noise_rad: float = 0.0, seed: int = 0, controller: str = "mpc") -> dict:
     clip = load_clip(name)
-    body = build_jointed(clip.rig, servo=ServoGains())
-    expert = RecordingMPC(config)
+    body = build_jointed(clip.rig, servo=gains)
+    expert = RecordingMPC(config, gains) if controller == "mpc" else RecordingServos(gains)
+    expert.noise_rad, expert.noise_seed = noise_rad, seed
     start = time.perf_counter()
     traj = run_jointed(body, joint_reference(clip, body), expert, assist=Assist(0.0))
     wall = time.perf_counter() - start
     summary = summarize_jointed(traj)
     actions = np.array(expert.actions)
     return {
-        "clip": name, "elite": config.elite, "nominal": config.nominal, "fell": summary["fell"], "first_fall_s": summary["first_fall_s"],
+        "clip": name, "controller": controller, "elite": config.elite, "nominal": config.nominal, "stiffness_rad": gains.stiffness_rad, "target_noise_rad": noise_rad, "fell": summary["fell"], "first_fall_s": summary["first_fall_s"],
         "mpjpe_mm": 1e3 * summary["mpjpe_m"], "step_change_rms": float(np.sqrt(np.mean(np.diff(actions, axis=0) ** 2))),
         "action_rms": float(np.sqrt(np.mean(actions**2))), "real_time_factor": traj.num_steps * traj.dt / wall,
     }  # fmt: skip
@@ -60,12 +88,19 @@ def main() -> None:
     parser.add_argument("--nominal", choices=NOMINALS, default=MPCConfig().nominal)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--clips", nargs="*", default=None, help="built-in clips (default: all)")
+    parser.add_argument("--stiffness", type=float, default=ServoGains().stiffness_rad, help="servo stiffness, rad of error at the torque limit")
+    parser.add_argument("--target-noise", type=float, default=0.0, help="Gaussian noise on the applied targets, rad")
+    parser.add_argument("--seed", type=int, default=0, help="the target noise's seed")
+    parser.add_argument("--controller", choices=("mpc", "servo"), default="mpc")
     parser.add_argument("--out", type=Path, required=True, help="JSON lines, one per clip")
     args = parser.parse_args()
+    if args.target_noise < 0:
+        parser.error(f"--target-noise must be >= 0, got {args.target_noise}")
     config = MPCConfig(elite=args.elite, samples=args.samples, nominal=args.nominal, threads=args.threads)
+    gains = ServoGains(stiffness_rad=args.stiffness)
     with args.out.open("w") as out:
         for name in args.clips or builtin_names():
-            row = run_clip(name, config)
+            row = run_clip(name, config, gains, args.target_noise, args.seed, args.controller)
             out.write(json.dumps(row) + "\n")
             out.flush()
             print(json.dumps(row), flush=True)

@@ -4,11 +4,13 @@ scratch or fine-tuning a bundle), written as a policy bundle."""
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
 
+from ..sim import DEFAULT_JOINT_SERVO_STIFFNESS_RAD as DEFAULT_STIFFNESS_RAD
 from .common import SEED_MAX, USER_ERRORS, fail, out
 
 
@@ -36,6 +38,7 @@ def train_jointed_command(
     action: Annotated[Optional[str], typer.Option(help="The action: 'pd' (residual PD targets) or 'servo' (offsets to the servos' targets, distill-jointed's); default: pd, or --init's.", show_default=False)] = None,
     previous_action: Annotated[Optional[bool], typer.Option("--previous-action/--no-previous-action", help="The policy also observes its last action (default: no, or --init's).", show_default=False)] = None,
     critic_warmup: Annotated[int, typer.Option(min=0, help="Environment steps at the start in which only the value function learns, the policy held (for --init).")] = 0,
+    servo_stiffness_rad: Annotated[Optional[float], typer.Option(min=0.01, max=10.0, help=f"The servos' softness: the joint error at which a servo reaches its torque limit, rad (larger: softer; default {DEFAULT_STIFFNESS_RAD}, or --init's).", show_default=False)] = None,
 ) -> None:
     """Train a policy for the jointed body with PPO (stable-baselines3) on the DeepMimic reward
     of actnet/JointedTrack-v0, acting through PD targets with no assist; write it as a policy
@@ -43,10 +46,12 @@ def train_jointed_command(
     --controller network:OUT` and `evaluate --body jointed OUT CLIP...` run. With --init,
     fine-tune a bundle's policy (a distilled one, say) on its own closed loop."""
     from ..nn.jointed_ppo import PPOConfig, TaskConfig, train_ppo
+    from ..sim.servo import ServoGains
 
     try:
-        start = _init_layout(init) if init is not None else {"action": "pd", "previous_action": False, "hidden": "256,256"}
-        task = TaskConfig(clips=tuple(clip or ()), mirrors=mirrors, warps=_floats(warps, "--warps"), latency_steps=latency_steps, dome=dome, episode_seconds=episode_seconds, action=action or start["action"], previous_action=start["previous_action"] if previous_action is None else previous_action)
+        start = _init_layout(init) if init is not None else {"action": "pd", "previous_action": False, "hidden": "256,256", "servo": ServoGains()}
+        servo = start["servo"] if servo_stiffness_rad is None else replace(start["servo"], stiffness_rad=servo_stiffness_rad)
+        task = TaskConfig(clips=tuple(clip or ()), mirrors=mirrors, warps=_floats(warps, "--warps"), latency_steps=latency_steps, dome=dome, episode_seconds=episode_seconds, action=action or start["action"], previous_action=start["previous_action"] if previous_action is None else previous_action, servo=servo)
         ppo = PPOConfig(steps=steps, envs=envs, hidden=_widths(start["hidden"] if hidden is None else hidden), n_steps=n_steps, batch_size=batch_size, epochs=epochs, gamma=gamma, learning_rate=learning_rate, log_std_init=log_std, critic_warmup_steps=critic_warmup, seed=seed)
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from None
@@ -64,12 +69,14 @@ def train_jointed_command(
 
 
 def _init_layout(path: Path) -> dict:
-    """``--init``'s action kind, previous-action flag and hidden widths (``--hidden``'s form),
-    the defaults of the options left out."""
+    """``--init``'s action kind, previous-action flag, hidden widths (``--hidden``'s form) and
+    servo gains, the defaults of the options left out."""
     from ..nn.policy_bundle import load_policy_bundle
+    from ..sim.servo import ServoGains
 
     bundle = load_policy_bundle(path)
-    return {"action": bundle.action_kind, "previous_action": bundle.previous_action, "hidden": ",".join(str(w) for w in bundle.meta["architecture"]["hidden"])}
+    hidden = ",".join(str(w) for w in bundle.meta["architecture"]["hidden"])
+    return {"action": bundle.action_kind, "previous_action": bundle.previous_action, "hidden": hidden, "servo": ServoGains(**bundle.servo)}
 
 
 def _floats(text: str, option: str) -> tuple[float, ...]:
@@ -114,6 +121,7 @@ def distill_jointed_command(
     effort_cost: Annotated[float, typer.Option(min=0.0, help="The expert's cost of its plans' mean squared offset, m² per rad² (see MPCConfig).")] = 0.3,
     elite: Annotated[int, typer.Option(min=1, help="The expert's plan is the mean of its this many cheapest candidates (1: the cheapest alone; see MPCConfig).")] = 1,
     nominal: Annotated[str, typer.Option(help="What the expert's candidates perturb: 'plan' (its last best plan, moved on one step), 'anchored' (that plan shifted to start at the action decided at the last step, whoever chose it: what a policy observing --previous-action can follow) or 'hold' (that action held); see MPCConfig.")] = "plan",
+    servo_stiffness_rad: Annotated[float, typer.Option(min=0.01, max=10.0, help="The servos' softness: the joint error at which a servo reaches its torque limit, rad (larger: softer; the expert at 0.2 stays up under noise on its targets that fells it at 0.1: docs/RESULTS.md).")] = DEFAULT_STIFFNESS_RAD,
     rollout_noise: Annotated[float, typer.Option(min=0.0, max=1.0, help="Gaussian noise on the servo targets in the expert's rollouts, rad, the same draw for all its candidates: meant to pick plans robust to such errors (one draw at 0.005 did not help: docs/RESULTS.md; see MPCConfig).")] = 0.0,
     previous_action: Annotated[bool, typer.Option("--previous-action/--no-previous-action", help="The policy also observes the action decided at the last control step (with --nominal anchored or hold).")] = False,
     segment_seconds: Annotated[float, typer.Option(min=0.0, help="Rounds after the first also start an episode every this many seconds of each clip, s (0: whole clips only).")] = 2.0,
@@ -133,9 +141,10 @@ def distill_jointed_command(
     from ..control.mpc import MPCConfig
     from ..nn.jointed_distill import DistillConfig, distill
     from ..nn.jointed_ppo import TaskConfig
+    from ..sim.servo import ServoGains
 
     try:
-        task = TaskConfig(clips=tuple(clip or ()), mirrors=mirrors, warps=_floats(warps, "--warps"))
+        task = TaskConfig(clips=tuple(clip or ()), mirrors=mirrors, warps=_floats(warps, "--warps"), servo=ServoGains(stiffness_rad=servo_stiffness_rad))
         config = DistillConfig(rounds=rounds, beta=beta, noise_rad=noise, hidden=_widths(hidden), epochs=epochs, batch_size=batch_size, learning_rate=learning_rate, weight_decay=weight_decay, obs_noise=obs_noise, workers=workers, seed=seed, segment_seconds=segment_seconds, previous_action=previous_action, mpc=MPCConfig(samples=samples, horizon_steps=horizon, effort_cost=effort_cost, elite=elite, nominal=nominal, rollout_noise_rad=rollout_noise, threads=1, seed=seed))
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from None

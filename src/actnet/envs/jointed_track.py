@@ -86,14 +86,19 @@ class JointedTrackEnv(gym.Env):
         episode_seconds: longest episode, s.
         action: ``"torque"``, ``"pd"`` or ``"servo"`` (see the module docstring).
         previous_action: the observation ends with the last step's action.
+        servo: the servos' gains for ``"pd"`` and ``"servo"`` (default
+            :class:`~actnet.sim.servo.ServoGains`: a joint at its torque limit at 0.1 rad).
     """
 
     metadata = {"render_modes": []}
 
-    def __init__(self, clips=None, latency_steps: int = 0, dome: bool = False, assist: str | float = "off", episode_seconds: float = 10.0, action: str = "torque", previous_action: bool = False) -> None:
+    def __init__(self, clips=None, latency_steps: int = 0, dome: bool = False, assist: str | float = "off", episode_seconds: float = 10.0, action: str = "torque", previous_action: bool = False, servo: ServoGains | None = None) -> None:
         if action not in ACTIONS:
             raise ValueError(f"JointedTrack-v0's action is one of {', '.join(ACTIONS)}, got {action!r}")
+        if servo is not None and action == "torque":
+            raise ValueError("JointedTrack-v0's servo gains are for action 'pd' or 'servo'; action 'torque' drives motors")
         self.action_kind = action
+        self.servo = None if action == "torque" else servo or ServoGains()
         self.assist = Assist.parse(str(assist))
         if self.assist.limit is None:
             raise ValueError("JointedTrack-v0 takes assist 'off' or a number K: an unlimited assist has no scale for a normalised action")
@@ -115,7 +120,7 @@ class JointedTrackEnv(gym.Env):
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (size,), np.float32)
 
     def _prepare(self, clip: MotionClip) -> tuple[JointedBody, JointReference]:
-        body = build_jointed(clip.rig, extra_worldbody=self._dome.xml() if self._dome else "", servo=ServoGains() if self.action_kind != "torque" else None)
+        body = build_jointed(clip.rig, extra_worldbody=self._dome.xml() if self._dome else "", servo=self.servo)
         return body, joint_reference(clip, body)
 
     # ---------------------------------------------------------------- Gymnasium API

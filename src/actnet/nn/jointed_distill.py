@@ -38,7 +38,7 @@ import numpy as np
 from ..control.jointed_network import JointedPolicyController, ServoReferenceController
 from ..control.mpc import MPCConfig, SamplingMPC
 from ..sim.jointed_loop import JointObservation
-from ..sim.servo import PD_ACTION_RAD
+from ..sim.servo import PD_ACTION_RAD, ServoGains
 from .policy_bundle import META_FILE
 
 #: The normaliser's smallest variance per observation column (a column constant in the rows,
@@ -103,7 +103,8 @@ class EpisodeTask:
     another machine needs no shared disk; None: the expert alone), the expert acting on a
     fraction ``expert_fraction`` of the steps, its targets with noise ``noise_rad``; ``seed``
     seeds the expert's samples and, independently, the noise and the choice of steps; with
-    ``previous_action`` the rows' observations end with the action decided at the last step."""
+    ``previous_action`` the rows' observations end with the action decided at the last step;
+    ``servo`` the servos' gains (the body's, the expert's and the policy's)."""
 
     clip: object
     bundle: dict[str, bytes] | None
@@ -113,6 +114,7 @@ class EpisodeTask:
     mpc: MPCConfig
     scale_rad: float
     previous_action: bool = False
+    servo: ServoGains = field(default_factory=ServoGains)
 
 
 @dataclass
@@ -136,9 +138,8 @@ def label_episode(task: EpisodeTask) -> EpisodeRows:
     from ..sim.joint_space import joint_reference
     from ..sim.jointed_body import build_jointed
     from ..sim.jointed_loop import run_jointed
-    from ..sim.servo import ServoGains
 
-    body = build_jointed(task.clip.rig, servo=ServoGains())
+    body = build_jointed(task.clip.rig, servo=task.servo)
     reference = joint_reference(task.clip, body)
     with tempfile.TemporaryDirectory(prefix="actnet-dagger-") as folder:
         if task.bundle is not None:
@@ -183,10 +184,10 @@ class DAggerController(ServoReferenceController):
 
     def __init__(self, task: EpisodeTask, bundle_path: str | Path | None = None) -> None:
         expert_seed, self.noise_seed = episode_seeds(task.seed)
-        self.expert = SamplingMPC(replace(task.mpc, seed=expert_seed))
+        self.expert = SamplingMPC(replace(task.mpc, seed=expert_seed), task.servo)
         self.policy = JointedPolicyController(bundle_path) if bundle_path is not None else None
         if self.policy is not None:
-            _check_policy(self.policy, task.scale_rad, task.previous_action)
+            _check_policy(self.policy, task.scale_rad, task.previous_action, task.servo)
         super().__init__(self.expert.gains, task.scale_rad)
         self.expert.scale_rad = task.scale_rad
         self.previous_action = task.previous_action
@@ -229,15 +230,17 @@ def episode_seeds(seed: int) -> tuple[int, int]:
     return int(expert), int(noise)
 
 
-def _check_policy(policy: JointedPolicyController, scale_rad: float, previous_action: bool) -> None:
-    """Refuse a policy DAgger cannot drive with: another action kind or scale, trained late,
-    or observing otherwise than the rows (``previous_action``)."""
+def _check_policy(policy: JointedPolicyController, scale_rad: float, previous_action: bool, servo: ServoGains) -> None:
+    """Refuse a policy DAgger cannot drive with: another action kind, scale or servo gains,
+    trained late, or observing otherwise than the rows (``previous_action``)."""
     if policy.action_kind != "servo":
         raise ValueError(f"{policy.name}: DAgger drives with servo-offset policies, this one's actions are {policy.action_kind!r}")
     if abs(policy.scale_rad - scale_rad) > 1e-12 or policy.latency_steps:
         raise ValueError(f"{policy.name}: acts at scale {policy.scale_rad} rad with latency {policy.latency_steps}; DAgger labels at scale {scale_rad} rad and latency 0")
     if policy.previous_action != previous_action:
         raise ValueError(f"{policy.name}: its observation {'ends' if policy.previous_action else 'does not end'} with the previous action; this distillation's {'does' if previous_action else 'does not'}")
+    if policy.gains != servo:
+        raise ValueError(f"{policy.name}: drives servos {policy.gains}; this distillation's are {servo}")
 
 
 def run_episodes(tasks: list[EpisodeTask], workers: int = 1, ray: str | None = None) -> list[EpisodeRows]:
@@ -341,15 +344,15 @@ def distill(out_dir: str | Path, task, config: DistillConfig = DistillConfig(), 
     if dataset_path is not None:
         check_dataset_path(Path(dataset_path))
     clips = augmented_clips(task)
-    body = _body_of(clips[0])
-    rows = ExpertRows.load(resume, config.scale_rad, body.control_dt, config.previous_action) if resume is not None else ExpertRows()
+    body = _body_of(clips[0], task.servo)
+    rows = ExpertRows.load(resume, config.scale_rad, body.control_dt, config.previous_action, task.servo) if resume is not None else ExpertRows()
     first = rows.next_round
     reports: list[RoundReport] = []
 
     def write(net, loss: float) -> None:
-        training = {"algorithm": "DAgger on predictive sampling (actnet distill-jointed)", "distill": _jsonable_config(config), "task": {"clips": [c.name for c in clips], "mirrors": task.mirrors, "warps": list(task.warps)}, "rounds": [asdict(x) for x in reports], "resumed_from": str(resume) if resume is not None else None, "backend": f"ray ({ray})" if ray else f"{config.workers} worker process(es)"}
+        training = {"algorithm": "DAgger on predictive sampling (actnet distill-jointed)", "distill": _jsonable_config(config), "task": {"clips": [c.name for c in clips], "mirrors": task.mirrors, "warps": list(task.warps), "servo": asdict(task.servo)}, "rounds": [asdict(x) for x in reports], "resumed_from": str(resume) if resume is not None else None, "backend": f"ray ({ray})" if ray else f"{config.workers} worker process(es)"}
         if dataset_path is not None:
-            rows.save(dataset_path, body.control_dt, config.scale_rad, training, config.previous_action)
+            rows.save(dataset_path, body.control_dt, config.scale_rad, training, config.previous_action, task.servo)
         save_policy_bundle_servo(net, out_dir, body, config, loss, training)
 
     if first:
@@ -360,7 +363,7 @@ def distill(out_dir: str | Path, task, config: DistillConfig = DistillConfig(), 
             fraction = config.beta**r
             files = bundle_files(out_dir) if r else None
             segments = episode_clips(clips, config.segment_seconds if r else 0.0)
-            tasks = [EpisodeTask(c, files, fraction, config.noise_rad, config.seed + 7919 * r + i, config.mpc, config.scale_rad, config.previous_action) for i, (c, _) in enumerate(segments)]
+            tasks = [EpisodeTask(c, files, fraction, config.noise_rad, config.seed + 7919 * r + i, config.mpc, config.scale_rad, config.previous_action, task.servo) for i, (c, _) in enumerate(segments)]
             got = run_episodes(tasks, config.workers, ray)
             rows.add(got, [start for _, start in segments], r)
             net, loss = fit_policy(*rows.arrays(), config)
@@ -419,10 +422,11 @@ class ExpertRows:
         """``X (N, O)``, ``y (N, 37)`` float32: every row."""
         return np.concatenate([e.X for e in self.episodes]), np.concatenate([e.y for e in self.episodes])
 
-    def save(self, path: str | Path, dt: float, scale_rad: float, training: dict, previous_action: bool = False) -> Path:
+    def save(self, path: str | Path, dt: float, scale_rad: float, training: dict, previous_action: bool = False, servo: ServoGains = ServoGains()) -> Path:
         """Write the rows as an actnet dataset (Parquet, atomically): features ``proprio``
         (with ``previous_action``, ending with the last step's decision), labels ``servo_action``; one run per episode (``runs[i]``: its ``round``, ``start_s``
-        in its clip and ``fell_s``); ``meta.scale_rad`` the actions' scale."""
+        in its clip and ``fell_s``); ``meta.scale_rad`` the actions' scale, ``meta.servo``
+        the servos' gains the expert labelled on."""
         from ..data.proprio import JointedFeatureSpec
         from ..data.store import Dataset, save_dataset
 
@@ -434,14 +438,15 @@ class ExpertRows:
         X, y = self.arrays()
         data = Dataset(
             spec=JointedFeatureSpec(labels="servo_action", previous_action=previous_action), X=X, y=y, runs=runs, step=steps, time=(steps * dt).astype(np.float32),
-            contact=np.zeros(len(steps), bool), meta={"dt": dt, "scale_rad": scale_rad, "recorder": {"distill": training}},
+            contact=np.zeros(len(steps), bool), meta={"dt": dt, "scale_rad": scale_rad, "servo": asdict(servo), "recorder": {"distill": training}},
         )  # fmt: skip
         return save_dataset(data, path)
 
     @classmethod
-    def load(cls, path: str | Path, scale_rad: float, dt: float, previous_action: bool = False) -> "ExpertRows":
+    def load(cls, path: str | Path, scale_rad: float, dt: float, previous_action: bool = False, servo: ServoGains = ServoGains()) -> "ExpertRows":
         """The rows of a dataset :meth:`save` wrote, refused when its labels, action scale,
-        control step or observation (``previous_action``) are not these."""
+        control step, observation (``previous_action``) or servo gains are not these (a
+        dataset without ``meta.servo`` was labelled on the default gains)."""
         from ..data.store import load_dataset
 
         data = load_dataset(path)
@@ -451,12 +456,26 @@ class ExpertRows:
             raise ValueError(f"{path}: actions at scale {data.meta.get('scale_rad')} rad and dt {data.dt} s; this distillation's are {scale_rad} and {dt}")
         if data.spec.previous_action != previous_action:
             raise ValueError(f"{path}: its observations {'end' if data.spec.previous_action else 'do not end'} with the previous action; this distillation's {'do' if previous_action else 'do not'} (--previous-action)")
+        theirs = _dataset_servo(path, data.meta.get("servo"))
+        if theirs != servo:
+            raise ValueError(f"{path}: labelled on servos {theirs}; this distillation's are {servo} (--servo-stiffness-rad)")
         rows, b = cls(), data.boundaries
         for i, r in enumerate(data.runs):
             fell = None if r.get("fell_s") is None else round(r["fell_s"] / dt)
             episode = EpisodeRows(r["clip"], bool(r["mirrored"]), data.X[b[i] : b[i + 1]], data.y[b[i] : b[i + 1]], int(r["rows"]), fell, 0.0)
             rows.add([episode], [float(r.get("start_s", 0.0))], int(r.get("round", 0)))
         return rows
+
+
+def _dataset_servo(path, meta) -> ServoGains:
+    """A dataset's ``meta.servo`` as gains (absent: the default ones, which datasets written
+    before it was recorded were labelled on)."""
+    if meta is None:
+        return ServoGains()
+    try:
+        return ServoGains(**meta)
+    except (TypeError, ValueError):
+        raise ValueError(f"{path}: meta.servo must hold positive stiffness_rad and damping_s, got {meta!r}") from None
 
 
 #: The shortest episode :func:`episode_clips` cuts, s.

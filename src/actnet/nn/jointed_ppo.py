@@ -32,6 +32,7 @@ import torch
 from torch import nn
 
 from .. import __version__
+from ..sim.servo import ServoGains
 from .bundle import BundleError, sha256_file
 from .export import _jsonable, _onnx_ops, _write_weights, write_bundle_dir
 from .policy_bundle import BATCH_DIM, FORMAT, INPUT_NAME, META_FILE, ONNX_FILE, OPSET, OUTPUT_NAME, SCHEMA_VERSION, WEIGHTS_FILE, PolicyRunner, expected_layouts, load_policy_bundle
@@ -81,6 +82,9 @@ class TaskConfig:
         warps: time-warp factors to add each clip at (besides 1).
         latency_steps, dome, episode_seconds, previous_action: the task's own.
         action: the action kind, ``"pd"`` or ``"servo"`` (the bundle's ``action.kind``).
+        servo: the servos' gains (the bundle's ``body.servo``; softer servos,
+            ``stiffness_rad`` above 0.1, make the expert robust to errors in its targets:
+            docs/RESULTS.md).
     """
 
     clips: tuple[str, ...] = ()
@@ -91,6 +95,7 @@ class TaskConfig:
     episode_seconds: float = 10.0
     action: str = "pd"
     previous_action: bool = False
+    servo: ServoGains = field(default_factory=ServoGains)
 
     def __post_init__(self) -> None:
         if self.action not in ACTION_UNITS:
@@ -306,7 +311,7 @@ def train_ppo(out_dir: str | Path, task: TaskConfig = TaskConfig(), ppo: PPOConf
 
     check_replaceable(Path(out_dir))  # before the hours of training, not after
     clips = augmented_clips(task)
-    body = _body_of(clips[0])
+    body = _body_of(clips[0], task.servo)
     start = check_init(init, task, ppo, body) if init is not None else None
     make = [_EnvFactory(clips, task) for _ in range(ppo.envs)]  # PPO seeds them seed, seed + 1, ...
     if ray:
@@ -366,7 +371,7 @@ def check_init(path: str | Path, task: TaskConfig, ppo: PPOConfig, body):
     """The policy bundle at ``path`` to fine-tune, checked against the run (``body``: the
     training body): its action kind, previous-action flag, hidden widths, action scale, servo
     gains and steps must be the run's; raises ``ValueError`` naming the first that differs."""
-    from ..sim.servo import PD_ACTION_RAD, ServoGains
+    from ..sim.servo import PD_ACTION_RAD
 
     bundle = load_policy_bundle(path)
     meta = bundle.meta
@@ -375,7 +380,7 @@ def check_init(path: str | Path, task: TaskConfig, ppo: PPOConfig, body):
         ("observation.previous_action", bundle.previous_action, task.previous_action, "--previous-action"),
         ("architecture.hidden", tuple(meta["architecture"]["hidden"]), tuple(ppo.hidden), "--hidden"),
         ("action.scale_rad", bundle.action_scale_rad, PD_ACTION_RAD, "JointedTrack-v0's PD_ACTION_RAD"),
-        ("body.servo", ServoGains(**bundle.servo), body.servo, "the servo gains PPO trains with"),
+        ("body.servo", ServoGains(**bundle.servo), body.servo, "--servo-stiffness-rad"),
         ("body.control_dt", meta["body"]["control_dt"], body.control_dt, "the body's control step, s"),
         ("body.physics_dt", meta["body"]["physics_dt"], float(body.model.opt.timestep), "the body's physics step, s"),
     ]
@@ -425,11 +430,10 @@ def freeze_policy(policy, frozen: bool) -> None:
     policy.log_std.requires_grad_(not frozen)
 
 
-def _body_of(clip):
+def _body_of(clip, servo: ServoGains):
     from ..sim.jointed_body import build_jointed
-    from ..sim.servo import ServoGains
 
-    return build_jointed(clip.rig, servo=ServoGains())
+    return build_jointed(clip.rig, servo=servo)
 
 
 class _EnvFactory:
@@ -444,4 +448,4 @@ class _EnvFactory:
         from ..envs.jointed_track import JointedTrackEnv
 
         t = self.task
-        return Monitor(JointedTrackEnv(self.clips, latency_steps=t.latency_steps, dome=t.dome, episode_seconds=t.episode_seconds, action=t.action, previous_action=t.previous_action))
+        return Monitor(JointedTrackEnv(self.clips, latency_steps=t.latency_steps, dome=t.dome, episode_seconds=t.episode_seconds, action=t.action, previous_action=t.previous_action, servo=t.servo))

@@ -40,6 +40,8 @@ from typing import TYPE_CHECKING
 import mujoco
 import numpy as np
 
+from . import DEFAULT_JOINT_SERVO_STIFFNESS_RAD
+
 if TYPE_CHECKING:
     from .jointed_body import JointedBody
 
@@ -54,7 +56,7 @@ class ServoGains:
         damping_s: ``Kv / Kp``, s.
     """
 
-    stiffness_rad: float = 0.1
+    stiffness_rad: float = DEFAULT_JOINT_SERVO_STIFFNESS_RAD
     damping_s: float = 0.1
 
     def __post_init__(self) -> None:
