@@ -117,9 +117,10 @@ def jointed_clip(seconds: float = 1.0, name: str = "wave"):
     return clip, body, joint_reference(clip, body)
 
 
-def random_servo_policy(out, seed: int, hidden: tuple[int, ...] = (32,), previous_action: bool = False, scale_rad: float = 0.1):
+def random_servo_policy(out, seed: int, hidden: tuple[int, ...] = (32,), previous_action: bool = False, scale_rad: float = 0.1, gains=None):
     """A servo-offset policy bundle at ``out`` of a small random network (seeded; its actions
-    far from zero), observing the previous action or not; an action of 1 is ``scale_rad``."""
+    far from zero), observing the previous action or not; an action of 1 is ``scale_rad``;
+    on servos of ``gains`` (default: the default ones)."""
     import torch
 
     from actnet.nn.jointed_ppo import PolicyNet, save_policy_bundle
@@ -130,7 +131,7 @@ def random_servo_policy(out, seed: int, hidden: tuple[int, ...] = (32,), previou
     torch.manual_seed(seed)
     net = PolicyNet(len(observation), len(action), hidden=hidden)
     dt = float(body.model.opt.timestep)
-    return save_policy_bundle(net, out, gains=body.servo, control_dt=body.control_dt, physics_dt=dt, scale_rad=scale_rad, action_kind="servo", previous_action=previous_action)
+    return save_policy_bundle(net, out, gains=gains or body.servo, control_dt=body.control_dt, physics_dt=dt, scale_rad=scale_rad, action_kind="servo", previous_action=previous_action)
 
 
 def run_remote_jointed(url: str, body, reference, deadline: float = 10.0, latency_steps: int = 0):

@@ -224,7 +224,7 @@ def test_softer_servos_reach_the_body_the_expert_the_bundle_and_the_rows(tmp_pat
     with pytest.raises(ValueError, match="labelled on servos"):
         distill(tmp_path / "stiff", replace(task, servo=ServoGains()), config, resume=tmp_path / "soft.parquet")
     clip = load_clip("wave").first_seconds(0.2)
-    with pytest.raises(ValueError, match="drives servos"):
+    with pytest.raises(ValueError, match="this distillation's are"):
         label_episode(EpisodeTask(clip, bundle_files(servo_policy), 0.0, 0.0, 0, TINY, 0.1, servo=SOFT))  # the policy's are the default gains
     stiff, soft = [label_episode(EpisodeTask(clip, None, 1.0, 0.0, 0, TINY, 0.1, servo=g)) for g in (ServoGains(), SOFT)]
     assert len(stiff.X) == len(soft.X) and not np.allclose(stiff.X, soft.X, atol=1e-4)  # softer servos: another run
@@ -242,3 +242,22 @@ def test_a_dataset_without_recorded_gains_was_labelled_on_the_default_ones(tmp_p
     assert [r.index for r in distill(tmp_path / "q", task, replace(config, rounds=0), resume=tmp_path / "old.parquet")] == []
     with pytest.raises(ValueError, match="labelled on servos"):
         distill(tmp_path / "q2", replace(task, servo=SOFT), replace(config, rounds=0), resume=tmp_path / "old.parquet")
+
+
+def test_simulate_and_evaluate_run_the_servos_at_the_gains_asked_or_the_policys(tmp_path):
+    soft = random_servo_policy(tmp_path / "soft", seed=4, gains=SOFT)
+
+    def runs(*args):
+        done = subprocess.run(ACTNET + list(args) + ["--seconds", "0.4", "--json"], capture_output=True, text=True, timeout=300)
+        assert done.returncode == 0, done.stderr
+        return {(r["controller"], r["assist"]): r for r in map(json.loads, done.stdout.splitlines())}
+
+    (servo,) = runs("simulate", "idle", "--body", "jointed", "--controller", "servo", "--servo-stiffness-rad", "0.2").values()
+    (stiff,) = runs("simulate", "idle", "--body", "jointed", "--controller", "servo").values()
+    assert servo["servo"]["stiffness_rad"] == 0.2 and stiff["servo"]["stiffness_rad"] == 0.1 and servo["mpjpe_m"] != stiff["mpjpe_m"]
+    evaluated = runs("evaluate", "--body", "jointed", str(soft), "idle", "--no-mirror")
+    assert evaluated[("servo", "off")]["servo"] == servo["servo"] and evaluated[("servo", "off")]["mpjpe_m"] == servo["mpjpe_m"]  # the references on the policy's servos
+    assert evaluated[("inverse-dynamics", "off")]["servo"] is None  # motors
+    for args in (["simulate", "idle", "--body", "jointed", "--controller", f"network:{soft}", "--servo-stiffness-rad", "0.1"], ["simulate", "idle", "--servo-stiffness-rad", "0.2"]):
+        bad = subprocess.run(ACTNET + args, capture_output=True, text=True, timeout=300)
+        assert bad.returncode == 2 and "--servo-stiffness" in bad.stderr, bad.stderr

@@ -23,7 +23,7 @@ from actnet.data.features import heading_quat
 from actnet.data.proprio import _joints_positive
 from actnet.data.store import load_dataset
 from actnet.motion.library import builtin_names, load_clip
-from actnet.nn.jointed_distill import DistillConfig, fit_policy
+from actnet.nn.jointed_distill import DistillConfig, dataset_servo, fit_policy
 from actnet.nn.jointed_ppo import TaskConfig, augmented_clips
 from actnet.sim.joint_space import joint_reference
 from actnet.sim.jointed_body import build_jointed
@@ -45,20 +45,22 @@ def future_features(ref_qpos: np.ndarray, frame: int, substeps: int, deltas: lis
     return np.concatenate(out) if out else np.zeros(0)
 
 
-def augmented_rows(path: str, deltas: list[int], substeps: int) -> tuple[np.ndarray, np.ndarray, bool]:
-    """The dataset's ``X`` with the future columns appended, its ``y``, and whether its
-    observations end with the previous action (before the future columns)."""
+def augmented_rows(path: str, deltas: list[int], substeps: int) -> tuple[np.ndarray, np.ndarray, bool, ServoGains]:
+    """The dataset's ``X`` with the future columns appended, its ``y``, whether its
+    observations end with the previous action (before the future columns), and the servo
+    gains it was labelled on."""
     data = load_dataset(path)
+    gains = dataset_servo(path, data.meta.get("servo"))
     if not deltas:
-        return data.X, data.y, data.spec.previous_action
+        return data.X, data.y, data.spec.previous_action, gains
     clips = {c.name: c for c in augmented_clips(TaskConfig())}
-    body = build_jointed(next(iter(clips.values())).rig, servo=ServoGains())
+    body = build_jointed(next(iter(clips.values())).rig, servo=gains)
     extra = []
     for run in data.runs:
         clip, start = clips[run["clip"]], float(run.get("start_s", 0.0))
         ref = joint_reference(clip if start == 0 else clip.slice(int(round(start * clip.fps))), body).qpos
         extra += [future_features(ref, s * substeps, substeps, deltas) for s in range(run["rows"])]
-    return np.concatenate([data.X, np.array(extra, np.float32)], axis=1), data.y, data.spec.previous_action
+    return np.concatenate([data.X, np.array(extra, np.float32)], axis=1), data.y, data.spec.previous_action, gains
 
 
 class FuturePolicy(ServoReferenceController):
@@ -67,8 +69,8 @@ class FuturePolicy(ServoReferenceController):
     action_kind = "servo"
     name = "future-window"
 
-    def __init__(self, net, deltas: list[int], scale_rad: float, previous_action: bool) -> None:
-        super().__init__(ServoGains(), scale_rad)
+    def __init__(self, net, deltas: list[int], scale_rad: float, previous_action: bool, gains: ServoGains) -> None:
+        super().__init__(gains, scale_rad)
         self.net, self.deltas, self.previous_action = net, deltas, previous_action
 
     def decide(self, obs) -> None:
@@ -85,14 +87,14 @@ def main() -> None:
     torch.set_num_threads(1)
     deltas = [int(x) for x in args.deltas.split(",") if x.strip()]
     config = DistillConfig()
-    X, y, previous = augmented_rows(args.rows, deltas, substeps=4)
+    X, y, previous, gains = augmented_rows(args.rows, deltas, substeps=4)
     net, mse = fit_policy(X, y, config)
     print(f"{len(X)} rows, {X.shape[1]} observation columns; fit mse {mse:.5f}")
     up = 0
     for name in builtin_names():
         clip = load_clip(name)
-        body = build_jointed(clip.rig, servo=ServoGains())
-        s = summarize_jointed(run_jointed(body, joint_reference(clip, body), FuturePolicy(net.eval(), deltas, config.scale_rad, previous), assist=Assist(0.0)))
+        body = build_jointed(clip.rig, servo=gains)
+        s = summarize_jointed(run_jointed(body, joint_reference(clip, body), FuturePolicy(net.eval(), deltas, config.scale_rad, previous, gains), assist=Assist(0.0)))
         up += not s["fell"]
         print(f"{name}: {'falls at %.2f s' % s['first_fall_s'] if s['fell'] else 'up'} / {s['mpjpe_m'] * 1e3:.1f} mm")
     print(f"{up} of {len(builtin_names())} up")

@@ -3,7 +3,7 @@
 action changes from one control step to the next (RMS, action units: how noisy a teacher it
 is). One JSON line per clip, printed and written to ``--out``.
 
-``--stiffness RAD`` builds the body with softer (or stiffer) servos (``ServoGains.stiffness_rad``:
+``--servo-stiffness-rad RAD`` builds the body with softer (or stiffer) servos (``ServoGains.stiffness_rad``:
 the error at which a joint reaches its torque limit; the expert plans with the same), and
 ``--target-noise RAD`` adds Gaussian noise of that size to the targets it applies, drawn per
 control step and servo (seed ``--seed``), as a policy's imitation error would (DART's noise):
@@ -11,7 +11,7 @@ how robust a teacher it is. ``--controller servo`` runs the servos on the refere
 
     .venv/bin/python tools/jointed_mpc_elite.py --elite 4 --out e4.jsonl [--samples 32]
         [--nominal hold] [--threads 1] [--clips idle walk ...]
-        [--stiffness 0.2] [--target-noise 0.005] [--controller servo]
+        [--servo-stiffness-rad 0.2] [--target-noise 0.005] [--controller servo]
 """
 
 from __future__ import annotations
@@ -75,7 +75,7 @@ def run_clip(name: str, config: MPCConfig, gains: ServoGains = ServoGains(), noi
     summary = summarize_jointed(traj)
     actions = np.array(expert.actions)
     return {
-        "clip": name, "controller": controller, "elite": config.elite, "nominal": config.nominal, "stiffness_rad": gains.stiffness_rad, "target_noise_rad": noise_rad, "fell": summary["fell"], "first_fall_s": summary["first_fall_s"],
+        "clip": name, "controller": controller, "elite": config.elite if controller == "mpc" else None, "nominal": config.nominal if controller == "mpc" else None, "stiffness_rad": gains.stiffness_rad, "target_noise_rad": noise_rad, "fell": summary["fell"], "first_fall_s": summary["first_fall_s"],
         "mpjpe_mm": 1e3 * summary["mpjpe_m"], "step_change_rms": float(np.sqrt(np.mean(np.diff(actions, axis=0) ** 2))),
         "action_rms": float(np.sqrt(np.mean(actions**2))), "real_time_factor": traj.num_steps * traj.dt / wall,
     }  # fmt: skip
@@ -88,16 +88,18 @@ def main() -> None:
     parser.add_argument("--nominal", choices=NOMINALS, default=MPCConfig().nominal)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--clips", nargs="*", default=None, help="built-in clips (default: all)")
-    parser.add_argument("--stiffness", type=float, default=ServoGains().stiffness_rad, help="servo stiffness, rad of error at the torque limit")
+    parser.add_argument("--servo-stiffness-rad", type=float, default=ServoGains().stiffness_rad, help="servo stiffness, rad of error at the torque limit")
     parser.add_argument("--target-noise", type=float, default=0.0, help="Gaussian noise on the applied targets, rad")
     parser.add_argument("--seed", type=int, default=0, help="the target noise's seed")
     parser.add_argument("--controller", choices=("mpc", "servo"), default="mpc")
     parser.add_argument("--out", type=Path, required=True, help="JSON lines, one per clip")
     args = parser.parse_args()
-    if args.target_noise < 0:
+    if not args.target_noise >= 0:
         parser.error(f"--target-noise must be >= 0, got {args.target_noise}")
+    if not args.servo_stiffness_rad > 0:
+        parser.error(f"--servo-stiffness-rad must be > 0, got {args.servo_stiffness_rad}")
     config = MPCConfig(elite=args.elite, samples=args.samples, nominal=args.nominal, threads=args.threads)
-    gains = ServoGains(stiffness_rad=args.stiffness)
+    gains = ServoGains(stiffness_rad=args.servo_stiffness_rad)
     with args.out.open("w") as out:
         for name in args.clips or builtin_names():
             row = run_clip(name, config, gains, args.target_noise, args.seed, args.controller)

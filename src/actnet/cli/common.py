@@ -14,7 +14,7 @@ import math
 import os
 import sys
 import typing
-from typing import Annotated, Any, NoReturn
+from typing import Annotated, Any, NoReturn, Optional
 
 import typer
 from rich.console import Console
@@ -52,6 +52,20 @@ ServoStiffness = Annotated[
         help="How hard follower bones resist pushes within a step (a box, a collision), in multiples of the deadbeat gain: "
         "implicit damping k*M/dt with the matching force, so without contact the commanded velocity is still reached exactly. "
         "0: the thesis's explicit forces.",
+    ),
+]
+
+#: ``--servo-stiffness-rad``, the jointed body's servo softness, shared by the commands that build it with servos.
+JointServoStiffness = Annotated[
+    Optional[float],
+    typer.Option(
+        "--servo-stiffness-rad",
+        min=0.01,
+        max=10.0,
+        show_default=False,
+        help="Jointed body: the servos' softness, the joint error at which a servo reaches its torque limit, rad "
+        "(Kp = limit / S, Kv = 0.1 s * Kp; larger: softer). Default 0.1, or that of the policy bundle or dataset the command starts from. "
+        "Not the free body's --servo-stiffness.",
     ),
 ]
 

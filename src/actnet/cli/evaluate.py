@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
 
-from .common import SEED_MAX, USER_ERRORS, ServoStiffness, cell, console, fail, out, check_latency_fits, positive, report_divergence, run_status, warn_unused_seed
+from .common import SEED_MAX, USER_ERRORS, JointServoStiffness, ServoStiffness, cell, console, fail, out, check_latency_fits, positive, report_divergence, run_status, warn_unused_seed
 from ..sim import DEFAULT_SERVO_STIFFNESS
 from rich.table import Table
 
@@ -25,6 +26,7 @@ def evaluate_command(
     gap_correction: Annotated[float, typer.Option(min=0.0, max=1.0, help="The network controller's joint-gap correction: how much of each bone's linear velocity (all but the Hips) is replaced by the one that keeps its joint on its parent's segment; 0: the network's velocities as they are.")] = 1.0,
     predict: Annotated[bool, typer.Option("--predict/--no-predict", help="Late, the network (free body) or a servo controller made without latency (jointed body: servo, a policy) acts on the present predicted from its commands in flight (default), or on the late observation as it is (the thesis's setting).")] = True,
     servo_stiffness: ServoStiffness = DEFAULT_SERVO_STIFFNESS,
+    servo_stiffness_rad: JointServoStiffness = None,
     sequence_minutes: Annotated[Optional[float], typer.Option(callback=positive, help="Instead of one run per clip: one continuous run of the clips (and, with --mirror, their mirrored copies) played one after another with 0.5 s blends, repeated to at least this many minutes.")] = None,
     expert: Annotated[bool, typer.Option("--expert", help="Jointed body: also run the expert, predictive sampling on the servos (--controller mpc; several times slower than real time).")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="One JSON object per run.")] = False,
@@ -43,13 +45,15 @@ def evaluate_command(
     from ..sim.scene import SceneOptions
 
     if body == "jointed":
-        from .jointed import RunSettings, refuse_free_body_options
+        from .jointed import RunSettings, refuse_free_body_options, servo_gains
 
         refuse_free_body_options(report=report is not None, servo_stiffness=servo_stiffness != DEFAULT_SERVO_STIFFNESS, gap_correction=gap_correction != 1.0)
         dome_seed = warn_unused_seed(seed, dome)
-        _evaluate_jointed(args, mirror, seconds, RunSettings(latency_steps=latency_steps, as_json=as_json, dome_seed=dome_seed if dome else None, predict=predict), sequence_minutes, expert)
+        _evaluate_jointed(args, mirror, seconds, RunSettings(latency_steps=latency_steps, as_json=as_json, dome_seed=dome_seed if dome else None, predict=predict, servo=servo_gains(servo_stiffness_rad)), sequence_minutes, expert)
     if expert:
         raise typer.BadParameter("the expert drives the jointed body: give --body jointed", param_hint="'--expert'")
+    if servo_stiffness_rad is not None:
+        raise typer.BadParameter("the joints' servos are the jointed body's (--body jointed); the free body's is --servo-stiffness", param_hint="'--servo-stiffness-rad'")
     if body != "free":
         raise typer.BadParameter(f"use free or jointed, got {body!r}", param_hint="'--body'")
     bundle, clip_specs = _split_bundle(args)
@@ -98,9 +102,11 @@ def _evaluate_jointed(clip_specs: list[str], mirror: bool, seconds: float | None
         from ..nn.policy_bundle import load_policy_bundle
 
         try:
-            load_policy_bundle(clip_specs[0])
+            bundle = load_policy_bundle(clip_specs[0])
         except USER_ERRORS as exc:
             fail(exc)
+        if settings.servo is None:  # the references on the policy's own servos
+            settings = replace(settings, servo=dict(bundle.servo))
         policy, clip_specs = f"network:{clip_specs[0]}", clip_specs[1:]
     try:
         clips = [c.first_seconds(seconds) if seconds else c for c in load_clips(clip_specs)]

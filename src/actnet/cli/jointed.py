@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -23,6 +23,8 @@ class RunSettings:
         dome_seed: the collider dome's seed (clip ``i`` gets ``dome_seed + i``); None: no dome.
         deadline_s: how long a remote controller waits for each step's action (None: a step).
         predict: late, a servo controller made without latency decides on the predicted present.
+        servo: the gains of ``servo`` and ``mpc`` (:class:`~actnet.sim.servo.ServoGains`'s
+            fields; None: the default ones); a policy's own must equal them.
     """
 
     latency_steps: int = 0
@@ -31,14 +33,25 @@ class RunSettings:
     dome_seed: int | None = None
     deadline_s: float | None = None
     predict: bool = True
+    servo: dict | None = None
 
 
-def jointed_controller(spec: str, assist, delay_steps: int = 0, deadline_s: float | None = None, predict: bool = True):
+def servo_gains(stiffness_rad: float | None) -> dict | None:
+    """``--servo-stiffness-rad``'s gains as :attr:`RunSettings.servo` (None: not given)."""
+    if stiffness_rad is None:
+        return None
+    from ..sim.servo import ServoGains
+
+    return asdict(ServoGains(stiffness_rad=stiffness_rad))
+
+
+def jointed_controller(spec: str, assist, delay_steps: int = 0, deadline_s: float | None = None, predict: bool = True, servo: dict | None = None):
     """The controller ``spec`` names: a reference controller, ``delay_steps`` physics steps
     late (see :func:`actnet.control.jointed.reference_controller`), ``network:BUNDLE``, a
     policy bundle on servos (:mod:`actnet.control.jointed_network`; no assist), or
-    ``remote:URL``, a policy served by ``actnet serve`` (waiting ``deadline_s`` per step).
-    Late, a servo controller made without latency decides on the predicted present
+    ``remote:URL``, a policy served by ``actnet serve`` (waiting ``deadline_s`` per step); ``servo``: the
+    servos' gains of ``servo`` and ``mpc``, which a policy's must equal (None: the default
+    ones for those, a policy's own for it). Late, a servo controller made without latency decides on the predicted present
     (:class:`actnet.control.predicted.PredictedServoController`), as contact-aware inverse
     dynamics does, unless ``predict`` is off; a
     policy trained with latency (``actnet train-jointed --latency-steps``) sees the late state
@@ -49,7 +62,7 @@ def jointed_controller(spec: str, assist, delay_steps: int = 0, deadline_s: floa
         if spec in ("servo", "mpc", "network") or spec.startswith(("network:", "remote:")):
             if assist.limit != 0:
                 raise ValueError(f"{spec.partition(':')[0]} drives the body through the joints' servos alone: give --assist off, not {assist.label}")
-            controller = _servo_controller(spec, deadline_s)
+            controller = _servo_controller(spec, deadline_s, servo)
             if predict and delay_steps and controller.latency_steps == 0:
                 from ..control.predicted import PredictedServoController
 
@@ -60,17 +73,29 @@ def jointed_controller(spec: str, assist, delay_steps: int = 0, deadline_s: floa
         raise typer.BadParameter(str(exc), param_hint="'--controller'") from None
 
 
-def _servo_controller(spec: str, deadline_s: float | None = None):
+def _servo_controller(spec: str, deadline_s: float | None = None, servo: dict | None = None):
     """``servo`` (the servos on the reference), ``mpc`` (predictive sampling on them),
-    ``network:BUNDLE`` (a policy on them) or ``remote:URL`` (a served policy on them)."""
+    ``network:BUNDLE`` (a policy on them) or ``remote:URL`` (a served policy on them), on
+    servos of gains ``servo`` (None: the default ones, or the policy's)."""
+    from ..sim.servo import ServoGains
+
+    gains = ServoGains(**servo) if servo is not None else None
+    controller = _servo_controller_of(spec, deadline_s, gains or ServoGains())
+    if gains is not None and controller.gains != gains:
+        raise ValueError(f"{spec} drives servos of stiffness {controller.gains.stiffness_rad} rad, damping {controller.gains.damping_s} s; --servo-stiffness-rad asks for {gains.stiffness_rad} rad (leave it out: a policy brings its own)")
+    return controller
+
+
+def _servo_controller_of(spec: str, deadline_s: float | None, gains):
+    """:func:`_servo_controller`'s controller; ``gains`` those of ``servo`` and ``mpc``."""
     from ..control.jointed_network import JointedPolicyController, ServoReferenceController
 
     if spec == "servo":
-        return ServoReferenceController()
+        return ServoReferenceController(gains)
     if spec == "mpc":
         from ..control.mpc import SamplingMPC
 
-        return SamplingMPC()
+        return SamplingMPC(gains=gains)
     if spec.startswith("remote:"):
         from ..serve.remote_jointed import RemoteJointedController
 
@@ -163,7 +188,7 @@ def _run_clips(clips, runs, assists, settings: RunSettings, rollouts, policies: 
                 hooks = [ColliderDome(dome)] if dome else []
                 controller = policies.get(spec)
                 if controller is None:
-                    controller = jointed_controller(spec, assist, delay, settings.deadline_s, settings.predict)
+                    controller = jointed_controller(spec, assist, delay, settings.deadline_s, settings.predict, settings.servo)
                     _warn_latency(controller, settings.latency_steps)
                 if spec.startswith(("network:", "remote:")):
                     policies[spec] = controller
@@ -173,7 +198,7 @@ def _run_clips(clips, runs, assists, settings: RunSettings, rollouts, policies: 
                     bodies[servo] = (body, joint_reference(clip, body))
                 body, reference = bodies[servo]
                 traj = run_jointed(body, reference, controller, dt=dt, latency_steps=settings.latency_steps, assist=assist, hooks=hooks)
-                summaries.append(summarize_jointed(traj) | {"reference": reference.report, "retarget": clip_fidelity(clip)})
+                summaries.append(summarize_jointed(traj) | {"servo": asdict(servo) if servo else None, "reference": reference.report, "retarget": clip_fidelity(clip)})
                 if hasattr(controller, "summary"):  # a remote policy: round trips, missed deadlines
                     summaries[-1]["remote"] = controller.summary()
                 path = rollouts[len(summaries) - 1] if rollouts else None

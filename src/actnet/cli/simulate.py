@@ -10,7 +10,7 @@ from typing import Annotated, Optional
 
 import typer
 from .common import (
-    SEED_MAX, USER_ERRORS, MappingOption, RootTranslationOption, ServoStiffness, SkipFirstFrameOption, UnitsOption, UpOption, cell, check_latency_fits, console,
+    SEED_MAX, USER_ERRORS, JointServoStiffness, MappingOption, RootTranslationOption, ServoStiffness, SkipFirstFrameOption, UnitsOption, UpOption, cell, check_latency_fits, console,
     fail, note, out, positive, remote_token, report_divergence, run_status, bvh_options, warn, warn_unused_seed,
 )
 from ..sim import DEFAULT_SERVO_STIFFNESS
@@ -53,6 +53,7 @@ def simulate(
     gravity: Annotated[bool, typer.Option("--gravity", help="Turn gravity on (-9.81 m/s^2 along z); off by default.")] = False,
     self_collision: Annotated[bool, typer.Option("--self-collision", help="Non-adjacent follower segments collide.")] = False,
     servo_stiffness: ServoStiffness = DEFAULT_SERVO_STIFFNESS,
+    servo_stiffness_rad: JointServoStiffness = None,
     dome: Annotated[bool, typer.Option("--dome", help="Throw boxes at the follower (the collider dome, default settings; see `actnet record --help`); stored in the rollout.")] = False,
     seed: Annotated[Optional[int], typer.Option(min=0, max=SEED_MAX, help="Random seed of the collider dome (with --dome; default 0).", show_default=False)] = None,
     break_threshold: Annotated[float, typer.Option(callback=positive, help="A joint gap above this many metres counts as broken.")] = 0.05,
@@ -80,7 +81,7 @@ def simulate(
 
     bvh = bvh_options(mapping, units, up, root_translation, skip_first_frame, body_mass=body_mass)
     if body == "jointed":
-        from .jointed import RunSettings, refuse_free_body_options, simulate_jointed
+        from .jointed import RunSettings, refuse_free_body_options, servo_gains, simulate_jointed
 
         refuse_free_body_options(gain=gain != 1.0, gravity=gravity, self_collision=self_collision, keep_root_motion=keep_root_motion,
                                  save_commands=save_commands is not None, view=view, no_browser=no_browser,
@@ -96,12 +97,14 @@ def simulate(
             fail(exc)
         rollouts = _targets(out_path, runs, ".rollout")
         dome_seed = warn_unused_seed(seed, dome)
-        settings = RunSettings(latency_steps=latency_steps, dt=dt, as_json=as_json, dome_seed=dome_seed if dome else None, deadline_s=None if deadline_ms is None else deadline_ms / 1e3)
+        settings = RunSettings(latency_steps=latency_steps, dt=dt, as_json=as_json, dome_seed=dome_seed if dome else None, deadline_s=None if deadline_ms is None else deadline_ms / 1e3, servo=servo_gains(servo_stiffness_rad))
         simulate_jointed(runs, controller or "inverse-dynamics", assist, settings, rollouts)
     if body != "free":
         raise typer.BadParameter(f"use free or jointed, got {body!r}", param_hint="'--body'")
     if assist != "off":
         raise typer.BadParameter("the root assist is for the jointed body (--body jointed)", param_hint="'--assist'")
+    if servo_stiffness_rad is not None:
+        raise typer.BadParameter("the joints' servos are the jointed body's (--body jointed); the free body's is --servo-stiffness", param_hint="'--servo-stiffness-rad'")
     controller = controller or "analytic"
     try:
         ctrl = _controller(controller, gain, deadline_ms, gap_correction)

@@ -10,8 +10,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from ..sim import DEFAULT_JOINT_SERVO_STIFFNESS_RAD as DEFAULT_STIFFNESS_RAD
-from .common import SEED_MAX, USER_ERRORS, fail, out
+from .common import SEED_MAX, USER_ERRORS, JointServoStiffness, fail, out
 
 
 def train_jointed_command(
@@ -34,14 +33,15 @@ def train_jointed_command(
     seed: Annotated[int, typer.Option(min=0, max=SEED_MAX, help="Seeds the networks and the environments.")] = 0,
     ray: Annotated[Optional[str], typer.Option(help="Step the environments in Ray actors: 'local' (start Ray here), 'auto' or a cluster ADDRESS; PPO's updates stay here.")] = None,
     checkpoint_steps: Annotated[Optional[int], typer.Option(min=1, help="Also write the bundle every this many steps (a run stopped early keeps its last one).", show_default=False)] = None,
-    init: Annotated[Optional[Path], typer.Option(help="Fine-tune this policy bundle (e.g. one distill-jointed wrote): PPO starts from its network and holds its normaliser; --action, --previous-action and --hidden default to its own.", show_default=False)] = None,
+    init: Annotated[Optional[Path], typer.Option(help="Fine-tune this policy bundle (e.g. one distill-jointed wrote): PPO starts from its network and holds its normaliser; --action, --previous-action, --hidden and --servo-stiffness-rad default to its own.", show_default=False)] = None,
     action: Annotated[Optional[str], typer.Option(help="The action: 'pd' (residual PD targets) or 'servo' (offsets to the servos' targets, distill-jointed's); default: pd, or --init's.", show_default=False)] = None,
     previous_action: Annotated[Optional[bool], typer.Option("--previous-action/--no-previous-action", help="The policy also observes its last action (default: no, or --init's).", show_default=False)] = None,
-    critic_warmup: Annotated[int, typer.Option(min=0, help="Environment steps at the start in which only the value function learns, the policy held (for --init).")] = 0,
-    servo_stiffness_rad: Annotated[Optional[float], typer.Option(min=0.01, max=10.0, help=f"The servos' softness: the joint error at which a servo reaches its torque limit, rad (larger: softer; default {DEFAULT_STIFFNESS_RAD}, or --init's).", show_default=False)] = None,
+    critic_warmup: Annotated[int, typer.Option(min=0, help="Environment steps at the start in which only the value function learns, the policy held (for --init; in whole updates of --n-steps x --envs steps, ending before --steps).")] = 0,
+    servo_stiffness_rad: JointServoStiffness = None,
 ) -> None:
     """Train a policy for the jointed body with PPO (stable-baselines3) on the DeepMimic reward
-    of actnet/JointedTrack-v0, acting through PD targets with no assist; write it as a policy
+    of actnet/JointedTrack-v0, acting through the joints' servos (PD targets or servo offsets)
+    with no assist; write it as a policy
     bundle (bundle.json + weights.safetensors + model.onnx) that `simulate --body jointed
     --controller network:OUT` and `evaluate --body jointed OUT CLIP...` run. With --init,
     fine-tune a bundle's policy (a distilled one, say) on its own closed loop."""
@@ -79,6 +79,21 @@ def _init_layout(path: Path) -> dict:
     return {"action": bundle.action_kind, "previous_action": bundle.previous_action, "hidden": hidden, "servo": ServoGains(**bundle.servo)}
 
 
+def _resumed_servo(resume: Path | None):
+    """The gains of the dataset ``--resume`` names (the default ones without it)."""
+    from ..nn.jointed_distill import dataset_servo
+    from ..sim.servo import ServoGains
+
+    if resume is None:
+        return ServoGains()
+    from ..data.store import load_dataset
+
+    try:
+        return dataset_servo(resume, load_dataset(resume).meta.get("servo"))
+    except USER_ERRORS as exc:
+        fail(exc)
+
+
 def _floats(text: str, option: str) -> tuple[float, ...]:
     try:
         values = tuple(float(v) for v in text.split(",") if v.strip())
@@ -109,7 +124,7 @@ def distill_jointed_command(
     clip: Annotated[Optional[list[str]], typer.Option("--clip", help="A training clip (built-in, bundled, motion file or folder); repeat it. Default: the built-in clips.", show_default=False)] = None,
     rounds: Annotated[int, typer.Option(min=0, max=100, help="DAgger rounds to run (round 0: the expert drives alone; 0 with --resume: only refit its rows).")] = 4,
     beta: Annotated[float, typer.Option(min=0.0, max=1.0, help="Round r lets the expert drive a fraction beta^r of the steps, the policy the rest.")] = 0.5,
-    noise: Annotated[float, typer.Option(min=0.0, max=1.0, help="Gaussian noise on the expert's servo targets where it drives, rad (DART; the servos are stiff: 0.02 fells it on every built-in clip).")] = 0.005,
+    noise: Annotated[float, typer.Option(min=0.0, max=1.0, help="Gaussian noise on the expert's servo targets where it drives, rad (DART; on the default servos 0.02 fells it on every moving clip measured, on servos of 0.2 rad it does not: docs/RESULTS.md).")] = 0.005,
     hidden: Annotated[str, typer.Option(help="Hidden layer widths of the policy, comma-separated.")] = "256,256",
     epochs: Annotated[int, typer.Option(min=1, help="Epochs of the fit after every round (over all rows so far).")] = 100,
     obs_noise: Annotated[float, typer.Option(min=0.0, max=10.0, help="The fit's input noise, in standard deviations of each observation column.")] = 0.3,
@@ -121,7 +136,7 @@ def distill_jointed_command(
     effort_cost: Annotated[float, typer.Option(min=0.0, help="The expert's cost of its plans' mean squared offset, m² per rad² (see MPCConfig).")] = 0.3,
     elite: Annotated[int, typer.Option(min=1, help="The expert's plan is the mean of its this many cheapest candidates (1: the cheapest alone; see MPCConfig).")] = 1,
     nominal: Annotated[str, typer.Option(help="What the expert's candidates perturb: 'plan' (its last best plan, moved on one step), 'anchored' (that plan shifted to start at the action decided at the last step, whoever chose it: what a policy observing --previous-action can follow) or 'hold' (that action held); see MPCConfig.")] = "plan",
-    servo_stiffness_rad: Annotated[float, typer.Option(min=0.01, max=10.0, help="The servos' softness: the joint error at which a servo reaches its torque limit, rad (larger: softer; the expert at 0.2 stays up under noise on its targets that fells it at 0.1: docs/RESULTS.md).")] = DEFAULT_STIFFNESS_RAD,
+    servo_stiffness_rad: JointServoStiffness = None,
     rollout_noise: Annotated[float, typer.Option(min=0.0, max=1.0, help="Gaussian noise on the servo targets in the expert's rollouts, rad, the same draw for all its candidates: meant to pick plans robust to such errors (one draw at 0.005 did not help: docs/RESULTS.md; see MPCConfig).")] = 0.0,
     previous_action: Annotated[bool, typer.Option("--previous-action/--no-previous-action", help="The policy also observes the action decided at the last control step (with --nominal anchored or hold).")] = False,
     segment_seconds: Annotated[float, typer.Option(min=0.0, help="Rounds after the first also start an episode every this many seconds of each clip, s (0: whole clips only).")] = 2.0,
@@ -144,7 +159,8 @@ def distill_jointed_command(
     from ..sim.servo import ServoGains
 
     try:
-        task = TaskConfig(clips=tuple(clip or ()), mirrors=mirrors, warps=_floats(warps, "--warps"), servo=ServoGains(stiffness_rad=servo_stiffness_rad))
+        servo = _resumed_servo(resume) if servo_stiffness_rad is None else ServoGains(stiffness_rad=servo_stiffness_rad)
+        task = TaskConfig(clips=tuple(clip or ()), mirrors=mirrors, warps=_floats(warps, "--warps"), servo=servo)
         config = DistillConfig(rounds=rounds, beta=beta, noise_rad=noise, hidden=_widths(hidden), epochs=epochs, batch_size=batch_size, learning_rate=learning_rate, weight_decay=weight_decay, obs_noise=obs_noise, workers=workers, seed=seed, segment_seconds=segment_seconds, previous_action=previous_action, mpc=MPCConfig(samples=samples, horizon_steps=horizon, effort_cost=effort_cost, elite=elite, nominal=nominal, rollout_noise_rad=rollout_noise, threads=1, seed=seed))
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from None

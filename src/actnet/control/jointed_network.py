@@ -97,7 +97,7 @@ class JointedPolicyController(ServoReferenceController):
         self.runner = PolicyRunner(bundle)
         self.bundle = bundle
         self.name = f"network:{bundle.path.name}"
-        self.latency_steps = int(bundle.meta["observation"].get("latency_steps", 0))
+        self.latency_steps = bundle.latency_steps
         self.action_kind = bundle.action_kind
         self.previous_action = bundle.previous_action
 

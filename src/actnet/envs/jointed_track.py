@@ -26,7 +26,7 @@ Action (``action=``):
   ``actnet distill-jointed`` writes, so PPO can fine-tune a distilled policy.
 
 ``info["torque"]`` is the step's mean joint torque ``(nv - 6,)`` N·m (the servos' forces with
-``"pd"``), for effort penalties.
+``"pd"`` and ``"servo"``), for effort penalties.
 
 Either way, with ``assist = K > 0``, 6 more for the root assist (force: times K x body weight;
 torque: times K x body weight x half the height).

@@ -341,6 +341,8 @@ def distill(out_dir: str | Path, task, config: DistillConfig = DistillConfig(), 
         raise ValueError("0 rounds only refit the rows of a run resumed from (give resume)")
     if task.latency_steps or task.dome or task.episode_seconds != type(task)().episode_seconds:
         raise ValueError("distillation runs whole clips at latency 0 without the dome: leave latency_steps, dome and episode_seconds at their defaults")
+    if task.action != type(task)().action or task.previous_action:
+        raise ValueError("distillation's action is the expert's (servo offsets) and its observation is set by DistillConfig.previous_action: leave the task's action and previous_action at their defaults")
     if dataset_path is not None:
         check_dataset_path(Path(dataset_path))
     clips = augmented_clips(task)
@@ -456,7 +458,7 @@ class ExpertRows:
             raise ValueError(f"{path}: actions at scale {data.meta.get('scale_rad')} rad and dt {data.dt} s; this distillation's are {scale_rad} and {dt}")
         if data.spec.previous_action != previous_action:
             raise ValueError(f"{path}: its observations {'end' if data.spec.previous_action else 'do not end'} with the previous action; this distillation's {'do' if previous_action else 'do not'} (--previous-action)")
-        theirs = _dataset_servo(path, data.meta.get("servo"))
+        theirs = dataset_servo(path, data.meta.get("servo"))
         if theirs != servo:
             raise ValueError(f"{path}: labelled on servos {theirs}; this distillation's are {servo} (--servo-stiffness-rad)")
         rows, b = cls(), data.boundaries
@@ -467,7 +469,7 @@ class ExpertRows:
         return rows
 
 
-def _dataset_servo(path, meta) -> ServoGains:
+def dataset_servo(path, meta) -> ServoGains:
     """A dataset's ``meta.servo`` as gains (absent: the default ones, which datasets written
     before it was recorded were labelled on)."""
     if meta is None:

@@ -71,6 +71,10 @@ class PPOConfig:
     critic_warmup_steps: int = 0
     seed: int = 0
 
+    def __post_init__(self) -> None:
+        if not 0 <= self.critic_warmup_steps < self.steps:
+            raise ValueError(f"the critic warm-up (--critic-warmup) must end before training does (--steps {self.steps}), got {self.critic_warmup_steps}")
+
 
 @dataclass(frozen=True)
 class TaskConfig:
@@ -99,7 +103,7 @@ class TaskConfig:
 
     def __post_init__(self) -> None:
         if self.action not in ACTION_UNITS:
-            raise ValueError(f"the task's action is one of {tuple(ACTION_UNITS)} (a policy bundle's kinds), got {self.action!r}")
+            raise ValueError(f"the task's action (--action) is one of {', '.join(ACTION_UNITS)} (a policy bundle's kinds), got {self.action!r}")
 
 
 def augmented_clips(task: TaskConfig) -> list:
@@ -378,6 +382,7 @@ def check_init(path: str | Path, task: TaskConfig, ppo: PPOConfig, body):
     checks = [
         ("action.kind", bundle.action_kind, task.action, "--action"),
         ("observation.previous_action", bundle.previous_action, task.previous_action, "--previous-action"),
+        ("observation.latency_steps", bundle.latency_steps, task.latency_steps, "--latency-steps"),
         ("architecture.hidden", tuple(meta["architecture"]["hidden"]), tuple(ppo.hidden), "--hidden"),
         ("action.scale_rad", bundle.action_scale_rad, PD_ACTION_RAD, "JointedTrack-v0's PD_ACTION_RAD"),
         ("body.servo", ServoGains(**bundle.servo), body.servo, "--servo-stiffness-rad"),

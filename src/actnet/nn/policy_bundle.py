@@ -90,6 +90,11 @@ class PolicyBundle(BundleFiles):
         return bool(self.meta["observation"].get("previous_action", False))
 
     @property
+    def latency_steps(self) -> int:
+        """The control steps late the observations it was trained on were."""
+        return int(self.meta["observation"].get("latency_steps", 0))
+
+    @property
     def dt(self) -> float:
         return float(self.meta["body"]["control_dt"])
 

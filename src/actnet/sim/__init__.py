@@ -3,6 +3,3 @@
 #: :attr:`actnet.sim.scene.SceneOptions.servo_stiffness` by default (here, so the command
 #: line can name it without importing MuJoCo).
 DEFAULT_SERVO_STIFFNESS = 4.0
-
-#: :attr:`actnet.sim.servo.ServoGains.stiffness_rad` by default, rad (here for the same reason).
-DEFAULT_JOINT_SERVO_STIFFNESS_RAD = 0.1

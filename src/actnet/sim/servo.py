@@ -40,8 +40,6 @@ from typing import TYPE_CHECKING
 import mujoco
 import numpy as np
 
-from . import DEFAULT_JOINT_SERVO_STIFFNESS_RAD
-
 if TYPE_CHECKING:
     from .jointed_body import JointedBody
 
@@ -56,7 +54,7 @@ class ServoGains:
         damping_s: ``Kv / Kp``, s.
     """
 
-    stiffness_rad: float = DEFAULT_JOINT_SERVO_STIFFNESS_RAD
+    stiffness_rad: float = 0.1
     damping_s: float = 0.1
 
     def __post_init__(self) -> None:
