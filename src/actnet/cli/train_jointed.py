@@ -72,11 +72,10 @@ def _init_layout(path: Path) -> dict:
     """``--init``'s action kind, previous-action flag, hidden widths (``--hidden``'s form) and
     servo gains, the defaults of the options left out."""
     from ..nn.policy_bundle import load_policy_bundle
-    from ..sim.servo import ServoGains
 
     bundle = load_policy_bundle(path)
     hidden = ",".join(str(w) for w in bundle.meta["architecture"]["hidden"])
-    return {"action": bundle.action_kind, "previous_action": bundle.previous_action, "hidden": hidden, "servo": ServoGains(**bundle.servo)}
+    return {"action": bundle.action_kind, "previous_action": bundle.previous_action, "hidden": hidden, "servo": bundle.gains}
 
 
 def _resumed_servo(resume: Path | None):

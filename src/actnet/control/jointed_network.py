@@ -93,7 +93,7 @@ class JointedPolicyController(ServoReferenceController):
 
     def __init__(self, bundle_or_path: PolicyBundle | str | Path) -> None:
         bundle = bundle_or_path if isinstance(bundle_or_path, PolicyBundle) else load_policy_bundle(bundle_or_path)
-        super().__init__(ServoGains(**bundle.servo), bundle.action_scale_rad)
+        super().__init__(bundle.gains, bundle.action_scale_rad)
         self.runner = PolicyRunner(bundle)
         self.bundle = bundle
         self.name = f"network:{bundle.path.name}"

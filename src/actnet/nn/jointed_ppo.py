@@ -385,7 +385,7 @@ def check_init(path: str | Path, task: TaskConfig, ppo: PPOConfig, body):
         ("observation.latency_steps", bundle.latency_steps, task.latency_steps, "--latency-steps"),
         ("architecture.hidden", tuple(meta["architecture"]["hidden"]), tuple(ppo.hidden), "--hidden"),
         ("action.scale_rad", bundle.action_scale_rad, PD_ACTION_RAD, "JointedTrack-v0's PD_ACTION_RAD"),
-        ("body.servo", ServoGains(**bundle.servo), body.servo, "--servo-stiffness-rad"),
+        ("body.servo", bundle.gains, body.servo, "--servo-stiffness-rad"),
         ("body.control_dt", meta["body"]["control_dt"], body.control_dt, "the body's control step, s"),
         ("body.physics_dt", meta["body"]["physics_dt"], float(body.model.opt.timestep), "the body's physics step, s"),
     ]

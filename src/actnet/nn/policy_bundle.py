@@ -102,6 +102,13 @@ class PolicyBundle(BundleFiles):
     def servo(self) -> dict:
         return dict(self.meta["body"]["servo"])
 
+    @property
+    def gains(self):
+        """``body.servo`` as :class:`~actnet.sim.servo.ServoGains` (imports MuJoCo)."""
+        from ..sim.servo import ServoGains
+
+        return ServoGains(**self.servo)
+
 
 def load_policy_bundle(path: str | Path, check_body: bool = True) -> PolicyBundle:
     """Read and validate the policy bundle directory ``path`` (files present, sha256s match,
