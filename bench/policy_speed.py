@@ -1,7 +1,7 @@
 """The jointed policy's cost per avatar per control step, on one core.
 
-A policy bundle of the default architecture (``actnet train-jointed``: MLP 256-256, tanh;
-weights freshly initialised, which costs what trained ones do) in ONNX Runtime (one thread):
+The shipped pretrained jointed policy (``src/actnet/data/pretrained-jointed/``: the default
+architecture, MLP 256-256, tanh) in ONNX Runtime (one thread):
 the network alone for one avatar and per avatar in a batch of 32, and the whole controller
 step of ``simulate --body jointed --controller network:BUNDLE`` (observation, network, servo
 targets) next to the physics of that control step (4 ``mj_step`` of 5 ms on the same body).
@@ -15,9 +15,7 @@ per step in ONNX Runtime on one core.
 from __future__ import annotations
 
 import argparse
-import tempfile
 import time
-from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -34,34 +32,27 @@ def main() -> None:
     if args.repeats < 8:
         parser.error("--repeats must be at least 8")
     core = pin_to_one_core()
-    import torch
-
-    torch.set_num_threads(1)
     from actnet.control.jointed_network import JointedPolicyController
-    from actnet.sim.servo import PD_ACTION_RAD
     from actnet.motion.library import load_clip
-    from actnet.nn.jointed_ppo import PolicyNet, save_policy_bundle
+    from actnet.nn.bundle import PRETRAINED_JOINTED_BUNDLE
     from actnet.nn.policy_bundle import PolicyRunner
     from actnet.sim.joint_space import joint_reference
     from actnet.sim.jointed_body import build_jointed
     from actnet.sim.jointed_loop import JointObservation
-    from actnet.sim.servo import ServoGains
 
     clip = load_clip("walk")
-    body = build_jointed(clip.rig, servo=ServoGains())
+    controller = JointedPolicyController(PRETRAINED_JOINTED_BUNDLE)
+    body = build_jointed(clip.rig, servo=controller.gains)
     reference = joint_reference(clip, body)
-    with tempfile.TemporaryDirectory() as tmp:
-        torch.manual_seed(0)
-        path = save_policy_bundle(PolicyNet(151, 37), Path(tmp) / "policy", gains=body.servo, control_dt=body.control_dt, physics_dt=float(body.model.opt.timestep), scale_rad=PD_ACTION_RAD)
-        runner = PolicyRunner(path)
-        controller = JointedPolicyController(path)
-        rows = {
-            "network, 1 avatar": _per_call(lambda x: runner.predict(x), np.zeros((1, 151), np.float32), args.repeats),
-            "network, batch of 32 (per avatar)": _per_call(lambda x: runner.predict(x), np.zeros((32, 151), np.float32), args.repeats // 8) / 32,
-            "controller step (observe + network + servo targets)": _controller_step(controller, body, reference, JointObservation(), args.repeats),
-        }
+    runner = PolicyRunner(PRETRAINED_JOINTED_BUNDLE)
+    width = runner.bundle.num_observations
+    rows = {
+        "network, 1 avatar": _per_call(lambda x: runner.predict(x), np.zeros((1, width), np.float32), args.repeats),
+        "network, batch of 32 (per avatar)": _per_call(lambda x: runner.predict(x), np.zeros((32, width), np.float32), args.repeats // 8) / 32,
+        "controller step (observe + network + servo targets)": _controller_step(controller, body, reference, JointObservation(), args.repeats),
+    }
     physics = _physics_step(body, reference, args.repeats)
-    table = Table(title=f"policy_speed: the jointed policy (MLP 256-256) in ONNX Runtime, one thread, {core}")
+    table = Table(title=f"policy_speed: the pretrained jointed policy (MLP 256-256) in ONNX Runtime, one thread, {core}")
     for col in ("case", "µs per avatar per control step", "ratio to the step's physics", "goal", "met"):
         table.add_column(col, justify="right" if col != "case" else "left")
     for name, seconds in rows.items():

@@ -18,7 +18,7 @@ def test_demo_runs_the_whole_pipeline(tmp_path):
     res = CliRunner().invoke(app, ["demo", "--out", str(tmp_path), "--config", str(ROOT / "configs" / "tiny.toml"), "--unroll-iterations", "5"])
     assert res.exit_code == 0, res.output
     text = res.stdout
-    for step in ("1. analytic controller", "2. recorded", "3. trained", "4. bundle", "5. fine-tuned on closed-loop unrolls", "6. closed loop on the held-out clips", "trained:", "fine-tuned:"):
+    for step in ("1. analytic controller", "2. recorded", "3. trained", "4. bundle", "5. fine-tuned on closed-loop unrolls", "6. closed loop on the held-out clips", "trained:", "fine-tuned:", "7. jointed body under gravity", "runs stay up"):
         assert step in text, f"missing {step!r}"
     held_out = json.loads((tmp_path / "run" / "summary.json").read_text())["splits"]["clips"]
     names = sorted(set(held_out["test"]) | set(held_out["performance"]))

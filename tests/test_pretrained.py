@@ -61,3 +61,45 @@ def test_serve_command_without_a_bundle():
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+# The jointed body's pretrained policy (src/actnet/data/pretrained-jointed/).
+
+
+def test_pretrained_jointed_policy_is_small_and_valid():
+    from actnet.nn.bundle import PRETRAINED_JOINTED_BUNDLE
+    from actnet.nn.jointed_ppo import check_policy_bundle
+    from actnet.nn.policy_bundle import load_policy_bundle
+
+    size = sum(p.stat().st_size for p in PRETRAINED_JOINTED_BUNDLE.iterdir())
+    assert size <= 5 * 1024 * 1024, f"{size / 1e6:.1f} MB"
+    bundle = load_policy_bundle(PRETRAINED_JOINTED_BUNDLE)  # sha256s, layouts against this body
+    assert bundle.meta["action"]["kind"] == "servo" and bundle.latency_steps == 0
+    assert check_policy_bundle(PRETRAINED_JOINTED_BUNDLE) < 1e-4  # ONNX Runtime against PyTorch
+    assert "actnet distill-jointed" in (PRETRAINED_JOINTED_BUNDLE / "README.md").read_text()
+    assert resolve_bundle(None, body="jointed") == resolve_bundle("pretrained", body="jointed") == resolve_bundle("pretrained-jointed") == PRETRAINED_JOINTED_BUNDLE
+    assert resolve_bundle("pretrained-jointed", body="free") == PRETRAINED_JOINTED_BUNDLE and resolve_bundle(None) == PRETRAINED_BUNDLE
+
+
+def test_jointed_network_controller_defaults_to_it_and_keeps_idle_up():
+    from actnet.nn.bundle import PRETRAINED_JOINTED_BUNDLE
+
+    gains = json.loads((PRETRAINED_JOINTED_BUNDLE / "bundle.json").read_text())["body"]["servo"]
+    res = CliRunner().invoke(app, ["simulate", "idle", "reach_left", "--body", "jointed", "--controller", "network", "--seconds", "3", "--json"])
+    assert res.exit_code == 0, res.output
+    runs = [json.loads(x) for x in res.stdout.splitlines() if x.startswith("{")]
+    assert [r["clip"] for r in runs] == ["idle", "reach_left"]
+    for r in runs:  # under gravity, no assist, on the bundle's own servos
+        assert r["controller"] == "network:pretrained-jointed" and r["assist"] == "off" and r["servo"] == gains
+        assert not r["fell"] and r["mpjpe_m"] < 0.04, r
+
+
+def test_evaluate_jointed_takes_it_by_name_and_serve_serves_it():
+    res = CliRunner().invoke(app, ["evaluate", "--body", "jointed", "pretrained", "idle", "--seconds", "0.5", "--no-mirror", "--json"])
+    assert res.exit_code == 0, res.output
+    runs = [json.loads(x) for x in res.stdout.splitlines() if x.startswith("{")]
+    assert runs[0]["controller"] == "network:pretrained-jointed" and runs[1]["controller"] == "inverse-dynamics"
+    with ServerThread(resolve_bundle("pretrained-jointed"), ServerOptions(port=0)) as s, Client(s.url, body="jointed") as c:
+        assert c.welcome["bundle"]["name"] == "pretrained-jointed" and c.welcome["body"]["kind"] == "jointed" and c.num_outputs == 37
+    wrong = CliRunner().invoke(app, ["evaluate", "pretrained-jointed", "idle", "--seconds", "0.5"])
+    assert wrong.exit_code != 0 and "--body jointed" in wrong.output

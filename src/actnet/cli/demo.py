@@ -20,7 +20,8 @@ def demo_command(
     the analytic controller, record a dataset from them (perturbed), train a small model, check
     its bundle, fine-tune it on closed-loop unrolls of its training clips, and evaluate both in
     closed loop on the clips they never saw (plain and mirrored) against the analytic
-    references; ends with a summary table and OUT/report/report.html."""
+    references (summary table, OUT/report/report.html); then runs the pretrained policy of the
+    jointed body on the built-in clips under gravity with no assist."""
     from .simulate import _simulate_one, summary_table
     from .evaluate import _table as _evaluation_table
     from ..evaluate.harness import evaluate_run
@@ -77,8 +78,20 @@ def demo_command(
         broken = sum(s["broken"] for s in net)
         out.print(f"   {name}: {len(net) - broken} of {len(net)} runs hold together; position error {max(s['pos_err_mean_m'] for s in net) * 1e3:.2f} mm at most "
                   f"(mean per run), largest joint gap {max(s['gap_max_m'] for s in net) * 100:.2f} cm")  # fmt: skip
-    out.print(f"report: {report_path}")
+    out.print(f"report: {report_path}\n")
+    _jointed_step([load_clip(name) for name in builtin_names()])
     out.print(f"demo done in {time.perf_counter() - t0:.0f} s")
+
+
+def _jointed_step(clips: list) -> None:
+    """Step 7: the pretrained jointed policy on ``clips`` under gravity, no assist."""
+    from .jointed import RunSettings, _run_all, jointed_table
+
+    summaries = _run_all(clips, [("network", "off")], RunSettings())
+    out.print(jointed_table(summaries, title="7. jointed body under gravity, no assist: the pretrained policy"))
+    up = [s for s in summaries if not s["fell"]]
+    mean = f"; mean per-joint position error of those {sum(s['mpjpe_m'] for s in up) / len(up) * 1e3:.1f} mm" if up else ""
+    out.print(f"{len(up)} of {len(summaries)} runs stay up{mean} (what it keeps up and what not: docs/RESULTS.md)")
 
 
 def _held_out_clips(run_folder: Path) -> list[str]:

@@ -17,7 +17,7 @@ from rich.table import Table
 
 def evaluate_command(
     args: Annotated[list[str], typer.Argument(metavar="[BUNDLE] CLIP...", help="A model bundle folder (or 'pretrained', the default when the first argument is not a bundle), then built-in clips, bundled clips, motion files (.bvh, .fbx, .glb, .gltf) or folders.")],
-    body: Annotated[str, typer.Option(help="free (the network against the analytic references) or jointed (the jointed body's references side by side: inverse dynamics and stable PD, each with the root assist unlimited and off, the servos on the reference, contact-aware inverse dynamics; with a policy bundle first, its policy too, no assist).")] = "free",
+    body: Annotated[str, typer.Option(help="free (the network against the analytic references) or jointed (the jointed body's references side by side: inverse dynamics and stable PD, each with the root assist unlimited and off, the servos on the reference, contact-aware inverse dynamics; with a policy bundle first, its policy too, no assist; 'pretrained' there: the shipped jointed policy).")] = "free",
     latency_steps: Annotated[int, typer.Option(min=0, help="Observation latency in control steps, for every controller.")] = 0,
     dome: Annotated[bool, typer.Option("--dome", help="Throw boxes at the follower (same boxes for every controller).")] = False,
     mirror: Annotated[bool, typer.Option("--mirror/--no-mirror", help="Also evaluate the mirrored copy of every clip.")] = True,
@@ -93,21 +93,24 @@ def _evaluate_jointed(clip_specs: list[str], mirror: bool, seconds: float | None
     from .jointed import evaluate_jointed
     from ..motion.library import load_clips
 
+    from ..nn.bundle import resolve_bundle
+
     policy = None
     if not _names_clips(clip_specs[0]):
-        if not Path(clip_specs[0]).is_dir():
+        path = resolve_bundle(clip_specs[0], body="jointed")
+        if not path.is_dir():
             fail(ValueError(f"{clip_specs[0]!r} is neither a clip (built-in, bundled, motion file or folder) nor a policy bundle folder"))
         if len(clip_specs) < 2:
             fail(ValueError(f"name at least one clip after the policy bundle {clip_specs[0]}"))
         from ..nn.policy_bundle import load_policy_bundle
 
         try:
-            bundle = load_policy_bundle(clip_specs[0])
+            bundle = load_policy_bundle(path)
         except USER_ERRORS as exc:
             fail(exc)
         if settings.servo is None:  # the references on the policy's own servos
             settings = replace(settings, servo=dict(bundle.servo))
-        policy, clip_specs = f"network:{clip_specs[0]}", clip_specs[1:]
+        policy, clip_specs = f"network:{path}", clip_specs[1:]
     try:
         clips = [c.first_seconds(seconds) if seconds else c for c in load_clips(clip_specs)]
     except USER_ERRORS as exc:
@@ -134,7 +137,7 @@ def _split_bundle(args: list[str]) -> tuple[Path, list[str]]:
     first = args[0]
     if _names_clips(first):
         return resolve_bundle(None), args
-    if first != "pretrained" and not Path(first).exists():
+    if first not in ("pretrained", "pretrained-jointed") and not Path(first).exists():
         fail(ValueError(f"{first!r} is neither a clip (built-in, bundled, motion file or folder) nor a bundle folder"))
     if len(args) < 2:
         fail(ValueError(f"name at least one clip after the bundle {first}"))
@@ -148,7 +151,7 @@ def _names_clips(arg: str) -> bool:
     from ..nn.bundle import META_FILE
 
     path = Path(arg)
-    if arg == "pretrained" or (path / META_FILE).is_file():
+    if arg in ("pretrained", "pretrained-jointed") or (path / META_FILE).is_file():
         return False
     return arg in builtin_names() or arg in bundled_clips() or is_motion_file(path) or (path.is_dir() and bool(motion_files(path)))
 

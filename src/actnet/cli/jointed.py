@@ -48,7 +48,8 @@ def servo_gains(stiffness_rad: float | None) -> dict | None:
 def jointed_controller(spec: str, assist, delay_steps: int = 0, deadline_s: float | None = None, predict: bool = True, servo: dict | None = None):
     """The controller ``spec`` names: a reference controller, ``delay_steps`` physics steps
     late (see :func:`actnet.control.jointed.reference_controller`), ``network:BUNDLE``, a
-    policy bundle on servos (:mod:`actnet.control.jointed_network`; no assist), or
+    policy bundle on servos (:mod:`actnet.control.jointed_network`; no assist; ``network``
+    alone: the pretrained one, :data:`actnet.nn.bundle.PRETRAINED_JOINTED_BUNDLE`), or
     ``remote:URL``, a policy served by ``actnet serve`` (waiting ``deadline_s`` per step); ``servo``: the
     servos' gains of ``servo`` and ``mpc``, which a policy's must equal (None: the default
     ones for those, a policy's own for it). Late, a servo controller made without latency decides on the predicted present
@@ -101,10 +102,9 @@ def _servo_controller_of(spec: str, deadline_s: float | None, gains):
 
         url = spec.partition(":")[2]
         return remote_token(lambda token: RemoteJointedController(url, token=token, deadline=deadline_s))
-    path = spec.partition(":")[2]
-    if not path:
-        raise ValueError("no pretrained jointed policy ships yet: give network:BUNDLE, a policy bundle (`actnet distill-jointed` or `actnet train-jointed` writes one)")
-    return JointedPolicyController(path)
+    from ..nn.bundle import resolve_bundle
+
+    return JointedPolicyController(resolve_bundle(spec.partition(":")[2], body="jointed"))
 
 
 def _warn_latency(controller, latency_steps: int) -> None:
@@ -190,7 +190,7 @@ def _run_clips(clips, runs, assists, settings: RunSettings, rollouts, policies: 
                 if controller is None:
                     controller = jointed_controller(spec, assist, delay, settings.deadline_s, settings.predict, settings.servo)
                     _warn_latency(controller, settings.latency_steps)
-                if spec.startswith(("network:", "remote:")):
+                if spec == "network" or spec.startswith(("network:", "remote:")):
                     policies[spec] = controller
                 servo = getattr(controller, "gains", None)
                 if servo not in bodies:

@@ -106,7 +106,7 @@ def _serving_token(host: str, token: str | None) -> str | None:
 
 
 def serve(
-    bundle: Annotated[Optional[Path], typer.Argument(help="Model bundle directory: a free-body bundle (actnet train) or a jointed-body policy bundle (actnet distill-jointed or train-jointed, served in protocol 2); default: the pretrained free-body bundle.", show_default=False)] = None,
+    bundle: Annotated[Optional[Path], typer.Argument(help="Model bundle directory: a free-body bundle (actnet train) or a jointed-body policy bundle (actnet distill-jointed or train-jointed, served in protocol 2); default: the pretrained free-body bundle (pretrained-jointed: the jointed one).", show_default=False)] = None,
     host: Annotated[str, typer.Option(help="Address to bind (127.0.0.1: this machine only).")] = "127.0.0.1",
     port: Annotated[int, typer.Option(min=0, max=65535, help="Port (0: any free port, printed).")] = 8770,
     token: Annotated[Optional[str], typer.Option(help="Clients must send this token in HELLO (default: $ACTNET_TOKEN, else none).")] = None,
@@ -152,7 +152,7 @@ def serve(
 
 
 def serve_ray(
-    bundle: Annotated[Optional[Path], typer.Argument(help="Model bundle directory: a free-body bundle (actnet train) or a jointed-body policy bundle (actnet distill-jointed or train-jointed); default: the pretrained free-body bundle. Only this machine needs it: it travels to the replicas.", show_default=False)] = None,
+    bundle: Annotated[Optional[Path], typer.Argument(help="Model bundle directory: a free-body bundle (actnet train) or a jointed-body policy bundle (actnet distill-jointed or train-jointed); default: the pretrained free-body bundle (pretrained-jointed: the jointed one). Only this machine needs it: it travels to the replicas.", show_default=False)] = None,
     replicas: Annotated[int, typer.Option(min=1, max=4096, help="Server replicas across the cluster; a connection and its sessions stay on one.")] = 1,
     replica_cpus: Annotated[float, typer.Option(callback=positive, help="CPUs Ray reserves per replica.")] = 1.0,
     address: Annotated[Optional[str], typer.Option(help="Ray cluster to deploy on ('auto': the one this machine joined with `ray start`; default: start a local Ray).", show_default=False)] = None,

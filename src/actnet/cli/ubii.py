@@ -14,7 +14,7 @@ from .common import USER_ERRORS, console, error, fail
 
 
 def ubii_command(
-    bundle: Annotated[Optional[Path], typer.Argument(help="Model bundle folder: a free-body bundle or a jointed policy bundle (answers \\[time step, action] to \\[time step, observation]); default: the pretrained free-body bundle.", show_default=False)] = None,
+    bundle: Annotated[Optional[Path], typer.Argument(help="Model bundle folder: a free-body bundle or a jointed policy bundle (answers \\[time step, action] to \\[time step, observation]); default: the pretrained free-body bundle (pretrained-jointed: the jointed one).", show_default=False)] = None,
     master: Annotated[str, typer.Option(help="The master's service endpoint, HOST[:PORT] (ZeroMQ; port 8101 unless given).")] = "127.0.0.1:8101",
     input_topic: Annotated[str, typer.Option(help="Topic of \\[time step, features] float lists; '*' matches one path segment (one avatar each).")] = "/actnet/state",
     output_topic: Annotated[str, typer.Option(help="Topic the \\[time step, velocities] answers go to ('*' as in --input-topic).")] = "/actnet/action",

@@ -177,10 +177,19 @@ class Bundle(BundleFiles):
 #: when no bundle is named.
 PRETRAINED_BUNDLE = Path(__file__).resolve().parents[1] / "data" / "pretrained"
 
+#: The jointed body's policy bundle shipped inside the package (how it was made and what it
+#: keeps up: its README.md and docs/RESULTS.md). What ``--body jointed --controller network``
+#: runs; ``pretrained-jointed`` names it anywhere a bundle is asked for (``serve``, ``ubii``).
+PRETRAINED_JOINTED_BUNDLE = PRETRAINED_BUNDLE.parent / "pretrained-jointed"
 
-def resolve_bundle(spec: str | Path | None) -> Path:
+
+def resolve_bundle(spec: str | Path | None, body: str = "free") -> Path:
     """A bundle folder from a user's argument: None, ``""`` or ``"pretrained"`` → the shipped
-    :data:`PRETRAINED_BUNDLE`; anything else is a path."""
+    bundle of ``body`` (``free``: :data:`PRETRAINED_BUNDLE`, ``jointed``:
+    :data:`PRETRAINED_JOINTED_BUNDLE`); ``"pretrained-jointed"`` → the jointed one; anything
+    else is a path."""
+    if str(spec) == "pretrained-jointed" or (body == "jointed" and (spec is None or str(spec) in ("", "pretrained"))):
+        return PRETRAINED_JOINTED_BUNDLE
     if spec is None or str(spec) in ("", "pretrained"):
         return PRETRAINED_BUNDLE
     return Path(spec)
@@ -199,7 +208,8 @@ def load_bundle(path: str | Path) -> Bundle:
         return BundleError(f"{meta_path}: field '{fieldname}': {why}")
 
     if meta.get("format") != FORMAT:
-        raise bad("format", f"expected {FORMAT!r}, got {meta.get('format')!r}")
+        hint = " (a jointed body's policy bundle: give --body jointed where a command takes it)" if meta.get("format") == "actnet-policy" else ""
+        raise bad("format", f"expected {FORMAT!r}, got {meta.get('format')!r}{hint}")
     if "schema_version" not in meta:
         raise bad("schema_version", "missing")
     if meta["schema_version"] != SCHEMA_VERSION or isinstance(meta["schema_version"], bool):
