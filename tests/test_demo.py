@@ -5,6 +5,7 @@ clips, write the report."""
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 from typer.testing import CliRunner
@@ -18,8 +19,10 @@ def test_demo_runs_the_whole_pipeline(tmp_path):
     res = CliRunner().invoke(app, ["demo", "--out", str(tmp_path), "--config", str(ROOT / "configs" / "tiny.toml"), "--unroll-iterations", "5"])
     assert res.exit_code == 0, res.output
     text = res.stdout
-    for step in ("1. analytic controller", "2. recorded", "3. trained", "4. bundle", "5. fine-tuned on closed-loop unrolls", "6. closed loop on the held-out clips", "trained:", "fine-tuned:", "7. jointed body under gravity", "runs stay up"):
+    for step in ("1. analytic controller", "2. recorded", "3. trained", "4. bundle", "5. fine-tuned on closed-loop unrolls", "6. closed loop on the held-out clips", "trained:", "fine-tuned:", "7. jointed body under gravity"):
         assert step in text, f"missing {step!r}"
+    up, runs = map(int, re.search(r"(\d+) of (\d+) runs stay up", text).groups())
+    assert runs == 12 and up >= 6, text  # the pretrained jointed policy keeps 8 built-in clips up (docs/RESULTS.md)
     held_out = json.loads((tmp_path / "run" / "summary.json").read_text())["splits"]["clips"]
     names = sorted(set(held_out["test"]) | set(held_out["performance"]))
     assert names and not set(names) & set(held_out["train"])

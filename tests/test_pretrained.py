@@ -92,6 +92,8 @@ def test_jointed_network_controller_defaults_to_it_and_keeps_idle_up():
     for r in runs:  # under gravity, no assist, on the bundle's own servos
         assert r["controller"] == "network:pretrained-jointed" and r["assist"] == "off" and r["servo"] == gains
         assert not r["fell"] and r["mpjpe_m"] < 0.04, r
+    named = CliRunner().invoke(app, ["simulate", "idle", "--body", "jointed", "--controller", "network:pretrained", "--seconds", "0.5", "--json"])
+    assert named.exit_code == 0 and json.loads(named.stdout.splitlines()[-1])["controller"] == "network:pretrained-jointed", named.output
 
 
 def test_evaluate_jointed_takes_it_by_name_and_serve_serves_it():

@@ -16,7 +16,7 @@ from rich.table import Table
 
 
 def evaluate_command(
-    args: Annotated[list[str], typer.Argument(metavar="[BUNDLE] CLIP...", help="A model bundle folder (or 'pretrained', the default when the first argument is not a bundle), then built-in clips, bundled clips, motion files (.bvh, .fbx, .glb, .gltf) or folders.")],
+    args: Annotated[list[str], typer.Argument(metavar="[BUNDLE] CLIP...", help="A model bundle folder (or 'pretrained', the shipped one of --body; with the free body the default when the first argument is not a bundle, with the jointed body no bundle runs the references alone), then built-in clips, bundled clips, motion files (.bvh, .fbx, .glb, .gltf) or folders.")],
     body: Annotated[str, typer.Option(help="free (the network against the analytic references) or jointed (the jointed body's references side by side: inverse dynamics and stable PD, each with the root assist unlimited and off, the servos on the reference, contact-aware inverse dynamics; with a policy bundle first, its policy too, no assist; 'pretrained' there: the shipped jointed policy).")] = "free",
     latency_steps: Annotated[int, typer.Option(min=0, help="Observation latency in control steps, for every controller.")] = 0,
     dome: Annotated[bool, typer.Option("--dome", help="Throw boxes at the follower (same boxes for every controller).")] = False,

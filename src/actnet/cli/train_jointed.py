@@ -33,7 +33,7 @@ def train_jointed_command(
     seed: Annotated[int, typer.Option(min=0, max=SEED_MAX, help="Seeds the networks and the environments.")] = 0,
     ray: Annotated[Optional[str], typer.Option(help="Step the environments in Ray actors: 'local' (start Ray here), 'auto' or a cluster ADDRESS; PPO's updates stay here.")] = None,
     checkpoint_steps: Annotated[Optional[int], typer.Option(min=1, help="Also write the bundle every this many steps (a run stopped early keeps its last one).", show_default=False)] = None,
-    init: Annotated[Optional[Path], typer.Option(help="Fine-tune this policy bundle (e.g. one distill-jointed wrote): PPO starts from its network and holds its normaliser; --action, --previous-action, --hidden and --servo-stiffness-rad default to its own.", show_default=False)] = None,
+    init: Annotated[Optional[Path], typer.Option(help="Fine-tune this policy bundle (e.g. one distill-jointed wrote; 'pretrained': the shipped one): PPO starts from its network and holds its normaliser; --action, --previous-action, --hidden and --servo-stiffness-rad default to its own.", show_default=False)] = None,
     action: Annotated[Optional[str], typer.Option(help="The action: 'pd' (residual PD targets) or 'servo' (offsets to the servos' targets, distill-jointed's); default: pd, or --init's.", show_default=False)] = None,
     previous_action: Annotated[Optional[bool], typer.Option("--previous-action/--no-previous-action", help="The policy also observes its last action (default: no, or --init's).", show_default=False)] = None,
     critic_warmup: Annotated[int, typer.Option(min=0, help="Environment steps at the start in which only the value function learns, the policy held (for --init; in whole updates of --n-steps x --envs steps, ending before --steps).")] = 0,
@@ -49,6 +49,10 @@ def train_jointed_command(
     from ..sim.servo import ServoGains
 
     try:
+        if init is not None:
+            from ..nn.bundle import resolve_bundle
+
+            init = resolve_bundle(init, body="jointed")  # 'pretrained': the shipped policy
         start = _init_layout(init) if init is not None else {"action": "pd", "previous_action": False, "hidden": "256,256", "servo": ServoGains()}
         servo = start["servo"] if servo_stiffness_rad is None else replace(start["servo"], stiffness_rad=servo_stiffness_rad)
         task = TaskConfig(clips=tuple(clip or ()), mirrors=mirrors, warps=_floats(warps, "--warps"), latency_steps=latency_steps, dome=dome, episode_seconds=episode_seconds, action=action or start["action"], previous_action=start["previous_action"] if previous_action is None else previous_action, servo=servo)
