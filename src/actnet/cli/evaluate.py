@@ -92,7 +92,6 @@ def _evaluate_jointed(clip_specs: list[str], mirror: bool, seconds: float | None
     comes first; with ``sequence_minutes``, on one long run of the clips one after another."""
     from .jointed import evaluate_jointed
     from ..motion.library import load_clips
-
     from ..nn.bundle import resolve_bundle
 
     policy = None
