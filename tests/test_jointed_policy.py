@@ -143,9 +143,10 @@ def test_simulate_and_evaluate_run_a_policy_bundle(policy):
     assert proc.returncode == 0, proc.stderr
     runs = [json.loads(line) for line in proc.stdout.splitlines() if line.startswith("{")]
     assert [r["controller"] for r in runs][:2] == ["network:policy", "inverse-dynamics"] and len(runs) == 7 and "servo" in [r["controller"] for r in runs]
-    for args, says in ((["--controller", f"network:{policy}", "--assist", "1"], "--assist off"), (["--controller", "servo", "--assist", "unlimited"], "--assist off"), (["--controller", "network", "--servo-stiffness-rad", "0.3"], "--servo-stiffness-rad asks for 0.3")):
+    for args, says in ((["--controller", f"network:{policy}", "--assist", "1"], "--assist off"), (["--controller", "servo", "--assist", "unlimited"], "--assist off"), (["--controller", "network", "--servo-stiffness-rad", "0.3"], "'--servo-stiffness-rad'")):
         bad = subprocess.run(ACTNET + ["simulate", "idle", "--body", "jointed", "--seconds", "1", *args], capture_output=True, text=True, timeout=120)
         assert bad.returncode == 2 and says in bad.stderr, bad.stderr
+    assert "asks for 0.3 rad" in bad.stderr  # the policy's gains against the option's
 
 
 def test_training_clips_come_with_mirrors_and_time_warps():

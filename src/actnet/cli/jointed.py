@@ -83,7 +83,8 @@ def _servo_controller(spec: str, deadline_s: float | None = None, servo: dict | 
     gains = ServoGains(**servo) if servo is not None else None
     controller = _servo_controller_of(spec, deadline_s, gains or ServoGains())
     if gains is not None and controller.gains != gains:
-        raise ValueError(f"{spec} drives servos of stiffness {controller.gains.stiffness_rad} rad, damping {controller.gains.damping_s} s; --servo-stiffness-rad asks for {gains.stiffness_rad} rad (leave it out: a policy brings its own)")
+        getattr(controller, "close", lambda: None)()  # a remote policy's connection
+        raise typer.BadParameter(f"{spec} drives servos of stiffness {controller.gains.stiffness_rad} rad, damping {controller.gains.damping_s} s; --servo-stiffness-rad asks for {gains.stiffness_rad} rad (leave it out: a policy brings its own)", param_hint="'--servo-stiffness-rad'")
     return controller
 
 
