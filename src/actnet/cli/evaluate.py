@@ -108,7 +108,7 @@ def _evaluate_jointed(clip_specs: list[str], mirror: bool, seconds: float | None
         except USER_ERRORS as exc:
             fail(exc)
         if settings.servo is None:  # the references on the policy's own servos
-            settings = replace(settings, servo=dict(bundle.servo))
+            settings = replace(settings, servo=bundle.servo)
         policy, clip_specs = f"network:{path}", clip_specs[1:]
     try:
         clips = [c.first_seconds(seconds) if seconds else c for c in load_clips(clip_specs)]
@@ -131,12 +131,12 @@ def _sequence(runs: list, minutes: float):
 def _split_bundle(args: list[str]) -> tuple[Path, list[str]]:
     """``[BUNDLE] CLIP...``: when the first argument names clips, every argument is a clip and
     the pretrained bundle is evaluated; otherwise the first is the bundle."""
-    from ..nn.bundle import resolve_bundle
+    from ..nn.bundle import SHIPPED_NAMES, resolve_bundle
 
     first = args[0]
     if _names_clips(first):
         return resolve_bundle(None), args
-    if first not in ("pretrained", "pretrained-jointed") and not Path(first).exists():
+    if first not in SHIPPED_NAMES and not Path(first).exists():
         fail(ValueError(f"{first!r} is neither a clip (built-in, bundled, motion file or folder) nor a bundle folder"))
     if len(args) < 2:
         fail(ValueError(f"name at least one clip after the bundle {first}"))
@@ -147,10 +147,10 @@ def _names_clips(arg: str) -> bool:
     """Whether ``arg`` is a clip (a built-in or bundled name, a motion file, a folder of them)."""
     from ..motion.formats import is_motion_file, motion_files
     from ..motion.library import builtin_names, bundled_clips
-    from ..nn.bundle import META_FILE
+    from ..nn.bundle import META_FILE, SHIPPED_NAMES
 
     path = Path(arg)
-    if arg in ("pretrained", "pretrained-jointed") or (path / META_FILE).is_file():
+    if arg in SHIPPED_NAMES or (path / META_FILE).is_file():
         return False
     return arg in builtin_names() or arg in bundled_clips() or is_motion_file(path) or (path.is_dir() and bool(motion_files(path)))
 

@@ -183,14 +183,19 @@ PRETRAINED_BUNDLE = Path(__file__).resolve().parents[1] / "data" / "pretrained"
 PRETRAINED_JOINTED_BUNDLE = PRETRAINED_BUNDLE.parent / "pretrained-jointed"
 
 
+#: The names that stand for a shipped bundle where a bundle folder is asked for.
+SHIPPED_NAMES = ("pretrained", "pretrained-jointed")
+
+
 def resolve_bundle(spec: str | Path | None, body: str = "free") -> Path:
     """A bundle folder from a user's argument: None, ``""`` or ``"pretrained"`` → the shipped
     bundle of ``body`` (``free``: :data:`PRETRAINED_BUNDLE`, ``jointed``:
     :data:`PRETRAINED_JOINTED_BUNDLE`); ``"pretrained-jointed"`` → the jointed one; anything
     else is a path."""
-    if str(spec) == "pretrained-jointed" or (body == "jointed" and (spec is None or str(spec) in ("", "pretrained"))):
+    name = "" if spec is None else str(spec)
+    if name == "pretrained-jointed" or (body == "jointed" and name in ("", "pretrained")):
         return PRETRAINED_JOINTED_BUNDLE
-    if spec is None or str(spec) in ("", "pretrained"):
+    if name in ("", "pretrained"):
         return PRETRAINED_BUNDLE
     return Path(spec)
 
