@@ -113,7 +113,9 @@ def test_it_takes_the_assist_off_only():
 
 def test_late_it_plans_on_the_predicted_present_which_is_exact():
     """Two control steps late: the predictor's state (the late observation stepped on with the
-    torques sent since) is the body's true state when nothing else acts; the squat stays up."""
+    torques sent since) is the body's true state when nothing else acts, to the contact
+    solver's tolerance (the predictor's solver starts without the true body's warm start);
+    the squat stays up."""
     body, ref = reference_of("squat", 4.0)
     predicted, truth = {}, {}
 
@@ -134,7 +136,7 @@ def test_late_it_plans_on_the_predicted_present_which_is_exact():
     assert not s["fell"] and s["seconds"] > 3.9 and s["mpjpe_m"] < 0.03, s
     steps = sorted(set(predicted) & set(truth))
     assert len(steps) > 100
-    assert max(np.abs(predicted[k] - truth[k]).max() for k in steps) < 1e-9
+    assert max(np.abs(predicted[k] - truth[k]).max() for k in steps) < 1e-6
     unpredicted = summarize_jointed(run_jointed(body, ref, ContactInverseDynamicsController(), assist=Assist(0.0), latency_steps=2))
     assert unpredicted["fell"], unpredicted  # planning on the late state instead
 

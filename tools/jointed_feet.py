@@ -1,8 +1,9 @@
 """How the jointed references' feet meet the floor, per clip: the hover of the lower foot
 (the median over frames of its box's lowest corner height, after grounding), the ankle's
 height where the foot is still (horizontal speed under 0.1 m/s), the foot box's depth below
-the ankle, and the foot's pitch at the frame that sets the grounding (the clip's lowest
-corner).
+the ankle, the foot's pitch at the clip's lowest corner, and what the grounding
+(:mod:`actnet.sim.grounding`) did: what set the floor, the frames whose feet it turned
+towards level by more than a degree (the foot turned on most) and the largest turn, and the largest lift.
 
     .venv/bin/python tools/jointed_feet.py CLIP... (built-in names or motion files)
 """
@@ -27,8 +28,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("clips", nargs="+")
     args = ap.parse_args()
-    print("| clip | lower foot's hover, median cm | still ankle height cm | box depth cm | pitch at the grounding frame, deg |")
-    print("|---|---|---|---|---|")
+    print("| clip | lower foot's hover, median cm | still ankle height cm | box depth cm | pitch at the lowest corner, deg | floor from | feet turned over 1°: frames %, largest deg | largest lift cm |")
+    print("|---|---|---|---|---|---|---|---|")
     for spec in args.clips:
         clip = load_clip(spec)
         body = build_jointed(clip.rig)
@@ -44,7 +45,9 @@ def main() -> None:
         pitch = np.degrees(np.arcsin(np.clip(-forward[2], -1.0, 1.0)))
         still_cm = f"{np.median(still) * 100:.1f}" if len(still) else "never still"
         name = Path(spec).name if Path(spec).suffix else spec
-        print(f"| {name} | {np.median(lowest.min(axis=1)) * 100:.1f} | {still_cm} | {depth * 100:.1f} | {pitch:.0f} |", flush=True)
+        levelled = ref.report["feet_levelled"].values()
+        turned = f"{max(v['fraction'] for v in levelled) * 100:.0f}, {max(v['max_deg'] for v in levelled):.0f}"
+        print(f"| {name} | {np.median(lowest.min(axis=1)) * 100:.1f} | {still_cm} | {depth * 100:.1f} | {pitch:.0f} | {ref.report['floor_from']} | {turned} | {ref.report['lift_m']['max'] * 100:.1f} |", flush=True)
 
 
 if __name__ == "__main__":

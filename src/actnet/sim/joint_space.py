@@ -23,14 +23,12 @@ frame (the clip resampled to the physics step, root motion kept):
    allows. The Gaussian passes 82 % of 5 Hz and 45 % of 10 Hz (-3 dB at 6.6 Hz, about the
    6 Hz cut-off biomechanics filters gait data with, Winter 2009);
    how far it moved the joints is reported (mm).
-5. The pose is rebuilt by forward kinematics, and the clip grounded: the lowest point of the
-   foot boxes over the whole clip goes on the floor (z = 0), so no reference foot is ever in
-   it; the shift is reported, and how high the feet stay above the floor in their stance
-   frames (``stance_clearance_m``: the 10th percentile of the per-frame lowest foot point;
-   mocap noise and floors that are not level in the capture lift it above 0). Putting the
-   stance feet into the floor instead (so that contacts carry the body) asks, through
-   MuJoCo's soft-contact inverse, for contact forces of kilonewtons wherever the recorded
-   foot moves against the contact's own dynamics: no joint torque limit allows them.
+5. The pose is rebuilt by forward kinematics and grounded (:mod:`actnet.sim.grounding`): the
+   floor goes where the stance feet stand, a rigid foot box that would reach into the floor
+   at a toe-off is turned about its ankle towards level, and where a foot still would, the
+   pose is lifted; no reference foot is ever in the floor. The shift, the feet's turns and
+   the lift are reported, and how high the feet stay above the floor in their stance frames
+   (``stance_clearance_m``: the 10th percentile of the per-frame lowest foot point).
 
 Velocities are MuJoCo's own finite differences of consecutive ``qpos`` (``mj_differentiatePos``),
 so integrating them with the physics step reproduces the trajectory.
@@ -46,7 +44,8 @@ import numpy as np
 from .. import transforms as tf
 from ..motion.clip import MotionClip
 from ..rig import BONES, PARENTS, REST_DIRECTIONS, local_rotations, world_rotations
-from .jointed_body import FOOT_BONES, JOINTS, JointedBody, foot_box
+from .grounding import floor_lift, level_feet, lowest_foot_points, stance_floor
+from .jointed_body import FOOT_BONES, JOINTS, JointedBody
 
 _INSIDE = np.radians(0.01)  # clamp this far inside a limit, so a reference never starts on it
 
@@ -66,7 +65,8 @@ class JointReference:
         report: ``hinge_retwist_deg`` (per hinge: the parent's turn that aligned the axes),
             ``hinge_lost_deg`` (per hinge: mean and max angle dropped by the projection),
             ``clamped`` (per joint: fraction of frames at a limit), ``smoothing``,
-            ``ground_shift_m``, ``stance_clearance_m``.
+            ``stance_clearance_m`` and :func:`~actnet.sim.grounding.ground_feet`'s
+            ``ground_shift_m``, ``floor_from``, ``feet_levelled``, ``lift_m``.
     """
 
     name: str
@@ -105,15 +105,36 @@ def joint_reference(clip: MotionClip, body: JointedBody, smoothing_s: float = 0.
             local[:, b] = _fit_joint(local[:, b], name)[0]  # smoothing stays inside; make sure
         moved = np.linalg.norm(clip.rig.forward_kinematics(root, world_rotations(local)) - before, axis=-1)
         report["smoothing"] = {"sigma_s": smoothing_s, "moved_mean_mm": round(float(moved.mean() * 1e3), 4), "moved_max_mm": round(float(moved.max() * 1e3), 4)}
+    positions, local = _ground(body, clip.rig.forward_kinematics(root, world_rotations(local)), local, dt, smoothing_s, report)
     rotations = world_rotations(local)
-    positions = clip.rig.forward_kinematics(root, rotations)
-    lowest = lowest_foot_points(body, positions, rotations)
-    shift = -float(lowest.min())
-    positions[..., 2] += shift
-    report["ground_shift_m"] = round(shift, 6)
-    report["stance_clearance_m"] = round(float(np.percentile(lowest, 10)) + shift, 6)
+    report["stance_clearance_m"] = round(float(np.percentile(lowest_foot_points(body, positions, rotations), 10)), 6)
     qpos = _qpos(body, positions[:, 0], local)
     return JointReference(clip.label, dt, qpos, _qvel(body, qpos, dt), positions, rotations, report)
+
+
+def _ground(body: JointedBody, positions: np.ndarray, local: np.ndarray, dt: float, smoothing_s: float, report: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Step 5 (:mod:`actnet.sim.grounding`) on the pose ``positions (K, 16, 3)`` m, ``local
+    (K, 16, 4)``: the floor from the stance feet, feet levelled where they would reach into
+    it (then held in the ankles' range and smoothed like every joint), the pose lifted where a
+    foot still would. Returns the new positions and joint rotations; adds ``ground_shift_m``,
+    ``floor_from``, ``feet_levelled`` and ``lift_m`` to ``report``."""
+    positions, local = positions.copy(), local.copy()
+    floor, report["floor_from"] = stance_floor(body, positions, world_rotations(local), dt)
+    positions[..., 2] -= floor
+    report["ground_shift_m"] = round(-floor, 6)
+    rotations = world_rotations(local)
+    turned, report["feet_levelled"] = level_feet(body, positions, rotations)
+    feet = [BONES.index(name) for name in FOOT_BONES]
+    for b, name in zip(feet, FOOT_BONES):
+        local[:, b] = _fit_joint(tf.quat_mul(tf.quat_conj(rotations[:, PARENTS[b]]), turned[name]), name)[0]
+    if smoothing_s > 0:  # the turns begin and end where a foot meets the floor: no kinks
+        local[:, feet] = _smooth(positions[:, 0], local[:, feet], smoothing_s / dt)[1]
+        for b, name in zip(feet, FOOT_BONES):
+            local[:, b] = _fit_joint(local[:, b], name)[0]
+    lift = floor_lift(body, positions, world_rotations(local), dt)
+    positions[..., 2] += lift[:, None]
+    report["lift_m"] = {"mean": round(float(lift.mean()), 6), "max": round(float(lift.max()), 6)}
+    return positions, local
 
 
 #: Fastest the Hips of a clip may move, m/s (a sprinter peaks near 12): beyond it a frame is
@@ -200,20 +221,6 @@ def _fit_joint(q: np.ndarray, name: str) -> tuple[np.ndarray, np.ndarray | None,
     clamped = angle > limit
     scale = np.where(clamped, limit / np.maximum(angle, 1e-12), 1.0)
     return tf.rotvec_to_quat(rotvec * scale[:, None]), None, clamped
-
-
-def lowest_foot_points(body: JointedBody, positions: np.ndarray, rotations: np.ndarray, feet: tuple[str, ...] = FOOT_BONES) -> np.ndarray:
-    """``(K,)`` m: per frame, the lowest z of the corners of the ``feet``'s boxes, for bones at
-    ``positions (K, 16, 3)`` m and ``rotations (K, 16, 4)`` (world)."""
-    corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=np.float64)
-    lowest = np.full(len(positions), np.inf)
-    for name in feet:
-        b = BONES.index(name)
-        centre, half = foot_box(body.rig, b)
-        local = centre + corners * half  # (8, 3) in the foot's frame
-        world = positions[:, b, None, :] + tf.quat_rotate(rotations[:, b, None, :], local[None])
-        lowest = np.minimum(lowest, world[..., 2].min(axis=1))
-    return lowest
 
 
 def _qpos(body: JointedBody, root: np.ndarray, local: np.ndarray) -> np.ndarray:

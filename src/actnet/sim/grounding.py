@@ -1,0 +1,129 @@
+"""Putting a reference's feet on the floor: the jointed body's rigid foot boxes against a clip's feet.
+
+A captured foot bends at its toes; the body's foot is one rigid box from the heel to the
+toes. At a toe-off the captured foot pitches 25 to 65 degrees about the ankle while its toes
+stay on the floor, and the rigid box's toe corner dips centimetres below where the real toes
+were. Grounding a clip by its single lowest foot point puts that dipped corner on the floor,
+and every flat stance above it then hovers (2 to 5 cm on CMU clips). Instead, per clip:
+
+1. **The floor from the stance feet**: the floor goes where the feet stand, the median over
+   the frames where a foot is still (its ankle slower than :data:`STILL_M_S`) of that foot's
+   lowest box corner. A clip where no foot is ever still is grounded by its lowest foot
+   point.
+2. **Levelled feet**: a foot box that then reaches below the floor is turned about its ankle
+   towards level (its heading kept), by the least fraction of the way that brings its lowest
+   corner onto the floor (the rigid box pivots on its toe edge, as the toes would bend); then
+   held within the ankle's range. The ankle and every other joint stay where they are: only
+   the foot's rotation changes.
+3. **Lifted poses**: where a foot is still in the floor (the ankle itself lower than the box
+   is deep, or the ankle's range forbids the level foot), the whole pose goes up by that
+   depth, smoothed over time (:data:`LIFT_SMOOTHING_S`) so that it adds no jerk; no foot
+   corner of the result is below the floor.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .. import transforms as tf
+from ..rig import BONES
+from .jointed_body import FOOT_BONES, JointedBody, foot_box
+
+#: A foot whose ankle moves slower than this (m/s, 3-D) stands.
+STILL_M_S = 0.1
+#: A foot's turn towards level counted in the report, degrees.
+TURN_REPORTED_DEG = 1.0
+#: The Gaussian (s) the pose's lift is smoothed with.
+LIFT_SMOOTHING_S = 0.05
+_BISECTIONS = 40
+
+
+def lowest_foot_points(body: JointedBody, positions: np.ndarray, rotations: np.ndarray, feet: tuple[str, ...] = FOOT_BONES) -> np.ndarray:
+    """``(K,)`` m: per frame, the lowest z of the corners of the ``feet``'s boxes, for bones at
+    ``positions (K, 16, 3)`` m and ``rotations (K, 16, 4)`` (world)."""
+    lowest = np.full(len(positions), np.inf)
+    for name in feet:
+        b = BONES.index(name)
+        lowest = np.minimum(lowest, _lowest_corner(body, positions[:, b], rotations[:, b], b))
+    return lowest
+
+
+def _lowest_corner(body: JointedBody, ankle: np.ndarray, rotation: np.ndarray, bone: int) -> np.ndarray:
+    """``(K,)`` m: the lowest z of foot ``bone``'s box with its ankle at ``ankle (K, 3)`` m
+    and its world rotation ``rotation (K, 4)``."""
+    corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=np.float64)
+    centre, half = foot_box(body.rig, bone)
+    world = ankle[:, None, :] + tf.quat_rotate(rotation[:, None, :], (centre + corners * half)[None])
+    return world[..., 2].min(axis=1)
+
+
+def stance_floor(body: JointedBody, positions: np.ndarray, rotations: np.ndarray, dt: float) -> tuple[float, str]:
+    """The floor's height (m, in the pose's frame) under ``positions (K, 16, 3)`` m and world
+    ``rotations (K, 16, 4)`` at step ``dt`` s, and what set it: ``"stance"`` (the median lowest
+    box corner of the feet while still) or ``"lowest point"`` (no foot is ever still)."""
+    feet = [BONES.index(name) for name in FOOT_BONES]
+    lowest = np.stack([_lowest_corner(body, positions[:, b], rotations[:, b], b) for b in feet], axis=1)  # (K, 2)
+    if len(positions) < 2:
+        return float(lowest.min()), "lowest point"
+    still = np.linalg.norm(np.gradient(positions[:, feet], dt, axis=0), axis=-1) < STILL_M_S
+    return (float(np.median(lowest[still])), "stance") if still.any() else (float(lowest.min()), "lowest point")
+
+
+def level_feet(body: JointedBody, positions: np.ndarray, rotations: np.ndarray) -> tuple[dict[str, np.ndarray], dict]:
+    """Per foot (:data:`FOOT_BONES`), its world rotations ``(K, 4)`` turned towards level where
+    its box reaches below the floor (z = 0), for bones at ``positions (K, 16, 3)`` m with world
+    ``rotations (K, 16, 4)``; and a report per foot: the fraction of frames turned by more
+    than :data:`TURN_REPORTED_DEG` (a stance foot on the floor's median is turned by less, where
+    capture noise has it a millimetre low), and the mean and largest turn of those, degrees."""
+    turned, report = {}, {}
+    for name in FOOT_BONES:
+        b = BONES.index(name)
+        turned[name], angle = _level_foot(body, positions[:, b], rotations[:, b], b)
+        degrees = np.degrees(angle)
+        degrees = degrees[degrees > TURN_REPORTED_DEG]
+        report[name] = {"fraction": round(len(degrees) / len(angle), 6), "mean_deg": round(float(degrees.mean()), 4) if len(degrees) else 0.0, "max_deg": round(float(degrees.max()), 4) if len(degrees) else 0.0}
+    return turned, report
+
+
+def floor_lift(body: JointedBody, positions: np.ndarray, rotations: np.ndarray, dt: float) -> np.ndarray:
+    """``(K,)`` m: how far to raise each pose of ``positions (K, 16, 3)`` m, world ``rotations
+    (K, 16, 4)`` at step ``dt`` s so that no foot corner is below the floor, smoothed by a
+    Gaussian of :data:`LIFT_SMOOTHING_S` (never less than the depth it lifts out of)."""
+    return _smooth_cover(np.maximum(0.0, -lowest_foot_points(body, positions, rotations)), LIFT_SMOOTHING_S / dt)
+
+
+def _level_foot(body: JointedBody, ankle: np.ndarray, rotation: np.ndarray, bone: int) -> tuple[np.ndarray, np.ndarray]:
+    """Foot ``bone``'s world rotations ``(K, 4)`` turned towards level by the least fraction
+    that lifts the box's lowest corner onto the floor (all the way where level is not enough),
+    and the angle turned per frame ``(K,)`` rad."""
+    level = _heading(rotation)
+    inside = _lowest_corner(body, ankle, rotation, bone) < 0.0
+    lo, hi = np.zeros(len(ankle)), np.where(inside, 1.0, 0.0)
+    reachable = _lowest_corner(body, ankle, level, bone) >= 0.0
+    for _ in range(_BISECTIONS):  # the least t in [0, 1] with the corner on the floor
+        mid = 0.5 * (lo + hi)
+        clear = _lowest_corner(body, ankle, tf.slerp(rotation, level, mid), bone) >= 0.0
+        hi, lo = np.where(clear, mid, hi), np.where(clear, lo, mid)
+    t = np.where(inside & reachable, hi, np.where(inside, 1.0, 0.0))
+    turned = tf.slerp(rotation, level, t)
+    return turned, tf.quat_angle(tf.quat_mul(tf.quat_conj(rotation), turned))
+
+
+def _heading(rotation: np.ndarray) -> np.ndarray:
+    """``(K, 4)``: the rotation about the vertical alone that points the foot (its x axis) the
+    way ``rotation (K, 4)`` does, seen from above."""
+    forward = tf.quat_rotate(rotation, np.array([1.0, 0.0, 0.0]))
+    yaw = np.arctan2(forward[:, 1], forward[:, 0])
+    return tf.rotvec_to_quat(yaw[:, None] * np.array([0.0, 0.0, 1.0]))
+
+
+def _smooth_cover(depth: np.ndarray, sigma_frames: float) -> np.ndarray:
+    """``(K,)``: ``depth (K,)`` smoothed by a Gaussian of ``sigma_frames`` after a running
+    maximum over the Gaussian's support, so that the result is at least ``depth`` everywhere."""
+    if not depth.any():
+        return depth
+    radius = max(1, int(np.ceil(3 * sigma_frames)))
+    index = np.clip(np.arange(len(depth))[:, None] + np.arange(-radius, radius + 1)[None], 0, len(depth) - 1)
+    peak = depth[index].max(axis=1)
+    weights = np.exp(-0.5 * (np.arange(-radius, radius + 1) / sigma_frames) ** 2)
+    return np.maximum((peak[index] * (weights / weights.sum())).sum(axis=1), depth)
