@@ -117,21 +117,22 @@ def jointed_clip(seconds: float = 1.0, name: str = "wave"):
     return clip, body, joint_reference(clip, body)
 
 
-def random_servo_policy(out, seed: int, hidden: tuple[int, ...] = (32,), previous_action: bool = False, scale_rad: float = 0.1, gains=None):
+def random_servo_policy(out, seed: int, hidden: tuple[int, ...] = (32,), previous_action: bool = False, scale_rad: float = 0.1, gains=None, lookahead: tuple[int, ...] = ()):
     """A servo-offset policy bundle at ``out`` of a small random network (seeded; its actions
-    far from zero), observing the previous action or not; an action of 1 is ``scale_rad``;
-    on servos of ``gains`` (default: the default ones)."""
+    far from zero), observing the previous action or not and the reference ``lookahead``
+    control steps ahead; an action of 1 is ``scale_rad``; on servos of ``gains`` (default:
+    the default ones)."""
     import torch
 
     from actnet.nn.jointed_ppo import PolicyNet, save_policy_bundle
     from actnet.nn.policy_bundle import expected_layouts
 
     _, body, _ = jointed_clip(0.2)
-    _, observation, action = expected_layouts(previous_action)
+    _, observation, action = expected_layouts(previous_action, lookahead)
     torch.manual_seed(seed)
     net = PolicyNet(len(observation), len(action), hidden=hidden)
     dt = float(body.model.opt.timestep)
-    return save_policy_bundle(net, out, gains=gains or body.servo, control_dt=body.control_dt, physics_dt=dt, scale_rad=scale_rad, action_kind="servo", previous_action=previous_action)
+    return save_policy_bundle(net, out, gains=gains or body.servo, control_dt=body.control_dt, physics_dt=dt, scale_rad=scale_rad, action_kind="servo", previous_action=previous_action, lookahead=lookahead)
 
 
 def run_remote_jointed(url: str, body, reference, deadline: float = 10.0, latency_steps: int = 0):

@@ -261,3 +261,35 @@ def test_simulate_and_evaluate_run_the_servos_at_the_gains_asked_or_the_policys(
     for args in (["simulate", "idle", "--body", "jointed", "--controller", f"network:{soft}", "--servo-stiffness-rad", "0.1"], ["simulate", "idle", "--servo-stiffness-rad", "0.2"]):
         bad = subprocess.run(ACTNET + args, capture_output=True, text=True, timeout=300)
         assert bad.returncode == 2 and "--servo-stiffness" in bad.stderr, bad.stderr
+
+
+def test_the_expert_takes_over_where_the_body_strays_and_drives_the_steps_after(servo_policy, tmp_path):
+    """HG-DAgger's takeover: with the expert on none of the steps by chance, it drives exactly
+    the steps within ``takeover_steps`` of one where the observed Hips were farther than
+    ``takeover_m`` from the reference's; with no takeover the policy drives every step."""
+    clip, body, ref = wave(1.5, "squat")
+    folder = tmp_path / "files"
+    folder.mkdir()
+    for name, data in bundle_files(servo_policy).items():
+        (folder / name).write_bytes(data)
+
+    class Logged(jointed_distill.DAggerController):
+        def _taken_over(self, obs):
+            took = super()._taken_over(obs)
+            self.log.append((np.linalg.norm(obs.qpos[:3] - self.reference.qpos[obs.observed_step, :3]), took))
+            return took
+
+    def drive(takeover_m: float) -> Logged:
+        controller = Logged(EpisodeTask(clip, bundle_files(servo_policy), 0.0, 0.0, 3, TINY, 0.1, takeover_m=takeover_m, takeover_steps=5), folder)
+        controller.log = []
+        run_jointed(body, ref, controller)
+        return controller
+
+    assert drive(0.0).expert_steps == 0
+    strays = drive(0.004)
+    distance, took = (np.array(x) for x in zip(*strays.log))
+    far = distance > 0.004
+    want = np.array([far[max(0, k - 4) : k + 1].any() for k in range(len(far))])
+    assert far.any() and not far.all() and np.array_equal(took, want) and strays.expert_steps == took.sum()
+    with pytest.raises(ValueError, match="takeover_m >= 0 and takeover_steps >= 1"):
+        DistillConfig(takeover_m=-1.0)

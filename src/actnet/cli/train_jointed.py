@@ -53,9 +53,9 @@ def train_jointed_command(
             from ..nn.bundle import resolve_bundle
 
             init = resolve_bundle(init, body="jointed")  # 'pretrained': the shipped policy
-        start = _init_layout(init) if init is not None else {"action": "pd", "previous_action": False, "hidden": "256,256", "servo": ServoGains()}
+        start = _init_layout(init) if init is not None else {"action": "pd", "previous_action": False, "hidden": "256,256", "servo": ServoGains(), "lookahead": ()}
         servo = start["servo"] if servo_stiffness_rad is None else replace(start["servo"], stiffness_rad=servo_stiffness_rad)
-        task = TaskConfig(clips=tuple(clip or ()), mirrors=mirrors, warps=_floats(warps, "--warps"), latency_steps=latency_steps, dome=dome, episode_seconds=episode_seconds, action=action or start["action"], previous_action=start["previous_action"] if previous_action is None else previous_action, servo=servo)
+        task = TaskConfig(clips=tuple(clip or ()), mirrors=mirrors, warps=_floats(warps, "--warps"), latency_steps=latency_steps, dome=dome, episode_seconds=episode_seconds, action=action or start["action"], previous_action=start["previous_action"] if previous_action is None else previous_action, servo=servo, lookahead=start["lookahead"])
         ppo = PPOConfig(steps=steps, envs=envs, hidden=_widths(start["hidden"] if hidden is None else hidden), n_steps=n_steps, batch_size=batch_size, epochs=epochs, gamma=gamma, learning_rate=learning_rate, log_std_init=log_std, critic_warmup_steps=critic_warmup, seed=seed)
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from None
@@ -73,13 +73,13 @@ def train_jointed_command(
 
 
 def _init_layout(path: Path) -> dict:
-    """``--init``'s action kind, previous-action flag, hidden widths (``--hidden``'s form) and
+    """``--init``'s action kind, previous-action flag, lookahead, hidden widths (``--hidden``'s form) and
     servo gains, the defaults of the options left out."""
     from ..nn.policy_bundle import load_policy_bundle
 
     bundle = load_policy_bundle(path)
     hidden = ",".join(str(w) for w in bundle.meta["architecture"]["hidden"])
-    return {"action": bundle.action_kind, "previous_action": bundle.previous_action, "hidden": hidden, "servo": bundle.gains}
+    return {"action": bundle.action_kind, "previous_action": bundle.previous_action, "hidden": hidden, "servo": bundle.gains, "lookahead": bundle.lookahead}
 
 
 def _resumed_servo(resume: Path | None):
@@ -122,6 +122,14 @@ def _widths(text: str) -> tuple[int, ...]:
     return widths
 
 
+def _steps(text: str, option: str) -> tuple[int, ...]:
+    """``'3,10'`` as ``(3, 10)`` (``''``: none)."""
+    try:
+        return tuple(int(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise ValueError(f"{option}: whole numbers of control steps, comma-separated, got {text!r}") from None
+
+
 def distill_jointed_command(
     out_dir: Annotated[Path, typer.Argument(metavar="OUT", help="The policy bundle folder to write after every round (replaced if it holds one).")],
     clip: Annotated[Optional[list[str]], typer.Option("--clip", help="A training clip (built-in, bundled, motion file or folder); repeat it. Default: the built-in clips.", show_default=False)] = None,
@@ -142,6 +150,9 @@ def distill_jointed_command(
     servo_stiffness_rad: JointServoStiffness = None,
     rollout_noise: Annotated[float, typer.Option(min=0.0, max=1.0, help="Gaussian noise on the servo targets in the expert's rollouts, rad, the same draw for all its candidates: meant to pick plans robust to such errors (one draw at 0.005 did not help: docs/RESULTS.md; see MPCConfig).")] = 0.0,
     previous_action: Annotated[bool, typer.Option("--previous-action/--no-previous-action", help="The policy also observes the action decided at the last control step (with --nominal anchored or hold).")] = False,
+    takeover: Annotated[float, typer.Option(min=0.0, max=10.0, help="Rounds after the first: the expert takes over where the body's Hips stray this far from the reference's, m (0: never), and drives --takeover-steps control steps after (HG-DAgger).")] = 0.0,
+    takeover_steps: Annotated[int, typer.Option(min=1, help="Control steps the expert drives after the body strayed (--takeover).")] = 25,
+    lookahead: Annotated[str, typer.Option(help="The policy also observes the reference this many control steps ahead, comma-separated, each at least 2 (e.g. '3,10'; '' for none): the motion coming, which the expert plans against.")] = "",
     segment_seconds: Annotated[float, typer.Option(min=0.0, help="Rounds after the first also start an episode every this many seconds of each clip, s (0: whole clips only).")] = 2.0,
     workers: Annotated[int, typer.Option(min=1, max=256, help="Episodes side by side in worker processes (the expert on one thread each).")] = 2,
     mirrors: Annotated[bool, typer.Option("--mirrors/--no-mirrors", help="Also train on each clip's mirror image.")] = True,
@@ -164,13 +175,13 @@ def distill_jointed_command(
     try:
         servo = _resumed_servo(resume) if servo_stiffness_rad is None else ServoGains(stiffness_rad=servo_stiffness_rad)
         task = TaskConfig(clips=tuple(clip or ()), mirrors=mirrors, warps=_floats(warps, "--warps"), servo=servo)
-        config = DistillConfig(rounds=rounds, beta=beta, noise_rad=noise, hidden=_widths(hidden), epochs=epochs, batch_size=batch_size, learning_rate=learning_rate, weight_decay=weight_decay, obs_noise=obs_noise, workers=workers, seed=seed, segment_seconds=segment_seconds, previous_action=previous_action, mpc=MPCConfig(samples=samples, horizon_steps=horizon, effort_cost=effort_cost, elite=elite, nominal=nominal, rollout_noise_rad=rollout_noise, threads=1, seed=seed))
+        config = DistillConfig(rounds=rounds, beta=beta, noise_rad=noise, hidden=_widths(hidden), epochs=epochs, batch_size=batch_size, learning_rate=learning_rate, weight_decay=weight_decay, obs_noise=obs_noise, workers=workers, seed=seed, segment_seconds=segment_seconds, previous_action=previous_action, lookahead=_steps(lookahead, "--lookahead"), takeover_m=takeover, takeover_steps=takeover_steps, mpc=MPCConfig(samples=samples, horizon_steps=horizon, effort_cost=effort_cost, elite=elite, nominal=nominal, rollout_noise_rad=rollout_noise, threads=1, seed=seed))
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from None
 
     def progress(r) -> None:
         out.print(
-            f"round {r.index}: expert on {r.expert_fraction:.0%} of steps; {r.episodes} episode{'s' if r.episodes != 1 else ''}, {r.fell} fell, drove {r.seconds_driven:.1f} of {r.clip_seconds:.1f} s; "
+            f"round {r.index}: expert on {r.expert_fraction:.0%} of steps ({r.expert_share:.0%} driven); {r.episodes} episode{'s' if r.episodes != 1 else ''}, {r.fell} fell, drove {r.seconds_driven:.1f} of {r.clip_seconds:.1f} s; "
             f"{r.rows_added:,} rows (total {r.rows_total:,}); fit mse {r.loss:.5f}; {r.wall_seconds:.0f} s"
         )
 

@@ -38,6 +38,7 @@ class ServoReferenceController:
     latency_steps = 0  # the control steps late its observations were when it was made (a policy trained with latency)
     action_kind = "pd"  # how ``action`` turns into targets (:data:`~actnet.sim.servo.ACTION_TARGETS`)
     previous_action = False  # whether its observation ends with the action decided at the last control step
+    lookahead: tuple[int, ...] = ()  # the control steps ahead whose reference frames it observes (:mod:`actnet.data.proprio`)
 
     def __init__(self, gains: ServoGains = ServoGains(), scale_rad: float = PD_ACTION_RAD) -> None:
         self.gains, self.scale_rad = gains, scale_rad
@@ -70,12 +71,14 @@ class ServoReferenceController:
 
     def policy_observation(self, obs: JointObservation) -> np.ndarray:
         """``(1, O)`` float32: what ``actnet/JointedTrack-v0`` observes of ``obs`` (the state
-        seen, against the reference one control step after it); with ``previous_action``,
-        ending with :meth:`last_decision`."""
-        body = self.body
-        target = self.reference.qpos[min(obs.observed_step + self.substeps, self.last)]
+        seen, against the reference one control step after it, and with ``lookahead`` the
+        reference that many control steps after it); with ``previous_action``, ending with
+        :meth:`last_decision`."""
+        body, qpos = self.body, self.reference.qpos
+        target = qpos[min(obs.observed_step + self.substeps, self.last)]
+        ahead = qpos[[min(obs.observed_step + a * self.substeps, self.last) for a in self.lookahead]][None] if self.lookahead else None
         previous = self.last_decision()[None] if self.previous_action else None
-        return proprio.observe(obs.qpos[None, : body.nq], obs.qvel[None, : body.nv], target[None], previous).astype(np.float32)
+        return proprio.observe(obs.qpos[None, : body.nq], obs.qvel[None, : body.nv], target[None], previous, ahead).astype(np.float32)
 
 
 def check_steps(name: str, control_dt: float, physics_dt: float, body: JointedBody) -> None:
@@ -100,6 +103,7 @@ class JointedPolicyController(ServoReferenceController):
         self.latency_steps = bundle.latency_steps
         self.action_kind = bundle.action_kind
         self.previous_action = bundle.previous_action
+        self.lookahead = bundle.lookahead
 
     def reset(self, body: JointedBody, reference: JointReference) -> None:
         meta = self.bundle.meta["body"]

@@ -17,6 +17,14 @@ in this order (``J`` = 15 joints: 11 ball, 4 hinge; 48 joint coordinates, 37 DOF
   reference's Hips relative to the body's, heading frame); ``target.root.rot.w/x/y/z``
   (the reference's Hips rotation in the body's Hips frame).
 
+With ``lookahead`` (control steps ``a >= 2``, e.g. ``(3, 10)``), the motion coming is
+observed too, after the target: per ``a``, the reference ``a`` control steps after ``s_t``
+against the target (the reference one step after), so that these columns follow from the
+clip alone: ``ahead<a>.q.*`` (its joint coordinates), ``ahead<a>.root.pos.x/y/z`` (m, its
+Hips relative to the target's, in the target's heading frame) and
+``ahead<a>.root.rot.w/x/y/z`` (its Hips rotation in the target's Hips frame). A clip's last
+frame stands in for the frames after it.
+
 With ``previous_action`` the observation ends with ``prev.offset.<bone>.x/y/z`` /
 ``prev.offset.<bone>.angle``: the servo-offset action decided at the last control step (zero at
 an episode's first), so that a policy can continue what it did, as the expert it learns from
@@ -70,18 +78,21 @@ def _joint_names(prefix: str, quaternion: bool) -> list[str]:
 @dataclass(frozen=True)
 class JointedFeatureSpec:
     """The jointed body's observation and labels (see the module docstring): ``labels`` one
-    of :data:`LABEL_SETS`; ``previous_action``: the observation ends with the servo-offset
-    action decided at the last control step."""
+    of :data:`LABEL_SETS`; ``lookahead``: the control steps ahead (each at least 2,
+    increasing) whose reference frames are observed after the target; ``previous_action``:
+    the observation ends with the servo-offset action decided at the last control step."""
 
     name: str = NAME
     labels: str = "torque"
     previous_action: bool = False
+    lookahead: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         if self.name != NAME:
             raise ValueError(f"unknown jointed feature set {self.name!r}; this actnet has {NAME!r}")
         if self.labels not in LABEL_SETS:
             raise ValueError(f"unknown jointed label set {self.labels!r}; this actnet has {', '.join(LABEL_SETS)}")
+        object.__setattr__(self, "lookahead", check_lookahead(self.lookahead))
 
     body = "jointed"
     version = VERSION
@@ -91,8 +102,9 @@ class JointedFeatureSpec:
     def feature_columns(self) -> list[str]:
         q, qd = _joint_names("q.", True), _joint_names("qd.", False)
         root = ["root.height", *(f"root.tilt.{a}" for a in "wxyz"), *(f"root.vel.{a}" for a in "xyz"), *(f"root.angvel.{a}" for a in "xyz")]
-        target = ["target." + c for c in q] + [f"target.root.pos.{a}" for a in "xyz"] + [f"target.root.rot.{a}" for a in "wxyz"]
-        return q + qd + root + target + (previous_action_columns(_joint_names("offset.", False)) if self.previous_action else [])
+        frame = q + [f"root.pos.{a}" for a in "xyz"] + [f"root.rot.{a}" for a in "wxyz"]
+        ahead = [f"ahead{a}.{c}" for a in self.lookahead for c in frame]
+        return q + qd + root + ["target." + c for c in frame] + ahead + (previous_action_columns(_joint_names("offset.", False)) if self.previous_action else [])
 
     def label_columns(self) -> list[str]:
         if self.labels == "servo_action":
@@ -111,7 +123,7 @@ class JointedFeatureSpec:
         return {
             "q": "quaternion (ball) or rad (hinge)", "qd": "rad/s", "root.height": "m", "root.tilt": "quaternion",
             "root.vel": "m/s, heading frame", "root.angvel": "rad/s, heading frame", "target.root.pos": "m, heading frame",
-            "target.root.rot": "quaternion, Hips frame", "tau": "N·m", "assist.force": "N, heading frame", "assist.torque": "N·m, Hips frame",
+            "target.root.rot": "quaternion, Hips frame", "root.pos": "m, the target's heading frame", "root.rot": "quaternion, the target's Hips frame", "tau": "N·m", "assist.force": "N, heading frame", "assist.torque": "N·m, Hips frame",
             "offset": "servo-offset action, in units of the dataset's scale_rad (rad), on the servos' targets one control step ahead",
             "prev.offset": "the servo-offset action decided at the last control step, in units of scale_rad (rad)",
         }  # fmt: skip
@@ -122,21 +134,36 @@ class JointedFeatureSpec:
         for key in sorted(units, key=len, reverse=True):
             if column == key or column.startswith(key + "."):
                 return units[key]
-        return self.unit(column[len("target.") :]) if column.startswith("target.") else ""
+        if column.startswith("target."):
+            return self.unit(column[len("target.") :])
+        return self.unit(column.partition(".")[2]) if column.startswith("ahead") else ""
 
     def to_dict(self) -> dict:
         d = {"name": self.name, "body": self.body, "version": self.version} | ({"labels": self.labels} if self.labels != "torque" else {})
-        return d | ({"previous_action": True} if self.previous_action else {})
+        return d | ({"previous_action": True} if self.previous_action else {}) | ({"lookahead": list(self.lookahead)} if self.lookahead else {})
 
     @classmethod
     def from_dict(cls, d: dict) -> "JointedFeatureSpec":
         previous = d.get("previous_action", False)
         if not isinstance(previous, bool):
             raise ValueError(f"jointed feature set: previous_action must be true or false, got {previous!r}")
-        spec = cls(name=d["name"], labels=d.get("labels", "torque"), previous_action=previous)
+        spec = cls(name=d["name"], labels=d.get("labels", "torque"), previous_action=previous, lookahead=d.get("lookahead", ()))
         if int(d.get("version", VERSION)) != VERSION:
             raise ValueError(f"jointed feature set {spec.name!r} version {d['version']} is not supported (this actnet has {VERSION})")
         return spec
+
+
+def check_lookahead(steps) -> tuple[int, ...]:
+    """``steps`` as the tuple of control steps a :class:`JointedFeatureSpec` looks ahead;
+    raises ValueError unless they are whole numbers of at least 2 (the target is 1), increasing."""
+    if isinstance(steps, (str, bytes)) or not hasattr(steps, "__iter__"):
+        raise ValueError(f"lookahead must be a list of control steps, got {steps!r}")
+    steps = tuple(steps)
+    if not all(isinstance(a, (int, np.integer)) and not isinstance(a, bool) and a >= 2 for a in steps):
+        raise ValueError(f"lookahead: each entry is a whole number of control steps of at least 2 (1 is the target), got {list(steps)}")
+    if any(b <= a for a, b in zip(steps, steps[1:])):
+        raise ValueError(f"lookahead: the steps must increase, got {list(steps)}")
+    return tuple(int(a) for a in steps)
 
 
 @functools.cache
@@ -144,14 +171,16 @@ def _column_count(spec: JointedFeatureSpec, which: str) -> int:
     return len(getattr(spec, which)())
 
 
-def observe(qpos: np.ndarray, qvel: np.ndarray, target_qpos: np.ndarray, previous_action: np.ndarray | None = None) -> np.ndarray:
+def observe(qpos: np.ndarray, qvel: np.ndarray, target_qpos: np.ndarray, previous_action: np.ndarray | None = None, ahead_qpos: np.ndarray | None = None) -> np.ndarray:
     """Observations ``(T, F)`` float64 of body states ``qpos (T, nq)``, ``qvel (T, nv)``
     (MuJoCo's: root position m, quaternion, joints; root linear velocity world, angular
     body frame) against the reference's ``target_qpos (T, nq)`` one control step later; with
-    ``previous_action (T, nv - 6)`` (servo-offset actions, units of scale_rad) it ends the
-    observation (a spec with ``previous_action``)."""
+    ``ahead_qpos (T, A, nq)``, the reference at a spec's ``lookahead`` steps, in its order
+    (:func:`ahead_features`); with ``previous_action (T, nv - 6)`` (servo-offset actions,
+    units of scale_rad) it ends the observation (a spec with ``previous_action``)."""
     qpos, qvel, target = np.atleast_2d(qpos), np.atleast_2d(qvel), np.atleast_2d(target_qpos)
-    extra = [] if previous_action is None else [np.atleast_2d(previous_action)]
+    extra = [] if ahead_qpos is None else [ahead_features(target, ahead_qpos)]
+    extra += [] if previous_action is None else [np.atleast_2d(previous_action)]
     root_quat = qpos[:, 3:7]
     inv = tf.quat_conj(heading_quat(root_quat))
     omega_world = tf.quat_rotate(root_quat, qvel[:, 3:6])
@@ -161,6 +190,21 @@ def observe(qpos: np.ndarray, qvel: np.ndarray, target_qpos: np.ndarray, previou
         _joints_positive(target[:, 7:]), tf.quat_rotate(inv, target[:, :3] - qpos[:, :3]),
         tf.quat_positive(tf.quat_mul(tf.quat_conj(root_quat), target[:, 3:7])), *extra,
     ], axis=1)  # fmt: skip
+
+
+def ahead_features(target_qpos: np.ndarray, ahead_qpos: np.ndarray) -> np.ndarray:
+    """``(T, 55 A)``: the ``ahead<a>.*`` columns of reference frames ``ahead_qpos (T, A, nq)``
+    against the targets ``target_qpos (T, nq)`` (see the module docstring)."""
+    target, ahead = np.atleast_2d(target_qpos), np.asarray(ahead_qpos, dtype=np.float64)
+    count = ahead.shape[1]
+    root_quat = np.repeat(target[:, None, 3:7], count, axis=1)
+    inv = tf.quat_conj(heading_quat(root_quat))
+    parts = [
+        _joints_positive(ahead[..., 7:].reshape(-1, ahead.shape[-1] - 7)).reshape(len(target), count, -1),
+        tf.quat_rotate(inv, ahead[..., :3] - target[:, None, :3]),
+        tf.quat_positive(tf.quat_mul(tf.quat_conj(root_quat), ahead[..., 3:7])),
+    ]
+    return np.concatenate(parts, axis=-1).reshape(len(target), -1)
 
 
 def _joints_positive(joints: np.ndarray) -> np.ndarray:

@@ -39,6 +39,10 @@ With ``previous_action`` (``(188,)``) it ends with the action of the last step, 
 [-1, 1] (zero at an episode's start; not with an assist), as a bundle's
 ``observation.previous_action`` policy observes it.
 
+With ``lookahead`` (control steps, e.g. ``(3, 10)``) the reference that many steps on is
+observed after the target, 55 columns each (``ahead<a>.*``: the motion coming, against the
+target), as a bundle's ``observation.lookahead`` policy observes it.
+
 With ``latency_steps`` the observation is that many control steps old (the previous action
 is not: the policy knows what it decided).
 
@@ -86,13 +90,14 @@ class JointedTrackEnv(gym.Env):
         episode_seconds: longest episode, s.
         action: ``"torque"``, ``"pd"`` or ``"servo"`` (see the module docstring).
         previous_action: the observation ends with the last step's action.
+        lookahead: the control steps ahead whose reference frames the observation holds.
         servo: the servos' gains for ``"pd"`` and ``"servo"`` (default
             :class:`~actnet.sim.servo.ServoGains`: a joint at its torque limit at 0.1 rad).
     """
 
     metadata = {"render_modes": []}
 
-    def __init__(self, clips=None, latency_steps: int = 0, dome: bool = False, assist: str | float = "off", episode_seconds: float = 10.0, action: str = "torque", previous_action: bool = False, servo: ServoGains | None = None) -> None:
+    def __init__(self, clips=None, latency_steps: int = 0, dome: bool = False, assist: str | float = "off", episode_seconds: float = 10.0, action: str = "torque", previous_action: bool = False, servo: ServoGains | None = None, lookahead: tuple[int, ...] = ()) -> None:
         if action not in ACTIONS:
             raise ValueError(f"JointedTrack-v0's action is one of {', '.join(ACTIONS)}, got {action!r}")
         if servo is not None and action == "torque":
@@ -105,6 +110,7 @@ class JointedTrackEnv(gym.Env):
         if previous_action and self.assist.limit:
             raise ValueError("JointedTrack-v0's previous_action observes the joints' action, so it takes assist 'off'")
         self.previous_action = bool(previous_action)
+        self.lookahead = proprio.check_lookahead(lookahead)
         if latency_steps < 0 or not episode_seconds > 0:
             raise ValueError("latency_steps must be >= 0 and episode_seconds > 0")
         self.latency_steps, self.episode_seconds = latency_steps, episode_seconds
@@ -204,8 +210,10 @@ class JointedTrackEnv(gym.Env):
     def _observe_now(self, body: JointedBody, reference: JointReference, frame: int) -> np.ndarray:
         """The observation of the current state (see the module docstring)."""
         d = body.data
-        target = reference.qpos[min(frame + self._substeps, reference.num_frames - 1)]
-        return proprio.observe(d.qpos[None, : body.nq], d.qvel[None, : body.nv], target[None])[0].astype(np.float32)
+        last = reference.num_frames - 1
+        target = reference.qpos[min(frame + self._substeps, last)]
+        ahead = reference.qpos[[min(frame + a * self._substeps, last) for a in self.lookahead]][None] if self.lookahead else None
+        return proprio.observe(d.qpos[None, : body.nq], d.qvel[None, : body.nv], target[None], ahead_qpos=ahead)[0].astype(np.float32)
 
 
 def tracking_reward(body: JointedBody, reference: JointReference, frame: int) -> dict[str, float]:

@@ -12,7 +12,11 @@ Gordon & Bagnell 2011) with the noise of DART (Laskey et al. 2017):
   it) and the expert's action (clean, as planned) are a row;
 - **round r >= 1**: the last round's policy drives, the expert acting instead on a fraction
   ``beta ** r`` of the control steps chosen at random; the expert still plans at every step
-  the policy visits, and its action labels the row. Episodes start at the clip's start and
+  the policy visits, and its action labels the row. With ``takeover_m`` the expert also takes
+  over whenever the body's Hips stray that far from the reference's and drives for
+  ``takeover_steps`` after (HG-DAgger's intervention, Kelly et al. 2019): the policy's
+  episodes go on past the point where it would fall, and the states it strays into are
+  labelled with the way back. Episodes start at the clip's start and
   every ``segment_seconds`` after it, so an early fall does not hide the rest of a clip. Rows
   of all rounds are kept;
 - after each round, an MLP (:class:`~actnet.nn.jointed_ppo.PolicyNet`) is fitted to all rows
@@ -71,6 +75,12 @@ class DistillConfig:
         previous_action: the policy observes the action decided at the last control step
             too (:class:`~actnet.data.proprio.JointedFeatureSpec`); meant with the expert's
             ``nominal="anchored"`` (or ``"hold"``), whose answer then starts from that action.
+        takeover_m: in rounds after the first, the expert takes over where the body's Hips
+            are farther than this from the reference's (m; 0: never), and drives for
+            ``takeover_steps`` control steps after.
+        lookahead: the control steps ahead whose reference frames the policy observes too
+            (``ahead<a>.*``, :class:`~actnet.data.proprio.JointedFeatureSpec`): the motion
+            coming, which the expert plans against over its horizon.
     """
 
     rounds: int = 4
@@ -88,8 +98,17 @@ class DistillConfig:
     scale_rad: float = PD_ACTION_RAD  # the servo offsets' unit, as JointedTrack-v0's PD action
     segment_seconds: float = 2.0
     previous_action: bool = False
+    lookahead: tuple[int, ...] = ()
+    takeover_m: float = 0.0
+    takeover_steps: int = 25
 
     def __post_init__(self) -> None:
+        from ..data.proprio import check_lookahead
+
+        if not (self.takeover_m >= 0.0 and self.takeover_steps >= 1):
+            raise ValueError(f"need takeover_m >= 0 and takeover_steps >= 1, got {self.takeover_m}, {self.takeover_steps}")
+
+        object.__setattr__(self, "lookahead", check_lookahead(self.lookahead))
         if self.rounds < 0 or self.workers < 1 or self.epochs < 1 or self.batch_size < 1:
             raise ValueError(f"rounds must be >= 0, workers, epochs and batch_size >= 1, got {self.rounds}, {self.workers}, {self.epochs}, {self.batch_size}")
         if not (0.0 <= self.beta <= 1.0) or not (self.noise_rad >= 0.0 and self.segment_seconds >= 0.0) or not (self.scale_rad > 0.0 and self.learning_rate > 0.0):
@@ -104,7 +123,8 @@ class EpisodeTask:
     fraction ``expert_fraction`` of the steps, its targets with noise ``noise_rad``; ``seed``
     seeds the expert's samples and, independently, the noise and the choice of steps; with
     ``previous_action`` the rows' observations end with the action decided at the last step;
-    ``servo`` the servos' gains (the body's, the expert's and the policy's)."""
+    ``lookahead``: the control steps ahead whose reference frames they hold; ``takeover_m``,
+    ``takeover_steps``: the expert's takeover (:class:`DistillConfig`); ``servo`` the servos' gains (the body's, the expert's and the policy's)."""
 
     clip: object
     bundle: dict[str, bytes] | None
@@ -115,14 +135,17 @@ class EpisodeTask:
     scale_rad: float
     previous_action: bool = False
     servo: ServoGains = field(default_factory=ServoGains)
+    lookahead: tuple[int, ...] = ()
+    takeover_m: float = 0.0
+    takeover_steps: int = 25
 
 
 @dataclass
 class EpisodeRows:
-    """What one episode gave: ``X (T, O)`` observations (O = 151, or 188 with the previous action) and ``y (T, 37)`` the expert's
+    """What one episode gave: ``X (T, O)`` observations (O = 151; 55 more per lookahead step, 37 more with the previous action) and ``y (T, 37)`` the expert's
     actions (in [-1, 1]) at its ``T`` control steps, float32; the clip's name and whether it
-    is a mirror image, its length (control steps), the step it fell at (or None) and the
-    wall time (s)."""
+    is a mirror image, its length (control steps), the step it fell at (or None), the wall
+    time (s) and the control steps the expert drove."""
 
     clip: str
     mirrored: bool
@@ -131,6 +154,7 @@ class EpisodeRows:
     clip_steps: int
     fell_step: int | None
     wall_seconds: float
+    expert_steps: int = 0
 
 
 def label_episode(task: EpisodeTask) -> EpisodeRows:
@@ -154,7 +178,7 @@ def label_episode(task: EpisodeTask) -> EpisodeRows:
     steps = (reference.num_frames - 1) // controller.substeps
     fell = traj.fell_step if traj.fell_step is not None else traj.diverged_step  # either way the run ended early
     name = task.clip.name.removesuffix(MIRROR_SUFFIX) if task.clip.mirrored else task.clip.name
-    return EpisodeRows(name, bool(task.clip.mirrored), X[: traj.num_steps], y[: traj.num_steps], steps, fell, time.perf_counter() - t0)
+    return EpisodeRows(name, bool(task.clip.mirrored), X[: traj.num_steps], y[: traj.num_steps], steps, fell, time.perf_counter() - t0, controller.expert_steps)
 
 
 #: :func:`~actnet.nn.jointed_ppo.augmented_clips` names a mirror image ``<name>~mirror``.
@@ -173,8 +197,9 @@ class DAggerController(ServoReferenceController):
     """The servos driven by a policy or by the expert, the expert labelling every step.
 
     At each control step: the expert plans from the state (its action is the row's label),
-    then either the expert (with probability ``task.expert_fraction``, its action plus
-    Gaussian noise of ``task.noise_rad``) or the policy drives the step. The action decided at
+    then either the expert (with probability ``task.expert_fraction``, or while it has taken
+    over: ``task.takeover_m``; its action plus Gaussian noise of ``task.noise_rad``) or the
+    policy drives the step. The action decided at
     the last control step, whoever decided it (without the noise: that is a disturbance of
     the body, not a decision), is what both the expert (its ``"anchored"`` or ``"hold"``
     nominal) and the policy (its previous action, if it observes one) start from."""
@@ -187,10 +212,10 @@ class DAggerController(ServoReferenceController):
         self.expert = SamplingMPC(replace(task.mpc, seed=expert_seed), task.servo)
         self.policy = JointedPolicyController(bundle_path) if bundle_path is not None else None
         if self.policy is not None:
-            _check_policy(self.policy, task.scale_rad, task.previous_action, task.servo)
+            _check_policy(self.policy, task.scale_rad, task.previous_action, task.servo, task.lookahead)
         super().__init__(self.expert.gains, task.scale_rad)
         self.expert.scale_rad = task.scale_rad
-        self.previous_action = task.previous_action
+        self.previous_action, self.lookahead = task.previous_action, task.lookahead
         self.task = task
         self.rows_X: list[np.ndarray] = []
         self.rows_y: list[np.ndarray] = []
@@ -202,6 +227,7 @@ class DAggerController(ServoReferenceController):
             self.policy.reset(body, reference)
         self.rng = np.random.default_rng(self.noise_seed)
         self.rows_X, self.rows_y = [], []
+        self.expert_steps = self.takeover_left = 0
         self.decided = np.zeros_like(self.action)  # the last step's decision, without the noise
 
     def last_decision(self) -> np.ndarray:
@@ -213,7 +239,8 @@ class DAggerController(ServoReferenceController):
         label = np.clip(self.expert.action, -1.0, 1.0)
         self.rows_X.append(self.policy_observation(obs)[0])
         self.rows_y.append(label)
-        if self.policy is None or self.rng.random() < self.task.expert_fraction:
+        if self.policy is None or self._taken_over(obs) or self.rng.random() < self.task.expert_fraction:
+            self.expert_steps += 1
             noise = self.rng.normal(0.0, self.task.noise_rad, self.action.shape) if self.task.noise_rad > 0 else 0.0
             self.decided[:] = label
             self.action[:] = label + noise / self.scale_rad  # the label as applied: within the policy's range
@@ -221,6 +248,19 @@ class DAggerController(ServoReferenceController):
             self.policy.action[:] = self.decided  # its previous action: the last step's decision
             self.policy.decide(obs)
             self.decided[:] = self.action[:] = self.policy.action
+
+    def _taken_over(self, obs: JointObservation) -> bool:
+        """Whether the expert drives this step by its takeover: the observed Hips farther than
+        ``takeover_m`` from the reference's at that step, or fewer than ``takeover_steps``
+        control steps since they were."""
+        if self.task.takeover_m > 0:
+            reference = self.reference.qpos[min(obs.observed_step, self.last), :3]
+            if np.linalg.norm(obs.qpos[:3] - reference) > self.task.takeover_m:
+                self.takeover_left = self.task.takeover_steps
+        if self.takeover_left == 0:
+            return False
+        self.takeover_left -= 1
+        return True
 
 
 def episode_seeds(seed: int) -> tuple[int, int]:
@@ -230,9 +270,11 @@ def episode_seeds(seed: int) -> tuple[int, int]:
     return int(expert), int(noise)
 
 
-def _check_policy(policy: JointedPolicyController, scale_rad: float, previous_action: bool, servo: ServoGains) -> None:
+def _check_policy(policy: JointedPolicyController, scale_rad: float, previous_action: bool, servo: ServoGains, lookahead: tuple[int, ...] = ()) -> None:
     """Refuse a policy DAgger cannot drive with: another action kind, scale or servo gains,
-    trained late, or observing otherwise than the rows (``previous_action``)."""
+    trained late, or observing otherwise than the rows (``previous_action``, ``lookahead``)."""
+    if policy.lookahead != lookahead:
+        raise ValueError(f"{policy.name}: it looks ahead {list(policy.lookahead)} control steps; this distillation's rows {list(lookahead)} (--lookahead)")
     if policy.action_kind != "servo":
         raise ValueError(f"{policy.name}: DAgger drives with servo-offset policies, this one's actions are {policy.action_kind!r}")
     if abs(policy.scale_rad - scale_rad) > 1e-12 or policy.latency_steps:
@@ -311,7 +353,8 @@ def fit_policy(X: np.ndarray, y: np.ndarray, config: DistillConfig, progress: Ca
 class RoundReport:
     """One DAgger round: its index, the expert's fraction of the steps, the episodes run, the
     rows it added and the rows in all, the episodes that fell, the seconds of motion driven
-    of the seconds the clips hold, the fit's last loss, and the round's wall time (s)."""
+    of the seconds the clips hold, the fit's last loss, the round's wall time (s), and the
+    fraction of its steps the expert drove (chosen at random or taken over)."""
 
     index: int
     expert_fraction: float
@@ -323,6 +366,7 @@ class RoundReport:
     clip_seconds: float
     loss: float
     wall_seconds: float
+    expert_share: float = 0.0
 
 
 def distill(out_dir: str | Path, task, config: DistillConfig = DistillConfig(), dataset_path: str | Path | None = None, ray: str | None = None, progress: Callable[[RoundReport], None] | None = None, resume: str | Path | None = None) -> list[RoundReport]:
@@ -347,14 +391,14 @@ def distill(out_dir: str | Path, task, config: DistillConfig = DistillConfig(), 
         check_dataset_path(Path(dataset_path))
     clips = augmented_clips(task)
     body = _body_of(clips[0], task.servo)
-    rows = ExpertRows.load(resume, config.scale_rad, body.control_dt, config.previous_action, task.servo) if resume is not None else ExpertRows()
+    rows = ExpertRows.load(resume, config.scale_rad, body.control_dt, config.previous_action, task.servo, config.lookahead) if resume is not None else ExpertRows()
     first = rows.next_round
     reports: list[RoundReport] = []
 
     def write(net, loss: float) -> None:
-        training = {"algorithm": "DAgger on predictive sampling (actnet distill-jointed)", "distill": _jsonable_config(config), "task": {"clips": [c.name for c in clips], "mirrors": task.mirrors, "warps": list(task.warps), "servo": asdict(task.servo)}, "rounds": [asdict(x) for x in reports], "resumed_from": str(resume) if resume is not None else None, "backend": f"ray ({ray})" if ray else f"{config.workers} worker process(es)"}
+        training = {"algorithm": "DAgger on predictive sampling (actnet distill-jointed)", "distill": _jsonable_config(config), "task": {"clips": [c.name for c in clips], "mirrors": task.mirrors, "warps": list(task.warps), "servo": asdict(task.servo)}, "rounds": [asdict(x) for x in reports], "resumed_from": Path(resume).name if resume is not None else None, "backend": f"ray ({ray})" if ray else f"{config.workers} worker process(es)"}
         if dataset_path is not None:
-            rows.save(dataset_path, body.control_dt, config.scale_rad, training, config.previous_action, task.servo)
+            rows.save(dataset_path, body.control_dt, config.scale_rad, training, config.previous_action, task.servo, config.lookahead)
         save_policy_bundle_servo(net, out_dir, body, config, loss, training)
 
     if first:
@@ -365,7 +409,7 @@ def distill(out_dir: str | Path, task, config: DistillConfig = DistillConfig(), 
             fraction = config.beta**r
             files = bundle_files(out_dir) if r else None
             segments = episode_clips(clips, config.segment_seconds if r else 0.0)
-            tasks = [EpisodeTask(c, files, fraction, config.noise_rad, config.seed + 7919 * r + i, config.mpc, config.scale_rad, config.previous_action, task.servo) for i, (c, _) in enumerate(segments)]
+            tasks = [EpisodeTask(c, files, fraction, config.noise_rad, config.seed + 7919 * r + i, config.mpc, config.scale_rad, config.previous_action, task.servo, config.lookahead, config.takeover_m, config.takeover_steps) for i, (c, _) in enumerate(segments)]
             got = run_episodes(tasks, config.workers, ray)
             rows.add(got, [start for _, start in segments], r)
             net, loss = fit_policy(*rows.arrays(), config)
@@ -373,6 +417,7 @@ def distill(out_dir: str | Path, task, config: DistillConfig = DistillConfig(), 
             reports.append(RoundReport(
                 r, fraction, len(got), added, len(rows), sum(e.fell_step is not None for e in got),
                 added * body.control_dt, sum(e.clip_steps for e in got) * body.control_dt, loss, time.perf_counter() - t0,
+                sum(e.expert_steps for e in got) / max(added, 1),
             ))  # fmt: skip
             write(net, loss)
             if progress:
@@ -424,9 +469,9 @@ class ExpertRows:
         """``X (N, O)``, ``y (N, 37)`` float32: every row."""
         return np.concatenate([e.X for e in self.episodes]), np.concatenate([e.y for e in self.episodes])
 
-    def save(self, path: str | Path, dt: float, scale_rad: float, training: dict, previous_action: bool = False, servo: ServoGains = ServoGains()) -> Path:
+    def save(self, path: str | Path, dt: float, scale_rad: float, training: dict, previous_action: bool = False, servo: ServoGains = ServoGains(), lookahead: tuple[int, ...] = ()) -> Path:
         """Write the rows as an actnet dataset (Parquet, atomically): features ``proprio``
-        (with ``previous_action``, ending with the last step's decision), labels ``servo_action``; one run per episode (``runs[i]``: its ``round``, ``start_s``
+        (with ``lookahead``'s frames; with ``previous_action``, ending with the last step's decision), labels ``servo_action``; one run per episode (``runs[i]``: its ``round``, ``start_s``
         in its clip and ``fell_s``); ``meta.scale_rad`` the actions' scale, ``meta.servo``
         the servos' gains the expert labelled on."""
         from ..data.proprio import JointedFeatureSpec
@@ -439,15 +484,15 @@ class ExpertRows:
         steps = np.concatenate([np.arange(len(e.X)) for e in self.episodes]).astype(np.int32)
         X, y = self.arrays()
         data = Dataset(
-            spec=JointedFeatureSpec(labels="servo_action", previous_action=previous_action), X=X, y=y, runs=runs, step=steps, time=(steps * dt).astype(np.float32),
+            spec=JointedFeatureSpec(labels="servo_action", previous_action=previous_action, lookahead=lookahead), X=X, y=y, runs=runs, step=steps, time=(steps * dt).astype(np.float32),
             contact=np.zeros(len(steps), bool), meta={"dt": dt, "scale_rad": scale_rad, "servo": asdict(servo), "recorder": {"distill": training}},
         )  # fmt: skip
         return save_dataset(data, path)
 
     @classmethod
-    def load(cls, path: str | Path, scale_rad: float, dt: float, previous_action: bool = False, servo: ServoGains = ServoGains()) -> "ExpertRows":
+    def load(cls, path: str | Path, scale_rad: float, dt: float, previous_action: bool = False, servo: ServoGains = ServoGains(), lookahead: tuple[int, ...] = ()) -> "ExpertRows":
         """The rows of a dataset :meth:`save` wrote, refused when its labels, action scale,
-        control step, observation (``previous_action``) or servo gains are not these (a
+        control step, observation (``previous_action``, ``lookahead``) or servo gains are not these (a
         dataset without ``meta.servo`` was labelled on the default gains)."""
         from ..data.store import load_dataset
 
@@ -458,6 +503,8 @@ class ExpertRows:
             raise ValueError(f"{path}: actions at scale {data.meta.get('scale_rad')} rad and dt {data.dt} s; this distillation's are {scale_rad} and {dt}")
         if data.spec.previous_action != previous_action:
             raise ValueError(f"{path}: its observations {'end' if data.spec.previous_action else 'do not end'} with the previous action; this distillation's {'do' if previous_action else 'do not'} (--previous-action)")
+        if data.spec.lookahead != lookahead:
+            raise ValueError(f"{path}: its observations look ahead {list(data.spec.lookahead)} control steps; this distillation's {list(lookahead)} (--lookahead)")
         theirs = dataset_servo(path, data.meta.get("servo"))
         if theirs != servo:
             raise ValueError(f"{path}: labelled on servos {theirs}; this distillation's are {servo} (--servo-stiffness-rad)")
@@ -510,7 +557,7 @@ def check_dataset_path(path: Path) -> None:
 
 
 def _jsonable_config(config: DistillConfig) -> dict:
-    return asdict(config) | {"hidden": list(config.hidden)}
+    return asdict(config) | {"hidden": list(config.hidden), "lookahead": list(config.lookahead)}
 
 
 def save_policy_bundle_servo(net, out_dir: Path, body, config: DistillConfig, loss: float, training: dict) -> Path:
@@ -519,5 +566,5 @@ def save_policy_bundle_servo(net, out_dir: Path, body, config: DistillConfig, lo
 
     return save_policy_bundle(
         net, out_dir, gains=body.servo, control_dt=body.control_dt, physics_dt=float(body.model.opt.timestep),
-        scale_rad=config.scale_rad, action_kind="servo", previous_action=config.previous_action, metrics={"fit_mse": loss}, training=training,
+        scale_rad=config.scale_rad, action_kind="servo", previous_action=config.previous_action, lookahead=config.lookahead, metrics={"fit_mse": loss}, training=training,
     )  # fmt: skip

@@ -84,7 +84,7 @@ class TaskConfig:
         clips: clip names or paths (default: the built-in clips).
         mirrors: add each clip's mirror image.
         warps: time-warp factors to add each clip at (besides 1).
-        latency_steps, dome, episode_seconds, previous_action: the task's own.
+        latency_steps, dome, episode_seconds, previous_action, lookahead: the task's own.
         action: the action kind, ``"pd"`` or ``"servo"`` (the bundle's ``action.kind``).
         servo: the servos' gains (the bundle's ``body.servo``; softer servos,
             ``stiffness_rad`` above 0.1, make the expert robust to errors in its targets:
@@ -100,8 +100,12 @@ class TaskConfig:
     action: str = "pd"
     previous_action: bool = False
     servo: ServoGains = field(default_factory=ServoGains)
+    lookahead: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
+        from ..data.proprio import check_lookahead
+
+        object.__setattr__(self, "lookahead", check_lookahead(self.lookahead))
         if self.action not in ACTION_UNITS:
             raise ValueError(f"the task's action (--action) is one of {', '.join(ACTION_UNITS)} (a policy bundle's kinds), got {self.action!r}")
 
@@ -167,18 +171,19 @@ def policy_from_sb3(model, normalizer) -> PolicyNet:
     return net.eval()
 
 
-def save_policy_bundle(net: PolicyNet, out_dir: str | Path, *, gains, control_dt: float, physics_dt: float, scale_rad: float, action_kind: str = "pd", latency_steps: int = 0, previous_action: bool = False, metrics: dict | None = None, training: dict | None = None) -> Path:
+def save_policy_bundle(net: PolicyNet, out_dir: str | Path, *, gains, control_dt: float, physics_dt: float, scale_rad: float, action_kind: str = "pd", latency_steps: int = 0, previous_action: bool = False, lookahead: tuple[int, ...] = (), metrics: dict | None = None, training: dict | None = None) -> Path:
     """Write ``net`` as a policy bundle at ``out_dir`` (atomically: built and verified beside
     it, then renamed; an existing bundle there is replaced). ``gains``: the body's
     :class:`~actnet.sim.servo.ServoGains`; ``action_kind``: ``"pd"`` or ``"servo"`` (see
     :mod:`actnet.nn.policy_bundle`); ``latency_steps``: how late (control steps) the
     observations it trained on were; ``previous_action``: its observation ends with the
-    action decided at the last control step. Returns ``out_dir``."""
+    action decided at the last control step; ``lookahead``: the control steps ahead whose
+    reference frames it observes. Returns ``out_dir``."""
     if action_kind not in ACTION_UNITS:
         raise ValueError(f"action_kind must be one of {tuple(ACTION_UNITS)}, got {action_kind!r}")
     out_dir = Path(out_dir)
     check_replaceable(out_dir)
-    body, obs_columns, act_columns = expected_layouts(previous_action)
+    body, obs_columns, act_columns = expected_layouts(previous_action, lookahead)
     if net.net[0].in_features != len(obs_columns) or net.net[-1].out_features != len(act_columns):
         raise BundleError(f"{out_dir}: the network maps {net.net[0].in_features} to {net.net[-1].out_features}, the jointed body's layouts are {len(obs_columns)} to {len(act_columns)}")
 
@@ -187,6 +192,8 @@ def save_policy_bundle(net: PolicyNet, out_dir: str | Path, *, gains, control_dt
         ops, opset = _export_onnx(net, len(obs_columns), tmp / ONNX_FILE)
         meta = _metadata(net, body | {"servo": asdict(gains), "control_dt": float(control_dt), "physics_dt": float(physics_dt)}, obs_columns, act_columns, scale_rad, action_kind, ops, opset, previous_action)
         meta["observation"]["latency_steps"] = int(latency_steps)
+        if lookahead:
+            meta["observation"]["lookahead"] = [int(a) for a in lookahead]
         meta |= {"metrics": _jsonable(metrics or {}, "metrics"), "training": _jsonable(training or {}, "training")}
         meta["sha256"] = {"weights": sha256_file(tmp / WEIGHTS_FILE), "onnx": sha256_file(tmp / ONNX_FILE)}
         (tmp / META_FILE).write_text(json.dumps(meta, indent=2, allow_nan=False) + "\n", encoding="utf-8")
@@ -333,7 +340,7 @@ def train_ppo(out_dir: str | Path, task: TaskConfig = TaskConfig(), ppo: PPOConf
         if start is not None:
             training["init"] = {"bundle": str(start.path), "sha256": start.meta["sha256"]}
         net = policy_from_sb3(model, venv)
-        save_policy_bundle(net, out_dir, gains=body.servo, control_dt=body.control_dt, physics_dt=float(body.model.opt.timestep), scale_rad=PD_ACTION_RAD, action_kind=task.action, latency_steps=task.latency_steps, previous_action=task.previous_action, metrics=metrics, training=training)
+        save_policy_bundle(net, out_dir, gains=body.servo, control_dt=body.control_dt, physics_dt=float(body.model.opt.timestep), scale_rad=PD_ACTION_RAD, action_kind=task.action, latency_steps=task.latency_steps, previous_action=task.previous_action, lookahead=task.lookahead, metrics=metrics, training=training)
 
     class Report(BaseCallback):
         def _on_step(self) -> bool:
@@ -382,6 +389,7 @@ def check_init(path: str | Path, task: TaskConfig, ppo: PPOConfig, body):
     checks = [
         ("action.kind", bundle.action_kind, task.action, "--action"),
         ("observation.previous_action", bundle.previous_action, task.previous_action, "--previous-action"),
+        ("observation.lookahead", bundle.lookahead, task.lookahead, "the task's lookahead"),
         ("observation.latency_steps", bundle.latency_steps, task.latency_steps, "--latency-steps"),
         ("architecture.hidden", tuple(meta["architecture"]["hidden"]), tuple(ppo.hidden), "--hidden"),
         ("action.scale_rad", bundle.action_scale_rad, PD_ACTION_RAD, "JointedTrack-v0's PD_ACTION_RAD"),
@@ -453,4 +461,4 @@ class _EnvFactory:
         from ..envs.jointed_track import JointedTrackEnv
 
         t = self.task
-        return Monitor(JointedTrackEnv(self.clips, latency_steps=t.latency_steps, dome=t.dome, episode_seconds=t.episode_seconds, action=t.action, previous_action=t.previous_action, servo=t.servo))
+        return Monitor(JointedTrackEnv(self.clips, latency_steps=t.latency_steps, dome=t.dome, episode_seconds=t.episode_seconds, action=t.action, previous_action=t.previous_action, servo=t.servo, lookahead=t.lookahead))

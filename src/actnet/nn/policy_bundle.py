@@ -90,6 +90,11 @@ class PolicyBundle(BundleFiles):
         return bool(self.meta["observation"].get("previous_action", False))
 
     @property
+    def lookahead(self) -> tuple[int, ...]:
+        """The control steps ahead whose reference frames the observation holds (``ahead<a>.*``)."""
+        return tuple(self.meta["observation"].get("lookahead", ()))
+
+    @property
     def latency_steps(self) -> int:
         """The control steps late the observations it was trained on were."""
         return int(self.meta["observation"].get("latency_steps", 0))
@@ -136,21 +141,22 @@ def load_policy_bundle(path: str | Path, check_body: bool = True) -> PolicyBundl
     missing = [k for k in REQUIRED_FIELDS if k not in meta]
     if missing:
         raise BundleError(f"{meta_path}: missing field(s) {', '.join(repr(m) for m in missing)}")
-    previous = _previous_action(meta, bad)
-    _check_layouts(meta, bad, expected_layouts(previous) if check_body else None, previous)
+    previous, lookahead = _previous_action(meta, bad), _lookahead(meta, bad)
+    _check_layouts(meta, bad, expected_layouts(previous, lookahead) if check_body else None, previous)
     check_files(path, meta, bad)
     return PolicyBundle(path=path, meta=meta)
 
 
-def expected_layouts(previous_action: bool = False) -> tuple[dict, list[str], list[str]]:
+def expected_layouts(previous_action: bool = False, lookahead: tuple[int, ...] = ()) -> tuple[dict, list[str], list[str]]:
     """This actnet's jointed body and its layouts: (``body`` without servo and steps, the
-    observation's column names, with ``previous_action`` those ending with the last
-    action's, the action's column names)."""
+    observation's column names, with ``lookahead`` holding the reference frames that many
+    control steps ahead and with ``previous_action`` ending with the last action's, the
+    action's column names)."""
     from ..data.proprio import JointedFeatureSpec, VERSION
     from ..sim.jointed_body import JOINTS
     from ..rig import BONES
 
-    spec = JointedFeatureSpec(previous_action=previous_action)
+    spec = JointedFeatureSpec(previous_action=previous_action, lookahead=lookahead)
     dofs = JointedFeatureSpec(labels="servo_action").label_columns()  # offset.<bone>.*, one per servo
     joints = {bone: JOINTS[bone].kind for bone in BONES[1:]}
     return {"kind": "jointed", "root": BONES[0], "joints": joints, "observation_set": f"{spec.name}/{VERSION}"}, spec.feature_columns(), dofs
@@ -163,6 +169,16 @@ def _previous_action(meta: dict, bad) -> bool:
     if not isinstance(value, bool):
         raise bad("observation.previous_action", f"must be true or false, got {value!r}")
     return value
+
+
+def _lookahead(meta: dict, bad) -> tuple[int, ...]:
+    """``observation.lookahead`` of a bundle's metadata (absent: none)."""
+    from ..data.proprio import check_lookahead
+
+    try:
+        return check_lookahead(meta["observation"].get("lookahead", ()) if isinstance(meta["observation"], dict) else ())
+    except ValueError as exc:
+        raise bad("observation.lookahead", str(exc)) from None
 
 
 def _check_layouts(meta: dict, bad, expected: tuple[dict, list[str], list[str]] | None, previous_action: bool = False) -> None:

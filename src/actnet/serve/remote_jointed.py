@@ -3,10 +3,11 @@ in real time: ``actnet simulate --body jointed --controller remote:ws://HOST:POR
 
 The client speaks protocol 2 and declares the body and the layouts it computes (this actnet's
 jointed body, :func:`actnet.nn.policy_bundle.expected_layouts`: the observation with or
-without the previous action, as ``observation.column_sets``): a server running another body
+without the previous action, looking ahead by each of :data:`REMOTE_LOOKAHEADS`, as
+``observation.column_sets``): a server running another body
 or another observation refuses at HELLO (LAYOUT_MISMATCH) instead of returning actions for
-the wrong joints. The servo gains, the action's scale, the steps and whether the observation
-ends with the previous action come from the WELCOME.
+the wrong joints. The servo gains, the action's scale, the steps, the lookahead and whether
+the observation ends with the previous action come from the WELCOME.
 
 Once per control step it observes as the in-process :class:`~actnet.control.jointed_network.
 JointedPolicyController` does, sends the observation as the STATE of that control step, and
@@ -29,6 +30,10 @@ from ..sim.servo import ACTION_TARGETS, ServoGains
 from . import protocol as P
 from .client import Client, RemoteStats, ServerError, request_in_time
 
+#: The lookaheads (control steps, :class:`~actnet.data.proprio.JointedFeatureSpec`) whose
+#: observations the client offers to compute: none, and ``distill-jointed --lookahead 3,10``'s.
+REMOTE_LOOKAHEADS: tuple[tuple[int, ...], ...] = ((), (3, 10))
+
 
 class RemoteJointedController(ServoReferenceController):
     """The servos driven by a policy on an inference server (see the module docstring).
@@ -44,9 +49,9 @@ class RemoteJointedController(ServoReferenceController):
 
     def __init__(self, url: str, token: str | None = None, pace: bool = True, deadline: float | None = None, session: int = 0, timeout: float = 5.0) -> None:
         body, observation, action = expected_layouts()  # this actnet's body: kind, root, joints, observation set
-        with_previous = expected_layouts(previous_action=True)[1]
+        layouts = {(previous, ahead): expected_layouts(previous, ahead)[1] for ahead in REMOTE_LOOKAHEADS for previous in (False, True)}
         action_layout = {"columns": action, "kinds": list(ACTION_TARGETS)}  # the server's kind must be one this controller applies
-        self.client = _connect(url, token, timeout, body, {"column_sets": [observation, with_previous]}, observation, action_layout)
+        self.client = _connect(url, token, timeout, body, {"column_sets": list(layouts.values())}, observation, action_layout)
         try:
             welcome = self.client.welcome
             body = welcome["body"]
@@ -54,7 +59,8 @@ class RemoteJointedController(ServoReferenceController):
             self.control_dt, self.physics_dt = float(body["control_dt"]), float(body["physics_dt"])
             self.latency_steps = int(welcome["observation"].get("latency_steps", 0))
             self.action_kind = welcome["action"].get("kind", "pd")
-            self.previous_action = welcome["observation"].get("columns") == with_previous
+            columns = welcome["observation"].get("columns")
+            self.previous_action, self.lookahead = next((k for k, v in layouts.items() if v == columns), (False, ()))
             if self.action_kind not in ACTION_TARGETS:
                 raise ValueError(f"{url}: the served policy's action kind {self.action_kind!r} is not one this actnet drives ({', '.join(ACTION_TARGETS)})")
         except Exception:
