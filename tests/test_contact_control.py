@@ -111,7 +111,7 @@ def test_it_takes_the_assist_off_only():
     assert proc.returncode == 2 and "--assist off" in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
 
 
-def test_late_it_plans_on_the_predicted_present_which_is_exact():
+def test_late_it_plans_on_the_predicted_present_which_is_the_true_state():
     """Two control steps late: the predictor's state (the late observation stepped on with the
     torques sent since) is the body's true state when nothing else acts, to the contact
     solver's tolerance (the predictor's solver starts without the true body's warm start);

@@ -102,3 +102,25 @@ def test_a_captured_walk_stands_on_the_floor():
     assert np.median(lowest[speed < STILL_M_S]) < 5e-3
     given = lowest_foot_points(body, clip.rig.forward_kinematics(clip.root_positions, clip.rotations), world_rotations(np.asarray(clip.rotations)))
     assert ref.report["floor_from"] == "stance" and ref.report["ground_shift_m"] < -given.min() - 0.02  # 2 cm and more below the lowest-point floor
+
+
+def test_an_ankle_too_low_for_a_level_foot_lifts_the_pose_smoothly():
+    """An ankle that sinks below the box's depth for a while (a capture that slid into its
+    floor): levelling cannot clear it, so the pose is lifted, by at least the depth, with no
+    corner below the floor and without a jerk (smoothed, default settings)."""
+    frames = 800
+    clip = _standing_clip(frames, np.zeros(frames))
+    sink = np.zeros(frames)
+    sink[400:500] = 0.03 * np.sin(np.linspace(0.0, np.pi, 100)) ** 2  # the whole pose, 3 cm into the floor at most
+    root = np.array(clip.root_positions)
+    root[:, 2] -= sink
+    clip = MotionClip("sinks", FPS, root, clip.rotations, clip.rig)
+    body = build_jointed(clip.rig)
+    ref = joint_reference(clip, body)
+    lowest = _foot_corners(body, ref.qpos)
+    assert lowest.min() > -1e-6 and np.abs(lowest[:300]).max() < 1e-6
+    assert 0.029 < ref.report["lift_m"]["max"] < 0.035
+    lift = ref.positions[:, 0, 2] - (root[:, 2] + ref.report["ground_shift_m"])
+    assert np.all(lift >= sink - 1e-6)
+    accel = np.diff(lift, 2) / ref.dt**2
+    assert np.abs(accel).max() < np.abs(np.diff(sink, 2) / ref.dt**2).max()  # m/s²: no harsher than the sink it lifts out of

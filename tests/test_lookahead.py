@@ -95,15 +95,34 @@ def test_a_policy_observes_the_reference_ahead_and_the_last_frame_past_its_end(a
 
 
 def test_jointed_track_observes_as_the_policy_does(ahead_policy):
-    clip, body, ref = jointed_clip(1.0, "wave")
+    """Stepped to the clip's end (the servos on the reference), the environment's observation
+    at every step is the one the policy computes for that state (the lookahead past the clip's
+    end included)."""
+    clip, _, _ = jointed_clip(1.0, "wave")
     env = JointedTrackEnv([clip], action="servo", lookahead=AHEAD)
-    obs, _ = env.reset(seed=0)
+    obs, _ = env.reset(seed=0, options={"from_start": True})
     assert env.observation_space.shape == (261,) and obs.shape == (261,)
-    frames = env.reference.qpos[[min(env._frame() + a * env._substeps, env.reference.num_frames - 1) for a in AHEAD]]
-    target = env.reference.qpos[env._frame() + env._substeps]
-    assert np.allclose(obs[151:], ahead_features(target, frames[None])[0], atol=1e-5)
+    policy = JointedPolicyController(ahead_policy)
+    policy.reset(env.body, env.reference)
+    compared = 0
+    done = False
+    while not done:
+        state = _Observed(env)
+        assert np.allclose(obs, policy.policy_observation(state)[0], atol=1e-5)
+        compared += 1
+        obs, _, fell, truncated, _ = env.step(np.zeros(env.action_space.shape, np.float32))
+        done = fell or truncated
+    assert compared > 10 and env._frame() + 10 * env._substeps > env.reference.num_frames - 1  # it looked past the end
     with pytest.raises(ValueError, match="at least 2"):
         JointedTrackEnv([clip], action="servo", lookahead=(1,))
+
+
+class _Observed:
+    """The environment's present state as a :class:`~actnet.sim.jointed_loop.JointObservation` holds it."""
+
+    def __init__(self, env) -> None:
+        self.step = self.observed_step = env._frame()
+        self.qpos, self.qvel = env.body.data.qpos.copy(), env.body.data.qvel.copy()
 
 
 def test_served_it_takes_the_in_process_steps(ahead_policy):
@@ -124,6 +143,9 @@ def test_a_bundle_says_it_in_its_observation_and_is_checked(ahead_policy, tmp_pa
         (other / "bundle.json").write_text(json.dumps(meta))
         with pytest.raises(BundleError, match=says):
             load_policy_bundle(other)
+        if value and value[0] >= 2:  # a server, which does not know the body, checks the steps against the columns
+            with pytest.raises(BundleError, match=r"observation.lookahead.*look ahead \[3, 10\] control steps"):
+                load_policy_bundle(other, check_body=False)
 
 
 def test_a_distillation_resumes_only_from_rows_that_look_as_far_ahead(tmp_path):

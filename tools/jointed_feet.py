@@ -1,6 +1,6 @@
 """How the jointed references' feet meet the floor, per clip: the hover of the lower foot
 (the median over frames of its box's lowest corner height, after grounding), the ankle's
-height where the foot is still (horizontal speed under 0.1 m/s), the foot box's depth below
+height where the foot is still (its ankle slower than 0.1 m/s, as the grounding has it), the foot box's depth below
 the ankle, the foot's pitch at the clip's lowest corner, and what the grounding
 (:mod:`actnet.sim.grounding`) did: what set the floor, the frames whose feet it turned
 towards level by more than a degree (the foot turned on most) and the largest turn, and the largest lift.
@@ -18,10 +18,10 @@ import numpy as np
 from actnet import transforms as tf
 from actnet.motion.library import load_clip
 from actnet.rig import BONE_INDEX
+from actnet.sim.grounding import STILL_M_S
 from actnet.sim.joint_space import joint_reference, lowest_foot_points
 from actnet.sim.jointed_body import FOOT_BONES, build_jointed, foot_box
 
-STILL_M_S = 0.1
 
 
 def main() -> None:
@@ -37,8 +37,8 @@ def main() -> None:
         lowest = np.stack([lowest_foot_points(body, ref.positions, ref.rotations, (f,)) for f in FOOT_BONES], axis=1)  # (K, 2)
         bones = [BONE_INDEX[f] for f in FOOT_BONES]
         ankle = ref.positions[:, bones]  # (K, 2, 3)
-        speed = np.linalg.norm(np.diff(ankle[..., :2], axis=0), axis=-1) / ref.dt
-        still = ankle[1:, :, 2][speed < STILL_M_S]
+        speed = np.linalg.norm(np.gradient(ankle, ref.dt, axis=0), axis=-1)  # as the grounding's
+        still = ankle[..., 2][speed < STILL_M_S]
         depth = -2 * foot_box(clip.rig, bones[0])[0][2]
         k, f = np.unravel_index(np.argmin(lowest), lowest.shape)
         forward = tf.quat_rotate(ref.rotations[k, bones[f]], np.array([1.0, 0.0, 0.0]))

@@ -17,10 +17,8 @@ import argparse
 import numpy as np
 import torch
 
-from actnet import transforms as tf
 from actnet.control.jointed_network import ServoReferenceController
-from actnet.data.features import heading_quat
-from actnet.data.proprio import _joints_positive
+from actnet.data.proprio import ahead_features
 from actnet.data.store import load_dataset
 from actnet.motion.library import builtin_names, load_clip
 from actnet.nn.jointed_distill import DistillConfig, dataset_servo, fit_policy
@@ -34,15 +32,13 @@ from actnet.sim.servo import ServoGains
 
 def future_features(ref_qpos: np.ndarray, frame: int, substeps: int, deltas: list[int]) -> np.ndarray:
     """``(55 * len(deltas),)``: the reference ``ref_qpos (F, nq)`` at control steps ``1 + d``
-    after physics frame ``frame``, against the reference one control step after it."""
+    after physics frame ``frame``, against the reference one control step after it: the
+    columns of a policy's ``lookahead`` ``1 + d`` (:func:`actnet.data.proprio.ahead_features`)."""
+    if not deltas:
+        return np.zeros(0)
     last = len(ref_qpos) - 1
-    base = ref_qpos[min(frame + substeps, last)]
-    inv = tf.quat_conj(heading_quat(base[None, 3:7]))
-    out = []
-    for d in deltas:
-        f = ref_qpos[min(frame + substeps * (1 + d), last)][None]
-        out += [_joints_positive(f[:, 7:])[0], tf.quat_rotate(inv, f[:, :3] - base[None, :3])[0], tf.quat_positive(tf.quat_mul(tf.quat_conj(base[None, 3:7]), f[:, 3:7]))[0]]
-    return np.concatenate(out) if out else np.zeros(0)
+    frames = ref_qpos[[min(frame + substeps * (1 + d), last) for d in deltas]]
+    return ahead_features(ref_qpos[min(frame + substeps, last)], frames[None])[0]
 
 
 def augmented_rows(path: str, deltas: list[int], substeps: int) -> tuple[np.ndarray, np.ndarray, bool, ServoGains]:

@@ -54,6 +54,8 @@ class JointedRecordOptions:
             raise ValueError(f"the recorder labels with a reference controller's torques, not {self.spec.labels!r} (actnet distill-jointed writes the expert's actions)")
         if self.spec.previous_action:
             raise ValueError("the recorder's reference controllers apply torques, not servo-offset actions: it records no previous action (actnet distill-jointed --previous-action does)")
+        if self.spec.lookahead:
+            raise ValueError("the recorder writes the 151 columns of the reference controllers' rows, with no lookahead (actnet distill-jointed --lookahead does; tools/jointed_add_lookahead.py adds them to rows after)")
 
     def to_dict(self) -> dict:
         return {"body": "jointed", "controller": self.controller, "assist": self.assist, "mirror": self.mirror, "dome": self.dome, "seed": self.seed, "dt": self.dt}

@@ -14,7 +14,7 @@ Gordon & Bagnell 2011) with the noise of DART (Laskey et al. 2017):
   ``beta ** r`` of the control steps chosen at random; the expert still plans at every step
   the policy visits, and its action labels the row. With ``takeover_m`` the expert also takes
   over whenever the body's Hips stray that far from the reference's and drives for
-  ``takeover_steps`` after (HG-DAgger's intervention, Kelly et al. 2019): the policy's
+  ``takeover_steps`` control steps from there (HG-DAgger's intervention, Kelly et al. 2019): the policy's
   episodes go on past the point where it would fall, and the states it strays into are
   labelled with the way back. Episodes start at the clip's start and
   every ``segment_seconds`` after it, so an early fall does not hide the rest of a clip. Rows
@@ -77,7 +77,7 @@ class DistillConfig:
             ``nominal="anchored"`` (or ``"hold"``), whose answer then starts from that action.
         takeover_m: in rounds after the first, the expert takes over where the body's Hips
             are farther than this from the reference's (m; 0: never), and drives for
-            ``takeover_steps`` control steps after.
+            ``takeover_steps`` control steps from that step on (the last time they were).
         lookahead: the control steps ahead whose reference frames the policy observes too
             (``ahead<a>.*``, :class:`~actnet.data.proprio.JointedFeatureSpec`): the motion
             coming, which the expert plans against over its horizon.
@@ -385,8 +385,8 @@ def distill(out_dir: str | Path, task, config: DistillConfig = DistillConfig(), 
         raise ValueError("0 rounds only refit the rows of a run resumed from (give resume)")
     if task.latency_steps or task.dome or task.episode_seconds != type(task)().episode_seconds:
         raise ValueError("distillation runs whole clips at latency 0 without the dome: leave latency_steps, dome and episode_seconds at their defaults")
-    if task.action != type(task)().action or task.previous_action:
-        raise ValueError("distillation's action is the expert's (servo offsets) and its observation is set by DistillConfig.previous_action: leave the task's action and previous_action at their defaults")
+    if task.action != type(task)().action or task.previous_action or task.lookahead:
+        raise ValueError("distillation's action is the expert's (servo offsets) and its observation is set by DistillConfig.previous_action and DistillConfig.lookahead: leave the task's action, previous_action and lookahead at their defaults")
     if dataset_path is not None:
         check_dataset_path(Path(dataset_path))
     clips = augmented_clips(task)

@@ -221,7 +221,7 @@ def check_replaceable(out_dir: Path) -> None:
 
 
 #: ``observation.units`` of a bundle (with the previous action: and the second).
-OBSERVATION_UNITS = "raw, as actnet/JointedTrack-v0 observes (actnet.data.proprio); the normaliser is inside model.onnx"
+OBSERVATION_UNITS = "raw, as actnet/JointedTrack-v0 observes (actnet.data.proprio; with observation.lookahead, ahead<a>.*: the reference a control steps on, seen from the target); the normaliser is inside model.onnx"
 PREVIOUS_ACTION_UNITS = "; then prev.offset.*: the action decided at the last control step (zero at a run's first), as the action's units"
 
 #: ``action.units`` of a bundle, per action kind.

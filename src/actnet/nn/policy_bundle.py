@@ -12,8 +12,9 @@ which observation and which action, so an engine needs nothing else::
     model.onnx            ONNX opset 15, standard ops only, normaliser folded in
 
 ``model.onnx`` takes ``observation (batch, O)`` float32, the raw observation of
-``actnet/JointedTrack-v0`` (:mod:`actnet.data.proprio`, ``O = 151``; with
-``observation.previous_action`` true, ``O = 188``: the action decided at the last control step
+``actnet/JointedTrack-v0`` (:mod:`actnet.data.proprio`, ``O = 151``; 55 more per entry of
+``observation.lookahead``, the reference that many control steps on; with
+``observation.previous_action`` true, 37 more: the action decided at the last control step
 ends it), and returns
 ``action (batch, A)`` float32 in [-1, 1], the deterministic (mean) action, in units of
 ``action.scale_rad`` per joint DOF (``A = 37``, one per servo), of one of two kinds:
@@ -142,7 +143,7 @@ def load_policy_bundle(path: str | Path, check_body: bool = True) -> PolicyBundl
     if missing:
         raise BundleError(f"{meta_path}: missing field(s) {', '.join(repr(m) for m in missing)}")
     previous, lookahead = _previous_action(meta, bad), _lookahead(meta, bad)
-    _check_layouts(meta, bad, expected_layouts(previous, lookahead) if check_body else None, previous)
+    _check_layouts(meta, bad, expected_layouts(previous, lookahead) if check_body else None, previous, lookahead)
     check_files(path, meta, bad)
     return PolicyBundle(path=path, meta=meta)
 
@@ -181,7 +182,7 @@ def _lookahead(meta: dict, bad) -> tuple[int, ...]:
         raise bad("observation.lookahead", str(exc)) from None
 
 
-def _check_layouts(meta: dict, bad, expected: tuple[dict, list[str], list[str]] | None, previous_action: bool = False) -> None:
+def _check_layouts(meta: dict, bad, expected: tuple[dict, list[str], list[str]] | None, previous_action: bool = False, lookahead: tuple[int, ...] = ()) -> None:
     """The body and the layouts: well formed (an observation ends with the previous action's
     columns exactly when ``previous_action``), and with ``expected`` (:func:`expected_layouts`)
     this actnet's."""
@@ -199,6 +200,9 @@ def _check_layouts(meta: dict, bad, expected: tuple[dict, list[str], list[str]] 
         ends = len(obs_columns) > len(act_columns) and obs_columns[-len(act_columns) :] == previous_action_columns(act_columns)
         if ends != previous_action:
             raise bad("observation.previous_action", f"is {str(previous_action).lower()}, but the observation's columns {'end' if ends else 'do not end'} with prev.<column> of every action column")
+        ahead = list(dict.fromkeys(int(c[5:].partition(".")[0]) for c in obs_columns if c.startswith("ahead") and c[5:].partition(".")[0].isdigit()))
+        if ahead != list(lookahead):
+            raise bad("observation.lookahead", f"is {list(lookahead)}, but the observation's columns look ahead {ahead} control steps (ahead<a>.*)")
     else:
         body, obs_columns, act_columns = expected
         for key, want in body.items():
@@ -218,7 +222,7 @@ def _check_layouts(meta: dict, bad, expected: tuple[dict, list[str], list[str]] 
         if io.get("name") != name or io.get("dtype") != "float32":
             raise bad(key, f"expected name {name!r} and dtype 'float32', got {io.get('name')!r} and {io.get('dtype')!r}")
         if io.get("shape") != [BATCH_DIM, len(columns)]:
-            hint = f" (observation.previous_action is {str(previous_action).lower()})" if key == "observation" else ""
+            hint = f" (observation.previous_action is {str(previous_action).lower()}, observation.lookahead {list(lookahead)})" if key == "observation" else ""
             raise bad(f"{key}.shape", f"{io.get('shape')} is not this actnet's layout {[BATCH_DIM, len(columns)]}{hint}")
         got_columns = io.get("columns")
         if got_columns != columns:

@@ -69,20 +69,33 @@ def stance_floor(body: JointedBody, positions: np.ndarray, rotations: np.ndarray
     return (float(np.median(lowest[still])), "stance") if still.any() else (float(lowest.min()), "lowest point")
 
 
-def level_feet(body: JointedBody, positions: np.ndarray, rotations: np.ndarray) -> tuple[dict[str, np.ndarray], dict]:
+def level_feet(body: JointedBody, positions: np.ndarray, rotations: np.ndarray) -> dict[str, np.ndarray]:
     """Per foot (:data:`FOOT_BONES`), its world rotations ``(K, 4)`` turned towards level where
     its box reaches below the floor (z = 0), for bones at ``positions (K, 16, 3)`` m with world
-    ``rotations (K, 16, 4)``; and a report per foot: the fraction of frames turned by more
-    than :data:`TURN_REPORTED_DEG` (a stance foot on the floor's median is turned by less, where
+    ``rotations (K, 16, 4)``."""
+    return {name: _level_foot(body, positions[:, BONES.index(name)], rotations[:, BONES.index(name)], BONES.index(name)) for name in FOOT_BONES}
+
+
+def turn_report(before: np.ndarray, after: np.ndarray) -> dict:
+    """Per foot, how far the feet's joint rotations ``after (K, 2, 4)`` are turned from
+    ``before (K, 2, 4)``: the fraction of frames turned by more than
+    :data:`TURN_REPORTED_DEG` (a stance foot on the floor's median is turned by less, where
     capture noise has it a millimetre low), and the mean and largest turn of those, degrees."""
-    turned, report = {}, {}
-    for name in FOOT_BONES:
-        b = BONES.index(name)
-        turned[name], angle = _level_foot(body, positions[:, b], rotations[:, b], b)
-        degrees = np.degrees(angle)
+    report = {}
+    for i, name in enumerate(FOOT_BONES):
+        degrees = np.degrees(tf.quat_angle(tf.quat_mul(tf.quat_conj(before[:, i]), after[:, i])))
         degrees = degrees[degrees > TURN_REPORTED_DEG]
-        report[name] = {"fraction": round(len(degrees) / len(angle), 6), "mean_deg": round(float(degrees.mean()), 4) if len(degrees) else 0.0, "max_deg": round(float(degrees.max()), 4) if len(degrees) else 0.0}
-    return turned, report
+        report[name] = {"fraction": round(len(degrees) / len(before), 6), "mean_deg": round(float(degrees.mean()), 4) if len(degrees) else 0.0, "max_deg": round(float(degrees.max()), 4) if len(degrees) else 0.0}
+    return report
+
+
+def smooth_turns(before: np.ndarray, after: np.ndarray, sigma_frames: float) -> np.ndarray:
+    """``(K, ..., 4)``: rotations ``before`` turned by the turns that take them to ``after``
+    (same shape), each turn's rotation vector smoothed over frames by a Gaussian of
+    ``sigma_frames``: frames no foot was turned on stay as they were, and a turn begins and
+    ends without a kink."""
+    turn = tf.quat_to_rotvec(tf.quat_positive(tf.quat_mul(tf.quat_conj(before), after)))
+    return tf.quat_mul(before, tf.rotvec_to_quat(gaussian(turn, sigma_frames)))
 
 
 def floor_lift(body: JointedBody, positions: np.ndarray, rotations: np.ndarray, dt: float) -> np.ndarray:
@@ -92,10 +105,9 @@ def floor_lift(body: JointedBody, positions: np.ndarray, rotations: np.ndarray, 
     return _smooth_cover(np.maximum(0.0, -lowest_foot_points(body, positions, rotations)), LIFT_SMOOTHING_S / dt)
 
 
-def _level_foot(body: JointedBody, ankle: np.ndarray, rotation: np.ndarray, bone: int) -> tuple[np.ndarray, np.ndarray]:
+def _level_foot(body: JointedBody, ankle: np.ndarray, rotation: np.ndarray, bone: int) -> np.ndarray:
     """Foot ``bone``'s world rotations ``(K, 4)`` turned towards level by the least fraction
-    that lifts the box's lowest corner onto the floor (all the way where level is not enough),
-    and the angle turned per frame ``(K,)`` rad."""
+    that lifts the box's lowest corner onto the floor (all the way where level is not enough)."""
     level = _heading(rotation)
     inside = _lowest_corner(body, ankle, rotation, bone) < 0.0
     lo, hi = np.zeros(len(ankle)), np.where(inside, 1.0, 0.0)
@@ -104,17 +116,16 @@ def _level_foot(body: JointedBody, ankle: np.ndarray, rotation: np.ndarray, bone
         mid = 0.5 * (lo + hi)
         clear = _lowest_corner(body, ankle, tf.slerp(rotation, level, mid), bone) >= 0.0
         hi, lo = np.where(clear, mid, hi), np.where(clear, lo, mid)
-    t = np.where(inside & reachable, hi, np.where(inside, 1.0, 0.0))
-    turned = tf.slerp(rotation, level, t)
-    return turned, tf.quat_angle(tf.quat_mul(tf.quat_conj(rotation), turned))
+    return tf.slerp(rotation, level, np.where(inside & reachable, hi, np.where(inside, 1.0, 0.0)))
 
 
 def _heading(rotation: np.ndarray) -> np.ndarray:
-    """``(K, 4)``: the rotation about the vertical alone that points the foot (its x axis) the
-    way ``rotation (K, 4)`` does, seen from above."""
-    forward = tf.quat_rotate(rotation, np.array([1.0, 0.0, 0.0]))
-    yaw = np.arctan2(forward[:, 1], forward[:, 0])
-    return tf.rotvec_to_quat(yaw[:, None] * np.array([0.0, 0.0, 1.0]))
+    """``(K, 4)``: the twist of ``rotation (K, 4)`` about the vertical (its swing-twist
+    decomposition): the foot level, turned as ``rotation`` turns it seen from above, also
+    where it points its toes at the floor."""
+    twist = np.zeros_like(rotation)
+    twist[:, 0], twist[:, 3] = rotation[:, 0], rotation[:, 3]
+    return tf.normalize(twist)
 
 
 def _smooth_cover(depth: np.ndarray, sigma_frames: float) -> np.ndarray:
@@ -122,8 +133,20 @@ def _smooth_cover(depth: np.ndarray, sigma_frames: float) -> np.ndarray:
     maximum over the Gaussian's support, so that the result is at least ``depth`` everywhere."""
     if not depth.any():
         return depth
+    return np.maximum(gaussian(depth[_window(len(depth), sigma_frames)].max(axis=1), sigma_frames), depth)
+
+
+def gaussian(values: np.ndarray, sigma_frames: float) -> np.ndarray:
+    """``values (K, ...)`` smoothed over frames by a Gaussian of ``sigma_frames`` (out to
+    3 sigma; frames past the ends repeat the first and last)."""
+    index = _window(len(values), sigma_frames)
+    offsets = np.arange(index.shape[1]) - index.shape[1] // 2
+    weights = np.exp(-0.5 * (offsets / sigma_frames) ** 2)
+    return np.tensordot(values[index], weights / weights.sum(), axes=([1], [0]))
+
+
+def _window(count: int, sigma_frames: float) -> np.ndarray:
+    """``(count, W)``: per frame, the frames of a Gaussian's support (3 sigma either side),
+    clipped to ``[0, count)``."""
     radius = max(1, int(np.ceil(3 * sigma_frames)))
-    index = np.clip(np.arange(len(depth))[:, None] + np.arange(-radius, radius + 1)[None], 0, len(depth) - 1)
-    peak = depth[index].max(axis=1)
-    weights = np.exp(-0.5 * (np.arange(-radius, radius + 1) / sigma_frames) ** 2)
-    return np.maximum((peak[index] * (weights / weights.sum())).sum(axis=1), depth)
+    return np.clip(np.arange(count)[:, None] + np.arange(-radius, radius + 1)[None], 0, count - 1)

@@ -44,7 +44,7 @@ import numpy as np
 from .. import transforms as tf
 from ..motion.clip import MotionClip
 from ..rig import BONES, PARENTS, REST_DIRECTIONS, local_rotations, world_rotations
-from .grounding import floor_lift, level_feet, lowest_foot_points, stance_floor
+from .grounding import floor_lift, level_feet, lowest_foot_points, smooth_turns, stance_floor, turn_report
 from .jointed_body import FOOT_BONES, JOINTS, JointedBody
 
 _INSIDE = np.radians(0.01)  # clamp this far inside a limit, so a reference never starts on it
@@ -65,8 +65,10 @@ class JointReference:
         report: ``hinge_retwist_deg`` (per hinge: the parent's turn that aligned the axes),
             ``hinge_lost_deg`` (per hinge: mean and max angle dropped by the projection),
             ``clamped`` (per joint: fraction of frames at a limit), ``smoothing``,
-            ``stance_clearance_m`` and :func:`~actnet.sim.grounding.ground_feet`'s
-            ``ground_shift_m``, ``floor_from``, ``feet_levelled``, ``lift_m``.
+            ``stance_clearance_m`` and the grounding's (:mod:`actnet.sim.grounding`)
+            ``ground_shift_m``, ``floor_from``, ``feet_levelled`` (per foot: the fraction of
+            frames turned by more than a degree, their mean and largest turn, degrees) and
+            ``lift_m`` (mean and largest).
     """
 
     name: str
@@ -115,22 +117,24 @@ def joint_reference(clip: MotionClip, body: JointedBody, smoothing_s: float = 0.
 def _ground(body: JointedBody, positions: np.ndarray, local: np.ndarray, dt: float, smoothing_s: float, report: dict) -> tuple[np.ndarray, np.ndarray]:
     """Step 5 (:mod:`actnet.sim.grounding`) on the pose ``positions (K, 16, 3)`` m, ``local
     (K, 16, 4)``: the floor from the stance feet, feet levelled where they would reach into
-    it (then held in the ankles' range and smoothed like every joint), the pose lifted where a
-    foot still would. Returns the new positions and joint rotations; adds ``ground_shift_m``,
+    it (then held in the ankles' range; the turns smoothed as every joint is, so that they
+    begin and end without a kink), the pose lifted where a foot still would. Returns the new positions and joint rotations; adds ``ground_shift_m``,
     ``floor_from``, ``feet_levelled`` and ``lift_m`` to ``report``."""
     positions, local = positions.copy(), local.copy()
     floor, report["floor_from"] = stance_floor(body, positions, world_rotations(local), dt)
     positions[..., 2] -= floor
     report["ground_shift_m"] = round(-floor, 6)
     rotations = world_rotations(local)
-    turned, report["feet_levelled"] = level_feet(body, positions, rotations)
+    turned = level_feet(body, positions, rotations)
     feet = [BONES.index(name) for name in FOOT_BONES]
+    before = local[:, feet].copy()
     for b, name in zip(feet, FOOT_BONES):
         local[:, b] = _fit_joint(tf.quat_mul(tf.quat_conj(rotations[:, PARENTS[b]]), turned[name]), name)[0]
-    if smoothing_s > 0:  # the turns begin and end where a foot meets the floor: no kinks
-        local[:, feet] = _smooth(positions[:, 0], local[:, feet], smoothing_s / dt)[1]
+    if smoothing_s > 0:  # a turn begins and ends where a foot meets the floor: without kinks
+        local[:, feet] = smooth_turns(before, local[:, feet], smoothing_s / dt)
         for b, name in zip(feet, FOOT_BONES):
             local[:, b] = _fit_joint(local[:, b], name)[0]
+    report["feet_levelled"] = turn_report(before, local[:, feet])
     lift = floor_lift(body, positions, world_rotations(local), dt)
     positions[..., 2] += lift[:, None]
     report["lift_m"] = {"mean": round(float(lift.mean()), 6), "max": round(float(lift.max()), 6)}

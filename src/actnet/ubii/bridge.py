@@ -20,7 +20,8 @@ features and velocities are in Unity's convention and converted at the boundary,
 
 A jointed-body policy bundle (``actnet train-jointed``) is served the same way: in,
 ``[time step, O observation]`` (the raw observation of ``actnet/JointedTrack-v0``, O = 151,
-or 188 for a bundle that observes the previous action); out, ``[time step, A action]`` (A = 37, in [-1, 1]); actnet's frame only (``frame="world"``,
+55 more per entry of the bundle's ``observation.lookahead``, 37 more for a bundle that
+observes the previous action); out, ``[time step, A action]`` (A = 37, in [-1, 1]); actnet's frame only (``frame="world"``,
 its default for such a bundle). Ubi has no handshake to declare layouts in: a record of the
 wrong length is rejected and counted.
 """
