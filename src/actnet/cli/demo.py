@@ -85,9 +85,9 @@ def demo_command(
 
 def _jointed_step(clips: list) -> None:
     """Step 7: the pretrained jointed policy on ``clips`` under gravity, no assist."""
-    from .jointed import RunSettings, _run_all, jointed_table
+    from .jointed import RunSettings, run_all, jointed_table
 
-    summaries = _run_all(clips, [("network", "off")], RunSettings())
+    summaries = run_all(clips, [("network", "off")], RunSettings())
     out.print(jointed_table(summaries, title="7. jointed body under gravity, no assist: the pretrained policy"))
     up = [s for s in summaries if not s["fell"]]
     mean = f"; mean per-joint position error of those {sum(s['mpjpe_m'] for s in up) / len(up) * 1e3:.1f} mm" if up else ""

@@ -129,7 +129,7 @@ REFERENCE_RUNS = (("inverse-dynamics", "unlimited"), ("inverse-dynamics", "off")
 def simulate_jointed(clips: list, controller_spec: str, assist_text: str, settings: RunSettings, rollouts: list | None = None) -> None:
     """Run every clip (root motion kept, grounded) on the jointed body, writing a rollout per
     run where ``rollouts`` names one; print the summaries; exit 1 if a run diverged."""
-    summaries = _run_all(clips, [(controller_spec, assist_text)], settings, rollouts)
+    summaries = run_all(clips, [(controller_spec, assist_text)], settings, rollouts)
     if not settings.as_json:
         out.print(jointed_table(summaries))
     raise typer.Exit(report_divergence(summaries))
@@ -141,12 +141,12 @@ def evaluate_jointed(clips: list, settings: RunSettings, policy: str | None = No
     first, with no assist, and with ``expert`` predictive sampling (``mpc``) after it. A run
     that falls or diverges is a result, not a failure of the command."""
     runs = ([(policy, "off")] if policy else []) + ([("mpc", "off")] if expert else []) + list(REFERENCE_RUNS)
-    summaries = _run_all(clips, runs, settings)
+    summaries = run_all(clips, runs, settings)
     if not settings.as_json:
         out.print(jointed_table(summaries, title=f"jointed body: {'the policy beside ' if policy else ''}the references"))
 
 
-def _run_all(clips: list, runs, settings: RunSettings, rollouts: list | None = None) -> list[dict]:
+def run_all(clips: list, runs, settings: RunSettings, rollouts: list | None = None) -> list[dict]:
     """Each clip with each ``(controller, assist)``; one JSON line per run with ``as_json``.
     Under the dome, the same boxes fly at every run of a clip; ``rollouts``: a rollout path
     (or None) per run, in order."""
@@ -169,7 +169,7 @@ def _run_all(clips: list, runs, settings: RunSettings, rollouts: list | None = N
 
 
 def _run_clips(clips, runs, assists, settings: RunSettings, rollouts, policies: dict, summaries: list) -> None:
-    """:func:`_run_all`'s loop: append each run's summary to ``summaries``."""
+    """:func:`run_all`'s loop: append each run's summary to ``summaries``."""
     from ..motion.fidelity import clip_fidelity
     from ..sim.dome import ColliderDome, DomeOptions
     from ..sim.joint_space import joint_reference
