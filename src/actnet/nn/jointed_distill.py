@@ -75,7 +75,7 @@ class DistillConfig:
         previous_action: the policy observes the action decided at the last control step
             too (:class:`~actnet.data.proprio.JointedFeatureSpec`); meant with the expert's
             ``nominal="anchored"`` (or ``"hold"``), whose answer then starts from that action.
-        takeover_m: in rounds after the first, the expert takes over where the body's Hips
+        takeover_m: in every round a policy drives, the expert takes over where the body's Hips
             are farther than this from the reference's (m; 0: never), and drives for
             ``takeover_steps`` control steps from that step on (the last time they were).
         lookahead: the control steps ahead whose reference frames the policy observes too
