@@ -176,7 +176,7 @@ def test_served_it_takes_the_in_process_steps_and_a_client_without_it_is_refused
 
 
 def test_a_bundle_says_it_in_its_observation_and_is_checked(previous_policy, tmp_path):
-    for value, says in (("yes", "observation.previous_action': must be true or false"), (False, r"observation.shape.*\(observation.previous_action is false\)")):
+    for value, says in (("yes", "observation.previous_action': must be true or false"), (False, r"observation.shape.*\(observation.previous_action is false, observation.lookahead \[\]\)")):
         other = tmp_path / f"bad_{value}"
         shutil.copytree(previous_policy, other)
         meta = json.loads((other / "bundle.json").read_text())

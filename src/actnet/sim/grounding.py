@@ -110,13 +110,15 @@ def _level_foot(body: JointedBody, ankle: np.ndarray, rotation: np.ndarray, bone
     that lifts the box's lowest corner onto the floor (all the way where level is not enough)."""
     level = _heading(rotation)
     inside = _lowest_corner(body, ankle, rotation, bone) < 0.0
-    lo, hi = np.zeros(len(ankle)), np.where(inside, 1.0, 0.0)
-    reachable = _lowest_corner(body, ankle, level, bone) >= 0.0
+    t = inside.astype(np.float64)  # 0: as it is; 1: level (where level is not enough either)
+    bisect = np.flatnonzero(inside & (_lowest_corner(body, ankle, level, bone) >= 0.0))
+    lo, hi = np.zeros(len(bisect)), np.ones(len(bisect))
     for _ in range(_BISECTIONS):  # the least t in [0, 1] with the corner on the floor
         mid = 0.5 * (lo + hi)
-        clear = _lowest_corner(body, ankle, tf.slerp(rotation, level, mid), bone) >= 0.0
+        clear = _lowest_corner(body, ankle[bisect], tf.slerp(rotation[bisect], level[bisect], mid), bone) >= 0.0
         hi, lo = np.where(clear, mid, hi), np.where(clear, lo, mid)
-    return tf.slerp(rotation, level, np.where(inside & reachable, hi, np.where(inside, 1.0, 0.0)))
+    t[bisect] = hi
+    return tf.slerp(rotation, level, t)
 
 
 def _heading(rotation: np.ndarray) -> np.ndarray:
