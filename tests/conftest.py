@@ -117,6 +117,23 @@ def jointed_clip(seconds: float = 1.0, name: str = "wave"):
     return clip, body, joint_reference(clip, body)
 
 
+def edited_bundle(bundle: Path, out: Path, field: str, value) -> Path:
+    """A copy at ``out`` of the bundle folder ``bundle`` whose ``bundle.json`` has ``field``
+    (a dotted path, e.g. ``"observation.lookahead"``) set to ``value``."""
+    import json
+    import shutil
+
+    shutil.copytree(bundle, out)
+    meta = json.loads((out / "bundle.json").read_text())
+    *parents, key = field.split(".")
+    node = meta
+    for name in parents:
+        node = node[name]
+    node[key] = value
+    (out / "bundle.json").write_text(json.dumps(meta))
+    return out
+
+
 def random_servo_policy(out, seed: int, hidden: tuple[int, ...] = (32,), previous_action: bool = False, scale_rad: float = 0.1, gains=None, lookahead: tuple[int, ...] = ()):
     """A servo-offset policy bundle at ``out`` of a small random network (seeded; its actions
     far from zero), observing the previous action or not and the reference ``lookahead``

@@ -5,13 +5,12 @@ that looks ahead (in process and over a real socket) and the refusals when two s
 from __future__ import annotations
 
 import json
-import shutil
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import jointed_clip, random_servo_policy, run_remote_jointed
+from conftest import edited_bundle, jointed_clip, random_servo_policy, run_remote_jointed
 
 from actnet import transforms as tf
 from actnet.control.jointed_network import JointedPolicyController
@@ -136,11 +135,7 @@ def test_served_it_takes_the_in_process_steps(ahead_policy):
 
 def test_a_bundle_says_it_in_its_observation_and_is_checked(ahead_policy, tmp_path):
     for value, says in (([1, 5], "observation.lookahead': lookahead: each entry"), ([3, 11], r"observation.columns.*ahead11"), ([], r"observation.shape")):
-        other = tmp_path / f"bad_{len(value)}_{value[-1] if value else 0}"
-        shutil.copytree(ahead_policy, other)
-        meta = json.loads((other / "bundle.json").read_text())
-        meta["observation"]["lookahead"] = value
-        (other / "bundle.json").write_text(json.dumps(meta))
+        other = edited_bundle(ahead_policy, tmp_path / f"bad_{len(value)}_{value[-1] if value else 0}", "observation.lookahead", value)
         with pytest.raises(BundleError, match=says):
             load_policy_bundle(other)
         if value and value[0] >= 2:  # a server, which does not know the body, checks the steps against the columns

@@ -6,13 +6,12 @@ process and over a real socket) and the refusals when the two sides disagree."""
 from __future__ import annotations
 
 import json
-import shutil
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import jointed_clip, random_servo_policy, run_remote_jointed
+from conftest import edited_bundle, jointed_clip, random_servo_policy, run_remote_jointed
 
 from actnet.control.jointed_network import JointedPolicyController
 from actnet.control.mpc import MPCConfig, SamplingMPC
@@ -177,11 +176,7 @@ def test_served_it_takes_the_in_process_steps_and_a_client_without_it_is_refused
 
 def test_a_bundle_says_it_in_its_observation_and_is_checked(previous_policy, tmp_path):
     for value, says in (("yes", "observation.previous_action': must be true or false"), (False, r"observation.shape.*\(observation.previous_action is false, observation.lookahead \[\]\)")):
-        other = tmp_path / f"bad_{value}"
-        shutil.copytree(previous_policy, other)
-        meta = json.loads((other / "bundle.json").read_text())
-        meta["observation"]["previous_action"] = value
-        (other / "bundle.json").write_text(json.dumps(meta))
+        other = edited_bundle(previous_policy, tmp_path / f"bad_{value}", "observation.previous_action", value)
         with pytest.raises(BundleError, match=says):
             load_policy_bundle(other)
         served = "must be true or false" if value == "yes" else "is false, but the observation's columns end with prev"

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import run_remote_jointed
+from conftest import edited_bundle, run_remote_jointed
 import torch
 
 from actnet.control.jointed_network import JointedPolicyController
@@ -131,13 +131,7 @@ def test_each_body_s_client_is_refused_by_the_other_body_s_server(server):
 def test_the_remote_controller_refuses_a_policy_made_for_another_jointed_body(policy, tmp_path):
     """The server does not know this actnet's body (no MuJoCo needed): the client checks the
     bundle's body (kind, root, joints, observation set) in its HELLO."""
-    import shutil
-
-    other = tmp_path / "other"
-    shutil.copytree(policy, other)
-    meta = json.loads((other / "bundle.json").read_text())
-    meta["body"]["observation_set"] = "proprio/999"
-    (other / "bundle.json").write_text(json.dumps(meta))
+    other = edited_bundle(policy, tmp_path / "other", "body.observation_set", "proprio/999")
     with ServerThread(other, ServerOptions(port=0)) as s:
         with pytest.raises(ServerError) as info:
             RemoteJointedController(s.url)
@@ -195,17 +189,10 @@ def test_the_ubii_bridge_answers_observations_with_actions(policy):
 
 
 def test_a_malformed_policy_bundle_is_refused_before_serving(policy, tmp_path):
-    import shutil
-
     from actnet.nn.bundle import BundleError
     from actnet.serve.model import served_model
 
     for field, value, says in (("action.columns", "offset", "action.columns"), ("body.joints", None, "must name its root"), ("body.kind", "free", "body.kind")):
-        copy = tmp_path / field
-        shutil.copytree(policy, copy)
-        meta = json.loads((copy / "bundle.json").read_text())
-        where, key = field.split(".")
-        meta[where][key] = value
-        (copy / "bundle.json").write_text(json.dumps(meta))
+        copy = edited_bundle(policy, tmp_path / field, field, value)
         with pytest.raises(BundleError, match=says):
             served_model(copy)

@@ -10,7 +10,7 @@ control step and servo (seed ``--seed``), as a policy's imitation error would (D
 how robust a teacher it is. ``--controller servo`` runs the servos on the reference instead.
 
     .venv/bin/python tools/jointed_mpc_elite.py --elite 4 --out e4.jsonl [--samples 32]
-        [--nominal hold] [--threads 1] [--clips idle walk ...]
+        [--nominal hold] [--horizon-steps 50] [--sigma-rad 0.06] [--threads 1] [--clips idle walk ...]
         [--servo-stiffness-rad 0.2] [--target-noise 0.005] [--controller servo]
 """
 
@@ -75,7 +75,7 @@ def run_clip(name: str, config: MPCConfig, gains: ServoGains = ServoGains(), noi
     summary = summarize_jointed(traj)
     actions = np.array(expert.actions)
     return {
-        "clip": name, "controller": controller, "elite": config.elite if controller == "mpc" else None, "nominal": config.nominal if controller == "mpc" else None, "stiffness_rad": gains.stiffness_rad, "target_noise_rad": noise_rad, "fell": summary["fell"], "first_fall_s": summary["first_fall_s"],
+        "clip": name, "controller": controller, "elite": config.elite if controller == "mpc" else None, "samples": config.samples if controller == "mpc" else None, "horizon_steps": config.horizon_steps if controller == "mpc" else None, "sigma_rad": config.sigma_rad if controller == "mpc" else None, "mpc_seed": config.seed if controller == "mpc" else None, "nominal": config.nominal if controller == "mpc" else None, "stiffness_rad": gains.stiffness_rad, "target_noise_rad": noise_rad, "fell": summary["fell"], "first_fall_s": summary["first_fall_s"],
         "mpjpe_mm": 1e3 * summary["mpjpe_m"], "step_change_rms": float(np.sqrt(np.mean(np.diff(actions, axis=0) ** 2))),
         "action_rms": float(np.sqrt(np.mean(actions**2))), "real_time_factor": traj.num_steps * traj.dt / wall,
     }  # fmt: skip
@@ -86,11 +86,14 @@ def main() -> None:
     parser.add_argument("--elite", type=int, default=1)
     parser.add_argument("--samples", type=int, default=MPCConfig().samples)
     parser.add_argument("--nominal", choices=NOMINALS, default=MPCConfig().nominal)
+    parser.add_argument("--horizon-steps", type=int, default=MPCConfig().horizon_steps, help="control steps each candidate is rolled out")
+    parser.add_argument("--sigma-rad", type=float, default=MPCConfig().sigma_rad, help="a knot's perturbation, rad")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--clips", nargs="*", default=None, help="built-in clips (default: all)")
     parser.add_argument("--servo-stiffness-rad", type=float, default=ServoGains().stiffness_rad, help="servo stiffness, rad of error at the torque limit")
     parser.add_argument("--target-noise", type=float, default=0.0, help="Gaussian noise on the applied targets, rad")
     parser.add_argument("--seed", type=int, default=0, help="the target noise's seed")
+    parser.add_argument("--mpc-seed", type=int, default=MPCConfig().seed, help="the planner's perturbations' seed")
     parser.add_argument("--controller", choices=("mpc", "servo"), default="mpc")
     parser.add_argument("--out", type=Path, required=True, help="JSON lines, one per clip")
     args = parser.parse_args()
@@ -98,7 +101,7 @@ def main() -> None:
         parser.error(f"--target-noise must be >= 0, got {args.target_noise}")
     if not args.servo_stiffness_rad > 0:
         parser.error(f"--servo-stiffness-rad must be > 0, got {args.servo_stiffness_rad}")
-    config = MPCConfig(elite=args.elite, samples=args.samples, nominal=args.nominal, threads=args.threads)
+    config = MPCConfig(elite=args.elite, samples=args.samples, nominal=args.nominal, threads=args.threads, horizon_steps=args.horizon_steps, sigma_rad=args.sigma_rad, seed=args.mpc_seed)
     gains = ServoGains(stiffness_rad=args.servo_stiffness_rad)
     with args.out.open("w") as out:
         for name in args.clips or builtin_names():

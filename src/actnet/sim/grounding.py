@@ -135,20 +135,22 @@ def _smooth_cover(depth: np.ndarray, sigma_frames: float) -> np.ndarray:
     maximum over the Gaussian's support, so that the result is at least ``depth`` everywhere."""
     if not depth.any():
         return depth
-    return np.maximum(gaussian(depth[_window(len(depth), sigma_frames)].max(axis=1), sigma_frames), depth)
+    cover = gaussian(depth[gaussian_window(len(depth), sigma_frames)[0]].max(axis=1), sigma_frames)
+    return np.maximum(cover, depth)  # the cover is at least the depth but for the weights' rounding
 
 
 def gaussian(values: np.ndarray, sigma_frames: float) -> np.ndarray:
     """``values (K, ...)`` smoothed over frames by a Gaussian of ``sigma_frames`` (out to
     3 sigma; frames past the ends repeat the first and last)."""
-    index = _window(len(values), sigma_frames)
-    offsets = np.arange(index.shape[1]) - index.shape[1] // 2
-    weights = np.exp(-0.5 * (offsets / sigma_frames) ** 2)
-    return np.tensordot(values[index], weights / weights.sum(), axes=([1], [0]))
+    index, weights = gaussian_window(len(values), sigma_frames)
+    return np.tensordot(values[index], weights, axes=([1], [0]))
 
 
-def _window(count: int, sigma_frames: float) -> np.ndarray:
-    """``(count, W)``: per frame, the frames of a Gaussian's support (3 sigma either side),
-    clipped to ``[0, count)``."""
+def gaussian_window(count: int, sigma_frames: float) -> tuple[np.ndarray, np.ndarray]:
+    """A Gaussian of ``sigma_frames`` over ``count`` frames, out to 3 sigma either side:
+    ``index (count, W)``, per frame the frames of its support clipped to ``[0, count)``, and
+    ``weights (W,)``, summing to 1."""
     radius = max(1, int(np.ceil(3 * sigma_frames)))
-    return np.clip(np.arange(count)[:, None] + np.arange(-radius, radius + 1)[None], 0, count - 1)
+    offsets = np.arange(-radius, radius + 1)
+    weights = np.exp(-0.5 * (offsets / sigma_frames) ** 2)
+    return np.clip(np.arange(count)[:, None] + offsets[None], 0, count - 1), weights / weights.sum()

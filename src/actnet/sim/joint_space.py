@@ -44,7 +44,7 @@ import numpy as np
 from .. import transforms as tf
 from ..motion.clip import MotionClip
 from ..rig import BONES, PARENTS, REST_DIRECTIONS, local_rotations, world_rotations
-from .grounding import floor_lift, level_feet, lowest_foot_points, smooth_turns, stance_floor, turn_report
+from .grounding import floor_lift, gaussian, gaussian_window, level_feet, lowest_foot_points, smooth_turns, stance_floor, turn_report
 from .jointed_body import FOOT_BONES, JOINTS, JointedBody
 
 _INSIDE = np.radians(0.01)  # clamp this far inside a limit, so a reference never starts on it
@@ -160,13 +160,8 @@ def _smooth(root: np.ndarray, local: np.ndarray, sigma_frames: float) -> tuple[n
     """Gaussian smoothing over frames of ``root (K, 3)`` and of the rotations ``(K, 16, 4)``
     (each frame moved by the weighted mean of its neighbours' offsets from it, in its tangent
     space); frames past the ends repeat the first and last."""
-    radius = max(1, int(np.ceil(3 * sigma_frames)))
-    offsets = np.arange(-radius, radius + 1)
-    weights = np.exp(-0.5 * (offsets / sigma_frames) ** 2)
-    weights /= weights.sum()
-    n = len(root)
-    index = np.clip(np.arange(n)[:, None] + offsets[None], 0, n - 1)  # (K, W)
-    smooth_root = np.einsum("kw,kwc->kc", np.broadcast_to(weights, index.shape), root[index])
+    index, weights = gaussian_window(len(root), sigma_frames)
+    smooth_root = gaussian(root, sigma_frames)
     inverse = tf.quat_conj(local)
     mean = np.zeros(local.shape[:-1] + (3,))
     for j, w in enumerate(weights):
