@@ -129,12 +129,26 @@ def test_simulate_runs_it_and_refuses_the_assist():
     assert run["controller"] == "mpc" and run["assist"] == "off" and not run["fell"] and run["mpjpe_m"] < 0.05
     bad = subprocess.run(ACTNET + args + ["--assist", "unlimited"], capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "--assist off" in bad.stderr
+    for spec in ("mpc:1", "mpc:many"):
+        bad = subprocess.run(ACTNET + args[:4] + ["--controller", spec], capture_output=True, text=True, timeout=120)
+        assert bad.returncode == 2 and f"{spec}: mpc:N takes N, the expert's candidate plans per control step" in bad.stderr
+
+
+def test_the_expert_plans_with_as_many_candidates_as_its_spec_names():
+    from actnet.cli.jointed import jointed_controller
+    from actnet.sim.jointed_loop import Assist
+
+    expert = jointed_controller("mpc:5", Assist(0.0))
+    assert expert.config.samples == 5 and expert.name == "mpc:5" and jointed_controller("mpc", Assist(0.0)).name == "mpc"
+    body, reference = squat(0.1)
+    traj = run_jointed(body, reference, expert)
+    assert traj.controller == "mpc:5" and traj.num_steps > 0
 
 
 def test_evaluate_puts_the_expert_beside_the_references():
-    proc = subprocess.run(ACTNET + ["evaluate", "--body", "jointed", "idle", "--seconds", "0.2", "--no-mirror", "--expert", "--json"], capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(ACTNET + ["evaluate", "--body", "jointed", "idle", "--seconds", "0.2", "--no-mirror", "--expert", "--expert-samples", "4", "--json"], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
-    assert [json.loads(x)["controller"] for x in proc.stdout.splitlines() if x.startswith("{")][:2] == ["mpc", "inverse-dynamics"]
+    assert [json.loads(x)["controller"] for x in proc.stdout.splitlines() if x.startswith("{")][:2] == ["mpc:4", "inverse-dynamics"]
     free = subprocess.run(ACTNET + ["evaluate", "idle", "--expert"], capture_output=True, text=True, timeout=120)
     assert free.returncode == 2 and "--body jointed" in free.stderr
 

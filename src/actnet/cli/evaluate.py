@@ -29,6 +29,7 @@ def evaluate_command(
     servo_stiffness_rad: JointServoStiffness = None,
     sequence_minutes: Annotated[Optional[float], typer.Option(callback=positive, help="Instead of one run per clip: one continuous run of the clips (and, with --mirror, their mirrored copies) played one after another with 0.5 s blends, repeated to at least this many minutes.")] = None,
     expert: Annotated[bool, typer.Option("--expert", help="Jointed body: also run the expert, predictive sampling on the servos (--controller mpc; several times slower than real time).")] = False,
+    expert_samples: Annotated[int, typer.Option(min=2, help="With --expert: its candidate plans per control step (--controller mpc:N); its cost grows with them.")] = 32,
     as_json: Annotated[bool, typer.Option("--json", help="One JSON object per run.")] = False,
     report: Annotated[Optional[Path], typer.Option(help="Write error-over-time plots and report.html into this folder.")] = None,
 ) -> None:
@@ -49,8 +50,8 @@ def evaluate_command(
 
         refuse_free_body_options(report=report is not None, servo_stiffness=servo_stiffness != DEFAULT_SERVO_STIFFNESS, gap_correction=gap_correction != 1.0)
         dome_seed = warn_unused_seed(seed, dome)
-        _evaluate_jointed(args, mirror, seconds, RunSettings(latency_steps=latency_steps, as_json=as_json, dome_seed=dome_seed if dome else None, predict=predict, servo=servo_gains(servo_stiffness_rad)), sequence_minutes, expert)
-    if expert:
+        _evaluate_jointed(args, mirror, seconds, RunSettings(latency_steps=latency_steps, as_json=as_json, dome_seed=dome_seed if dome else None, predict=predict, servo=servo_gains(servo_stiffness_rad)), sequence_minutes, (f"mpc:{expert_samples}" if expert_samples != 32 else "mpc") if expert else None)
+    if expert or expert_samples != 32:
         raise typer.BadParameter("the expert drives the jointed body: give --body jointed", param_hint="'--expert'")
     if servo_stiffness_rad is not None:
         raise typer.BadParameter("the joints' servos are the jointed body's (--body jointed); the free body's is --servo-stiffness", param_hint="'--servo-stiffness-rad'")
@@ -87,9 +88,10 @@ def evaluate_command(
     raise typer.Exit(report_divergence([ev.outcomes["network"].summary for ev in evaluations]))
 
 
-def _evaluate_jointed(clip_specs: list[str], mirror: bool, seconds: float | None, settings, sequence_minutes: float | None = None, expert: bool = False) -> None:
+def _evaluate_jointed(clip_specs: list[str], mirror: bool, seconds: float | None, settings, sequence_minutes: float | None = None, expert: str | None = None) -> None:
     """``[POLICY_BUNDLE] CLIP...``: the references side by side, and the policy where a bundle
-    comes first; with ``sequence_minutes``, on one long run of the clips one after another."""
+    comes first, and the ``expert`` (``mpc`` or ``mpc:N``) where given; with
+    ``sequence_minutes``, on one long run of the clips one after another."""
     from .jointed import evaluate_jointed
     from ..motion.library import load_clips
     from ..nn.bundle import resolve_bundle

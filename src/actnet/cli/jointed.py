@@ -60,7 +60,7 @@ def jointed_controller(spec: str, assist, delay_steps: int = 0, deadline_s: floa
     from ..control.jointed import reference_controller
 
     try:
-        if spec in ("servo", "mpc", "network") or spec.startswith(("network:", "remote:")):
+        if spec in ("servo", "mpc", "network") or spec.startswith(("network:", "remote:", "mpc:")):
             if assist.limit != 0:
                 raise ValueError(f"{spec.partition(':')[0]} drives the body through the joints' servos alone: give --assist off, not {assist.label}")
             controller = _servo_controller(spec, deadline_s, servo)
@@ -75,7 +75,8 @@ def jointed_controller(spec: str, assist, delay_steps: int = 0, deadline_s: floa
 
 
 def _servo_controller(spec: str, deadline_s: float | None = None, servo: dict | None = None):
-    """``servo`` (the servos on the reference), ``mpc`` (predictive sampling on them),
+    """``servo`` (the servos on the reference), ``mpc`` or ``mpc:N`` (predictive sampling on
+    them, with ``N`` candidate plans per control step; default 32),
     ``network:BUNDLE`` (a policy on them) or ``remote:URL`` (a served policy on them), on
     servos of gains ``servo`` (None: the default ones, or the policy's)."""
     from ..sim.servo import ServoGains
@@ -94,10 +95,10 @@ def _servo_controller_of(spec: str, deadline_s: float | None, gains):
 
     if spec == "servo":
         return ServoReferenceController(gains)
-    if spec == "mpc":
-        from ..control.mpc import SamplingMPC
+    if spec == "mpc" or spec.startswith("mpc:"):
+        from ..control.mpc import MPCConfig, SamplingMPC
 
-        return SamplingMPC(gains=gains)
+        return SamplingMPC(MPCConfig(samples=mpc_samples(spec)), gains=gains)
     if spec.startswith("remote:"):
         from ..serve.remote_jointed import RemoteJointedController
 
@@ -106,6 +107,19 @@ def _servo_controller_of(spec: str, deadline_s: float | None, gains):
     from ..nn.bundle import resolve_bundle
 
     return JointedPolicyController(resolve_bundle(spec.partition(":")[2], body="jointed"))
+
+
+def mpc_samples(spec: str) -> int:
+    """The candidate plans per control step that ``mpc`` (32) or ``mpc:N`` (``N``) names;
+    raises ValueError unless ``N`` is a whole number of at least 2."""
+    from ..control.mpc import MPCConfig
+
+    text = spec.partition(":")[2]
+    if spec == "mpc":
+        return MPCConfig().samples
+    if not text.isdigit() or int(text) < 2:
+        raise ValueError(f"{spec}: mpc:N takes N, the expert's candidate plans per control step, a whole number of at least 2")
+    return int(text)
 
 
 def _warn_latency(controller, latency_steps: int) -> None:
@@ -135,12 +149,12 @@ def simulate_jointed(clips: list, controller_spec: str, assist_text: str, settin
     raise typer.Exit(report_divergence(summaries))
 
 
-def evaluate_jointed(clips: list, settings: RunSettings, policy: str | None = None, expert: bool = False) -> None:
+def evaluate_jointed(clips: list, settings: RunSettings, policy: str | None = None, expert: str | None = None) -> None:
     """The jointed body's references side by side on every clip (:data:`REFERENCE_RUNS`): the
     gap a learned controller must close; with ``policy`` (``network:BUNDLE``) that policy
-    first, with no assist, and with ``expert`` predictive sampling (``mpc``) after it. A run
+    first, with no assist, and with ``expert`` (``mpc`` or ``mpc:N``) predictive sampling after it. A run
     that falls or diverges is a result, not a failure of the command."""
-    runs = ([(policy, "off")] if policy else []) + ([("mpc", "off")] if expert else []) + list(REFERENCE_RUNS)
+    runs = ([(policy, "off")] if policy else []) + ([(expert, "off")] if expert else []) + list(REFERENCE_RUNS)
     summaries = run_all(clips, runs, settings)
     if not settings.as_json:
         out.print(jointed_table(summaries, title=f"jointed body: {'the policy beside ' if policy else ''}the references"))

@@ -120,6 +120,8 @@ class SamplingMPC(ServoReferenceController):
     def __init__(self, config: MPCConfig = MPCConfig(), gains: ServoGains = ServoGains()) -> None:
         super().__init__(gains)
         self.config = config
+        if config.samples != MPCConfig.samples:  # as --controller names it
+            self.name = f"mpc:{config.samples}"
 
     def reset(self, body: JointedBody, reference: JointReference) -> None:
         super().reset(body, reference)  # the gains checked; substeps, last frame
