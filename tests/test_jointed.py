@@ -131,6 +131,26 @@ def test_a_tilted_elbow_axis_is_found_and_positions_are_kept():
     assert np.abs(ref.positions[::4] - expected).max() < 1e-9
 
 
+def test_a_clip_that_starts_and_ends_in_motion_keeps_its_speed_there():
+    """Walking at 1.2 m/s with an arm swinging at 1 rad/s from the first frame to the last: the
+    reference's smoothing keeps those speeds at its ends (as if the clip went on), not half of
+    them (as if it began and ended at rest), and moves no frame of the steady motion."""
+    rig, n, fps = Rig.default(), 120, 60.0
+    t = np.arange(n) / fps
+    root = rig.offsets[0] + np.outer(t, [1.2, 0.0, 0.0])
+    local = tf.quat_identity((n, 16))
+    arm = BONES.index("LeftArm")
+    local[:, arm] = tf.rotvec_to_quat(np.outer(0.2 + t, [0.0, 1.0, 0.0]))
+    clip = MotionClip("striding", fps, root + [0, 0, 0.1], world_rotations(local), rig)
+    body, ref = reference_of(clip)
+    speed = np.linalg.norm(ref.qvel[:, :2], axis=1)
+    assert np.abs(speed - 1.2).max() < 0.01
+    dof = int(body.model.jnt_dofadr[body.model.joint("LeftArm").id])
+    swing = ref.qvel[:, dof : dof + 3]
+    assert np.abs(np.linalg.norm(swing, axis=1)[:-1] - 1.0).max() < 0.01
+    assert ref.report["smoothing"]["moved_max_mm"] < 0.5
+
+
 @pytest.mark.parametrize("spec", REFERENCE_CLIPS, ids=[Path(s).stem for s in REFERENCE_CLIPS])
 def test_inverse_dynamics_with_unlimited_assist_tracks_exactly(spec):
     body, ref = reference_of(spec)

@@ -22,7 +22,11 @@ frame (the clip resampled to the physics step, root motion kept):
    every source frame, and mocap has jitter: both ask for accelerations no torque limit
    allows. The Gaussian passes 82 % of 5 Hz and 45 % of 10 Hz (-3 dB at 6.6 Hz, about the
    6 Hz cut-off biomechanics filters gait data with, Winter 2009);
-   how far it moved the joints is reported (mm).
+   how far it moved the joints is reported (mm). Past the clip's ends the Gaussian sees the
+   end frames' point reflections (the motion continued at its pace), so that a clip that
+   starts or ends in motion (7 of the 17 reference mocap clips start at 0.6 to 2.0 m/s, and
+   every slice of a walk does) keeps its speed there; repeating the end frames halved it,
+   an acceleration of about 12 m/s² over the first 40 ms of a 1.2 m/s walk.
 5. The pose is rebuilt by forward kinematics and grounded (:mod:`actnet.sim.grounding`): the
    floor goes where the stance feet stand, a rigid foot box that would reach into the floor
    at a toe-off is turned about its ankle towards level, and where a foot still would, the
@@ -44,7 +48,7 @@ import numpy as np
 from .. import transforms as tf
 from ..motion.clip import MotionClip
 from ..rig import BONES, PARENTS, REST_DIRECTIONS, local_rotations, world_rotations
-from .grounding import floor_lift, gaussian, gaussian_window, level_feet, lowest_foot_points, smooth_turns, stance_floor, turn_report
+from .grounding import floor_lift, gaussian_window, level_feet, lowest_foot_points, smooth_turns, stance_floor, turn_report
 from .jointed_body import FOOT_BONES, JOINTS, JointedBody
 
 _INSIDE = np.radians(0.01)  # clamp this far inside a limit, so a reference never starts on it
@@ -159,14 +163,35 @@ def _check_root_speed(label: str, root: np.ndarray, dt: float) -> None:
 def _smooth(root: np.ndarray, local: np.ndarray, sigma_frames: float) -> tuple[np.ndarray, np.ndarray]:
     """Gaussian smoothing over frames of ``root (K, 3)`` and of the rotations ``(K, 16, 4)``
     (each frame moved by the weighted mean of its neighbours' offsets from it, in its tangent
-    space); frames past the ends repeat the first and last."""
-    index, weights = gaussian_window(len(root), sigma_frames)
-    smooth_root = gaussian(root, sigma_frames)
+    space); frames past the ends are the end frames' point reflections
+    (:func:`_reflect_ends`), so that a clip that starts or ends in motion keeps its speed
+    there (repeating the end frames would halve it, as if the motion began from rest)."""
+    weights = gaussian_window(len(root), sigma_frames)[1]
+    radius = len(weights) // 2
+    root_ext, local_ext = _reflect_ends(root, local, radius)
+    index = np.arange(len(root))[:, None] + np.arange(len(weights))[None]  # (K, W), into the extended frames
+    smooth_root = np.tensordot(root_ext[index], weights, axes=([1], [0]))
     inverse = tf.quat_conj(local)
     mean = np.zeros(local.shape[:-1] + (3,))
     for j, w in enumerate(weights):
-        mean += w * tf.quat_to_rotvec(tf.quat_positive(tf.quat_mul(inverse, local[index[:, j]])))
+        mean += w * tf.quat_to_rotvec(tf.quat_positive(tf.quat_mul(inverse, local_ext[index[:, j]])))
     return smooth_root, tf.quat_mul(local, tf.rotvec_to_quat(mean))
+
+
+def _reflect_ends(root: np.ndarray, local: np.ndarray, radius: int) -> tuple[np.ndarray, np.ndarray]:
+    """``root (K, 3)`` and ``local (K, 16, 4)`` extended by ``radius`` frames at each end:
+    frame ``-i`` is frame ``i`` reflected through frame 0 (``2 x_0 - x_i``; ``q_0 q_i^-1
+    q_0``, the same turn from frame 0 the other way), and likewise past the last frame
+    (clips shorter than ``radius`` reflect their farthest frame again)."""
+    last = len(root) - 1
+    before = np.clip(np.arange(radius, 0, -1), 0, last)  # frames radius .. 1 give -radius .. -1
+    after = np.clip(last - np.arange(1, radius + 1), 0, last)  # frames last-1 .. give last+1 ..
+
+    def mirrored(end: int, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        pivot = local[end][None]
+        return 2.0 * root[end] - root[frames], tf.quat_mul(tf.quat_mul(pivot, tf.quat_conj(local[frames])), pivot)
+    (root_before, local_before), (root_after, local_after) = mirrored(0, before), mirrored(last, after)
+    return np.concatenate([root_before, root, root_after]), np.concatenate([local_before, local, local_after])
 
 
 def _align_hinge(local: np.ndarray, bone: int) -> float:
