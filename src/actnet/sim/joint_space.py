@@ -24,7 +24,7 @@ frame (the clip resampled to the physics step, root motion kept):
    6 Hz cut-off biomechanics filters gait data with, Winter 2009);
    how far it moved the joints is reported (mm). Past the clip's ends the Gaussian sees the
    end frames' point reflections (the motion continued at its pace), so that a clip that
-   starts or ends in motion (7 of the 17 reference mocap clips start at 0.6 to 2.0 m/s, and
+   starts or ends in motion (7 of the 17 reference mocap clips start at 0.56 to 2.0 m/s, and
    every slice of a walk does) keeps its speed there; repeating the end frames halved it,
    an acceleration of about 12 m/s² over the first 40 ms of a 1.2 m/s walk.
 5. The pose is rebuilt by forward kinematics and grounded (:mod:`actnet.sim.grounding`): the
