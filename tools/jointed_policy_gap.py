@@ -10,7 +10,10 @@ DAgger round labels it. Per episode, in action units (1 = the bundle's ``scale_r
 
 - ``gap_rms``: the RMS over steps and servos of the policy's action minus the expert's label;
 - ``gap_rms_first_0.5s``: the same over the first 0.5 s (states near the reference's);
-- ``label_rms``: the RMS of the labels (how large a correction the expert asks for);
+- ``label_rms``: the RMS of the labels (how large a correction the expert asks for), and
+  ``policy_rms`` the RMS of the policy's actions: a policy whose actions had nothing to do
+  with the labels would have ``gap_rms`` near ``sqrt(label_rms² + policy_rms²)``, one that
+  said nothing (zero) ``label_rms``;
 - ``fell_s``: when it fell (None: it did not within ``--seconds``).
 
 Groups are named by ``--group NAME CLIP...`` (built-in names or motion files); one JSON line
@@ -41,11 +44,13 @@ FIRST_S = 0.5
 def episode_gap(task: EpisodeTask, runner: PolicyRunner, control_dt: float) -> dict:
     """One episode of ``task`` (the policy driving every step) and its gap (module docstring)."""
     rows = label_episode(task)
-    gap = runner.predict(rows.X) - rows.y
+    action = runner.predict(rows.X)
+    gap = action - rows.y
     first = max(1, round(FIRST_S / control_dt))
     return {
         "clip": rows.clip, "mirrored": rows.mirrored, "steps": len(rows.y), "fell_s": None if rows.fell_step is None else round(rows.fell_step * control_dt, 2),
         "gap_rms": float(np.sqrt(np.mean(gap**2))), "gap_rms_first_0.5s": float(np.sqrt(np.mean(gap[:first] ** 2))), "label_rms": float(np.sqrt(np.mean(rows.y**2))),
+        "policy_rms": float(np.sqrt(np.mean(action**2))),
     }  # fmt: skip
 
 
@@ -77,7 +82,7 @@ def main() -> None:
                 out.write(json.dumps(rows[-1]) + "\n")
                 out.flush()
                 print(json.dumps(rows[-1]), flush=True)
-            keys = ("gap_rms", "gap_rms_first_0.5s", "label_rms")
+            keys = ("gap_rms", "gap_rms_first_0.5s", "label_rms", "policy_rms")
             fell = [r["fell_s"] for r in rows if r["fell_s"] is not None]
             summary = {"group": name, "episodes": len(rows), "fell": len(fell), "fell_s_median": float(np.median(fell)) if fell else None} | {k: float(np.mean([r[k] for r in rows])) for k in keys}
             out.write(json.dumps(summary) + "\n")
