@@ -151,6 +151,28 @@ def test_a_clip_that_starts_and_ends_in_motion_keeps_its_speed_there():
     assert ref.report["smoothing"]["moved_max_mm"] < 0.5
 
 
+@pytest.mark.parametrize("frames", [7, 2])
+def test_the_frames_past_a_clips_ends_are_its_end_frames_reflections(frames):
+    """Frame ``-i`` is frame ``i`` turned the other way from frame 0 (``q_0^-1 q_-i`` is the
+    inverse of ``q_0^-1 q_i``; positions ``2 x_0 - x_i``), and likewise past the last frame;
+    a clip shorter than the reflection reflects its farthest frame again."""
+    from actnet.sim.joint_space import _reflect_ends
+
+    rng, radius = np.random.default_rng(3), 4
+    root, local = rng.normal(size=(frames, 3)), tf.normalize(rng.normal(size=(frames, 16, 4)))
+    root_ext, local_ext = _reflect_ends(root, local, radius)
+    assert root_ext.shape == (frames + 2 * radius, 3) and local_ext.shape == (frames + 2 * radius, 16, 4)
+    assert np.array_equal(root_ext[radius:-radius], root) and np.array_equal(local_ext[radius:-radius], local)
+    last = frames - 1
+    for i in range(1, radius + 1):
+        for end, outside in ((0, radius - i), (last, radius + last + i)):
+            inside = min(i, last) if end == 0 else max(last - i, 0)
+            np.testing.assert_allclose(root_ext[outside], 2 * root[end] - root[inside], atol=1e-12)
+            there = tf.quat_mul(tf.quat_conj(local[end]), local_ext[outside])
+            back = tf.quat_conj(tf.quat_mul(tf.quat_conj(local[end]), local[inside]))
+            np.testing.assert_allclose(tf.quat_positive(there), tf.quat_positive(back), atol=1e-12)
+
+
 @pytest.mark.parametrize("spec", REFERENCE_CLIPS, ids=[Path(s).stem for s in REFERENCE_CLIPS])
 def test_inverse_dynamics_with_unlimited_assist_tracks_exactly(spec):
     body, ref = reference_of(spec)

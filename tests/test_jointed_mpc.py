@@ -151,6 +151,8 @@ def test_evaluate_puts_the_expert_beside_the_references():
     assert [json.loads(x)["controller"] for x in proc.stdout.splitlines() if x.startswith("{")][:2] == ["mpc:4", "inverse-dynamics"]
     free = subprocess.run(ACTNET + ["evaluate", "idle", "--expert"], capture_output=True, text=True, timeout=120)
     assert free.returncode == 2 and "--body jointed" in free.stderr
+    alone = subprocess.run(ACTNET + ["evaluate", "--body", "jointed", "idle", "--expert-samples", "4"], capture_output=True, text=True, timeout=120)
+    assert alone.returncode == 2 and "--expert-samples sets the expert's candidate plans: give --expert too" in alone.stderr
 
 
 def test_rollout_noise_is_one_disturbance_for_every_candidate():

@@ -5,8 +5,9 @@ larger on the unseen clips falls because it does not generalise.
 
 Each clip (and its mirror image) is driven by the policy alone from its first frame, with no
 assist, until it falls or ``--seconds`` pass; at every control step the expert (predictive
-sampling, ``distill-jointed``'s settings on the bundle's servos) plans from the state, as a
-DAgger round labels it. Per episode, in action units (1 = the bundle's ``scale_rad``):
+sampling with the settings of the expert the bundle was distilled from, which
+``distill-jointed`` records in its ``training``, or the defaults where it records none; on the
+bundle's servos; one rollout thread) plans from the state, as a DAgger round labels it. Per episode, in action units (1 = the bundle's ``scale_rad``):
 
 - ``gap_rms``: the RMS over steps and servos of the policy's action minus the expert's label;
 - ``gap_rms_first_0.5s``: the same over the first 0.5 s (states near the reference's);
@@ -28,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -70,12 +72,14 @@ def main() -> None:
     bundle, files, runner = load_policy_bundle(path), bundle_files(path), PolicyRunner(path)
     if bundle.action_kind != "servo":
         parser.error(f"{path}: a servo-offset policy is needed, this one's actions are {bundle.action_kind!r}")
+    recorded = bundle.meta.get("training", {}).get("distill", {}).get("mpc")
+    mpc = replace(MPCConfig(**recorded) if recorded else MPCConfig(), threads=1)
     with args.out.open("w") as out:
         for name, *clips in args.group:
             rows = []
             for i, clip in enumerate(augmented_clips(TaskConfig(clips=tuple(clips), mirrors=not args.no_mirror, warps=()))):
                 task = EpisodeTask(
-                    clip.first_seconds(args.seconds), files, expert_fraction=0.0, noise_rad=0.0, seed=i, mpc=MPCConfig(threads=1), scale_rad=bundle.action_scale_rad,
+                    clip.first_seconds(args.seconds), files, expert_fraction=0.0, noise_rad=0.0, seed=i, mpc=mpc, scale_rad=bundle.action_scale_rad,
                     previous_action=bundle.previous_action, servo=bundle.gains, lookahead=bundle.lookahead,
                 )  # fmt: skip
                 rows.append(episode_gap(task, runner, bundle.dt) | {"group": name})

@@ -29,7 +29,7 @@ def evaluate_command(
     servo_stiffness_rad: JointServoStiffness = None,
     sequence_minutes: Annotated[Optional[float], typer.Option(callback=positive, help="Instead of one run per clip: one continuous run of the clips (and, with --mirror, their mirrored copies) played one after another with 0.5 s blends, repeated to at least this many minutes.")] = None,
     expert: Annotated[bool, typer.Option("--expert", help="Jointed body: also run the expert, predictive sampling on the servos (--controller mpc; several times slower than real time).")] = False,
-    expert_samples: Annotated[int, typer.Option(min=2, help="With --expert: its candidate plans per control step (--controller mpc:N); its cost grows with them.")] = 32,
+    expert_samples: Annotated[Optional[int], typer.Option(min=2, help="With --expert: its candidate plans per control step (--controller mpc:N; default 32); its cost grows with them.", show_default=False)] = None,
     as_json: Annotated[bool, typer.Option("--json", help="One JSON object per run.")] = False,
     report: Annotated[Optional[Path], typer.Option(help="Write error-over-time plots and report.html into this folder.")] = None,
 ) -> None:
@@ -50,9 +50,9 @@ def evaluate_command(
 
         refuse_free_body_options(report=report is not None, servo_stiffness=servo_stiffness != DEFAULT_SERVO_STIFFNESS, gap_correction=gap_correction != 1.0)
         dome_seed = warn_unused_seed(seed, dome)
-        _evaluate_jointed(args, mirror, seconds, RunSettings(latency_steps=latency_steps, as_json=as_json, dome_seed=dome_seed if dome else None, predict=predict, servo=servo_gains(servo_stiffness_rad)), sequence_minutes, (f"mpc:{expert_samples}" if expert_samples != 32 else "mpc") if expert else None)
-    if expert or expert_samples != 32:
-        raise typer.BadParameter("the expert drives the jointed body: give --body jointed", param_hint="'--expert'")
+        _evaluate_jointed(args, mirror, seconds, RunSettings(latency_steps=latency_steps, as_json=as_json, dome_seed=dome_seed if dome else None, predict=predict, servo=servo_gains(servo_stiffness_rad)), sequence_minutes, _expert_spec(expert, expert_samples))
+    if expert or expert_samples is not None:
+        raise typer.BadParameter("the expert drives the jointed body: give --body jointed", param_hint="'--expert'" if expert else "'--expert-samples'")
     if servo_stiffness_rad is not None:
         raise typer.BadParameter("the joints' servos are the jointed body's (--body jointed); the free body's is --servo-stiffness", param_hint="'--servo-stiffness-rad'")
     if body != "free":
@@ -86,6 +86,14 @@ def evaluate_command(
     # The references may diverge (the analytic one does at 2 steps of latency): the table says
     # so. The command fails when the evaluated network's own run diverged.
     raise typer.Exit(report_divergence([ev.outcomes["network"].summary for ev in evaluations]))
+
+
+def _expert_spec(expert: bool, samples: int | None) -> str | None:
+    """The expert's ``--controller`` spec that ``--expert`` and ``--expert-samples`` ask for
+    (None: no expert)."""
+    if samples is not None and not expert:
+        raise typer.BadParameter("--expert-samples sets the expert's candidate plans: give --expert too", param_hint="'--expert-samples'")
+    return (f"mpc:{samples}" if samples is not None else "mpc") if expert else None
 
 
 def _evaluate_jointed(clip_specs: list[str], mirror: bool, seconds: float | None, settings, sequence_minutes: float | None = None, expert: str | None = None) -> None:

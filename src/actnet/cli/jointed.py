@@ -117,7 +117,7 @@ def mpc_samples(spec: str) -> int:
     text = spec.partition(":")[2]
     if spec == "mpc":
         return MPCConfig().samples
-    if not text.isdigit() or int(text) < 2:
+    if not (text.isascii() and text.isdigit()) or int(text) < 2:
         raise ValueError(f"{spec}: mpc:N takes N, the expert's candidate plans per control step, a whole number of at least 2")
     return int(text)
 

@@ -120,7 +120,7 @@ class SamplingMPC(ServoReferenceController):
     def __init__(self, config: MPCConfig = MPCConfig(), gains: ServoGains = ServoGains()) -> None:
         super().__init__(gains)
         self.config = config
-        if config.samples != MPCConfig.samples:  # as --controller names it
+        if config.samples != MPCConfig.samples:  # as --controller names it (mpc:N sets the samples alone)
             self.name = f"mpc:{config.samples}"
 
     def reset(self, body: JointedBody, reference: JointReference) -> None:

@@ -26,7 +26,9 @@ frame (the clip resampled to the physics step, root motion kept):
    end frames' point reflections (the motion continued at its pace), so that a clip that
    starts or ends in motion (7 of the 17 reference mocap clips start at 0.56 to 2.0 m/s, and
    every slice of a walk does) keeps its speed there; repeating the end frames halved it,
-   an acceleration of about 12 m/s² over the first 40 ms of a 1.2 m/s walk.
+   an acceleration of about 12 m/s² over the first 40 ms of a 1.2 m/s walk. A reflection
+   keeps the end frames themselves as captured (their jitter, a millimetre or so, is not
+   filtered there); the velocity at the ends is filtered as everywhere.
 5. The pose is rebuilt by forward kinematics and grounded (:mod:`actnet.sim.grounding`): the
    floor goes where the stance feet stand, a rigid foot box that would reach into the floor
    at a toe-off is turned about its ankle towards level, and where a foot still would, the
