@@ -22,7 +22,7 @@ def test_demo_runs_the_whole_pipeline(tmp_path):
     for step in ("1. analytic controller", "2. recorded", "3. trained", "4. bundle", "5. fine-tuned on closed-loop unrolls", "6. closed loop on the held-out clips", "trained:", "fine-tuned:", "7. jointed body under gravity"):
         assert step in text, f"missing {step!r}"
     up, runs = map(int, re.search(r"(\d+) of (\d+) runs stay up", text).groups())
-    assert runs == 12 and up >= 6, text  # the pretrained jointed policy keeps 8 built-in clips up (docs/RESULTS.md)
+    assert runs == 12 and up >= 6, text  # the pretrained jointed policy keeps 7 built-in clips up (docs/RESULTS.md, "The references' ends")
     held_out = json.loads((tmp_path / "run" / "summary.json").read_text())["splits"]["clips"]
     names = sorted(set(held_out["test"]) | set(held_out["performance"]))
     assert names and not set(names) & set(held_out["train"])
