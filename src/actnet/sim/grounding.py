@@ -135,7 +135,8 @@ def _smooth_cover(depth: np.ndarray, sigma_frames: float) -> np.ndarray:
     maximum over the Gaussian's support, so that the result is at least ``depth`` everywhere."""
     if not depth.any():
         return depth
-    cover = gaussian(depth[gaussian_window(len(depth), sigma_frames)[0]].max(axis=1), sigma_frames)
+    index, weights = gaussian_window(len(depth), sigma_frames)
+    cover = depth[index].max(axis=1)[index] @ weights
     return np.maximum(cover, depth)  # the cover is at least the depth but for the weights' rounding
 
 
@@ -146,11 +147,17 @@ def gaussian(values: np.ndarray, sigma_frames: float) -> np.ndarray:
     return np.tensordot(values[index], weights, axes=([1], [0]))
 
 
-def gaussian_window(count: int, sigma_frames: float) -> tuple[np.ndarray, np.ndarray]:
-    """A Gaussian of ``sigma_frames`` over ``count`` frames, out to 3 sigma either side:
-    ``index (count, W)``, per frame the frames of its support clipped to ``[0, count)``, and
-    ``weights (W,)``, summing to 1."""
+def gaussian_weights(sigma_frames: float) -> np.ndarray:
+    """``(W,)``: a Gaussian of ``sigma_frames`` over the offsets ``-r .. r`` frames (``r``:
+    3 sigma, at least 1), summing to 1."""
     radius = max(1, int(np.ceil(3 * sigma_frames)))
-    offsets = np.arange(-radius, radius + 1)
-    weights = np.exp(-0.5 * (offsets / sigma_frames) ** 2)
-    return np.clip(np.arange(count)[:, None] + offsets[None], 0, count - 1), weights / weights.sum()
+    weights = np.exp(-0.5 * (np.arange(-radius, radius + 1) / sigma_frames) ** 2)
+    return weights / weights.sum()
+
+
+def gaussian_window(count: int, sigma_frames: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`gaussian_weights` over ``count`` frames: ``index (count, W)``, per frame the
+    frames of its support clipped to ``[0, count)``, and the ``weights (W,)``."""
+    weights = gaussian_weights(sigma_frames)
+    radius = len(weights) // 2
+    return np.clip(np.arange(count)[:, None] + np.arange(-radius, radius + 1)[None], 0, count - 1), weights

@@ -50,7 +50,7 @@ import numpy as np
 from .. import transforms as tf
 from ..motion.clip import MotionClip
 from ..rig import BONES, PARENTS, REST_DIRECTIONS, local_rotations, world_rotations
-from .grounding import floor_lift, gaussian_window, level_feet, lowest_foot_points, smooth_turns, stance_floor, turn_report
+from .grounding import floor_lift, gaussian_weights, level_feet, lowest_foot_points, smooth_turns, stance_floor, turn_report
 from .jointed_body import FOOT_BONES, JOINTS, JointedBody
 
 _INSIDE = np.radians(0.01)  # clamp this far inside a limit, so a reference never starts on it
@@ -168,9 +168,8 @@ def _smooth(root: np.ndarray, local: np.ndarray, sigma_frames: float) -> tuple[n
     space); frames past the ends are the end frames' point reflections
     (:func:`_reflect_ends`), so that a clip that starts or ends in motion keeps its speed
     there (repeating the end frames would halve it, as if the motion began from rest)."""
-    weights = gaussian_window(len(root), sigma_frames)[1]
-    radius = len(weights) // 2
-    root_ext, local_ext = _reflect_ends(root, local, radius)
+    weights = gaussian_weights(sigma_frames)
+    root_ext, local_ext = _reflect_ends(root, local, len(weights) // 2)
     index = np.arange(len(root))[:, None] + np.arange(len(weights))[None]  # (K, W), into the extended frames
     smooth_root = np.tensordot(root_ext[index], weights, axes=([1], [0]))
     inverse = tf.quat_conj(local)
