@@ -69,7 +69,8 @@ def main() -> None:
     if not args.seconds > 0:
         parser.error(f"--seconds must be > 0, got {args.seconds}")
     path = resolve_bundle(args.policy, body="jointed")
-    bundle, files, runner = load_policy_bundle(path), bundle_files(path), PolicyRunner(path)
+    bundle = load_policy_bundle(path)
+    files, runner = bundle_files(path), PolicyRunner(bundle)
     if bundle.action_kind != "servo":
         parser.error(f"{path}: a servo-offset policy is needed, this one's actions are {bundle.action_kind!r}")
     recorded = bundle.meta.get("training", {}).get("distill", {}).get("mpc")
