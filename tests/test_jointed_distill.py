@@ -165,9 +165,9 @@ def test_a_run_resumes_from_the_rows_an_earlier_one_wrote(tmp_path):
         distill(tmp_path / "p3", task, replace(config, scale_rad=0.25), resume=tmp_path / "r1.parquet")
     assert distill(tmp_path / "refit", task, replace(config, rounds=0, obs_noise=0.0), resume=tmp_path / "r1.parquet") == []
     assert load_policy_bundle(tmp_path / "refit").meta["training"]["distill"]["obs_noise"] == 0.0  # a refit alone
-    cli = subprocess.run(ACTNET + ["distill-jointed", str(tmp_path / "cli"), "--resume", str(tmp_path / "r1.parquet"), "--rounds", "0", "--epochs", "1", "--hidden", "16", "--segment-seconds", "2", "--clip", "wave", "--no-mirrors", "--samples", "8", "--sigma", "0.05"], capture_output=True, text=True, timeout=300)
+    cli = subprocess.run(ACTNET + ["distill-jointed", str(tmp_path / "cli"), "--resume", str(tmp_path / "r1.parquet"), "--rounds", "0", "--epochs", "1", "--hidden", "16", "--segment-seconds", "2", "--clip", "wave", "--no-mirrors", "--samples", "8", "--sigma", "0.05", "--nominal", "zero", "--iterations", "3"], capture_output=True, text=True, timeout=300)
     assert cli.returncode == 0, cli.stderr
-    assert {k: load_policy_bundle(tmp_path / "cli").meta["training"]["distill"]["mpc"][k] for k in ("samples", "sigma_rad")} == {"samples": 8, "sigma_rad": 0.05}
+    assert {k: load_policy_bundle(tmp_path / "cli").meta["training"]["distill"]["mpc"][k] for k in ("samples", "sigma_rad", "nominal", "iterations")} == {"samples": 8, "sigma_rad": 0.05, "nominal": "zero", "iterations": 3}
     with pytest.raises(ValueError, match="only refit"):
         distill(tmp_path / "p4", task, replace(config, rounds=0))
 

@@ -182,3 +182,35 @@ def test_rollout_noise_is_one_disturbance_for_every_candidate():
     assert 0.005 < float(np.std(disturbance)) < 0.02
     with pytest.raises(ValueError, match="rollout_noise_rad"):
         MPCConfig(rollout_noise_rad=-0.1)
+
+
+def test_rounds_refine_the_plan_within_a_step_and_the_zero_nominal_carries_nothing():
+    """With ``iterations`` 2 the second round's candidates are the first round's best and its
+    perturbations at half the size, so the step's plan costs no more than the first round's
+    best; with ``nominal="zero"`` each step starts again from the servos on the reference."""
+    body, reference = squat(0.2)
+    from actnet.sim.jointed_loop import JointObservation
+
+    obs = JointObservation()
+    obs.reference, obs.step, obs.observed_step, obs.live = reference, 0, 0, None
+    obs.qpos, obs.qvel = reference.qpos[0].copy(), reference.qvel[0].copy()
+    frames = np.arange(1, 6) * 4
+    planner = SamplingMPC(MPCConfig(samples=6, horizon_steps=5, threads=1, iterations=2, nominal="zero"))
+    planner.reset(body, reference)
+    rounds = []
+    plan_costs = planner._plan_costs
+    planner._plan_costs = lambda obs, frames, plans, disturbance: (rounds.append((plans.copy(), c := plan_costs(obs, frames, plans, disturbance))), c)[1]
+    plan = planner.plan(obs, frames)
+    assert len(rounds) == 2
+    (first, cost1), (second, cost2) = rounds
+    assert np.abs(first[0]).max() == 0.0 and np.abs(first[1]).max() == 0.0  # the zero nominal and the servos
+    np.testing.assert_allclose(second[0], first[np.argmin(cost1)], rtol=0, atol=1e-12)  # round 2 starts at round 1's best
+    spread = float(np.std(second[2:] - second[0])) / float(np.std(first[2:] - first[0]))
+    assert 0.3 < spread < 0.7  # half the perturbation (0.5), up to the draw
+    assert cost2.min() <= cost1.min()
+    np.testing.assert_array_equal(plan, second[np.argmin(cost2)])
+    planner.nominal[:] = 0.1  # whatever the last step kept,
+    planner.plan(obs, frames)
+    assert np.abs(rounds[2][0][0]).max() == 0.0  # the next step's nominal is zero again
+    with pytest.raises(ValueError, match="iterations"):
+        MPCConfig(iterations=0)

@@ -1,5 +1,7 @@
 """The expert (predictive sampling on the servos, no assist) with its plan averaged over its
-``--elite`` cheapest candidates and its nominal ``--nominal`` (plan, anchored or hold): per clip whether it stays up, its error, and how much its
+``--elite`` cheapest candidates, its nominal ``--nominal`` (plan, anchored, hold or zero) and
+``--iterations`` rounds of sampling per control step (``--average K``: the mean of K
+independent plans from each state, with the zero nominal): per clip whether it stays up, its error, and how much its
 action changes from one control step to the next (RMS, action units: how noisy a teacher it
 is). One JSON line per clip, printed and written to ``--out``.
 
@@ -10,7 +12,7 @@ control step and servo (seed ``--seed``), as a policy's imitation error would (D
 how robust a teacher it is. ``--controller servo`` runs the servos on the reference instead.
 
     .venv/bin/python tools/jointed_mpc_elite.py --elite 4 --out e4.jsonl [--samples 32]
-        [--nominal hold] [--horizon-steps 50] [--sigma-rad 0.06] [--threads 1] [--clips idle walk ...]
+        [--nominal hold] [--iterations 4] [--average 4] [--horizon-steps 50] [--sigma-rad 0.06] [--threads 1] [--clips idle walk ...]
         [--servo-stiffness-rad 0.2] [--target-noise 0.005] [--controller servo]
 """
 
@@ -55,7 +57,15 @@ class Recording:
 
 
 class RecordingMPC(Recording, SamplingMPC):
-    """The expert, keeping every action it takes."""
+    """The expert, keeping every action it takes; with ``average`` K > 1 (and the zero
+    nominal, which carries nothing from one plan to the next) its plan is the mean of K
+    independent plans from the state it sees: an estimate of the expert's mean answer to
+    that state, which is what a regression on its labels learns."""
+
+    average = 1
+
+    def plan(self, obs, frames):
+        return np.mean([super(RecordingMPC, self).plan(obs, frames) for _ in range(self.average)], axis=0)
 
 
 class RecordingServos(Recording, ServoReferenceController):
@@ -64,18 +74,18 @@ class RecordingServos(Recording, ServoReferenceController):
     action_kind = "servo"  # the noise is an offset to the targets, as for the expert
 
 
-def run_clip(name: str, config: MPCConfig, gains: ServoGains = ServoGains(), noise_rad: float = 0.0, seed: int = 0, controller: str = "mpc") -> dict:
+def run_clip(name: str, config: MPCConfig, gains: ServoGains = ServoGains(), noise_rad: float = 0.0, seed: int = 0, controller: str = "mpc", average: int = 1) -> dict:
     clip = load_clip(name)
     body = build_jointed(clip.rig, servo=gains)
     expert = RecordingMPC(config, gains) if controller == "mpc" else RecordingServos(gains)
-    expert.noise_rad, expert.noise_seed = noise_rad, seed
+    expert.noise_rad, expert.noise_seed, expert.average = noise_rad, seed, average
     start = time.perf_counter()
     traj = run_jointed(body, joint_reference(clip, body), expert, assist=Assist(0.0))
     wall = time.perf_counter() - start
     summary = summarize_jointed(traj)
     actions = np.array(expert.actions)
     return {
-        "clip": name, "controller": controller, "elite": config.elite if controller == "mpc" else None, "samples": config.samples if controller == "mpc" else None, "horizon_steps": config.horizon_steps if controller == "mpc" else None, "sigma_rad": config.sigma_rad if controller == "mpc" else None, "mpc_seed": config.seed if controller == "mpc" else None, "nominal": config.nominal if controller == "mpc" else None, "stiffness_rad": gains.stiffness_rad, "target_noise_rad": noise_rad, "fell": summary["fell"], "first_fall_s": summary["first_fall_s"],
+        "clip": name, "controller": controller, "elite": config.elite if controller == "mpc" else None, "samples": config.samples if controller == "mpc" else None, "horizon_steps": config.horizon_steps if controller == "mpc" else None, "sigma_rad": config.sigma_rad if controller == "mpc" else None, "mpc_seed": config.seed if controller == "mpc" else None, "nominal": config.nominal if controller == "mpc" else None, "iterations": config.iterations if controller == "mpc" else None, "average": average if controller == "mpc" else None, "stiffness_rad": gains.stiffness_rad, "target_noise_rad": noise_rad, "fell": summary["fell"], "first_fall_s": summary["first_fall_s"],
         "mpjpe_mm": 1e3 * summary["mpjpe_m"], "step_change_rms": float(np.sqrt(np.mean(np.diff(actions, axis=0) ** 2))),
         "action_rms": float(np.sqrt(np.mean(actions**2))), "real_time_factor": traj.num_steps * traj.dt / wall,
     }  # fmt: skip
@@ -86,6 +96,8 @@ def main() -> None:
     parser.add_argument("--elite", type=int, default=1)
     parser.add_argument("--samples", type=int, default=MPCConfig().samples)
     parser.add_argument("--nominal", choices=NOMINALS, default=MPCConfig().nominal)
+    parser.add_argument("--iterations", type=int, default=MPCConfig().iterations, help="rounds of sampling per control step")
+    parser.add_argument("--average", type=int, default=1, help="the plan is the mean of this many independent plans from the state (needs --nominal zero)")
     parser.add_argument("--horizon-steps", type=int, default=MPCConfig().horizon_steps, help="control steps each candidate is rolled out")
     parser.add_argument("--sigma-rad", type=float, default=MPCConfig().sigma_rad, help="a knot's perturbation, rad")
     parser.add_argument("--threads", type=int, default=1)
@@ -101,11 +113,13 @@ def main() -> None:
         parser.error(f"--target-noise must be >= 0, got {args.target_noise}")
     if not args.servo_stiffness_rad > 0:
         parser.error(f"--servo-stiffness-rad must be > 0, got {args.servo_stiffness_rad}")
-    config = MPCConfig(elite=args.elite, samples=args.samples, nominal=args.nominal, threads=args.threads, horizon_steps=args.horizon_steps, sigma_rad=args.sigma_rad, seed=args.mpc_seed)
+    if args.average < 1 or (args.average > 1 and args.nominal != "zero"):
+        parser.error(f"--average must be >= 1, and above 1 needs --nominal zero (plans that carry nothing), got {args.average} with --nominal {args.nominal}")
+    config = MPCConfig(elite=args.elite, samples=args.samples, nominal=args.nominal, iterations=args.iterations, threads=args.threads, horizon_steps=args.horizon_steps, sigma_rad=args.sigma_rad, seed=args.mpc_seed)
     gains = ServoGains(stiffness_rad=args.servo_stiffness_rad)
     with args.out.open("w") as out:
         for name in args.clips or builtin_names():
-            row = run_clip(name, config, gains, args.target_noise, args.seed, args.controller)
+            row = run_clip(name, config, gains, args.target_noise, args.seed, args.controller, args.average)
             out.write(json.dumps(row) + "\n")
             out.flush()
             print(json.dumps(row), flush=True)

@@ -147,7 +147,8 @@ def distill_jointed_command(
     sigma: Annotated[float, typer.Option(min=0.0, max=1.0, help="The expert's perturbation of its plan's knots, rad (one standard deviation per servo; see MPCConfig.sigma_rad).")] = 0.03,
     effort_cost: Annotated[float, typer.Option(min=0.0, help="The expert's cost of its plans' mean squared offset, m² per rad² (see MPCConfig).")] = 0.3,
     elite: Annotated[int, typer.Option(min=1, help="The expert's plan is the mean of its this many cheapest candidates (1: the cheapest alone; see MPCConfig).")] = 1,
-    nominal: Annotated[str, typer.Option(help="What the expert's candidates perturb: 'plan' (its last best plan, moved on one step), 'anchored' (that plan shifted to start at the action decided at the last step, whoever chose it: what a policy observing --previous-action can follow) or 'hold' (that action held); see MPCConfig.")] = "plan",
+    nominal: Annotated[str, typer.Option(help="What the expert's candidates perturb: 'plan' (its last best plan, moved on one step), 'anchored' (that plan shifted to start at the action decided at the last step, whoever chose it: what a policy observing --previous-action can follow), 'hold' (that action held) or 'zero' (the servos on the reference: nothing carried from step to step, so its action depends on the state alone, and the draw); see MPCConfig.")] = "plan",
+    iterations: Annotated[int, typer.Option(min=1, max=64, help="The expert's rounds of sampling per control step, --samples candidates each, each round perturbing the last round's best by half the last's --sigma (see MPCConfig.iterations).")] = 1,
     servo_stiffness_rad: JointServoStiffness = None,
     rollout_noise: Annotated[float, typer.Option(min=0.0, max=1.0, help="Gaussian noise on the servo targets in the expert's rollouts, rad, the same draw for all its candidates: meant to pick plans robust to such errors (one draw at 0.005 did not help: docs/RESULTS.md; see MPCConfig).")] = 0.0,
     previous_action: Annotated[bool, typer.Option("--previous-action/--no-previous-action", help="The policy also observes the action decided at the last control step (with --nominal anchored or hold).")] = False,
@@ -176,7 +177,7 @@ def distill_jointed_command(
     try:
         servo = _resumed_servo(resume) if servo_stiffness_rad is None else ServoGains(stiffness_rad=servo_stiffness_rad)
         task = TaskConfig(clips=tuple(clip or ()), mirrors=mirrors, warps=_floats(warps, "--warps"), servo=servo)
-        config = DistillConfig(rounds=rounds, beta=beta, noise_rad=noise, hidden=_widths(hidden), epochs=epochs, batch_size=batch_size, learning_rate=learning_rate, weight_decay=weight_decay, obs_noise=obs_noise, workers=workers, seed=seed, segment_seconds=segment_seconds, previous_action=previous_action, lookahead=_steps(lookahead, "--lookahead"), takeover_m=takeover, takeover_steps=takeover_steps, mpc=MPCConfig(samples=samples, horizon_steps=horizon, sigma_rad=sigma, effort_cost=effort_cost, elite=elite, nominal=nominal, rollout_noise_rad=rollout_noise, threads=1, seed=seed))
+        config = DistillConfig(rounds=rounds, beta=beta, noise_rad=noise, hidden=_widths(hidden), epochs=epochs, batch_size=batch_size, learning_rate=learning_rate, weight_decay=weight_decay, obs_noise=obs_noise, workers=workers, seed=seed, segment_seconds=segment_seconds, previous_action=previous_action, lookahead=_steps(lookahead, "--lookahead"), takeover_m=takeover, takeover_steps=takeover_steps, mpc=MPCConfig(samples=samples, horizon_steps=horizon, sigma_rad=sigma, effort_cost=effort_cost, elite=elite, nominal=nominal, iterations=iterations, rollout_noise_rad=rollout_noise, threads=1, seed=seed))
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from None
 

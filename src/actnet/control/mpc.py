@@ -10,10 +10,15 @@ horizon. Once per control step, from the state it sees:
    nominal (``sigma_rad`` per knot and servo). The nominal is the last step's best plan moved
    on one control step (``nominal="plan"``); that plan shifted to start at the action decided
    at the last control step (``"anchored"``: for a distillation, where a policy may have
-   decided that action); or that action held over the horizon (``"hold"``). The expert's
-   action is mostly its nominal's first step (docs/RESULTS.md, "What the expert's action
-   depends on"): anchored or held, that first step is an action a policy can observe (the
-   anchored plan's shape over the horizon it cannot; holding carries none, and plans worse);
+   decided that action); that action held over the horizon (``"hold"``); or the zero plan
+   (``"zero"``: nothing carried from step to step). The expert's action is mostly its
+   nominal's first step (docs/RESULTS.md, "What the expert's action depends on"): anchored or
+   held, that first step is an action a policy can observe (the anchored plan's shape over the
+   horizon it cannot; holding carries none, and plans worse); from the zero plan the action
+   is a function of the state, the time and the draw alone. With ``iterations`` R > 1 the
+   step samples R rounds: each round's candidates perturb the last round's best (the mean of
+   its ``elite`` cheapest), with perturbations :data:`ITERATION_SHRINK` times the last's, so
+   a planner that carries nothing can still refine its plan within the step;
 2. each is rolled out ``H`` control steps in MuJoCo (``mujoco.rollout``, in C, across
    threads), from the present state of the whole model: a box of the collider dome already
    in flight is in the prediction (with ``rollout_noise_rad``, all under one draw of noise
@@ -50,7 +55,10 @@ from ..sim.servo import ServoGains, servo_targets
 
 
 #: What the candidates perturb (:attr:`MPCConfig.nominal`).
-NOMINALS = ("plan", "anchored", "hold")
+NOMINALS = ("plan", "anchored", "hold", "zero")
+
+#: How much smaller each round's perturbations are than the last's (:attr:`MPCConfig.iterations`).
+ITERATION_SHRINK = 0.5
 
 
 @dataclass(frozen=True)
@@ -74,7 +82,12 @@ class MPCConfig:
             one control step; ``"anchored"``, that plan shifted by a constant so that it
             starts at the action in :attr:`SamplingMPC.action` when it plans (the one decided
             at the last control step; a distillation puts there the last step's decision,
-            whoever made it, without its noise); ``"hold"``, that action held over the horizon.
+            whoever made it, without its noise); ``"hold"``, that action held over the
+            horizon; ``"zero"``, the zero plan (the servos on the reference), every step.
+        iterations: rounds of sampling per control step (R, at least 1), ``samples``
+            candidates each: a round perturbs the last round's best plan (the mean of its
+            ``elite`` cheapest) by :data:`ITERATION_SHRINK` times the last round's
+            ``sigma_rad``. R rounds cost R times the rollouts of one.
         rollout_noise_rad: standard deviation of Gaussian noise on every candidate's servo
             targets in its rollout, rad, drawn per control step and servo, the same draw for
             all candidates (common random numbers: they are compared on the same
@@ -94,12 +107,13 @@ class MPCConfig:
     elite: int = 1
     nominal: str = "plan"
     rollout_noise_rad: float = 0.0
+    iterations: int = 1
     threads: int = 2
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if self.samples < 2 or self.horizon_steps < 1 or self.knots < 2 or self.threads < 1 or not 1 <= self.elite <= self.samples:
-            raise ValueError(f"need samples >= 2, horizon_steps >= 1, knots >= 2, threads >= 1, 1 <= elite <= samples, got {self}")
+        if self.samples < 2 or self.horizon_steps < 1 or self.knots < 2 or self.threads < 1 or self.iterations < 1 or not 1 <= self.elite <= self.samples:
+            raise ValueError(f"need samples >= 2, horizon_steps >= 1, knots >= 2, threads >= 1, iterations >= 1, 1 <= elite <= samples, got {self}")
         if not (self.sigma_rad >= 0 and self.fall_cost >= 0 and self.effort_cost >= 0 and self.rollout_noise_rad >= 0):
             raise ValueError(f"sigma_rad, fall_cost, effort_cost and rollout_noise_rad must be >= 0, got {self.sigma_rad}, {self.fall_cost}, {self.effort_cost} and {self.rollout_noise_rad}")
         if self.nominal not in NOMINALS:
@@ -152,21 +166,32 @@ class SamplingMPC(ServoReferenceController):
             self.nominal[:] = self.action * self.scale_rad  # the action decided at the last control step
         elif c.nominal == "anchored":
             self.nominal += self.action * self.scale_rad - self.nominal[0]
-        knots = np.repeat(self.nominal[None], c.samples, axis=0)
-        knots[2:] += c.sigma_rad * self.rng.standard_normal(knots[2:].shape)
-        knots[1] = 0.0  # the servos on the reference
-        plans = np.einsum("hk,nku->nhu", self.spline, knots)  # (N, H, nu)
-        targets = self.reference_ctrl[frames][None] + plans
-        if c.rollout_noise_rad > 0:  # one disturbance for all candidates
-            targets = targets + c.rollout_noise_rad * self.rng.standard_normal(targets.shape[1:])
-        ctrl = np.repeat(targets, self.substeps, axis=1)
-        states = self._rollouts(obs, ctrl)
-        cost = self._costs(states, frames) + c.effort_cost * np.mean(plans**2, axis=2).sum(axis=1)
-        order = np.argsort(cost, kind="stable")
-        self.costs.append(float(cost[order[0]]))
-        plan = plans[order[0]] if c.elite == 1 else plans[order[: c.elite]].mean(axis=0)
+        elif c.nominal == "zero":
+            self.nominal[:] = 0.0
+        centre, disturbance = self.nominal, None
+        for r in range(c.iterations):
+            knots = np.repeat(centre[None], c.samples, axis=0)
+            knots[2:] += c.sigma_rad * ITERATION_SHRINK**r * self.rng.standard_normal(knots[2:].shape)
+            knots[1] = 0.0  # the servos on the reference
+            plans = np.einsum("hk,nku->nhu", self.spline, knots)  # (N, H, nu)
+            if disturbance is None and c.rollout_noise_rad > 0:  # one disturbance for all candidates, all rounds
+                disturbance = c.rollout_noise_rad * self.rng.standard_normal(plans.shape[1:])
+            cost = self._plan_costs(obs, frames, plans, disturbance)
+            best = np.argsort(cost, kind="stable")[: c.elite]
+            centre = knots[best].mean(axis=0)
+        self.costs.append(float(cost[best[0]]))
+        plan = plans[best[0]] if c.elite == 1 else plans[best].mean(axis=0)
         self.nominal = _shifted_knots(plan, c.knots)
         return plan
+
+    def _plan_costs(self, obs: JointObservation, frames: np.ndarray, plans: np.ndarray, disturbance: np.ndarray | None) -> np.ndarray:
+        """``(N,)`` the cost of each plan ``(N, H, nu)`` rad rolled out from the observed
+        state, with ``disturbance (H, nu)`` rad on every candidate's targets (or none)."""
+        targets = self.reference_ctrl[frames][None] + plans
+        if disturbance is not None:
+            targets = targets + disturbance
+        states = self._rollouts(obs, np.repeat(targets, self.substeps, axis=1))
+        return self._costs(states, frames) + self.config.effort_cost * np.mean(plans**2, axis=2).sum(axis=1)
 
     def _rollouts(self, obs: JointObservation, ctrl: np.ndarray) -> np.ndarray:
         """``(N, H·substeps, nstate)`` full-physics states of the candidates' rollouts from
