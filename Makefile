@@ -33,10 +33,17 @@ demo: $(STAMP) $(WEB_OUT)
 	$(SRC_BYTECODE)
 	$(VENV)/bin/actnet demo --out out/demo --config configs/demo.toml
 
+# Tests that measure time (real-time pacing, a browser's longest task, late replies) or start
+# servers on fixed ports: run in a second pass, one at a time, with the cores to themselves.
+SERIAL_TESTS := tests/test_serve_load.py tests/test_serve_ray.py tests/test_view_browser.py tests/test_site_browser.py tests/test_view_server.py tests/test_ubii.py
+
 test: $(STAMP) $(WEB_OUT) $(UBII_DEPS)
 	$(SRC_BYTECODE)
 	cd web && npm test --silent
-	$(PY) -m pytest -q
+	@# One worker per core (at most 4), each test file on one worker (its module fixtures are built
+	@# once); then, alone, the files whose tests pace real time or wait on other processes.
+	$(PY) -m pytest -q -n auto --maxprocesses 4 --dist loadfile $(addprefix --ignore=,$(SERIAL_TESTS))
+	$(PY) -m pytest -q $(SERIAL_TESTS)
 
 bench: $(STAMP) $(UBII_DEPS)
 	$(SRC_BYTECODE)

@@ -29,6 +29,16 @@ def squat(seconds: float):
     return body, joint_reference(clip, body)
 
 
+def observed_at(reference, qpos, qvel):
+    """The planner's view of the body at the reference's first frame, without a live MjData."""
+    from actnet.sim.jointed_loop import JointObservation
+
+    obs = JointObservation()
+    obs.reference, obs.step, obs.observed_step, obs.live = reference, 0, 0, None
+    obs.qpos, obs.qvel = qpos, qvel
+    return obs
+
+
 def test_unperturbed_it_is_the_servos_on_the_reference():
     body, reference = squat(1.0)
     servos = run_jointed(body, reference, ServoReferenceController())
@@ -68,11 +78,7 @@ def test_an_elite_plan_is_the_mean_of_the_cheapest_candidates():
     candidates as predictive sampling draws, same seed); k must lie in [1, samples]."""
     body, reference = squat(0.2)
     traj = run_jointed(body, reference, ServoReferenceController())
-    from actnet.sim.jointed_loop import JointObservation
-
-    obs = JointObservation()
-    obs.reference, obs.step, obs.observed_step, obs.live = reference, 0, 0, None
-    obs.qpos, obs.qvel = traj.qpos[0], traj.qvel[0]
+    obs = observed_at(reference, traj.qpos[0], traj.qvel[0])
     frames = np.arange(1, 6) * 4
     plans, costs = {}, {}
     for k in (1, 3):
@@ -159,11 +165,7 @@ def test_rollout_noise_is_one_disturbance_for_every_candidate():
     """With ``rollout_noise_rad`` every candidate's rolled-out targets carry the same noise,
     held over each control step: two candidates' controls differ by their plans alone."""
     body, reference = squat(0.2)
-    from actnet.sim.jointed_loop import JointObservation
-
-    obs = JointObservation()
-    obs.reference, obs.step, obs.observed_step, obs.live = reference, 0, 0, None
-    obs.qpos, obs.qvel = reference.qpos[0].copy(), reference.qvel[0].copy()
+    obs = observed_at(reference, reference.qpos[0].copy(), reference.qvel[0].copy())
     frames = np.arange(1, 6) * 4
     sent = {}
     for noise in (0.0, 0.01):
@@ -189,20 +191,17 @@ def test_rounds_refine_the_plan_within_a_step_and_the_zero_nominal_carries_nothi
     perturbations at half the size, so the step's plan costs no more than the first round's
     best; with ``nominal="zero"`` each step starts again from the servos on the reference."""
     body, reference = squat(0.2)
-    from actnet.sim.jointed_loop import JointObservation
-
-    obs = JointObservation()
-    obs.reference, obs.step, obs.observed_step, obs.live = reference, 0, 0, None
-    obs.qpos, obs.qvel = reference.qpos[0].copy(), reference.qvel[0].copy()
+    obs = observed_at(reference, reference.qpos[0].copy(), reference.qvel[0].copy())
     frames = np.arange(1, 6) * 4
-    planner = SamplingMPC(MPCConfig(samples=6, horizon_steps=5, threads=1, iterations=2, nominal="zero"))
+    planner = SamplingMPC(MPCConfig(samples=6, horizon_steps=5, threads=1, iterations=2, nominal="zero", rollout_noise_rad=0.01))
     planner.reset(body, reference)
     rounds = []
     plan_costs = planner._plan_costs
-    planner._plan_costs = lambda obs, frames, plans, disturbance: (rounds.append((plans.copy(), c := plan_costs(obs, frames, plans, disturbance))), c)[1]
+    planner._plan_costs = lambda obs, frames, plans, disturbance: (rounds.append((plans.copy(), c := plan_costs(obs, frames, plans, disturbance), disturbance)), c)[1]
     plan = planner.plan(obs, frames)
     assert len(rounds) == 2
-    (first, cost1), (second, cost2) = rounds
+    (first, cost1, noise1), (second, cost2, noise2) = rounds
+    assert noise1.shape == (5, body.model.nu) and noise2 is noise1  # one disturbance for every round
     assert np.abs(first[0]).max() == 0.0 and np.abs(first[1]).max() == 0.0  # the zero nominal and the servos
     np.testing.assert_allclose(second[0], first[np.argmin(cost1)], rtol=0, atol=1e-12)  # round 2 starts at round 1's best
     spread = float(np.std(second[2:] - second[0])) / float(np.std(first[2:] - first[0]))
@@ -212,5 +211,13 @@ def test_rounds_refine_the_plan_within_a_step_and_the_zero_nominal_carries_nothi
     planner.nominal[:] = 0.1  # whatever the last step kept,
     planner.plan(obs, frames)
     assert np.abs(rounds[2][0][0]).max() == 0.0  # the next step's nominal is zero again
+    elite = SamplingMPC(MPCConfig(samples=6, horizon_steps=5, threads=1, iterations=2, elite=3))
+    elite.reset(body, reference)
+    seen = []
+    elite_costs = elite._plan_costs
+    elite._plan_costs = lambda obs, frames, plans, disturbance: (seen.append((plans.copy(), c := elite_costs(obs, frames, plans, disturbance))), c)[1]
+    elite.plan(obs, frames)
+    (first, cost1), (second, _) = seen
+    np.testing.assert_allclose(second[0], first[np.argsort(cost1, kind="stable")[:3]].mean(axis=0), rtol=0, atol=1e-12)  # the elite's mean
     with pytest.raises(ValueError, match="iterations"):
         MPCConfig(iterations=0)

@@ -50,7 +50,7 @@ def site(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def browser(site):
-    b = Browser()
+    b = Browser("site-driver.log")
     yield b
     b.close()
 

@@ -54,9 +54,10 @@ def _require_tools() -> None:
 class Browser:
     """Drives headless Chromium through web/test/browser/driver.mjs (JSON lines)."""
 
-    def __init__(self) -> None:
+    def __init__(self, log: str = "driver.log") -> None:
         ARTIFACTS.mkdir(parents=True, exist_ok=True)
-        self._log = (ARTIFACTS / "driver.log").open("w")
+        self.log_name = log  # the driver's stderr, in out/test-artifacts/ (one file per test module)
+        self._log = (ARTIFACTS / log).open("w")
         self.proc = subprocess.Popen(
             ["node", str(DRIVER)], cwd=WEB, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self._log, text=True, bufsize=1
         )
@@ -73,7 +74,7 @@ class Browser:
                 self._replies.put(json.loads(line))
             except json.JSONDecodeError:
                 self._replies.put({"ok": False, "error": f"driver said: {line.strip()}"})
-        self._replies.put({"ok": False, "error": "the browser driver exited (see out/test-artifacts/driver.log)"})
+        self._replies.put({"ok": False, "error": f"the browser driver exited (see out/test-artifacts/{self.log_name})"})
 
     def call(self, cmd: str, timeout: float = 60, **args):
         self._id += 1

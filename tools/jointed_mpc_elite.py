@@ -12,7 +12,7 @@ control step and servo (seed ``--seed``), as a policy's imitation error would (D
 how robust a teacher it is. ``--controller servo`` runs the servos on the reference instead.
 
     .venv/bin/python tools/jointed_mpc_elite.py --elite 4 --out e4.jsonl [--samples 32]
-        [--nominal hold] [--iterations 4] [--average 4] [--horizon-steps 50] [--sigma-rad 0.06] [--threads 1] [--clips idle walk ...]
+        [--nominal hold | --nominal zero [--average 4]] [--iterations 4] [--horizon-steps 50] [--sigma-rad 0.06] [--threads 1] [--clips idle walk ...]
         [--servo-stiffness-rad 0.2] [--target-noise 0.005] [--controller servo]
 """
 
@@ -60,11 +60,13 @@ class RecordingMPC(Recording, SamplingMPC):
     """The expert, keeping every action it takes; with ``average`` K > 1 (and the zero
     nominal, which carries nothing from one plan to the next) its plan is the mean of K
     independent plans from the state it sees: an estimate of the expert's mean answer to
-    that state, which is what a regression on its labels learns."""
+    that state, which is what a regression on its labels learns (``costs`` then holds K
+    entries per control step)."""
 
     average = 1
 
     def plan(self, obs, frames):
+        # super() with its arguments: a comprehension is its own scope, where the bare form fails
         return np.mean([super(RecordingMPC, self).plan(obs, frames) for _ in range(self.average)], axis=0)
 
 
@@ -114,7 +116,7 @@ def main() -> None:
     if not args.servo_stiffness_rad > 0:
         parser.error(f"--servo-stiffness-rad must be > 0, got {args.servo_stiffness_rad}")
     if args.average < 1 or (args.average > 1 and args.nominal != "zero"):
-        parser.error(f"--average must be >= 1, and above 1 needs --nominal zero (plans that carry nothing), got {args.average} with --nominal {args.nominal}")
+        parser.error(f"--average must be >= 1, and above 1 needs --nominal zero (each plan from the zero plan, independent of the others), got {args.average} with --nominal {args.nominal}")
     config = MPCConfig(elite=args.elite, samples=args.samples, nominal=args.nominal, iterations=args.iterations, threads=args.threads, horizon_steps=args.horizon_steps, sigma_rad=args.sigma_rad, seed=args.mpc_seed)
     gains = ServoGains(stiffness_rad=args.servo_stiffness_rad)
     with args.out.open("w") as out:

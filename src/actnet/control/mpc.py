@@ -15,7 +15,7 @@ horizon. Once per control step, from the state it sees:
    nominal's first step (docs/RESULTS.md, "What the expert's action depends on"): anchored or
    held, that first step is an action a policy can observe (the anchored plan's shape over the
    horizon it cannot; holding carries none, and plans worse); from the zero plan the action
-   is a function of the state, the time and the draw alone. With ``iterations`` R > 1 the
+   is a function of the state, the time (where the reference is) and the draw alone. With ``iterations`` R > 1 the
    step samples R rounds: each round's candidates perturb the last round's best (the mean of
    its ``elite`` cheapest), with perturbations :data:`ITERATION_SHRINK` times the last's, so
    a planner that carries nothing can still refine its plan within the step;
@@ -27,8 +27,10 @@ horizon. Once per control step, from the state it sees:
    bones from the reference's at that time (m²), plus ``fall_cost`` for each step the body
    counts as fallen (:func:`~actnet.sim.jointed_metrics.fall_mask`), plus ``effort_cost``
    times the plan's mean squared offset (rad²);
-4. the cheapest plan's first step goes to the servos (with ``elite`` K > 1: the mean of the K
-   cheapest plans, the cross-entropy method's update); that plan is the next step's nominal.
+4. the cheapest plan's first step (of the last round) goes to the servos (with ``elite``
+   K > 1: the mean of the K cheapest plans, the cross-entropy method's update); that plan,
+   moved on one step, is what the next step's ``"plan"`` and ``"anchored"`` nominals start
+   from (``"hold"`` and ``"zero"`` do not use it).
 
 That first step is :meth:`SamplingMPC.decide`'s action, of the kind ``"servo"`` (offsets to
 the servos' reference targets in units of ``scale_rad``, :func:`~actnet.sim.servo.offset_targets`):
@@ -66,7 +68,8 @@ class MPCConfig:
     """Predictive sampling's settings.
 
     Attributes:
-        samples: candidate plans per control step (N, at least 2: the nominal and zero).
+        samples: candidate plans per round of sampling (N, at least 2: the nominal and
+            zero; one round per control step unless ``iterations`` says more).
         horizon_steps: control steps each candidate is rolled out (H; 25: 0.5 s at 50 Hz).
         knots: spline knots over the horizon (K, at least 2).
         sigma_rad: standard deviation of a knot's perturbation, rad per servo.
@@ -150,7 +153,7 @@ class SamplingMPC(ServoReferenceController):
         self.scratch = mujoco.MjData(m)
         self.spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
         self.state = np.empty(mujoco.mj_stateSize(m, self.spec))
-        self.costs: list[float] = []  # the cheapest candidate's cost, per control step
+        self.costs: list[float] = []  # the last round's cheapest candidate's cost (not the elite mean's), per plan
 
     def decide(self, obs: JointObservation) -> None:
         """The plan's first step (:meth:`plan`), as a servo-offset action (rad / ``scale_rad``)."""
@@ -158,7 +161,7 @@ class SamplingMPC(ServoReferenceController):
         self.action[:] = self.plan(obs, frames)[0] / self.scale_rad
 
     def plan(self, obs: JointObservation, frames: np.ndarray) -> np.ndarray:
-        """The cheapest candidate's offsets ``(H, nu)`` rad (the mean of the ``elite``
+        """The last round's cheapest candidate's offsets ``(H, nu)`` rad (the mean of the ``elite``
         cheapest) for the control steps ending at the reference's physics frames
         ``frames (H,)``; keeps it as the next nominal."""
         c = self.config
@@ -186,7 +189,9 @@ class SamplingMPC(ServoReferenceController):
 
     def _plan_costs(self, obs: JointObservation, frames: np.ndarray, plans: np.ndarray, disturbance: np.ndarray | None) -> np.ndarray:
         """``(N,)`` the cost of each plan ``(N, H, nu)`` rad rolled out from the observed
-        state, with ``disturbance (H, nu)`` rad on every candidate's targets (or none)."""
+        state, with ``disturbance (H, nu)`` rad on every candidate's targets (or none): the
+        tracking cost of :meth:`_costs` (m², with ``fall_cost`` per fallen step) plus
+        ``effort_cost`` times the plan's mean squared offset (rad²), summed over the horizon."""
         targets = self.reference_ctrl[frames][None] + plans
         if disturbance is not None:
             targets = targets + disturbance
