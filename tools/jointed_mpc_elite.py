@@ -59,7 +59,7 @@ class Recording:
 class RecordingMPC(Recording, SamplingMPC):
     """The expert, keeping every action it takes; with ``average`` K > 1 (and the zero
     nominal, which carries nothing from one plan to the next) its plan is the mean of K
-    independent plans from the state it sees: an estimate of the expert's mean answer to
+    independent plans from the state it sees: a step towards the expert's mean answer to
     that state, which is what a regression on its labels learns (``costs`` then holds K
     entries per control step)."""
 

@@ -15,10 +15,11 @@ horizon. Once per control step, from the state it sees:
    nominal's first step (docs/RESULTS.md, "What the expert's action depends on"): anchored or
    held, that first step is an action a policy can observe (the anchored plan's shape over the
    horizon it cannot; holding carries none, and plans worse); from the zero plan the action
-   is a function of the state, the time (where the reference is) and the draw alone. With ``iterations`` R > 1 the
-   step samples R rounds: each round's candidates perturb the last round's best (the mean of
-   its ``elite`` cheapest), with perturbations :data:`ITERATION_SHRINK` times the last's, so
-   a planner that carries nothing can still refine its plan within the step;
+   is a function of the state, the time (where the reference is) and the draw alone. With
+   ``iterations`` R > 1 the step samples R rounds: each round's candidates perturb the last
+   round's best (the mean of its ``elite`` cheapest), with perturbations
+   :data:`ITERATION_SHRINK` times the last's, so a planner that carries nothing can still
+   refine its plan within the step;
 2. each is rolled out ``H`` control steps in MuJoCo (``mujoco.rollout``, in C, across
    threads), from the present state of the whole model: a box of the collider dome already
    in flight is in the prediction (with ``rollout_noise_rad``, all under one draw of noise
