@@ -7,7 +7,8 @@ Each clip (and its mirror image) is driven by the policy alone from its first fr
 assist, until it falls or ``--seconds`` pass; at every control step the expert (predictive
 sampling with the settings of the expert the bundle was distilled from, which
 ``distill-jointed`` records in its ``training``, or the defaults where it records none; on the
-bundle's servos; one rollout thread) plans from the state, as a DAgger round labels it. Per episode, in action units (1 = the bundle's ``scale_rad``):
+bundle's servos; one rollout thread) plans from the state, as a DAgger round labels it. Per
+episode, in action units (1 = the bundle's ``scale_rad``):
 
 - ``gap_rms``: the RMS over steps and servos of the policy's action minus the expert's label;
 - ``gap_rms_first_0.5s``: the same over the first 0.5 s (states near the reference's);
