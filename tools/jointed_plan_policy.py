@@ -27,10 +27,11 @@ error), printed and written to ``--out``.
 same state and carried plan: the mean product of the two corrections (label − carried plan)
 estimates the part of the correction that the row fixes, the rest being the draw. A policy
 fitted to the first draw's corrections, scored against the second's, shows how much of that
-part a fit learns (one JSON line per clip).
+part a fit learns (one JSON line per clip, then one of all the rows pooled, with the fit).
 
     .venv/bin/python tools/jointed_plan_policy.py --clips ../shared/mocap/{002_01,02_01}.bvh --seconds 4 \
-        --rounds 3 [--samples 32 --sigma-rad 0.03] [--servo-stiffness-rad 0.2] [--eval-clips ...] --out plan.jsonl
+        --rounds 3 [--samples 32 --sigma-rad 0.03 --elite 1] [--servo-stiffness-rad 0.2] [--eval-clips ...] --out plan.jsonl
+    .venv/bin/python tools/jointed_plan_policy.py --agreement --clips ... --seconds 4 --out agree.jsonl
 """
 
 from __future__ import annotations
