@@ -200,6 +200,10 @@ def run_episode(e: Episode) -> dict:
     return {"clip": Path(e.clip).stem, "fell": s["fell"], "first_fall_s": s["first_fall_s"], "mpjpe_mm": 1e3 * s["mpjpe_m"], "seconds": n * traj.dt, "wall_s": time.perf_counter() - t0, "rows": rows, "second": second}
 
 
+#: What a report keeps of an episode it ran.
+OUTCOME = ("clip", "fell", "first_fall_s", "mpjpe_mm", "seconds")
+
+
 def run_all(episodes: list[Episode], workers: int) -> list[dict]:
     """:func:`run_episode` of each, in order, in ``workers`` processes."""
     if workers > 1 and len(episodes) > 1:
@@ -262,7 +266,8 @@ def agreement(episodes: list[dict], with_fit: bool = False) -> dict:
     draw's corrections, scored against the second draw's, over the second's mean square (the
     part a row fixes for a fit that learnt exactly that part; less for one that learnt the
     first draw's noise), and ``fit_against_first``, the same against what it was fitted to."""
-    obs, carried, label, second = (np.concatenate([e["rows"][i] if i < 3 else e["second"] for e in episodes]) for i in range(4))
+    obs, carried, label = (np.concatenate([e["rows"][i] for e in episodes]) for i in range(3))
+    second = np.concatenate([e["second"] for e in episodes])
     a, b = label - carried, second - carried
     out = {"rows": len(obs), "correction_ms": float(np.mean(a**2)), "corrections_product": float(np.mean(a * b)), "label_ms": float(np.mean(label**2)), "labels_product": float(np.mean(label * second))}
     if with_fit:
@@ -270,6 +275,21 @@ def agreement(episodes: list[dict], with_fit: bool = False) -> dict:
         pred = fit(x, a)(x)
         out |= {"fit_against_second": float(1 - np.mean((pred - b) ** 2) / np.mean(b**2)), "fit_against_first": float(1 - np.mean((pred - a) ** 2) / np.mean(a**2))}
     return out
+
+
+def check_args(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """Refuse settings that cannot run, before the minutes of planning (``--out``'s folder
+    included: the results are written at the end of a round)."""
+    if not args.out.parent.is_dir() or args.out.is_dir():
+        parser.error(f"--out {args.out}: not a file in an existing folder")
+    if args.seconds < 0 or args.rounds < 0 or args.workers < 1 or not 0.0 <= args.beta <= 1.0 or args.noise_rad < 0:
+        parser.error(f"need --seconds >= 0, --rounds >= 0, --workers >= 1, 0 <= --beta <= 1 and --noise-rad >= 0, got {args.seconds}, {args.rounds}, {args.workers}, {args.beta} and {args.noise_rad}")
+    if not args.servo_stiffness_rad > 0:
+        parser.error(f"--servo-stiffness-rad must be > 0, got {args.servo_stiffness_rad}")
+    try:
+        MPCConfig(samples=args.samples, sigma_rad=args.sigma_rad, elite=args.elite, threads=1)
+    except ValueError as exc:
+        parser.error(str(exc))
 
 
 def main() -> None:
@@ -289,6 +309,7 @@ def main() -> None:
     ap.add_argument("--agreement", action="store_true", help="only round 0, each row labelled twice by independent draws: how much of the expert's correction the row decides")
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args()
+    check_args(ap, args)
     config = MPCConfig(samples=args.samples, sigma_rad=args.sigma_rad, elite=args.elite, threads=1)
     gains = ServoGains(stiffness_rad=args.servo_stiffness_rad)
     if args.agreement:
@@ -312,10 +333,10 @@ def main() -> None:
             rows += [g["rows"] for g in got if g["rows"] is not None]
             carrying, ablation, fit_report = fit_both(rows, config.knots)
             policies = (carrying, ablation)
-            report = {"round": r, "expert_fraction": fraction, "driven": [{k: g[k] for k in ("clip", "fell", "first_fall_s", "mpjpe_mm", "seconds")} for g in got], "fit": fit_report, "label_wall_s": time.perf_counter() - t0}
+            report = {"round": r, "expert_fraction": fraction, "driven": [{k: g[k] for k in OUTCOME} for g in got], "fit": fit_report, "label_wall_s": time.perf_counter() - t0}
             for name, policy in (("plan", carrying), ("action", ablation)):
                 evals = [Episode(c, args.seconds, config, gains, policy, 0.0, 0.0, args.seed, label=False) for c in args.clips + args.eval_clips]
-                report[name] = [{k: g[k] for k in ("clip", "fell", "first_fall_s", "mpjpe_mm", "seconds")} for g in run_all(evals, args.workers)]
+                report[name] = [{k: g[k] for k in OUTCOME} for g in run_all(evals, args.workers)]
             out.write(json.dumps(report) + "\n")
             out.flush()
             summary = {name: [f"{e['clip']}:{'%.2f' % e['first_fall_s'] if e['fell'] else 'up %.0f' % e['mpjpe_mm']}" for e in report[name]] for name in ("plan", "action")}
